@@ -1,0 +1,89 @@
+# HEV energy-management workbench. Every target depends on `setup`, so each works alone on a fresh clone.
+SHELL := /bin/bash
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+WB := $(BIN)/workbench
+PROFILE ?= paper
+WORKERS ?= 2
+STAMP := $(VENV)/.setup-stamp
+
+.DEFAULT_GOAL := help
+.PHONY: help setup test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-train \
+	study-source-count study-target-inclusion study-transfer tune studies figures dashboard ui baselines
+
+help: ## List the targets
+	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z_-]+:.*## / {printf "  \033[36m%-24s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+
+setup: $(STAMP) ## Create .venv and install the project with the dev extra (quick when already done)
+
+lint: setup ## ruff check and format check
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: setup ## Format the code with ruff
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+typecheck: setup ## mypy (strict) on workbench/
+	$(BIN)/mypy
+
+pytest: setup ## Run the test suite only
+	$(BIN)/pytest -n 2 --dist loadfile
+
+test: lint typecheck pytest ## ruff + mypy + pytest (the CI command)
+
+data: setup ## Fetch the embedded TSDC data, ingest it and check the pool manifest
+	$(WB) data fetch
+	$(WB) data ingest
+	$(WB) data check-pool
+
+baselines: data ## DP, ECMS, A-ECMS and rule-based on the pool and certification cycles, logged to MLflow
+	$(WB) baseline all
+
+bench: bench-data bench-env bench-dp bench-train ## Run every benchmark
+
+bench-data: data ## Benchmark: ingest of the whole CMAP subset
+	$(BIN)/python -m workbench.bench data
+
+bench-env: setup ## Benchmark: single and batched env steps per second
+	$(BIN)/python -m workbench.bench env
+
+bench-dp: setup ## Benchmark: DP on an 1800 s cycle (SOC step 0.001, 1 Nm torque step)
+	$(BIN)/python -m workbench.bench dp
+
+bench-train: data ## Benchmark: PPO training throughput, batched env vs DummyVecEnv
+	$(BIN)/python -m workbench.bench train
+
+study-source-count: data ## Study 4.1: 5/10/20 source cycles (PROFILE=quick|paper)
+	$(WB) study run source_count --profile $(PROFILE) --workers $(WORKERS)
+
+study-target-inclusion: data ## Study 4.2: 20 SDC including vs excluding the targets (PROFILE=quick|paper)
+	$(WB) study run target_inclusion --profile $(PROFILE) --workers $(WORKERS)
+
+study-transfer: data ## Study 4.3: transfer vs from scratch over 100 episodes (PROFILE=quick|paper)
+	$(WB) study run transfer_vs_scratch --profile $(PROFILE) --workers $(WORKERS)
+
+tune: data ## Hyperparameter tuning of PPO with Optuna (PROFILE=quick|paper)
+	$(WB) study run tune_ppo --profile $(PROFILE) --workers $(WORKERS)
+
+studies: study-source-count study-target-inclusion study-transfer ## All three paper studies
+
+figures: setup ## Regenerate the paper's figures of finished studies into dashboards/ (STUDY=name)
+	$(WB) figures build $(if $(STUDY),--study $(STUDY),)
+
+dashboard: setup ## Serve dashboards/ on 127.0.0.1
+	$(WB) figures serve
+
+ui: setup ## Start the MLflow UI on 127.0.0.1 and print the URL
+	$(WB) ui
+
+clean: ## Remove caches, the venv and generated files (keeps data/raw)
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis build dist *.egg-info
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

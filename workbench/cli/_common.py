@@ -1,0 +1,80 @@
+"""Shared CLI plumbing: configuration options and ``--json`` output."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from workbench.config import ConfigError, WorkbenchConfig, load_config
+
+console = Console()
+err_console = Console(stderr=True)
+
+ConfigOption = Annotated[
+    Path | None,
+    typer.Option("--config", "-c", help="TOML or YAML config file (defaults < file < --set).", exists=False),
+]
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override one config value, e.g. --set ppo.learning_rate=0.001 (repeatable)."),
+]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")]
+
+
+def resolve_config(path: Path | None, overrides: list[str] | None) -> WorkbenchConfig:
+    """Load the config or exit with the error message (exit code 2)."""
+    try:
+        return load_config(path, overrides or [])
+    except ConfigError as exc:
+        fail(str(exc), code=2)
+        raise  # unreachable; keeps type checkers happy
+
+
+def fail(message: str, code: int = 1) -> None:
+    """Print an error to stderr and exit with ``code``."""
+    err_console.print(f"[bold red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if hasattr(value, "item") and callable(value.item):  # numpy scalars
+        return _jsonable(value.item())
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def emit_json(payload: Any) -> None:
+    """Print ``payload`` as JSON on stdout (numpy scalars and paths converted, NaN as null)."""
+    typer.echo(json.dumps(_jsonable(payload), indent=2, sort_keys=False))
+
+
+def emit_table(rows: list[dict[str, Any]], title: str | None = None) -> None:
+    """Print rows (dicts with the same keys) as a rich table; floats with 4 significant digits."""
+    table = Table(title=title)
+    if not rows:
+        console.print(f"{title or ''}: no rows")
+        return
+    for key in rows[0]:
+        table.add_column(str(key))
+    for row in rows:
+        table.add_row(*(_fmt(v) for v in row.values()))
+    console.print(table)
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
