@@ -1,0 +1,161 @@
+"""MLflow tracking and provenance: every run records what produced it.
+
+Conventions (documented in the README): runs live in a local SQLite store (``sqlite:///mlflow.db`` at
+the project root, no server needed) with artifacts under ``mlartifacts/``. Tags: ``workbench.role``
+(``expert``, ``student``, ``scratch``, ``baseline``, ``study``, ``evaluation``), ``workbench.study``,
+``workbench.seed``, ``workbench.split_id`` and one ``factor.<name>`` tag per study factor level. Params
+hold the flattened config, the split's cycle ids and hash, the data hash, the git sha, package versions
+and the seed (see :func:`provenance`).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import platform
+import subprocess
+import sys
+from collections.abc import Mapping
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+from workbench.paths import project_root
+
+TRACKED_PACKAGES = (
+    "workbench",
+    "numpy",
+    "torch",
+    "stable-baselines3",
+    "gymnasium",
+    "optuna",
+    "mlflow",
+    "polars",
+    "plotly",
+)
+
+
+@functools.cache
+def git_sha() -> str:
+    """The checkout's HEAD sha, with ``-dirty`` when tracked files have uncommitted changes."""
+    root = project_root()
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return f"{sha}-dirty" if dirty else sha
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that decide a result."""
+    out: dict[str, str] = {"python": platform.python_version()}
+    for name in TRACKED_PACKAGES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
+def provenance(
+    config: Mapping[str, Any] | None = None,
+    seed: int | None = None,
+    data_hash: str | None = None,
+    split: Mapping[str, Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The provenance record of one run: config, split, data hash, git sha, versions, seed, command."""
+    record: dict[str, Any] = {
+        "git_sha": git_sha(),
+        "versions": package_versions(),
+        "command": " ".join(sys.argv),
+        "platform": platform.platform(),
+        "seed": seed,
+        "data_hash": data_hash,
+        "split": dict(split) if split is not None else None,
+        "config": dict(config) if config is not None else None,
+    }
+    if extra:
+        record.update(extra)
+    return record
+
+
+def provenance_params(record: Mapping[str, Any]) -> dict[str, str]:
+    """Flatten a provenance record into MLflow params (strings, at most 6000 characters each)."""
+    params: dict[str, str] = {"git_sha": str(record.get("git_sha")), "seed": str(record.get("seed"))}
+    params["data_hash"] = str(record.get("data_hash"))
+    for name, ver in (record.get("versions") or {}).items():
+        params[f"version.{name}"] = ver
+    split = record.get("split") or {}
+    for key, value in split.items():
+        text = ",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+        params[f"split.{key}"] = text
+    config = record.get("config") or {}
+    for key, value in _flat(config).items():
+        params[f"cfg.{key}"] = str(value)
+    return {k: v[:6000] for k, v in params.items()}
+
+
+def _flat(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(_flat(value, f"{name}."))
+        elif isinstance(value, (list, tuple)):
+            out[name] = ",".join(map(str, value))
+        else:
+            out[name] = value
+    return out
+
+
+def resolve_tracking_uri(uri: str) -> str:
+    """Make a relative ``sqlite:///file.db`` URI absolute under the project root (cwd-independent)."""
+    prefix = "sqlite:///"
+    if uri.startswith(prefix) and not uri.startswith(prefix + "/"):
+        return prefix + str(project_root() / uri[len(prefix) :])
+    return uri
+
+
+def artifact_root_for(uri: str) -> str:
+    """Artifact root next to a SQLite store (``mlartifacts/`` beside the .db file)."""
+    prefix = "sqlite:///"
+    if uri.startswith(prefix):
+        db = Path(uri[len(prefix) - 1 :]) if uri.startswith(prefix + "/") else project_root() / uri[10:]
+        return (db.parent / "mlartifacts").resolve().as_uri()
+    return (project_root() / "mlartifacts").resolve().as_uri()
+
+
+def setup_mlflow(uri: str, experiment: str) -> str:
+    """Point MLflow at ``uri`` and return the id of ``experiment`` (created with a local artifact root)."""
+    import mlflow
+
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    resolved = resolve_tracking_uri(uri)
+    mlflow.set_tracking_uri(resolved)
+    client = mlflow.MlflowClient(resolved)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        exp_id = str(client.create_experiment(experiment, artifact_location=artifact_root_for(resolved)))
+    else:
+        exp_id = str(exp.experiment_id)
+    mlflow.set_experiment(experiment_id=exp_id)
+    return exp_id
+
+
+def log_provenance(record: Mapping[str, Any]) -> None:
+    """Log a provenance record to the active MLflow run: params plus ``provenance.json``."""
+    import mlflow
+
+    mlflow.log_params(provenance_params(record))
+    mlflow.log_text(json.dumps(record, indent=2, default=str), "provenance.json")
