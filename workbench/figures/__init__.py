@@ -1,0 +1,1 @@
+"""Dashboards: the paper's figures regenerated from tracked runs (see :mod:`.builders`, :mod:`.tracked`)."""
