@@ -89,6 +89,7 @@ SPIKE_ACCEL_M_PER_S2 = 4.0  # a jump this large away and straight back within 2 
 SPIKE_PASSES = 3
 MIN_CYCLE_S = 30  # shorter trips or pieces are rejected
 
+TIMESTAMP_FORMAT = "%Y-%m-%d %H:%M:%S"  # TSDC's; an ISO "T" separator is accepted too
 STORE_FILE = "cycles.parquet"
 CATALOG_FILE = "catalog.parquet"
 QUALITY_FILE = "quality.parquet"
@@ -580,10 +581,14 @@ def _ragged_line(path: Path) -> str:
     return str(path)
 
 
-def read_csv_strings(path: Path, columns: Sequence[str] | None = None) -> pl.DataFrame:
-    """Read a CSV with every column as text (lazy scan, only ``columns``), or raise a located DataError.
+def read_csv_strings(
+    path: Path, columns: Sequence[str] | None = None, *, project: bool = False
+) -> pl.DataFrame:
+    """Read a CSV with every column as text, keeping ``columns``, or raise a located DataError.
 
-    Empty files, missing columns and ragged rows are structural errors.
+    Empty files, missing columns and ragged rows are structural errors. ``project=True`` lets the lazy
+    scan parse only ``columns`` (fast on TSDC's 300-column ``trips.csv``), which also stops it from
+    noticing extra fields in other columns, so day files and single-trip CSVs are read whole.
     """
     if not path.is_file() or path.stat().st_size == 0:
         raise DataError(_where(path, 1) + ": empty file (no header)")
@@ -599,8 +604,10 @@ def read_csv_strings(path: Path, columns: Sequence[str] | None = None) -> pl.Dat
                     _where(path, 1, missing[0])
                     + f": missing column (header has: {', '.join(header)}; needs: {', '.join(columns)})"
                 )
-            lf = lf.select(columns)
+            lf = lf.select(columns) if project else lf
         df = lf.collect()
+        if columns is not None and not project:
+            df = df.select(columns)
     except pl.exceptions.PolarsError as exc:
         raise DataError(f"{_ragged_line(path)} ({type(exc).__name__}: {str(exc).splitlines()[0]})") from exc
     if df.height == 0:
@@ -624,13 +631,19 @@ def parse_float(path: Path, df: pl.DataFrame, column: str) -> FloatArray:
 def parse_timestamps_s(path: Path, df: pl.DataFrame, column: str) -> IntArray:
     """Datetime text as int64 epoch seconds; unparseable or fractional values are a located DataError."""
     raw = df[column]
-    parsed = raw.str.strip_chars().str.to_datetime(time_unit="us", strict=False)
+    parsed = (
+        raw.str.strip_chars()
+        .str.replace("T", " ", literal=True)
+        .str.to_datetime(TIMESTAMP_FORMAT, time_unit="us", strict=False)
+    )
     bad = parsed.is_null()
     if bad.any():
         i = int(bad.arg_max() or 0)
-        raise DataError(
-            _where(path, i + 2, column) + f": unparseable timestamp {raw[i]!r}, expected YYYY-MM-DD HH:MM:SS"
+        value = raw[i]
+        what = (
+            "missing timestamp" if value is None or not value.strip() else f"unparseable timestamp {value!r}"
         )
+        raise DataError(_where(path, i + 2, column) + f": {what}, expected YYYY-MM-DD HH:MM:SS")
     us = parsed.dt.epoch("us").to_numpy().astype(np.int64)
     frac = us % 1_000_000 != 0
     if frac.any():
@@ -693,9 +706,10 @@ _DAY_FILE = re.compile(r"^\d{4}-\d{2}-\d{2}\.csv$")
 def _ingest_vehicle(vdir: Path, base: Path, *, skip_bad: bool, out: Ingested) -> None:
     trips_path = vdir / "trips.csv"
     out.inputs[_rel(trips_path, base)] = _sha256(trips_path)
-    header = read_csv_strings(trips_path).columns
+    with trips_path.open(newline="", encoding="utf-8-sig", errors="replace") as fh:
+        header = next(csv.reader(fh), [])
     wanted = ["start_ts", "end_ts"] + [c for c in ("sampno", "vehno", "distance_total") if c in header]
-    trips = read_csv_strings(trips_path, wanted)
+    trips = read_csv_strings(trips_path, wanted, project=True)
     start = parse_timestamps_s(trips_path, trips, "start_ts")
     end = parse_timestamps_s(trips_path, trips, "end_ts")
     back = np.flatnonzero(end < start)

@@ -117,12 +117,13 @@ def default_manifest_path() -> Path:
 
 
 def manifest_path(path: Path | str | None = None) -> Path:
-    """Resolve a manifest path: None is ``data/pool.json``; a relative path not found from the working
-    directory is taken relative to the checkout (so ``DataConfig.pool_manifest`` works from anywhere)."""
+    """Resolve a manifest path: None is ``data/pool.json``; a relative path is taken relative to the
+    checkout when it exists there (so ``DataConfig.pool_manifest`` works from any directory), else
+    relative to the working directory."""
     if path is None:
         return default_manifest_path()
     p = Path(path)
-    if p.is_absolute() or p.exists():
+    if p.is_absolute() or not (project_root() / p).exists():
         return p
     return project_root() / p
 
@@ -242,6 +243,8 @@ def load_pool(path: Path | str | None = None) -> Pool:
             criteria=dict(raw["criteria"]),
             dataset=str(raw["dataset"]),
         )
+    except DataError as exc:
+        raise DataError(f"{p}: {exc}") from exc
     except (ValueError, KeyError, TypeError) as exc:
         raise DataError(f"{p}: not a pool manifest ({type(exc).__name__}: {exc})") from exc
     return pool
