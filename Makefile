@@ -34,7 +34,7 @@ format: setup ## Format the code with ruff
 typecheck: setup ## mypy (strict) on workbench/
 	$(BIN)/mypy
 
-pytest: setup ## Run the test suite only
+pytest: data ## Run the test suite only (fetches and ingests the data first)
 	$(BIN)/pytest -n 2 --dist loadfile
 
 test: lint typecheck pytest ## ruff + mypy + pytest (the CI command)
