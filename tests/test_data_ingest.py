@@ -350,6 +350,44 @@ def test_skip_bad_reports_and_skips(tsdc: Path) -> None:
     assert rejected["trip"].to_list() == [f"100_1_{k:03d}" for k in range(1, 8)]
 
 
+def test_trip_spanning_midnight_and_trip_without_rows(tmp_path: Path) -> None:
+    vdir = tmp_path / "tsdc" / "300_1"
+    vdir.mkdir(parents=True)
+    (vdir / "trips.csv").write_text(
+        "sampno,vehno,start_ts,end_ts,distance_total\n"
+        "300,1,2007-01-01 23:59:30,2007-01-02 00:00:29,0.1\n"
+        "300,1,2007-01-02 05:00:00,2007-01-02 05:10:00,1.0\n"
+    )
+    speeds = [float(min(k, 59 - k)) for k in range(60)]
+    stamps = [dt.datetime(2007, 1, 1, 23, 59, 30) + dt.timedelta(seconds=k) for k in range(60)]
+    for day in ("2007-01-01", "2007-01-02"):
+        rows = [
+            f"{t:%Y-%m-%d %H:%M:%S},{v!r}"
+            for t, v in zip(stamps, speeds, strict=True)
+            if str(t.date()) == day
+        ]
+        (vdir / f"{day}.csv").write_text("timestamp,speed_mph\n" + "\n".join(rows) + "\n")
+    result = ingest_tsdc(tmp_path / "tsdc")
+    np.testing.assert_array_equal(result.cycles["300_1_001"], np.asarray(speeds) * MPH_TO_M_PER_S)
+    row = result.catalog[0]
+    assert (row["source_file"], row["date"], row["first_line"], row["last_line"]) == (
+        "300_1/2007-01-01.csv",
+        "2007-01-01",
+        2,
+        31,  # line 31 of the next day's file
+    )
+    rejected = result.log.to_frame().filter(pl.col("action") == "rejected")
+    assert rejected.select("trip", "reason", "source_file", "line", "detail").rows() == [
+        (
+            "300_1_002",
+            "no_samples",
+            "300_1/trips.csv",
+            3,
+            "no day-file rows between 2007-01-02 05:00:00 and 2007-01-02 05:10:00",
+        )
+    ]
+
+
 # --- single-trip CSVs
 
 SPEED_M_PER_S = np.concatenate([np.linspace(0.0, 15.0, 16), np.full(20, 15.0), np.linspace(15.0, 0.0, 16)])

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from workbench.cycles import accel_from_speed
+from workbench.cycles import Cycle, accel_from_speed
 from workbench.data import (
     DataError,
     Pool,
@@ -213,7 +213,5 @@ def test_pool_profiles_figure() -> None:
     assert fig.layout.yaxis.title.text == "speed [m/s]"
 
 
-def load_cycle_like(k: int):  # type: ignore[no-untyped-def]
-    from workbench.cycles import Cycle
-
+def load_cycle_like(k: int) -> Cycle:
     return Cycle.from_speed(f"s{k}", _trace(300 + 100 * k, 10.0 + k, 2))

@@ -41,6 +41,23 @@ Structurally broken files (missing columns, empty files, non-numeric speed, unpa
 out-of-order timestamps, ragged rows) stop the ingest with a :class:`DataError` naming file, line, column
 and value, unless ``skip_bad`` is set: then the file is reported (action ``skipped``) and left out.
 
+Cycle ids
+---------
+TSDC trips are ``<sampno>_<vehno>_<NNN>``, ``NNN`` the trip's rank by ``start_ts`` within its vehicle
+(1-based, 3 digits); pieces of a split trip add ``a``, ``b``, ... Single-trip CSVs use the lower-cased
+file stem; the certification cycles use the short ids of :mod:`workbench.data.cert`.
+
+Catalog columns
+---------------
+``source_file`` (the day file holding the first sample; ``first_line``/``last_line`` are lines of the
+files holding the first and last samples, which differ for a trip that spans midnight), ``speed_unit``
+of the input, ``vehicle``, ``date``, ``start_ts``, ``duration_s``, ``distance_m`` (trapezoid rule),
+``reported_distance_m`` (``trips.csv`` ``distance_total``; null for split pieces and CSVs),
+``max_speed_m_per_s``, ``mean_speed_m_per_s`` (idle included), ``idle_share`` (share of samples slower
+than ``STOPPED_SPEED_M_PER_S``), ``n_stops`` and ``stops_per_km``, ``pke_m_per_s2`` (positive kinetic
+energy), ``time_above_25_m_per_s_s``, ``largest_gap_filled_s``, ``n_repaired_samples``,
+``n_speed_out_of_bounds`` and ``n_accel_out_of_bounds`` (eq. (8), before clipping), ``quality_flags``.
+
 Outputs in ``data/processed/<name>/``
 -------------------------------------
 ``cycles.parquet`` (``cycle_id, t_s, speed_m_per_s, accel_m_per_s2``, one row per second, sorted),
