@@ -14,6 +14,12 @@ from workbench.paths import processed_dir
 
 runner = CliRunner()
 
+
+def _has(output: str, text: str) -> bool:
+    """``text`` appears in ``output`` ignoring whitespace (the shared error printer wraps long lines)."""
+    return "".join(text.split()) in "".join(output.split())
+
+
 REAL = (processed_dir() / "cmap" / "cycles.parquet").is_file() and (
     processed_dir() / "cert" / "cycles.parquet"
 ).is_file()
@@ -58,16 +64,16 @@ def test_errors_exit_1_with_the_message(root: Path) -> None:
     runner.invoke(app, ["data", "ingest", str(root / "trips"), "--name", "fx"])
     unknown = runner.invoke(app, ["data", "show", "zz", "--dataset", "fx"])
     assert unknown.exit_code == 1
-    assert "unknown cycle id 'zz' in dataset 'fx'" in unknown.output
+    assert _has(unknown.output, "unknown cycle id 'zz' in dataset 'fx'")
     (root / "trips" / "c.csv").write_text("time_s,speed_kmh\n0,1\n1,x\n")
     broken = runner.invoke(app, ["data", "ingest", str(root / "trips"), "--name", "fx2"])
     assert broken.exit_code == 1
-    assert "c.csv, line 3, column 'speed_kmh': non-numeric value 'x'" in " ".join(broken.output.split())
+    assert _has(broken.output, f"{root}/trips/c.csv, line 3, column 'speed_kmh': non-numeric value 'x'")
     skipped = runner.invoke(app, ["data", "ingest", str(root / "trips"), "--name", "fx2", "--skip-bad"])
     assert skipped.exit_code == 0, skipped.output
     assert "fx2: 2 cycles, 84 rows, 0 rejected, 0 repaired samples, 1 skipped files" in skipped.output
     missing = runner.invoke(app, ["data", "list", "--dataset", "nope"])
-    assert missing.exit_code == 1 and "make data" in missing.output
+    assert missing.exit_code == 1 and _has(missing.output, "run `make data`")
 
 
 @needs_real
@@ -91,7 +97,7 @@ def test_check_pool_fails_on_an_edited_manifest(tmp_path: Path) -> None:
     edited.write_text(json.dumps(manifest))
     result = runner.invoke(app, ["data", "check-pool", "--manifest", str(edited)])
     assert result.exit_code == 1
-    assert "'targets' differs from a fresh `workbench data select`" in " ".join(result.output.split())
+    assert _has(result.output, "'targets' differs from a fresh `workbench data select`")
 
 
 @needs_real
@@ -107,7 +113,7 @@ def test_split_cli_matches_make_split() -> None:
     assert got["split_id"] == expected.split_id
     assert tuple(got["source_ids"]) == expected.source_ids
     too_big = runner.invoke(app, ["data", "split", "--n-source", "21"])
-    assert too_big.exit_code == 1 and "the pool is too small" in too_big.output
+    assert too_big.exit_code == 1 and _has(too_big.output, "the pool is too small")
 
 
 @needs_real
