@@ -37,8 +37,8 @@ def _trace(duration_s: int, cruise_m_per_s: float, n_stops: int) -> np.ndarray:
     ramp = np.arange(0.0, cruise_m_per_s, 2.0)
     parts = []
     for _ in range(n_stops + 1):
-        flat = max(seg - 2 * ramp.size - 10, 1)
-        parts += [np.zeros(10), ramp, np.full(flat, cruise_m_per_s), ramp[::-1]]
+        flat = max(seg - 2 * ramp.size - 40, 1)
+        parts += [np.zeros(40), ramp, np.full(flat, cruise_m_per_s), ramp[::-1]]
     v = np.concatenate(parts)
     return np.concatenate([v, np.zeros(max(duration_s - v.size, 1))])
 
@@ -126,6 +126,12 @@ def test_select_is_deterministic_and_follows_criteria(root: Path) -> None:
     assert tdc2["vehicle"] != tdc1["vehicle"]
     urban = [r for r in rows.values() if r["max_speed_m_per_s"] <= 25.0 and 900 <= r["duration_s"] <= 1800]
     assert tdc1["stops_per_km"] == max(r["stops_per_km"] for r in urban)
+    mixed = [
+        r
+        for r in rows.values()
+        if r["idle_share"] >= 0.15 and 900 <= r["duration_s"] <= 1800 and r["vehicle"] != tdc1["vehicle"]
+    ]
+    assert tdc2["time_above_25_m_per_s_s"] == max(r["time_above_25_m_per_s_s"] for r in mixed) > 0
     assert len({rows[c]["vehicle"] for c in pool.cycle_ids}) == 22  # 26 vehicles: all distinct
     assert set(why) == {"TDC1", "TDC2"}
 

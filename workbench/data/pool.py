@@ -9,8 +9,9 @@ Selection (``workbench data select``), deterministic, from the catalog of the ``
    ``URBAN_MAX_SPEED_M_PER_S`` (90 km/h), the most stop-and-go one (highest ``stops_per_km``). The paper's
    Fig. 4 TDC 1 is a low-power urban cycle.
 3. **TDC2, high-speed section**: among eligible cycles of another vehicle lasting ``TDC_DURATION_S`` and
-   with some urban driving (``idle_share >= TDC2_MIN_IDLE_SHARE``), the one with the most time above
-   25 m/s (90 km/h). The paper's TDC 2 has a high-speed section that drains the battery.
+   with urban driving around the fast part (``idle_share >= TDC2_MIN_IDLE_SHARE``, so not a pure
+   highway trip), the one with the most time above 25 m/s (90 km/h). The paper's TDC 2 is an urban cycle
+   with a high-speed section whose power demand drains the battery, and is faster than TDC 1 overall.
 4. **The other pool cycles** are added one at a time by farthest-point sampling in the standardised
    feature space (mean and max speed, idle share, stops per km, positive kinetic energy, log duration):
    each step adds the eligible cycle farthest from the cycles already chosen, taking only vehicles not
@@ -46,7 +47,7 @@ MAX_GAP_FILLED_S = 120
 MIN_DISTANCE_M = 2000.0
 TDC_DURATION_S = (900, 1800)
 URBAN_MAX_SPEED_M_PER_S = 25.0
-TDC2_MIN_IDLE_SHARE = 0.05
+TDC2_MIN_IDLE_SHARE = 0.15
 HIGH_SPEED_M_PER_S = 25.0
 FEATURES = (
     "mean_speed_m_per_s",
@@ -177,7 +178,7 @@ def select_pool(
         ),
         "TDC2": (
             f"high-speed section: {tdc2['duration_s']} s, {tdc2['time_above_25_m_per_s_s']} s above "
-            f"{HIGH_SPEED_M_PER_S:.0f} m/s (the most of any eligible cycle with urban parts), max "
+            f"{HIGH_SPEED_M_PER_S:.0f} m/s (the most of any eligible urban cycle), max "
             f"{tdc2['max_speed_m_per_s']:.1f} m/s, idle share {tdc2['idle_share']:.2f}"
         ),
     }
