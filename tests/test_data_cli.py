@@ -72,6 +72,9 @@ def test_errors_exit_1_with_the_message(root: Path) -> None:
     skipped = runner.invoke(app, ["data", "ingest", str(root / "trips"), "--name", "fx2", "--skip-bad"])
     assert skipped.exit_code == 0, skipped.output
     assert "fx2: 2 cycles, 84 rows, 0 rejected, 0 repaired samples, 1 skipped files" in skipped.output
+    report = json.loads(runner.invoke(app, ["data", "quality", "--dataset", "fx2", "--json"]).output)
+    assert report["counts"] == [{"action": "skipped", "reason": "broken_file", "n": 1}]
+    assert report["rejected_split_skipped"][0]["source_file"] == "c.csv"
     missing = runner.invoke(app, ["data", "list", "--dataset", "nope"])
     assert missing.exit_code == 1 and _has(missing.output, "run `make data`")
 

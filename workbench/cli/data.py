@@ -147,6 +147,27 @@ def show_cmd(
     emit_table([{"field": k, "value": v} for k, v in payload.items()], title=f"cycle {cycle}")
 
 
+@app.command("quality")
+def quality_cmd(dataset: DatasetOption = "cmap", as_json: JsonOption = False) -> None:
+    """The quality report of a dataset: event counts by action and reason, and every rejected trip."""
+    import polars as pl
+
+    from workbench.data.store import load_quality
+
+    quality = _run(lambda: load_quality(dataset))
+    counts = quality.group_by("action", "reason").len("n").sort("action", "reason")
+    rejected = quality.filter(pl.col("action").is_in(["rejected", "skipped", "split"])).select(
+        "action", "reason", "trip", "source_file", "line", "detail"
+    )
+    if as_json:
+        emit_json(
+            {"dataset": dataset, "counts": counts.to_dicts(), "rejected_split_skipped": rejected.to_dicts()}
+        )
+        return
+    emit_table(counts.to_dicts(), title=f"dataset {dataset}: quality events")
+    emit_table(rejected.to_dicts(), title="rejected trips, splits and skipped files")
+
+
 @app.command("select")
 def select_cmd(
     size: Annotated[int, typer.Option("--size", help="Pool size (targets included).")] = 22,
