@@ -217,6 +217,10 @@ def test_pool_profiles_figure() -> None:
     np.testing.assert_array_equal(fig.data[2].y, cycles[1].speed_m_per_s)
     np.testing.assert_array_equal(fig.data[3].y, cycles[1].accel_m_per_s2)
     assert fig.layout.yaxis.title.text == "speed [m/s]"
+    assert [t.line.color for t in fig.data[0::2]] == [
+        t.line.color for t in fig.data[1::2]
+    ]  # one colour per cycle
+    assert len({t.line.color for t in fig.data}) == 3
 
 
 def load_cycle_like(k: int) -> Cycle:

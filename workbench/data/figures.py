@@ -6,9 +6,12 @@ from collections.abc import Sequence
 
 import numpy as np
 import plotly.graph_objects as go
+from plotly.colors import qualitative
 from plotly.subplots import make_subplots
 
 from workbench.cycles import Cycle
+
+_PALETTE: tuple[str, ...] = tuple(qualitative.Dark24)
 
 
 def pool_profiles_figure(
@@ -18,8 +21,9 @@ def pool_profiles_figure(
 ) -> go.Figure:
     """Two stacked panels, speed (m/s) and acceleration (m/s2) over time, one trace per cycle.
 
-    Targets are drawn thicker and named ``TDC1``/``TDC2`` in the legend; clicking a legend entry toggles a
-    cycle in both panels (shared legend group). Pure function: no files, no global state.
+    Each cycle keeps one colour in both panels; targets are drawn thicker and opaque and named
+    ``TDC1``/``TDC2`` in the legend; clicking a legend entry toggles a cycle in both panels (shared legend
+    group). Pure function: no files, no global state.
     """
     fig = make_subplots(
         rows=2,
@@ -36,7 +40,7 @@ def pool_profiles_figure(
             if is_target
             else f"Cycle {k + 1} {cycle.cycle_id}"
         )
-        width = 2.0 if is_target else 1.0
+        style = {"width": 2.5 if is_target else 1.0, "color": _PALETTE[k % len(_PALETTE)]}
         for row, y in ((1, cycle.speed_m_per_s), (2, cycle.accel_m_per_s2)):
             fig.add_trace(
                 go.Scatter(
@@ -46,7 +50,8 @@ def pool_profiles_figure(
                     name=label,
                     legendgroup=cycle.cycle_id,
                     showlegend=row == 1,
-                    line={"width": width},
+                    line=style,
+                    opacity=1.0 if is_target else 0.55,
                     hovertemplate=f"{cycle.cycle_id}<br>t=%{{x}} s<br>%{{y:.2f}}<extra></extra>",
                 ),
                 row=row,
