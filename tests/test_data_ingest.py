@@ -432,6 +432,22 @@ def test_single_trip_csv_with_datetimes_and_gap(tmp_path: Path) -> None:
     assert q["line"].unique().to_list() == [22]
 
 
+def test_repairs_of_split_pieces_carry_their_own_cycle_id(tmp_path: Path) -> None:
+    # piece a: a 6 s moving gap at 10 m/s; piece b (after a 56 s moving gap): a GPS spike at t=20
+    t = [*range(20), *range(25, 45), *range(100, 140)]
+    v = [10.0] * 40 + [10.0] * 20 + [30.0] + [10.0] * 19
+    path = tmp_path / "two.csv"
+    path.write_text("time_s,speed_mps\n" + "".join(f"{a},{b}\n" for a, b in zip(t, v, strict=True)))
+    q = ingest_path(path).log.to_frame()
+    assert q.filter(pl.col("action") == "repaired").select("cycle_id", "reason", "t_s").unique().sort(
+        "cycle_id", "t_s"
+    ).rows() == [
+        *(("twoa", "moving_gap_interpolated", k) for k in range(20, 25)),
+        ("twob", "gps_spike", 20),
+    ]
+    assert q.filter(pl.col("action") == "violation")["cycle_id"].unique().to_list() == ["twob"]
+
+
 def test_single_trip_csv_errors(tmp_path: Path) -> None:
     path = tmp_path / "x.csv"
     path.write_text("time_s,speed\n0,1\n1,2\n")

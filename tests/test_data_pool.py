@@ -56,14 +56,14 @@ def _synthetic(n_vehicles: int = 26, per_vehicle: int = 2) -> Ingested:
             v = _trace(int(rng.integers(900, 1700)), cruise, int(rng.integers(0, 12)))
             cid = f"{1000 + veh}_1_{k + 1:03d}"
             out.add_cycle(
-                cid, _piece(v), {"source_file": f"{1000 + veh}_1/x.csv", "vehicle": f"{1000 + veh}_1"}, 0
+                cid, _piece(v), {"source_file": f"{1000 + veh}_1/x.csv", "vehicle": f"{1000 + veh}_1"}
             )
     return out
 
 
 def _cert() -> Ingested:
     out = Ingested()
-    out.add_cycle("udds", _piece(_trace(1370, 20.0, 16)), {"source_file": "udds.csv"}, 0)
+    out.add_cycle("udds", _piece(_trace(1370, 20.0, 16)), {"source_file": "udds.csv"})
     return out
 
 

@@ -253,15 +253,15 @@ class QualityLog:
             }
         )
 
-    def assign_cycle_id(self, start: int, cycle_id: str) -> None:
-        """Set ``cycle_id`` on the rows added since chunk ``start`` that have none yet."""
-        for chunk in self._chunks[start:]:
+    def assign_cycle_id(self, span: tuple[int, int], cycle_id: str) -> None:
+        """Set ``cycle_id`` on the rows of chunks ``span[0]:span[1]`` that have none yet."""
+        for chunk in self._chunks[span[0] : span[1]]:
             if chunk.get("_pending_id"):
                 chunk["cycle_id"] = [cycle_id] * len(chunk["action"])
                 chunk.pop("_pending_id")
 
     def mark(self) -> int:
-        """Position to pass to :meth:`assign_cycle_id` or :meth:`drop_pending_since`."""
+        """The current position; two marks make the ``span`` of :meth:`assign_cycle_id`."""
         return len(self._chunks)
 
     def to_frame(self) -> pl.DataFrame:
@@ -292,6 +292,7 @@ class CleanCycle:
     n_accel_out_of_bounds: int
     flags: tuple[str, ...]
     split: bool
+    log_span: tuple[int, int] = (0, 0)  # chunks of the quality log that belong to this cycle
 
 
 def _is_stopped(v: FloatArray) -> npt.NDArray[np.bool_]:
@@ -383,6 +384,7 @@ def _clean_piece(
             detail=f"speed never reaches {STOPPED_SPEED_M_PER_S} m/s",
         )
         return None
+    log_start = log.mark()
     grid = np.arange(n, dtype=np.int64)
     v = np.interp(grid, t_rel, v_raw)
     # the source line of every grid sample: a filled sample inherits the line of the sample after the gap
@@ -502,6 +504,7 @@ def _clean_piece(
         n_accel_out_of_bounds=n_accel_oob,
         flags=tuple(flags),
         split=split,
+        log_span=(log_start, log.mark()),
     )
 
 
@@ -548,12 +551,12 @@ class Ingested:
     log: QualityLog = dataclasses.field(default_factory=QualityLog)
     inputs: dict[str, str] = dataclasses.field(default_factory=dict)  # relative path -> sha256
 
-    def add_cycle(self, cycle_id: str, piece: CleanCycle, meta: dict[str, Any], mark: int) -> None:
+    def add_cycle(self, cycle_id: str, piece: CleanCycle, meta: dict[str, Any]) -> None:
         """Store one cleaned cycle and its catalog row; tag its pending quality rows with its id."""
         if cycle_id in self.cycles:
             raise DataError(f"duplicate cycle id {cycle_id!r} (from {meta.get('source_file')})")
         self.cycles[cycle_id] = piece.speed_m_per_s
-        self.log.assign_cycle_id(mark, cycle_id)
+        self.log.assign_cycle_id(piece.log_span, cycle_id)
         row: dict[str, Any] = {
             "cycle_id": cycle_id,
             "vehicle": None,
@@ -812,7 +815,6 @@ def _ingest_vehicle(vdir: Path, base: Path, *, skip_bad: bool, out: Ingested) ->
             continue
         fidx = int(files_all[lo])
         src = _rel(day_files[fidx], base)
-        mark = out.log.mark()
         pieces = clean_trip(
             ts_all[lo:hi] - s,
             v_all[lo:hi],
@@ -833,8 +835,7 @@ def _ingest_vehicle(vdir: Path, base: Path, *, skip_bad: bool, out: Ingested) ->
                     float(dist_mi[k]) * MILE_M if dist_mi is not None and not piece.split else None
                 ),
             }
-            out.add_cycle(cid, piece, meta, mark)
-            mark = out.log.mark()
+            out.add_cycle(cid, piece, meta)
 
 
 def _speed_column(path: Path, header: Sequence[str]) -> tuple[str, str, float]:
@@ -901,14 +902,12 @@ def ingest_single_csv(
     check_increasing(path, t, time_col, raw_t)
     v = parse_float(path, df, speed_col) * factor
     trip = cycle_id or _trip_id_from_stem(path.stem)
-    mark = out.log.mark()
     pieces = clean_trip(
         t - t[0], v, np.arange(2, t.size + 2, dtype=np.int64), trip=trip, source_file=rel, log=out.log
     )
     for p, piece in enumerate(pieces):
         cid = trip + (chr(ord("a") + p) if piece.split else "")
-        out.add_cycle(cid, piece, {"source_file": rel, "speed_unit": unit}, mark)
-        mark = out.log.mark()
+        out.add_cycle(cid, piece, {"source_file": rel, "speed_unit": unit})
     return out
 
 
