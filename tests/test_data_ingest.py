@@ -525,6 +525,12 @@ def test_long_stop_gap_splits_and_short_piece_is_rejected() -> None:
     v = [float(min(k, 39 - k)) for k in range(40)] + [0.0, 1.0, 2.0, 3.0, 2.0, 1.0, 0.5, 0.5, 0.0, 0.0]
     pieces, q = _clean(v, t)
     assert [p.size for p in pieces] == [40]
+    t2 = [*range(10), *range(700, 740)]
+    v2 = [0.0, 1.0, 2.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] + [float(min(k, 39 - k)) for k in range(40)]
+    log = QualityLog()
+    t2_arr = np.asarray(t2, dtype=np.int64)
+    (kept,) = clean_trip(t2_arr, np.asarray(v2), t2_arr + 2, trip="y", source_file="y.csv", log=log)
+    assert kept.cycle_id("y") == "yb"  # the rejected first piece keeps its letter
     assert q.filter(pl.col("action") == "split")["reason"].to_list() == ["long_stop_gap"]
     assert q.filter(pl.col("action") == "rejected").select("trip", "reason").rows() == [
         ("x piece 2", "too_short")

@@ -293,6 +293,11 @@ class CleanCycle:
     flags: tuple[str, ...]
     split: bool
     log_span: tuple[int, int] = (0, 0)  # chunks of the quality log that belong to this cycle
+    piece: int = 0  # position of the piece in its (split) trip, 0-based; rejected pieces keep their place
+
+    def cycle_id(self, trip_id: str) -> str:
+        """``trip_id``, plus ``a``, ``b``, ... by piece position when the trip was split."""
+        return trip_id + (chr(ord("a") + self.piece) if self.split else "")
 
 
 def _is_stopped(v: FloatArray) -> npt.NDArray[np.bool_]:
@@ -348,7 +353,7 @@ def clean_trip(
             t[lo:hi], v[lo:hi], lines[lo:hi], trip=label, source_file=source_file, log=log, split=split
         )
         if piece is not None:
-            pieces.append(piece)
+            pieces.append(dataclasses.replace(piece, piece=p))
     return pieces
 
 
@@ -823,8 +828,8 @@ def _ingest_vehicle(vdir: Path, base: Path, *, skip_bad: bool, out: Ingested) ->
             source_file=src,
             log=out.log,
         )
-        for p, piece in enumerate(pieces):
-            cid = trip_id + (chr(ord("a") + p) if piece.split else "")
+        for piece in pieces:
+            cid = piece.cycle_id(trip_id)
             meta = {
                 "source_file": src,
                 "speed_unit": "mph",
@@ -905,8 +910,8 @@ def ingest_single_csv(
     pieces = clean_trip(
         t - t[0], v, np.arange(2, t.size + 2, dtype=np.int64), trip=trip, source_file=rel, log=out.log
     )
-    for p, piece in enumerate(pieces):
-        cid = trip + (chr(ord("a") + p) if piece.split else "")
+    for piece in pieces:
+        cid = piece.cycle_id(trip)
         out.add_cycle(cid, piece, {"source_file": rel, "speed_unit": unit})
     return out
 
