@@ -38,7 +38,7 @@ def resolve_config(path: Path | None, overrides: list[str] | None) -> WorkbenchC
 
 def fail(message: str, code: int = 1) -> None:
     """Print an error to stderr and exit with ``code``."""
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False)
+    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
