@@ -1,0 +1,73 @@
+"""The power-split HEV model of the paper (section 2): pure, vectorised, one model for env and baselines.
+
+Usage::
+
+    pt = load_powertrain("paper")                      # or "prius-nhw20"; maps from data/maps
+    demand = cycle_demand(pt, cycle.speed_m_per_s, cycle.accel_m_per_s2)   # once per cycle
+    nominal = nominal_feasible(pt, demand)             # optional per-cycle cache
+    d_k = demand.take(k)                               # step k (or an index array for a batch)
+    f = feasible_engine_torque(pt, d_k, soc, nominal=nominal.take(k))    # interval [lo, hi], engine-off
+    r = step(pt, d_k, soc, engine_torque_nm, feasible=f)                 # StepResult (projects first)
+    terms = reward_terms(r.fuel_rate_g_per_s, r.soc_next, soc_ref=0.65, weight=1000.0)  # eq. (7)
+
+See :mod:`workbench.powertrain.model` for the conventions, the OOL rule, braking and the projection.
+"""
+
+from __future__ import annotations
+
+from workbench.powertrain.maps import MapError, write_maps
+from workbench.powertrain.model import (
+    BATTERY_TOLERANCE_KW,
+    CONSTRAINT_NAMES,
+    DT_S,
+    Demand,
+    Feasible,
+    Projection,
+    RewardTerms,
+    StepResult,
+    battery_current_a,
+    battery_power_bounds,
+    cycle_demand,
+    engine_fuel_rate_g_per_s,
+    engine_ool,
+    feasible_engine_torque,
+    nominal_feasible,
+    project_engine_torque,
+    reward_terms,
+    road_load_force_n,
+    soc_rate_per_s,
+    step,
+    willis_mg1_speed_rad_per_s,
+)
+from workbench.powertrain.params import PRESETS, Powertrain, PresetParams, load_powertrain, preset
+
+__all__ = [
+    "BATTERY_TOLERANCE_KW",
+    "CONSTRAINT_NAMES",
+    "DT_S",
+    "PRESETS",
+    "Demand",
+    "Feasible",
+    "MapError",
+    "Powertrain",
+    "PresetParams",
+    "Projection",
+    "RewardTerms",
+    "StepResult",
+    "battery_current_a",
+    "battery_power_bounds",
+    "cycle_demand",
+    "engine_fuel_rate_g_per_s",
+    "engine_ool",
+    "feasible_engine_torque",
+    "load_powertrain",
+    "nominal_feasible",
+    "preset",
+    "project_engine_torque",
+    "reward_terms",
+    "road_load_force_n",
+    "soc_rate_per_s",
+    "step",
+    "willis_mg1_speed_rad_per_s",
+    "write_maps",
+]
