@@ -1,0 +1,390 @@
+"""The study runner's machinery on real Optuna journal storages and real SQLite MLflow stores.
+
+The trial function here is a parameter of the runner (``RunSpec.trial_fn``): a fast, deterministic
+stand-in for training that still uses the expert cache and real MLflow runs, so that the grid, resume,
+dedup, worker, failure and summary logic is tested in seconds. The end-to-end tests with the real PPO
+agents are in ``test_studies_e2e.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections import Counter
+from pathlib import Path
+
+import mlflow
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from workbench.config import ConfigError
+from workbench.studies import (
+    STUDY_NAMES,
+    RunSpec,
+    TrialContext,
+    TrialOutcome,
+    cells,
+    load_definition,
+    parse_definition,
+    run,
+    runner,
+)
+from workbench.studies import experts as ex
+from workbench.studies import storage as st
+from workbench.studies.results import summarize_study
+
+FAKE = f"{__name__}:fake_trial"
+TUNE_FAKE = f"{__name__}:fake_tune_trial"
+
+
+def fake_trial(ctx: TrialContext) -> TrialOutcome:
+    """Deterministic "reward" per cell; shares one fake expert per (n_source, seed) through the cache."""
+    assert ctx.cell is not None
+    lv = ctx.cell.params
+    if os.environ.get("WB_FAKE_FAIL") == ctx.cell.key:
+        raise RuntimeError("diverged: NaN in the value loss (fake)")
+    if os.environ.get("WB_FAKE_HANG") == ctx.cell.key:
+        Path(os.environ["WB_FAKE_HANG_FLAG"]).write_text("started")
+        time.sleep(600)
+    time.sleep(float(os.environ.get("WB_FAKE_SLEEP", "0")))
+    client = mlflow.MlflowClient(mlflow.get_tracking_uri())
+
+    def train_expert(claim_tid: int) -> str:
+        number = ctx.experts._storage.get_trial(claim_tid).number
+        tags = {**ctx.tags, "workbench.role": "expert", "workbench.claim": f"{ex.REGISTRY_STUDY}#{number}"}
+        tags["mlflow.parentRunId"] = ctx.run_id
+        exp_id = client.get_run(ctx.run_id).info.experiment_id
+        run = client.create_run(exp_id, run_name="fake-expert", tags=tags)
+        time.sleep(float(os.environ.get("WB_FAKE_EXPERT_SLEEP", "0")))
+        client.set_terminated(run.info.run_id)
+        return str(run.info.run_id)
+
+    key = f"fake-{lv['n_source']}-{lv['include_targets']}-{ctx.cell.seed}"
+    if lv["init"] != "scratch":
+        run_id, _ = ex.get_or_train(ctx.experts, key, train_expert)
+        ctx.info["expert_run_id"] = run_id
+    reward = -100.0 + float(lv["n_source"]) + 0.5 * ctx.cell.seed + (5.0 if lv["init"] == "expert" else 0.0)
+    metrics = {
+        "total_reward": reward,
+        "fuel_l_per_100km": 5.0 - reward / 100.0,
+        "soc_corrected_fuel_l_per_100km": 5.1 - reward / 100.0,
+        "final_soc": 0.6,
+        "gap_to_dp_pct": math.nan,
+        "jumpstart_reward": reward - 10.0,
+    }
+    return TrialOutcome(reward, metrics)
+
+
+def fake_tune_trial(ctx: TrialContext) -> TrialOutcome:
+    """A smooth objective of the sampled learning rate, reported over three "seeds" for the pruner."""
+    from workbench.studies.tuning import suggest
+
+    params = suggest(ctx.trial, ctx.spec.definition.tune.space)
+    score = -abs(math.log10(params["learning_rate"]) + 3.0)
+    for step in range(3):
+        ctx.report(score, step)
+    return TrialOutcome(score, {"validation_total_reward": score})
+
+
+GRID = {
+    "name": "fake_grid",
+    "kind": "transfer",
+    "design": {
+        "n_source": [5, 20],
+        "include_targets": [True],
+        "init": ["expert"],
+        "target": ["TDC1", "TDC2"],
+    },
+    "claims": [
+        {"statement": "20 SDC > 5 SDC", "metric": "total_reward", "factor": "n_source", "levels": ["20", "5"]}
+    ],
+    "profiles": {
+        "quick": {"seeds": 2, "expert_steps": 10, "student_episodes": 1},
+        "paper": {"seeds": 3, "expert_steps": 10, "student_episodes": 1},
+    },
+}
+
+
+def _spec(tmp_path: Path, data: dict[str, object] | None = None, **kw: object) -> RunSpec:
+    defn = parse_definition(dict(data or GRID), "test")
+    fields = {
+        "definition": defn,
+        "profile": "quick",
+        "storage_url": str(tmp_path / "journal.log"),
+        "overrides": (f"tracking.mlflow_uri=sqlite:///{tmp_path / 'mlflow.db'}", "tracking.experiment=t"),
+        "trial_fn": FAKE,
+        "results_dir": str(tmp_path / "results"),
+    }
+    fields.update(kw)
+    return RunSpec(**fields)  # type: ignore[arg-type]
+
+
+def _client(spec: RunSpec) -> tuple[mlflow.MlflowClient, str]:
+    cfg = spec.config()
+    client = mlflow.MlflowClient(cfg.tracking.mlflow_uri)
+    exp = client.get_experiment_by_name(cfg.tracking.experiment)
+    assert exp is not None
+    return client, exp.experiment_id
+
+
+def _cell_counts(spec: RunSpec) -> Counter[str]:
+    study = runner.load_study(spec)
+    return Counter(t.user_attrs[st.SLOT] for t in study.get_trials(states=(TrialState.COMPLETE,)))
+
+
+def _assert_grid_exactly_once(spec: RunSpec) -> None:
+    keys = [c.key for c in cells(spec.definition, spec.budget)]
+    counts = _cell_counts(spec)
+    assert sorted(counts) == sorted(keys)
+    assert set(counts.values()) == {1}
+    client, exp_id = _client(spec)
+    runs = client.search_runs([exp_id], max_results=5000)
+    assert not [r for r in runs if r.info.status == "RUNNING"], "a run was left RUNNING"
+    finished_trials = Counter(
+        r.data.tags["workbench.cell"]
+        for r in runs
+        if r.data.tags.get("workbench.role") == "trial" and r.info.status == "FINISHED"
+    )
+    assert finished_trials == Counter(keys)
+
+
+def test_committed_definitions_load_with_both_profiles() -> None:
+    for name in STUDY_NAMES:
+        defn = load_definition(name)
+        for profile in ("quick", "paper"):
+            prof = defn.profile(profile)
+            assert prof.seeds >= 1
+        if defn.kind == "transfer":
+            assert defn.profile("paper").student_episodes == 100  # the paper's 100 episodes
+            assert defn.profile("paper").seeds == 5 and defn.profile("quick").seeds == 1
+            assert defn.claims
+    assert load_definition("source_count").factors() == ("n_source", "target")
+    assert len(cells(load_definition("source_count"), load_definition("source_count").profile("paper"))) == 30
+
+
+def test_unknown_keys_and_bad_claims_are_errors() -> None:
+    with pytest.raises(ConfigError, match=r"unknown key 'n_seeds'.*valid keys are"):
+        parse_definition({**GRID, "profiles": {"quick": {"n_seeds": 2}}}, "t")
+    with pytest.raises(ConfigError, match=r"claims\[0\]\.levels"):
+        bad = {
+            **GRID,
+            "claims": [{"statement": "x", "metric": "m", "factor": "n_source", "levels": ["7", "5"]}],
+        }
+        parse_definition(bad, "t")
+    with pytest.raises(ConfigError, match="exactly one of expert_steps or expert_episodes"):
+        parse_definition({**GRID, "profiles": {"quick": {"seeds": 1}}}, "t")
+
+
+def test_grid_runs_every_cell_once_and_resume_adds_nothing(tmp_path: Path) -> None:
+    spec = _spec(tmp_path)
+    report = run(spec, workers=1, progress=False)
+    assert report.complete and report.progress.done == 8
+    _assert_grid_exactly_once(spec)
+    client, exp_id = _client(spec)
+    parent = client.get_run(report.parent_run_id)
+    assert parent.info.status == "FINISHED" and parent.data.tags["workbench.role"] == "study"
+    nested = client.search_runs([exp_id], f"tags.`mlflow.parentRunId` = '{report.parent_run_id}'")
+    assert len(nested) == 8
+    # experts: one per (n_source, seed), shared by both targets
+    reg = ex.registry(st.open_storage(spec.storage_url))
+    assert len(reg.get_trials(states=(TrialState.COMPLETE,))) == 4
+    n_runs = len(client.search_runs([exp_id], max_results=5000))
+    again = run(spec, workers=1, progress=False)
+    assert again.complete and again.parent_run_id == report.parent_run_id
+    assert len(runner.load_study(spec).get_trials()) == 8
+    assert len(client.search_runs([exp_id], max_results=5000)) == n_runs
+    # results: CI table, verdict and files
+    summary = report.summary
+    assert summary is not None
+    row = summary.table.filter(
+        (summary.table["metric"] == "total_reward") & (summary.table["n_source"] == "20")
+    )
+    assert row["n"].to_list() == [2, 2] and row["mean"].to_list() == [-74.75, -74.75]
+    assert [v.supported for v in summary.verdicts] == [True, True]
+    assert "20 SDC > 5 SDC on TDC1: supported at 95 %" in summary.verdicts[0].text
+    for f in ("trials.csv", "trials.parquet", "summary.csv", "summary.parquet", "claims.json"):
+        assert (tmp_path / "results" / f).exists()
+    arts = {a.path for a in client.list_artifacts(report.parent_run_id, "results")}
+    assert "results/claims.json" in arts and "results/summary.parquet" in arts
+
+
+def test_failed_trial_is_recorded_and_the_study_goes_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    spec = _spec(tmp_path)
+    bad = cells(spec.definition, spec.budget)[1].key
+    monkeypatch.setenv("WB_FAKE_FAIL", bad)
+    report = run(spec, workers=1, progress=False)
+    assert report.complete and report.progress.failed == 1
+    failed = [t for t in runner.load_study(spec).get_trials() if st.status_of(t) == "failed"]
+    assert [t.user_attrs[st.SLOT] for t in failed] == [bad]
+    assert "diverged: NaN" in failed[0].user_attrs[st.REASON]
+    client, _ = _client(spec)
+    run_ = client.get_run(failed[0].user_attrs[runner.RUN_ID])
+    assert run_.info.status == "FAILED" and "diverged" in run_.data.tags["failure_reason"]
+    assert report.summary is not None and report.summary.failed[0]["slot"] == bad
+    # a resume does not retry the recorded failure; --retry-failed does
+    run(spec, workers=1, progress=False)
+    assert len(runner.load_study(spec).get_trials()) == 8
+    monkeypatch.delenv("WB_FAKE_FAIL")
+    retried = run(dataclasses.replace(spec, retry_failed=True), workers=1, progress=False)
+    assert retried.progress.failed == 0
+    _assert_grid_exactly_once(spec)
+
+
+def test_racing_enqueues_are_deduplicated_by_the_claim_protocol(tmp_path: Path) -> None:
+    spec = _spec(tmp_path)
+    study, _ = runner.prepare(spec)
+    # a second preparer that raced the first one enqueues every cell again
+    for cell in cells(spec.definition, spec.budget):
+        study.enqueue_trial(
+            {}, user_attrs={st.SLOT: cell.key, runner.CELL: {"levels": dict(cell.levels), "seed": cell.seed}}
+        )
+    assert len(study.get_trials(states=(TrialState.WAITING,))) == 16
+    report = run(spec, workers=1, progress=False)
+    assert report.complete
+    _assert_grid_exactly_once(spec)
+    statuses = Counter(st.status_of(t) for t in runner.load_study(spec).get_trials())
+    assert statuses == Counter({"done": 8, "duplicate": 8})
+
+
+def test_two_workers_take_different_cells_and_lose_no_metrics(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("WB_FAKE_SLEEP", "0.4")
+    monkeypatch.setenv("WB_FAKE_EXPERT_SLEEP", "0.5")
+    spec = _spec(tmp_path)
+    report = run(spec, workers=2, progress=False)
+    assert report.complete
+    _assert_grid_exactly_once(spec)
+    done = runner.load_study(spec).get_trials(states=(TrialState.COMPLETE,))
+    pids = Counter(t.user_attrs[st.PID] for t in done)
+    assert len(pids) == 2 and os.getpid() not in pids, pids
+    client, _ = _client(spec)
+    for t in done:  # every metric of every trial reached the one SQLite store
+        logged = client.get_run(t.user_attrs[runner.RUN_ID]).data.metrics
+        assert logged["total_reward"] == t.user_attrs[runner.METRICS]["total_reward"]
+    # both targets of an (n_source, seed) used one expert, even when two workers needed it at once
+    reg = ex.registry(st.open_storage(spec.storage_url))
+    assert (
+        Counter(t.user_attrs[st.SLOT] for t in reg.get_trials(states=(TrialState.COMPLETE,))).most_common(1)[
+            0
+        ][1]
+        == 1
+    )
+    experts = {t.user_attrs[st.SLOT].split("/")[-1]: t.user_attrs[runner.INFO]["expert_run_id"] for t in done}
+    assert len(set(experts.values())) <= 4
+
+
+_KILLED_WORKER = """
+import sys
+from pathlib import Path
+from workbench.studies import runner
+sys.path.insert(0, {tests!r})
+import test_studies_runner as t
+spec = t._spec(Path({tmp!r}))
+runner.run(spec, workers=1, progress=False)
+"""
+
+
+def test_kill_9_mid_trial_resumes_and_completes_the_grid_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    spec = _spec(tmp_path)
+    hang = cells(spec.definition, spec.budget)[3].key
+    flag = tmp_path / "hanging"
+    env = {**os.environ, "WB_FAKE_HANG": hang, "WB_FAKE_HANG_FLAG": str(flag)}
+    code = textwrap.dedent(_KILLED_WORKER).format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env)
+    try:
+        deadline = time.time() + 60
+        while not flag.exists():
+            assert proc.poll() is None and time.time() < deadline, "the study did not reach the hanging cell"
+            time.sleep(0.1)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    study = runner.load_study(spec)
+    assert len(study.get_trials(states=(TrialState.COMPLETE,))) == 3
+    assert len(study.get_trials(states=(TrialState.RUNNING,))) == 1
+    client, exp_id = _client(spec)
+    assert [r for r in client.search_runs([exp_id]) if r.info.status == "RUNNING"]  # the killed trial's runs
+    report = run(spec, workers=1, progress=False)
+    assert report.complete
+    _assert_grid_exactly_once(spec)
+    statuses = Counter(st.status_of(t) for t in runner.load_study(spec).get_trials())
+    assert statuses == Counter({"done": 8, "interrupted": 1})
+    killed = [
+        r for r in client.search_runs([exp_id]) if r.data.tags.get("workbench.trial_status") == "interrupted"
+    ]
+    assert killed and all(r.info.status == "KILLED" for r in killed), [
+        (r.info.run_name, r.info.status) for r in killed
+    ]
+
+
+TUNE = {
+    "name": "fake_tune",
+    "kind": "tune",
+    "profiles": {
+        "quick": {"seeds": 3, "expert_steps": 10, "n_trials": 12},
+        "paper": {"seeds": 3, "expert_steps": 10, "n_trials": 12},
+    },
+}
+
+
+def test_tpe_study_respects_its_budget_prunes_and_exports_the_best(tmp_path: Path) -> None:
+    from workbench.config import load_config
+    from workbench.studies.export import write_best_config
+    from workbench.studies.results import best_vs_defaults
+
+    spec = _spec(tmp_path, TUNE, trial_fn=TUNE_FAKE)
+    report = run(spec, workers=2, progress=False)
+    assert report.complete
+    study = runner.load_study(spec)
+    held = [t for t in study.get_trials() if st.counts(t)]
+    assert len(held) == 12
+    ref = held[0]
+    assert ref.user_attrs[runner.REFERENCE] == "paper-defaults"
+    assert ref.params["learning_rate"] == 0.01 and ref.params["one_minus_gamma"] == pytest.approx(0.1)
+    assert all(1e-5 <= t.params["learning_rate"] <= 3e-2 for t in held)
+    assert {t.state for t in held} <= {TrialState.COMPLETE, TrialState.PRUNED}
+    best = best_vs_defaults(study)
+    assert best is not None and best["defaults_trial"] == 0
+    assert best["best_value"] >= best["defaults_value"]
+    path = tmp_path / "best.toml"
+    ppo = write_best_config(spec.config(), best, path)
+    assert load_config(path).ppo == ppo
+    assert 0.8 <= load_config(path).ppo.gamma <= 0.999
+    summary = summarize_study(spec)
+    assert summary.best is not None and summary.best["n_complete"] >= 1
+
+
+def test_stale_detection_uses_the_pid_on_this_host(tmp_path: Path) -> None:
+    storage = st.open_storage(str(tmp_path / "j.log"))
+    study = optuna.create_study(storage=storage, study_name="s")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    tid = st.create_running(study, "slot-a", {st.PID: dead.pid})
+    alive = st.create_running(study, "slot-b")
+    assert st.is_stale(storage.get_trial(tid)) and not st.is_stale(storage.get_trial(alive))
+    old = st.create_running(
+        study, "slot-c", {st.HOST: "elsewhere", st.HEARTBEAT: time.time() - st.GRACE_S - 1}
+    )
+    assert st.is_stale(storage.get_trial(old))
+    assert {t.user_attrs[st.SLOT] for t in st.fail_stale(study)} == {"slot-a", "slot-c"}
+    assert st.status_of(storage.get_trial(tid)) == "interrupted" and not st.counts(storage.get_trial(tid))
+
+
+def test_a_changed_definition_does_not_resume_silently(tmp_path: Path) -> None:
+    spec = _spec(tmp_path)
+    runner.prepare(spec)
+    other = dict(GRID, profiles={**GRID["profiles"], "quick": {"seeds": 3, "expert_steps": 10}})  # type: ignore[dict-item]
+    with pytest.raises(ConfigError, match="another definition/profile"):
+        runner.prepare(_spec(tmp_path, other))

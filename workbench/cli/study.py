@@ -1,0 +1,279 @@
+"""``workbench study``: run, inspect and summarise the paper's studies and the PPO tuning (Optuna, MLflow)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from workbench.cli._common import (
+    ConfigOption,
+    JsonOption,
+    SetOption,
+    console,
+    emit_json,
+    emit_table,
+    fail,
+)
+from workbench.config import ConfigError
+
+app = typer.Typer(help="Optuna studies of the paper's experiments, tracked in MLflow.", no_args_is_help=True)
+
+ProfileOption = Annotated[str, typer.Option("--profile", "-p", help="Budget profile: quick or paper.")]
+StorageOption = Annotated[
+    str | None,
+    typer.Option(
+        "--storage",
+        help="Optuna storage: a journal file path (default studies/storage/studies.journal) or an RDB URL, "
+        "e.g. postgresql://user@host/db to share a study between machines.",
+    ),
+]
+StudyNameOption = Annotated[
+    str | None, typer.Option("--study-name", help="Optuna study name (default NAME-PROFILE).")
+]
+
+
+def _spec(
+    name: str,
+    profile: str,
+    storage: str | None,
+    config: Path | None,
+    set_: list[str] | None,
+    study_name: str | None,
+    retry_failed: bool = False,
+) -> Any:
+    from workbench.studies import RunSpec, load_definition
+
+    try:
+        defn = load_definition(name)
+        defn.profile(profile)
+        spec = RunSpec(
+            definition=defn,
+            profile=profile,
+            storage_url=storage,
+            config_path=str(config) if config is not None else None,
+            overrides=tuple(set_ or ()),
+            study_name=study_name,
+            retry_failed=retry_failed,
+        )
+        spec.config()
+    except ConfigError as exc:
+        fail(str(exc), code=2)
+    return spec
+
+
+@app.command("run")
+def run_cmd(
+    name: Annotated[
+        str, typer.Argument(help="Study: source_count, target_inclusion, transfer_vs_scratch, tune_ppo.")
+    ],
+    profile: ProfileOption = "paper",
+    workers: Annotated[int, typer.Option("--workers", "-w", help="Worker processes (one per core).")] = 1,
+    storage: StorageOption = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    study_name: StudyNameOption = None,
+    retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Run failed cells again.")] = False,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar with ETA.")] = True,
+) -> None:
+    """Run (or resume: the same command) a study: only missing cells run, nothing is duplicated."""
+    from workbench.studies import results, runner
+
+    spec = _spec(name, profile, storage, config, set_, study_name, retry_failed)
+    try:
+        report = runner.run(spec, workers=max(1, workers), progress=progress)
+    except ConfigError as exc:
+        fail(str(exc), code=2)
+        return
+    p = report.progress
+    console.print(
+        f"{report.study}: {p.done}/{p.total} done ({p.failed} failed) in {report.wall_s:.1f} s; "
+        f"MLflow parent run {report.parent_run_id}"
+    )
+    if report.summary is not None:
+        _print_summary(report.summary)
+        console.print(f"results in {results.results_dir(spec.name)}")
+    for error in report.errors:
+        console.print(f"[red]{error}[/] (its traceback is above)")
+    if report.interrupted:
+        console.print("interrupted: run the same command again to resume")
+        raise typer.Exit(130)
+    if not report.complete:
+        console.print("incomplete: run the same command again to resume the missing cells")
+        raise typer.Exit(1)
+
+
+@app.command("status")
+def status_cmd(
+    name: Annotated[str, typer.Argument(help="Study name.")],
+    profile: ProfileOption = "paper",
+    storage: StorageOption = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    study_name: StudyNameOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Counts per status, running trials with their heartbeat age, and the cells still missing."""
+    from workbench.studies import cells, runner
+    from workbench.studies import storage as st
+
+    spec = _spec(name, profile, storage, config, set_, study_name)
+    try:
+        study = runner.load_study(spec)
+    except KeyError:
+        fail(
+            f"study {spec.name!r} does not exist in this storage yet; "
+            f"start it with `workbench study run {name}`"
+        )
+        return
+    rows = runner.trials_table(study)
+    counts: dict[str, int] = {}
+    for r in rows:
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    prog = runner.progress_of(study, spec)
+    now = time.time()
+    running = [
+        {
+            "trial": r["number"],
+            "slot": r["slot"],
+            "host": r["host"],
+            "pid": r["pid"],
+            "heartbeat_age_s": None if r["heartbeat"] is None else round(now - float(r["heartbeat"]), 1),
+        }
+        for r in rows
+        if r["status"] == "running"
+    ]
+    missing: list[str] = []
+    if spec.definition.kind == "transfer":
+        held = {
+            t.user_attrs.get(st.SLOT)
+            for t in study.get_trials(deepcopy=False)
+            if st.counts(t, st.retry_below(study))
+        }
+        missing = [c.key for c in cells(spec.definition, spec.budget) if c.key not in held]
+    failed = [
+        {"trial": r["number"], "slot": r["slot"], "reason": r["reason"]}
+        for r in rows
+        if r["status"] == "failed"
+    ]
+    payload = {
+        "study": spec.name,
+        "total": prog.total,
+        "done": prog.done,
+        "failed": prog.failed,
+        "running": prog.running,
+        "trials_by_status": counts,
+        "running_trials": running,
+        "failed_trials": failed,
+        "missing_cells": missing,
+        "parent_run_id": study.user_attrs.get("workbench.mlflow_parent_run_id"),
+    }
+    if as_json:
+        emit_json(payload)
+        return
+    console.print(f"{spec.name}: {prog.done}/{prog.total} done, {prog.failed} failed, {prog.running} running")
+    emit_table([{"status": k, "trials": v} for k, v in sorted(counts.items())], title="trials by status")
+    if running:
+        emit_table(running, title="running")
+    if failed:
+        emit_table(failed, title="failed")
+    if missing:
+        console.print(f"missing cells ({len(missing)}): " + "; ".join(missing[:20]))
+
+
+def _print_summary(summary: Any) -> None:
+    from workbench.studies import results
+
+    rows = results.table_rows(summary)
+    if rows:
+        emit_table(rows, title=f"{summary.name}: mean [95 % CI] over seeds")
+    for v in summary.verdicts:
+        console.print(f"- {v.text}", highlight=False)
+    for f in summary.failed:
+        console.print(f"failed trial {f['trial']} ({f['slot']}): {f['reason']}", highlight=False)
+    if summary.best is not None:
+        b = summary.best
+        console.print(
+            f"best trial {b['best_trial']}: {b['best_value']:.4g} vs paper defaults "
+            f"(trial {b['defaults_trial']}): {b['defaults_value']}",
+            highlight=False,
+        )
+
+
+@app.command("summary")
+def summary_cmd(
+    name: Annotated[str, typer.Argument(help="Study name.")],
+    profile: ProfileOption = "paper",
+    storage: StorageOption = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    study_name: StudyNameOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Mean and 95 % CI per condition, the paper's claims with verdicts; writes studies/results/<study>/."""
+    from workbench.studies import results, runner
+
+    spec = _spec(name, profile, storage, config, set_, study_name)
+    try:
+        study = runner.load_study(spec)
+    except KeyError:
+        fail(f"study {spec.name!r} does not exist in this storage yet")
+        return
+    summary = results.summarize_study(spec, study)
+    files = results.write_results(summary)
+    if as_json:
+        emit_json({**summary.to_json(), "files": files})
+        return
+    _print_summary(summary)
+    console.print(f"results in {results.results_dir(spec.name)}")
+
+
+@app.command("best")
+def best_cmd(
+    name: Annotated[str, typer.Argument(help="The tuning study.")] = "tune_ppo",
+    profile: ProfileOption = "paper",
+    storage: StorageOption = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    study_name: StudyNameOption = None,
+    output: Annotated[
+        Path | None,
+        typer.Option("--output", "-o", help="Config TOML to write (default studies/results/...)."),
+    ] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Export the best tuned PPO config as a TOML usable with --config, and compare it to the defaults."""
+    from workbench.studies import results, runner
+    from workbench.studies.export import write_best_config
+
+    spec = _spec(name, profile, storage, config, set_, study_name)
+    if spec.definition.kind != "tune":
+        fail(f"study {name!r} is not a tuning study (kind = {spec.definition.kind})", code=2)
+    try:
+        study = runner.load_study(spec)
+    except KeyError:
+        fail(f"study {spec.name!r} does not exist in this storage yet; run `workbench study run {name}`")
+        return
+    best = results.best_vs_defaults(study)
+    if best is None:
+        fail(f"study {spec.name!r} has no complete trial yet")
+        return
+    path = output or results.results_dir(spec.name) / "best.toml"
+    write_best_config(spec.config(), best, path)
+    best["config_path"] = str(path)
+    if as_json:
+        emit_json(best)
+        return
+    emit_table([{"param": k, "value": v} for k, v in best["best_ppo"].items()], title="best PPO config")
+    console.print(
+        f"best trial {best['best_trial']}: {best['best_value']:.4g}; paper defaults "
+        f"(trial {best['defaults_trial']}): {best['defaults_value']}; wrote {path}",
+        highlight=False,
+    )
+    console.print(f"use it with: workbench study run source_count --config {path}")
+
+
+def register(root: typer.Typer) -> None:
+    root.add_typer(app, name="study")

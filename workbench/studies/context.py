@@ -1,0 +1,97 @@
+"""What a trial function receives and returns, and the picklable spec a worker process is started with."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import optuna
+
+from workbench.config import WorkbenchConfig, flatten, load_config
+from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """Everything a worker needs to run a study's trials (picklable, for spawned processes)."""
+
+    definition: StudyDefinition
+    profile: str
+    storage_url: str | None = None  # None: the default journal file
+    config_path: str | None = None
+    overrides: tuple[str, ...] = ()  # CLI --set, applied after the profile's overrides
+    study_name: str | None = None  # None: <name>-<profile>
+    trial_fn: str = "workbench.studies.trials:run_trial"  # "module:function" taking a TrialContext
+    retry_failed: bool = False
+    results_dir: str | None = None  # None: studies/results/<study name>
+
+    @property
+    def name(self) -> str:
+        return self.study_name or f"{self.definition.name}-{self.profile}"
+
+    @property
+    def budget(self) -> Profile:
+        return self.definition.profile(self.profile)
+
+    def config(self) -> WorkbenchConfig:
+        """The resolved config: defaults < --config file < the profile's overrides < --set."""
+        return load_config(self.config_path, [*self.budget.overrides, *self.overrides])
+
+    def config_hash(self) -> str:
+        import hashlib
+        import json
+
+        flat = {k: v for k, v in flatten(self.config()).items() if not k.startswith("tracking.")}
+        return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+    def definition_hash(self) -> str:
+        return definition_hash(self.definition, self.profile)
+
+    def load_trial_fn(self) -> Callable[[TrialContext], TrialOutcome]:
+        module, _, func = self.trial_fn.partition(":")
+        fn: Callable[[TrialContext], TrialOutcome] = getattr(importlib.import_module(module), func)
+        return fn
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialOutcome:
+    """A trial's objective value and metrics; ``failure_reason`` set = recorded as a failed trial."""
+
+    value: float
+    metrics: dict[str, float]
+    failure_reason: str | None = None
+
+
+@dataclasses.dataclass
+class TrialContext:
+    """One claimed trial: its cell (grid studies), Optuna trial, MLflow run and shared services."""
+
+    spec: RunSpec
+    cfg: WorkbenchConfig
+    cell: Cell | None
+    trial: optuna.Trial
+    run_id: str  # the trial's MLflow run; agent runs nest under it
+    tags: dict[str, str]  # tags for every agent run of this trial
+    experts: optuna.Study  # the expert registry (see workbench.studies.experts)
+    storage_key: str
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)
+    info: dict[str, Any] = dataclasses.field(default_factory=dict)  # extra user attrs (e.g. expert run id)
+
+    @contextlib.contextmanager
+    def timed(self, what: str) -> Iterator[None]:
+        """Add the block's wall-clock seconds to ``timings[what]`` (expert_s, student_s, eval_s, ...)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[what] = self.timings.get(what, 0.0) + time.perf_counter() - t0
+
+    def report(self, value: float, step: int) -> None:
+        """Report an intermediate objective value; raises :class:`optuna.TrialPruned` when pruned."""
+        self.trial.report(value, step)
+        if self.trial.should_prune():
+            raise optuna.TrialPruned(f"pruned at step {step} (value {value:.4g})")

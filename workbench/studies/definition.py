@@ -1,0 +1,241 @@
+"""Study definitions: the typed schema of ``studies/<name>.toml`` and the grid of cells it spans.
+
+A definition names the experimental conditions (``[design]``: every key is a list of levels; a key with
+more than one level is a *factor*), the seeds, the target cycles, the claims of the paper to test and two
+budget profiles (``[profiles.quick]``, ``[profiles.paper]``). ``kind = "transfer"`` studies train an
+expert on a source split and transfer it to a target cycle (one cell per design point x seed);
+``kind = "tune"`` studies search PPO hyperparameters with TPE (``[tune]``). Unknown keys are errors that
+name the valid ones, exactly as in :mod:`workbench.config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+from workbench.config import ConfigError, from_mapping, read_file
+from workbench.paths import studies_dir
+
+STUDY_NAMES = ("source_count", "target_inclusion", "transfer_vs_scratch", "tune_ppo")
+PROFILES = ("quick", "paper")
+Init = Literal["expert", "scratch", "hidden"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Design:
+    """The conditions of a transfer study; each field lists its levels (one level = held fixed)."""
+
+    n_source: tuple[int, ...] = (20,)
+    include_targets: tuple[bool, ...] = (True,)
+    init: tuple[Init, ...] = ("expert",)
+    target: tuple[str, ...] = ("TDC1", "TDC2")  # TDC1/TDC2 name the pool's targets; other ids are used as is
+
+
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    """One of the paper's conclusions, tested per target: ``levels[0]`` better than ``levels[1]`` ...
+
+    "Better" is a higher ``metric`` (or a lower one with ``better = "lower"``, e.g. fuel).
+    ``relation = "greater"`` is a one-sided Welch test of each adjacent pair; ``"not_less"`` states
+    ``a >= b`` and is *contradicted* when ``b > a`` is significant (it cannot be proven by a test).
+    """
+
+    statement: str
+    metric: str
+    factor: str
+    levels: tuple[str, ...]
+    relation: Literal["greater", "not_less"] = "greater"
+    better: Literal["higher", "lower"] = "higher"
+
+
+@dataclasses.dataclass(frozen=True)
+class Profile:
+    """Budgets of one profile. The expert budget is ``expert_steps`` or ``expert_episodes`` (one of them)."""
+
+    seeds: int = 5
+    expert_steps: int | None = None
+    expert_episodes: int | None = None
+    student_episodes: int = 100
+    n_trials: int = 0  # tune studies: the number of TPE trials (the paper defaults are trial 0)
+    overrides: tuple[str, ...] = ()  # config overrides section.key=value applied under the CLI's --set
+
+
+@dataclasses.dataclass(frozen=True)
+class Profiles:
+    quick: Profile = dataclasses.field(default_factory=Profile)
+    paper: Profile = dataclasses.field(default_factory=Profile)
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchSpace:
+    """Ranges of the TPE search; ``log`` ranges are sampled uniformly in log space (see tuning.py)."""
+
+    learning_rate: tuple[float, ...] = (1e-5, 3e-2)  # log
+    one_minus_gamma: tuple[float, ...] = (0.001, 0.2)  # log; gamma = 1 - value
+    n_steps: tuple[int, ...] = (128, 256, 512, 1024, 2048)
+    batch_size: tuple[int, ...] = (32, 64, 128, 256)
+    n_epochs: tuple[int, ...] = (3, 20)  # int range
+    gae_lambda: tuple[float, ...] = (0.8, 0.99)
+    clip_range: tuple[float, ...] = (0.1, 0.4)
+    ent_coef: tuple[float, ...] = (1e-5, 0.05)  # log
+    net_arch: tuple[str, ...] = ("32x32", "64x64", "128x128", "256x256")
+
+
+@dataclasses.dataclass(frozen=True)
+class Tune:
+    """The tuning task: train on ``n_source`` non-target cycles, score on ``n_validation`` held-out ones."""
+
+    n_source: int = 10
+    n_validation: int = 5
+    split_seed: int = 0
+    metric: str = "total_reward"
+    space: SearchSpace = dataclasses.field(default_factory=SearchSpace)
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyDefinition:
+    """One study file: what is compared, how often, with which budgets, and which claims are tested."""
+
+    name: str
+    title: str = ""
+    kind: Literal["transfer", "tune"] = "transfer"
+    metric: str = "total_reward"  # the trial's Optuna value (maximised)
+    split_seed: int | None = None  # None: the source split is drawn with the trial's seed
+    design: Design = dataclasses.field(default_factory=Design)
+    claims: tuple[Claim, ...] = ()
+    profiles: Profiles = dataclasses.field(default_factory=Profiles)
+    tune: Tune = dataclasses.field(default_factory=Tune)
+
+    def profile(self, name: str) -> Profile:
+        """The budgets of profile ``name`` (``quick`` or ``paper``)."""
+        if name not in PROFILES:
+            raise ConfigError(
+                f"study {self.name}: unknown profile {name!r}; valid profiles are: quick, paper"
+            )
+        prof: Profile = getattr(self.profiles, name)
+        return prof
+
+    def factors(self) -> tuple[str, ...]:
+        """Design keys with more than one level, in declaration order."""
+        return tuple(f.name for f in dataclasses.fields(Design) if len(getattr(self.design, f.name)) > 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One grid point: a value for every design key and a seed. ``key`` identifies it in the storage."""
+
+    levels: tuple[tuple[str, Any], ...]
+    seed: int
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return dict(self.levels)
+
+    @property
+    def key(self) -> str:
+        parts = [f"{k}={level_str(v)}" for k, v in self.levels]
+        return ",".join([*parts, f"seed={self.seed}"])
+
+
+def level_str(value: Any) -> str:
+    """Canonical text of a level (``true``/``false`` for booleans), as in tags and claims."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(value)
+
+
+def cells(defn: StudyDefinition, profile: Profile) -> list[Cell]:
+    """Every cell of a transfer study's grid: design levels x seeds ``0..seeds-1``, in a stable order."""
+    if defn.kind != "transfer":
+        raise ConfigError(f"study {defn.name}: only transfer studies have a grid (kind = {defn.kind!r})")
+    names = [f.name for f in dataclasses.fields(Design)]
+    values = [getattr(defn.design, n) for n in names]
+    out: list[Cell] = []
+    for seed in range(profile.seeds):
+        for combo in itertools.product(*values):
+            out.append(Cell(tuple(zip(names, combo, strict=True)), seed))
+    return out
+
+
+def _check(defn: StudyDefinition, where: str) -> StudyDefinition:
+    """Cross-field checks that a schema cannot express; errors name the file and the fix."""
+    for name in PROFILES:
+        prof: Profile = getattr(defn.profiles, name)
+        if prof.seeds < 1:
+            raise ConfigError(f"{where}: profiles.{name}.seeds must be >= 1, got {prof.seeds}")
+        if defn.kind == "transfer":
+            if (prof.expert_steps is None) == (prof.expert_episodes is None):
+                raise ConfigError(
+                    f"{where}: profiles.{name} needs exactly one of expert_steps or expert_episodes"
+                )
+            if prof.student_episodes < 1:
+                raise ConfigError(f"{where}: profiles.{name}.student_episodes must be >= 1")
+        elif prof.n_trials < 1:
+            raise ConfigError(f"{where}: profiles.{name}.n_trials must be >= 1 for a tune study")
+    for field in dataclasses.fields(Design):
+        if not getattr(defn.design, field.name):
+            raise ConfigError(f"{where}: design.{field.name} needs at least one level")
+    for i, claim in enumerate(defn.claims):
+        levels = getattr(defn.design, claim.factor, None)
+        if levels is None:
+            valid = ", ".join(f.name for f in dataclasses.fields(Design))
+            raise ConfigError(f"{where}: claims[{i}].factor {claim.factor!r} is not a design key ({valid})")
+        known = {level_str(v) for v in levels}
+        bad = [lv for lv in claim.levels if lv not in known]
+        if bad or len(claim.levels) < 2:
+            raise ConfigError(
+                f"{where}: claims[{i}].levels {list(claim.levels)} must be >= 2 of the levels of "
+                f"design.{claim.factor}: {sorted(known)}"
+            )
+    return defn
+
+
+def definition_path(name: str) -> Path:
+    """``studies/<name>.toml``."""
+    return studies_dir() / f"{name}.toml"
+
+
+def load_definition(name_or_path: str | Path) -> StudyDefinition:
+    """Parse a study file (by study name or path); unknown keys and wrong types are errors."""
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        path = definition_path(str(name_or_path))
+        if not path.exists():
+            known = sorted(p.stem for p in studies_dir().glob("*.toml"))
+            raise ConfigError(f"unknown study {name_or_path!r}; defined studies are: {', '.join(known)}")
+    return parse_definition(read_file(path), str(path))
+
+
+def parse_definition(data: dict[str, Any], where: str = "study") -> StudyDefinition:
+    """Build and check a definition from a mapping (the parsed TOML)."""
+    rest = dict(data)
+    claims = rest.pop("claims", [])
+    # ``[[claims]]`` is an array of tables, which the generic loader does not parse: one table each.
+    if not isinstance(claims, list):
+        raise ConfigError(f"{where}: claims must be an array of tables ([[claims]])")
+    parsed = tuple(from_mapping(Claim, c, f"{where}.claims[{i}]") for i, c in enumerate(claims))
+    defn = dataclasses.replace(from_mapping(StudyDefinition, rest, where), claims=parsed)
+    return _check(defn, where)
+
+
+def definition_hash(defn: StudyDefinition, profile: str) -> str:
+    """Short hash of the parts of a definition that decide the grid and budgets of one profile."""
+    payload = {
+        "design": dataclasses.asdict(defn.design),
+        "profile": dataclasses.asdict(defn.profile(profile)),
+        "tune": dataclasses.asdict(defn.tune),
+        "split_seed": defn.split_seed,
+        "kind": defn.kind,
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def iter_definitions() -> Iterator[StudyDefinition]:
+    """The four committed study definitions."""
+    for name in STUDY_NAMES:
+        yield load_definition(name)

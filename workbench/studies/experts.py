@@ -1,0 +1,109 @@
+"""The expert cache: an expert that several trials need is trained once, by whichever worker gets it first.
+
+The registry is an Optuna study (``workbench-experts``) in the same storage as the studies, so it is
+shared by all studies in that storage and by workers on every machine that uses it. An expert's key
+hashes everything that decides it: the split id, seed, budget, the ``ppo`` and ``env`` config, the
+dataset and its hash, and the MLflow store. Claims follow :mod:`workbench.studies.storage` (budget 1 per
+key): the first worker trains it, the others wait for its run id.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable
+from typing import Any
+
+import optuna
+from optuna.trial import TrialState
+
+from workbench.config import WorkbenchConfig, to_dict
+from workbench.studies import storage as st
+
+REGISTRY_STUDY = "workbench-experts"
+RUN_ID = "workbench.run_id"
+POLL_S = 0.5
+
+
+class ExpertFailedError(RuntimeError):
+    """The shared expert of a key failed (diverged or raised); every trial that needs it fails too."""
+
+
+def expert_key(
+    cfg: WorkbenchConfig,
+    split_id: str,
+    seed: int,
+    steps: int | None,
+    episodes: int | None,
+    data_hash: str,
+    tracking_uri: str,
+) -> str:
+    """Hash of what decides an expert (see the module docstring)."""
+    payload: dict[str, Any] = {
+        "split_id": split_id,
+        "seed": seed,
+        "steps": steps,
+        "episodes": episodes,
+        "ppo": to_dict(cfg.ppo),
+        "env": to_dict(cfg.env),
+        "dataset": cfg.data.dataset,
+        "data_hash": data_hash,
+        "tracking": [tracking_uri, cfg.tracking.experiment],
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def registry(storage: optuna.storages.BaseStorage) -> optuna.Study:
+    """The registry study (created on first use)."""
+    return optuna.create_study(
+        storage=storage, study_name=REGISTRY_STUDY, direction="maximize", load_if_exists=True
+    )
+
+
+def get_or_train(
+    reg: optuna.Study,
+    key: str,
+    train: Callable[[int], str],
+    describe: dict[str, str] | None = None,
+) -> tuple[str, bool]:
+    """The run id of expert ``key``: cached, awaited from another worker, or trained by ``train(claim)``.
+
+    ``train`` receives the registry trial id it holds and returns the expert's MLflow run id, or raises
+    :class:`ExpertFailedError` with the reason. Returns ``(run_id, trained_here)``.
+    """
+    storage = reg._storage
+    while True:
+        below = st.retry_below(reg)
+        mine = [t for t in reg.get_trials(deepcopy=False) if t.user_attrs.get(st.SLOT) == key]
+        for t in mine:
+            if t.state == TrialState.RUNNING and st.is_stale(t):
+                st.finish(storage, t._trial_id, TrialState.FAIL, "interrupted", "the worker stopped (stale)")
+        mine = [t for t in reg.get_trials(deepcopy=False) if t.user_attrs.get(st.SLOT) == key]
+        holders = sorted((t for t in mine if st.counts(t, below)), key=lambda t: t.number)
+        if holders:
+            first = holders[0]
+            if first.state == TrialState.COMPLETE:
+                return str(first.user_attrs[RUN_ID]), False
+            if st.status_of(first) == "failed":
+                raise ExpertFailedError(str(first.user_attrs.get(st.REASON, "the expert failed")))
+            time.sleep(POLL_S)  # another worker trains it
+            continue
+        tid = st.create_running(reg, key, dict(describe or {}))
+        if not st.within_budget(reg, tid, 1):
+            st.finish(storage, tid, TrialState.FAIL, "duplicate", "another worker claimed this expert")
+            continue
+        try:
+            with st.heartbeat(storage, [tid]):
+                run_id = train(tid)
+        except ExpertFailedError as exc:
+            st.finish(storage, tid, TrialState.FAIL, "failed", str(exc))
+            raise
+        except BaseException as exc:
+            failed = isinstance(exc, Exception)
+            status = "failed" if failed else "interrupted"
+            st.finish(storage, tid, TrialState.FAIL, status, f"{type(exc).__name__}: {exc}")
+            raise
+        storage.set_trial_user_attr(tid, RUN_ID, run_id)
+        st.finish(storage, tid, TrialState.COMPLETE, "done", value=0.0)
+        return run_id, True

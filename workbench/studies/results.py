@@ -1,0 +1,261 @@
+"""Study results: mean and 95 % CI over seeds per condition, and each of the paper's claims with a verdict.
+
+Conditions are the design points without the seed. Metrics: the evaluated ``total_reward``,
+``fuel_l_per_100km``, ``soc_corrected_fuel_l_per_100km``, ``final_soc``, ``gap_to_dp_pct``, the
+expert's zero-shot ``expert_total_reward`` and the learning-efficiency metrics. Files under
+``studies/results/<name>/``: ``trials.csv|parquet`` (one row per recorded trial), ``summary.csv|parquet``
+(one row per condition and metric) and ``claims.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import optuna
+import polars as pl
+
+from workbench.paths import studies_dir
+from workbench.stats import greater, mean_ci95
+from workbench.studies import runner
+from workbench.studies.context import RunSpec
+from workbench.studies.definition import Claim, Design, level_str
+
+SUMMARY_METRICS = (
+    "total_reward",
+    "fuel_l_per_100km",
+    "soc_corrected_fuel_l_per_100km",
+    "final_soc",
+    "gap_to_dp_pct",
+    "expert_total_reward",
+    "jumpstart_reward",
+    "final_reward",
+    "episodes_to_95pct",
+    "seconds_to_95pct",
+    "normalized_auc",
+)
+DESIGN_KEYS = tuple(f.name for f in dataclasses.fields(Design))
+
+
+@dataclasses.dataclass(frozen=True)
+class Verdict:
+    """A claim on one target: its pairwise tests and the overall verdict."""
+
+    statement: str
+    target: str
+    metric: str
+    supported: bool | None  # None: undecidable (fewer than 2 seeds per group)
+    text: str
+    tests: tuple[dict[str, Any], ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class Summary:
+    """A study's per-trial table, per-condition statistics and claim verdicts."""
+
+    study: str
+    name: str  # the Optuna study name (<name>-<profile>)
+    trials: pl.DataFrame
+    table: pl.DataFrame
+    verdicts: tuple[Verdict, ...]
+    failed: tuple[dict[str, Any], ...]
+    best: dict[str, Any] | None = None  # tune studies: best trial vs the paper defaults
+
+    def claims_json(self) -> list[dict[str, Any]]:
+        return [dataclasses.asdict(v) for v in self.verdicts]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "study": self.study,
+            "optuna_study": self.name,
+            "conditions": self.table.to_dicts(),
+            "claims": self.claims_json(),
+            "failed": list(self.failed),
+            "best": self.best,
+        }
+
+
+def trial_rows(study: optuna.Study) -> tuple[pl.DataFrame, list[dict[str, Any]]]:
+    """Recorded trials (done, pruned and failed ones that hold their slot) as a flat table."""
+    rows: list[dict[str, Any]] = []
+    failed: list[dict[str, Any]] = []
+    below = int(study.user_attrs.get("workbench.retry_below", -1))
+    for r in runner.trials_table(study):
+        if r["status"] not in ("done", "failed", "pruned"):
+            continue
+        if r["status"] == "failed" and r["number"] < below:
+            continue
+        row: dict[str, Any] = {"trial": r["number"], "status": r["status"], "reason": r["reason"]}
+        cell = r["cell"] or {}
+        for key in DESIGN_KEYS:
+            if key in (cell.get("levels") or {}):
+                row[key] = level_str(cell["levels"][key])
+        row["seed"] = cell.get("seed", r["params"].get("seed"))
+        row["value"] = r["value"]
+        row.update({k: v for k, v in r["params"].items() if k not in row})
+        for k, v in r["metrics"].items():
+            row[k] = math.nan if v is None else float(v)
+        for k, v in r["timings"].items():
+            row[f"time_{k}"] = float(v)
+        row["mlflow_run_id"] = r["run_id"]
+        rows.append(row)
+        if r["status"] == "failed":
+            failed.append({"trial": r["number"], "slot": r["slot"], "reason": r["reason"]})
+    return pl.DataFrame(rows, infer_schema_length=None) if rows else pl.DataFrame(), failed
+
+
+def condition_table(trials: pl.DataFrame, factors: Sequence[str]) -> pl.DataFrame:
+    """Mean and 95 % CI over seeds per condition (factor levels) and metric, over done trials."""
+    if trials.is_empty() or "status" not in trials.columns:
+        return pl.DataFrame()
+    done = trials.filter(pl.col("status") == "done")
+    keys = [f for f in factors if f in trials.columns]
+    out: list[dict[str, Any]] = []
+    groups = done.partition_by(keys, as_dict=True, maintain_order=True) if keys else {(): done}
+    for level, frame in groups.items():
+        for metric in SUMMARY_METRICS:
+            if metric not in frame.columns:
+                continue
+            ci = mean_ci95(frame[metric].cast(pl.Float64).to_list())
+            row = dict(zip(keys, level, strict=True))
+            row.update({"metric": metric, "mean": ci.mean, "ci_low": ci.low, "ci_high": ci.high, "n": ci.n})
+            out.append(row)
+    return pl.DataFrame(out) if out else pl.DataFrame()
+
+
+def _values(done: pl.DataFrame, factor: str, level: str, target: str | None, metric: str) -> list[float]:
+    frame = done.filter(pl.col(factor) == level)
+    if target is not None and "target" in frame.columns:
+        frame = frame.filter(pl.col("target") == target)
+    if metric not in frame.columns:
+        return []
+    return [float(v) for v in frame[metric].to_list() if v is not None]
+
+
+def verdict(claim: Claim, done: pl.DataFrame, target: str | None) -> Verdict:
+    """Test one claim on one target (adjacent pairs of ``claim.levels``; all must hold)."""
+    sign = 1.0 if claim.better == "higher" else -1.0
+    tests: list[dict[str, Any]] = []
+    decided: list[bool | None] = []
+    for a, b in zip(claim.levels, claim.levels[1:], strict=False):
+        xa = [sign * v for v in _values(done, claim.factor, a, target, claim.metric)]
+        xb = [sign * v for v in _values(done, claim.factor, b, target, claim.metric)]
+        if claim.relation == "greater":
+            cmp = greater(f"{claim.factor}={a} > {claim.factor}={b}", xa, xb)
+            ok: bool | None = None if math.isnan(cmp.p_value) else cmp.supported
+        else:  # a >= b is contradicted when b > a is significant
+            cmp = greater(f"{claim.factor}={b} > {claim.factor}={a}", xb, xa)
+            ok = None if math.isnan(cmp.p_value) else not cmp.supported
+        decided.append(ok)
+        tests.append({**dataclasses.asdict(cmp), "verdict": cmp.verdict, "better": claim.better})
+    where = f" on {target}" if target else ""
+    if any(d is None for d in decided):
+        supported, word = None, "undecidable (needs >= 2 seeds per group)"
+    elif claim.relation == "greater":
+        supported = all(d is True for d in decided)
+        word = "supported at 95 %" if supported else "not supported at 95 %"
+    else:
+        supported = all(d is True for d in decided)
+        word = "not contradicted at 95 %" if supported else "contradicted at 95 %"
+    ps = ", ".join(f"p = {t['p_value']:.3g}" for t in tests if not math.isnan(t["p_value"]))
+    text = f"{claim.statement}{where}: {word}" + (f" ({ps})" if ps else "")
+    return Verdict(claim.statement, target or "", claim.metric, supported, text, tuple(tests))
+
+
+def summarize_study(spec: RunSpec, study: optuna.Study | None = None) -> Summary:
+    """The summary of a study from its storage (complete or not: missing cells just lower ``n``)."""
+    study = study or runner.load_study(spec)
+    trials, failed = trial_rows(study)
+    defn = spec.definition
+    best = None
+    if defn.kind == "tune":
+        table = pl.DataFrame()
+        best = best_vs_defaults(study)
+        verdicts: tuple[Verdict, ...] = ()
+    else:
+        factors = [*defn.factors()]
+        table = condition_table(trials, factors)
+        done = trials.filter(pl.col("status") == "done") if not trials.is_empty() else trials
+        verdicts = tuple(
+            verdict(c, done, str(t) if len(defn.design.target) > 1 else None)
+            for c in defn.claims
+            for t in defn.design.target
+        )
+    return Summary(defn.name, spec.name, trials, table, verdicts, tuple(failed), best)
+
+
+def best_vs_defaults(study: optuna.Study) -> dict[str, Any] | None:
+    """The best complete tune trial against the paper-defaults reference trial."""
+    from workbench.studies.tuning import to_ppo
+
+    done = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
+    if not done:
+        return None
+    best = max(done, key=lambda t: float(t.value or -math.inf))
+    ref = next((t for t in done if t.user_attrs.get(runner.REFERENCE)), None)
+    out: dict[str, Any] = {
+        "best_trial": best.number,
+        "best_value": best.value,
+        "best_ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in to_ppo(dict(best.params)).items()},
+        "defaults_trial": None if ref is None else ref.number,
+        "defaults_value": None if ref is None else ref.value,
+        "n_complete": len(done),
+    }
+    if ref is not None and ref.value is not None and best.value is not None:
+        out["improvement"] = best.value - ref.value
+    return out
+
+
+def results_dir(study: str) -> Path:
+    return studies_dir() / "results" / study
+
+
+def write_results(summary: Summary, folder: Path | None = None) -> dict[str, str]:
+    """CSV + Parquet of the trials and the condition table, and ``claims.json``; returns the paths."""
+    folder = folder or results_dir(summary.name)
+    folder.mkdir(parents=True, exist_ok=True)
+    files: dict[str, str] = {}
+    for stem, frame in (("trials", summary.trials), ("summary", summary.table)):
+        if frame.is_empty():
+            continue
+        flat = frame.select([c for c in frame.columns if frame[c].dtype != pl.Object])
+        flat.write_csv(folder / f"{stem}.csv")
+        flat.write_parquet(folder / f"{stem}.parquet")
+        files[f"{stem}.csv"] = str(folder / f"{stem}.csv")
+        files[f"{stem}.parquet"] = str(folder / f"{stem}.parquet")
+    claims = folder / "claims.json"
+    claims.write_text(json.dumps(summary.to_json(), indent=2, default=_json_default))
+    files["claims.json"] = str(claims)
+    return files
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return str(value)
+
+
+def table_rows(summary: Summary) -> list[dict[str, Any]]:
+    """Rows for the printed table: one per condition, ``mean [low, high]`` per metric."""
+    table = summary.table
+    if table.is_empty():
+        return []
+    keys = [c for c in table.columns if c in DESIGN_KEYS]
+    rows: dict[tuple[Any, ...], dict[str, Any]] = {}
+    for r in table.to_dicts():
+        k = tuple(r[c] for c in keys)
+        row = rows.setdefault(k, {**{c: r[c] for c in keys}, "n": r["n"]})
+        row[r["metric"]] = _fmt_ci(r["mean"], r["ci_low"], r["ci_high"])
+    return list(rows.values())
+
+
+def _fmt_ci(mean: float, low: float, high: float) -> str:
+    if mean is None or not math.isfinite(mean):
+        return "-"
+    if low is None or not math.isfinite(low):
+        return f"{mean:.4g}"
+    return f"{mean:.4g} [{low:.4g}, {high:.4g}]"

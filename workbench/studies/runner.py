@@ -1,0 +1,576 @@
+"""The study runner: prepare (create or resume) a study, run its trials in N worker processes, finish it.
+
+* :func:`prepare` creates or loads the Optuna study, marks stale trials ``interrupted``, closes their
+  MLflow runs, enqueues the grid cells that hold no trial (or the paper-defaults trial of a tune study)
+  and opens the study's MLflow parent run. It is idempotent: running it again changes nothing.
+* :func:`worker` claims trials (see :mod:`workbench.studies.storage`) until none is left; one per
+  process, ``torch.set_num_threads(1)``.
+* :func:`run` = prepare, N spawned workers (or the calling process for N = 1) with a progress bar, then
+  the summary when the study is complete. Ctrl-C or kill -9 at any moment: the same command resumes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import multiprocessing
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import mlflow
+import optuna
+from optuna.trial import FrozenTrial, TrialState
+
+from workbench.config import ConfigError
+from workbench.studies import experts as ex
+from workbench.studies import mlruns
+from workbench.studies import storage as st
+from workbench.studies.context import RunSpec, TrialContext, TrialOutcome
+from workbench.studies.definition import Cell, cells, level_str
+from workbench.tracking import resolve_tracking_uri
+
+METRICS = "workbench.metrics"
+TIMINGS = "workbench.timings"
+INFO = "workbench.info"
+CELL = "workbench.cell"
+RUN_ID = "workbench.mlflow_run_id"
+REFERENCE = "workbench.reference"
+DEF_HASH = "workbench.definition_hash"
+CFG_HASH = "workbench.config_hash"
+TOTAL = "workbench.total"
+
+
+@dataclasses.dataclass(frozen=True)
+class Progress:
+    """Counts of a study's slots: ``done`` includes failed and pruned ones (they are recorded)."""
+
+    total: int
+    done: int
+    failed: int
+    running: int
+
+
+@dataclasses.dataclass(frozen=True)
+class RunReport:
+    """What :func:`run` did."""
+
+    study: str
+    parent_run_id: str
+    complete: bool
+    interrupted: bool
+    progress: Progress
+    wall_s: float
+    summary: Any = None  # workbench.studies.results.Summary when complete
+    errors: tuple[str, ...] = ()  # workers that crashed (their traceback went to stderr)
+
+
+def _sampler(spec: RunSpec) -> optuna.samplers.BaseSampler:
+    if spec.definition.kind == "tune":
+        n = spec.budget.n_trials
+        return optuna.samplers.TPESampler(
+            n_startup_trials=max(1, min(10, n // 4)), multivariate=True, constant_liar=True
+        )
+    return optuna.samplers.RandomSampler(seed=0)  # grid cells are enqueued: every parameter is fixed
+
+
+def _pruner(spec: RunSpec) -> optuna.pruners.BasePruner:
+    if spec.definition.kind == "tune":
+        return optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=0)
+    return optuna.pruners.NopPruner()
+
+
+def load_study(spec: RunSpec, storage: optuna.storages.BaseStorage | None = None) -> optuna.Study:
+    """The existing study of ``spec`` (KeyError naming the storage when it does not exist)."""
+    storage = storage or st.open_storage(spec.storage_url)
+    return optuna.load_study(
+        study_name=spec.name, storage=storage, sampler=_sampler(spec), pruner=_pruner(spec)
+    )
+
+
+def _create_or_load(spec: RunSpec, storage: optuna.storages.BaseStorage) -> tuple[optuna.Study, bool]:
+    try:
+        study = optuna.create_study(
+            storage=storage,
+            study_name=spec.name,
+            direction="maximize",
+            sampler=_sampler(spec),
+            pruner=_pruner(spec),
+        )
+    except optuna.exceptions.DuplicatedStudyError:
+        return load_study(spec, storage), False
+    study.set_user_attr(DEF_HASH, spec.definition_hash())
+    study.set_user_attr(CFG_HASH, spec.config_hash())
+    return study, True
+
+
+def slot_total(spec: RunSpec) -> int:
+    """The number of slots: grid cells, or TPE trials."""
+    if spec.definition.kind == "tune":
+        return spec.budget.n_trials
+    return len(cells(spec.definition, spec.budget))
+
+
+def progress_of(study: optuna.Study, spec: RunSpec) -> Progress:
+    """Slot counts from the storage (one read)."""
+    trials = study.get_trials(deepcopy=False)
+    below = st.retry_below(study)
+    held = [t for t in trials if st.counts(t, below)]
+    finished = [t for t in held if st.status_of(t) in ("done", "failed", "pruned")]
+    total = slot_total(spec)
+    if spec.definition.kind != "tune":
+        keys = {c.key for c in cells(spec.definition, spec.budget)}
+        finished = [t for t in finished if t.user_attrs.get(st.SLOT) in keys]
+    return Progress(
+        total=total,
+        done=min(total, len(finished)),
+        failed=sum(st.status_of(t) == "failed" for t in finished),
+        running=sum(t.state == TrialState.RUNNING for t in held),
+    )
+
+
+def _claim_resolver(storage: optuna.storages.BaseStorage) -> Any:
+    """Map a run's ``workbench.claim`` to the status its RUNNING MLflow run should get (None: leave)."""
+    cache: dict[str, int] = {}
+
+    def resolve(claim: str) -> str | None:
+        name, _, number = claim.rpartition("#")
+        try:
+            if name not in cache:
+                cache[name] = storage.get_study_id_from_name(name)
+            tid = storage.get_trial_id_from_study_id_trial_number(cache[name], int(number))
+            trial = storage.get_trial(tid)
+        except (KeyError, ValueError):
+            return "KILLED"
+        if trial.state == TrialState.RUNNING and not st.is_stale(trial):
+            return None
+        if trial.state == TrialState.COMPLETE:
+            return "FINISHED"
+        return "KILLED"
+
+    return resolve
+
+
+def close_stale_runs(spec: RunSpec, storage: optuna.storages.BaseStorage) -> list[str]:
+    """End RUNNING MLflow runs of this storage whose owning trial is not running any more."""
+    cfg = spec.config()
+    client, exp_id = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
+    resolve = _claim_resolver(storage)
+    flt = f"tags.`workbench.storage` = '{st.storage_id(spec.storage_url)}' and attributes.status = 'RUNNING'"
+    ended: list[str] = []
+    for run in client.search_runs([exp_id], filter_string=flt, max_results=50000):
+        if run.data.tags.get("workbench.role") == "study":
+            continue  # a parent run's status is set by run() (re-opened on resume, ended at the end)
+        claim = run.data.tags.get("workbench.claim")
+        status = "KILLED" if claim is None else resolve(claim)
+        if status is None:
+            continue
+        if status == "KILLED":
+            client.set_tag(run.info.run_id, "workbench.trial_status", "interrupted")
+        mlruns.set_status(client, run.info.run_id, status)
+        ended.append(run.info.run_id)
+    return ended
+
+
+def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
+    """Create or resume the study of ``spec``; returns it and its MLflow parent run id (see module doc)."""
+    storage = st.open_storage(spec.storage_url)
+    study, created = _create_or_load(spec, storage)
+    for attr, want in ((DEF_HASH, spec.definition_hash()), (CFG_HASH, spec.config_hash())):
+        have = study.user_attrs.get(attr)
+        if have is not None and have != want:
+            what = "definition/profile" if attr == DEF_HASH else "configuration"
+            raise ConfigError(
+                f"study {spec.name!r} in this storage was created with another {what} ({have} != {want}); "
+                "resume with the same files and options, or pass --study-name NEW to start a new study"
+            )
+    registry = ex.registry(storage)
+    st.fail_stale(study)
+    st.fail_stale(registry)
+    if spec.retry_failed:
+        study.set_user_attr(st.RETRY_BELOW, len(study.get_trials(deepcopy=False)))
+        registry.set_user_attr(st.RETRY_BELOW, len(registry.get_trials(deepcopy=False)))
+    study.set_user_attr(TOTAL, slot_total(spec))
+
+    cfg = spec.config()
+    client, exp_id = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
+    uri = resolve_tracking_uri(cfg.tracking.mlflow_uri)
+    parent = study.user_attrs.get(mlruns.PARENT_ATTR)
+    if not created and parent is None:
+        for _ in range(30):  # the creating process is about to record it
+            time.sleep(1.0)
+            parent = load_study(spec, storage).user_attrs.get(mlruns.PARENT_ATTR)
+            if parent is not None:
+                break
+    if (
+        parent is None
+        or study.user_attrs.get(mlruns.PARENT_URI_ATTR) != uri
+        or not mlruns.run_exists(client, parent)
+    ):
+        record = mlruns.study_record(
+            {"definition": dataclasses.asdict(spec.definition), "profile": spec.profile},
+            {"optuna_study": spec.name, "storage": st.storage_id(spec.storage_url)},
+        )
+        parent = mlruns.create_parent_run(
+            client,
+            exp_id,
+            spec.definition.name,
+            spec.profile,
+            {"workbench.storage": st.storage_id(spec.storage_url), "workbench.optuna_study": spec.name},
+            record,
+        )
+        study.set_user_attr(mlruns.PARENT_ATTR, parent)
+        study.set_user_attr(mlruns.PARENT_URI_ATTR, uri)
+    else:
+        mlruns.set_status(client, parent, "RUNNING")
+    close_stale_runs(spec, storage)
+    _enqueue_missing(spec, study)
+    return study, str(parent)
+
+
+def _enqueue_missing(spec: RunSpec, study: optuna.Study) -> int:
+    """Enqueue every grid cell that no counting trial holds (or the tune study's reference trial)."""
+    trials = study.get_trials(deepcopy=False)
+    below = st.retry_below(study)
+    if spec.definition.kind == "tune":
+        from workbench.studies.tuning import check_defaults_in_space, search_params
+
+        if any(t.user_attrs.get(REFERENCE) and st.counts(t, below) for t in trials):
+            return 0
+        ppo = spec.config().ppo
+        bad = check_defaults_in_space(spec.definition.tune.space, ppo)
+        if bad:
+            raise ConfigError(
+                f"study {spec.name}: the reference PPO config is outside the search space: {bad}"
+            )
+        study.enqueue_trial(search_params(ppo), user_attrs={REFERENCE: "paper-defaults"})
+        return 1
+    held = {t.user_attrs.get(st.SLOT) for t in trials if st.counts(t, below)}
+    n = 0
+    for cell in cells(spec.definition, spec.budget):
+        if cell.key not in held:
+            attrs = {st.SLOT: cell.key, CELL: {"levels": dict(cell.levels), "seed": cell.seed}}
+            study.enqueue_trial({**cell.params, "seed": cell.seed}, user_attrs=attrs)
+            n += 1
+    return n
+
+
+def _claim(spec: RunSpec, study: optuna.Study) -> int | None:
+    """The next trial this worker may run, or None when the study has no work left."""
+    if spec.definition.kind != "tune":
+        return st.claim_waiting(study, budget=1)
+    n = spec.budget.n_trials
+    tid = st.claim_waiting(study, budget=n)
+    if tid is not None:
+        return tid
+    if progress_of(study, spec).done + progress_of(study, spec).running >= n:
+        return None
+    trial = study.ask()
+    st.mark_claimed(study._storage, trial._trial_id)
+    if not st.within_budget(study, trial._trial_id, n):
+        st.finish(study._storage, trial._trial_id, TrialState.FAIL, "duplicate", "the trial budget is used")
+        return None
+    return int(trial._trial_id)
+
+
+def _cell_of(frozen: FrozenTrial) -> Cell | None:
+    raw = frozen.user_attrs.get(CELL)
+    if raw is None:
+        return None
+    return Cell(tuple(raw["levels"].items()), int(raw["seed"]))
+
+
+def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+
+
+def _run_one(
+    spec: RunSpec,
+    study: optuna.Study,
+    registry: optuna.Study,
+    tid: int,
+    parent_run_id: str,
+    client: mlflow.MlflowClient,
+    exp_id: str,
+) -> str:
+    """Run claimed trial ``tid`` and record it; returns its workbench status."""
+    storage = study._storage
+    frozen = storage.get_trial(tid)
+    trial = optuna.Trial(study, tid)
+    cell = _cell_of(frozen)
+    defn = spec.definition
+    tags = {
+        "workbench.study": defn.name,
+        "workbench.profile": spec.profile,
+        "workbench.storage": st.storage_id(spec.storage_url),
+        "workbench.claim": mlruns.claim_tag(spec.name, frozen.number),
+        "workbench.trial": str(frozen.number),
+    }
+    params: dict[str, Any] = {}
+    if cell is not None:
+        for name, value in cell.levels:
+            levels = list(getattr(defn.design, name))
+            params[name] = trial.suggest_categorical(name, levels)  # the enqueued value
+            if name in defn.factors():
+                tags[f"factor.{name}"] = level_str(value)
+        params["seed"] = trial.suggest_categorical("seed", list(range(spec.budget.seeds)))
+        tags["workbench.seed"] = str(cell.seed)
+        tags["workbench.cell"] = cell.key
+        run_name = f"{defn.name}-{cell.key.replace(',', '-').replace('=', '')}"
+    else:
+        run_name = f"{defn.name}-trial{frozen.number}"
+    run_id = mlruns.create_trial_run(client, exp_id, parent_run_id, run_name, tags, params)
+    storage.set_trial_user_attr(tid, RUN_ID, run_id)
+    ctx = TrialContext(
+        spec=spec,
+        cfg=spec.config(),
+        cell=cell,
+        trial=trial,
+        run_id=run_id,
+        tags=tags,
+        experts=registry,
+        storage_key=st.storage_id(spec.storage_url),
+    )
+    fn = spec.load_trial_fn()
+    t0 = time.perf_counter()
+    outcome: TrialOutcome | None = None
+    with st.heartbeat(storage, [tid]):
+        try:
+            outcome = fn(ctx)
+        except optuna.TrialPruned as exc:
+            ctx.timings["trial_s"] = time.perf_counter() - t0
+            _record(storage, tid, ctx, {})
+            storage.set_trial_user_attr(tid, st.REASON, str(exc))
+            st.finish(storage, tid, TrialState.PRUNED, "pruned")
+            mlruns.end_trial_run(client, run_id, "FINISHED", {}, {"workbench.trial_status": "pruned"})
+            return "pruned"
+        except Exception as exc:
+            reason = f"{type(exc).__name__}: {exc}"
+            ctx.timings["trial_s"] = time.perf_counter() - t0
+            _record(storage, tid, ctx, {})
+            st.finish(storage, tid, TrialState.FAIL, "failed", reason)
+            tb = traceback.format_exc()
+            client.log_text(run_id, tb, "traceback.txt")
+            mlruns.end_trial_run(
+                client, run_id, "FAILED", {}, {"failure_reason": reason, "workbench.trial_status": "failed"}
+            )
+            return "failed"
+        except BaseException:
+            st.finish(storage, tid, TrialState.FAIL, "interrupted", "interrupted (Ctrl-C or signal)")
+            with contextlib.suppress(Exception):
+                mlruns.end_trial_run(client, run_id, "KILLED", {}, {"workbench.trial_status": "interrupted"})
+            raise
+    ctx.timings["trial_s"] = time.perf_counter() - t0
+    _record(storage, tid, ctx, outcome.metrics)
+    metrics = {**outcome.metrics, **{f"time/{k}": v for k, v in ctx.timings.items()}}
+    if outcome.failure_reason is not None:
+        st.finish(storage, tid, TrialState.FAIL, "failed", outcome.failure_reason)
+        mlruns.end_trial_run(
+            client,
+            run_id,
+            "FAILED",
+            metrics,
+            {"failure_reason": outcome.failure_reason, "workbench.trial_status": "failed"},
+        )
+        return "failed"
+    value = outcome.value if math.isfinite(outcome.value) else None
+    if value is None:
+        st.finish(storage, tid, TrialState.FAIL, "failed", f"objective is not finite ({outcome.value})")
+        mlruns.end_trial_run(client, run_id, "FAILED", metrics, {"workbench.trial_status": "failed"})
+        return "failed"
+    if not st.finish(storage, tid, TrialState.COMPLETE, "done", value=value):
+        mlruns.end_trial_run(client, run_id, "KILLED", metrics, {"workbench.trial_status": "superseded"})
+        return "superseded"
+    mlruns.end_trial_run(client, run_id, "FINISHED", metrics, {"workbench.trial_status": "done"})
+    return "done"
+
+
+def _record(
+    storage: optuna.storages.BaseStorage, tid: int, ctx: TrialContext, metrics: dict[str, float]
+) -> None:
+    with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):
+        storage.set_trial_user_attr(tid, METRICS, _jsonable(dict(metrics)))
+        storage.set_trial_user_attr(tid, TIMINGS, _jsonable(dict(ctx.timings)))
+        if ctx.info:
+            storage.set_trial_user_attr(tid, INFO, _jsonable(dict(ctx.info)))
+
+
+def worker(spec: RunSpec, max_trials: int | None = None) -> int:
+    """Claim and run trials of a prepared study until none is left; returns how many it ran."""
+    # One thread per worker process: torch reads OMP_NUM_THREADS when the agents first import it.
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["MKL_NUM_THREADS"] = "1"
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    cfg = spec.config()
+    client, exp_id = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
+    storage = st.open_storage(spec.storage_url)
+    study = load_study(spec, storage)
+    registry = ex.registry(storage)
+    parent = str(study.user_attrs[mlruns.PARENT_ATTR])
+    ran = 0
+    while max_trials is None or ran < max_trials:
+        tid = _claim(spec, study)
+        if tid is None:
+            break
+        _run_one(spec, study, registry, tid, parent, client, exp_id)
+        ran += 1
+    return ran
+
+
+def _worker_process(spec: RunSpec) -> None:
+    """Entry point of a spawned worker (exit code 130 on Ctrl-C)."""
+    try:
+        worker(spec)
+    except KeyboardInterrupt:
+        os._exit(130)
+
+
+@contextlib.contextmanager
+def _progress_bar(spec: RunSpec, enabled: bool) -> Iterator[None]:
+    """A rich progress bar with ETA, fed by polling the storage from a background thread."""
+    if not enabled:
+        yield
+        return
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+    from rich.progress import Progress as RichProgress
+
+    stop = threading.Event()
+    storage = st.open_storage(spec.storage_url)
+    study = load_study(spec, storage)
+    start = progress_of(study, spec)
+    bar = RichProgress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[note]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    )
+    task = bar.add_task(spec.name, total=start.total, completed=start.done, note="")
+
+    def poll() -> None:
+        while not stop.wait(1.0):
+            with contextlib.suppress(Exception):
+                p = progress_of(study, spec)
+                note = f"running {p.running}" + (f", failed {p.failed}" if p.failed else "")
+                bar.update(task, completed=p.done, note=note)
+
+    with bar:
+        thread = threading.Thread(target=poll, daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join(timeout=5)
+            with contextlib.suppress(Exception):
+                bar.update(task, completed=progress_of(study, spec).done)
+
+
+def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool = True) -> RunReport:
+    """Prepare, run with ``workers`` processes, then summarise a complete study (see the module doc)."""
+    t0 = time.perf_counter()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study, parent = prepare(spec)
+    cfg = spec.config()
+    client, _exp = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
+    interrupted = False
+    errors: list[str] = []
+    with _progress_bar(spec, progress):
+        try:
+            if workers <= 1:
+                worker(spec)
+            else:
+                errors = _run_processes(spec, workers)
+        except KeyboardInterrupt:
+            interrupted = True
+    storage = st.open_storage(spec.storage_url)
+    study = load_study(spec, storage)
+    st.fail_stale(study)
+    close_stale_runs(spec, storage)
+    prog = progress_of(study, spec)
+    complete = prog.done >= prog.total
+    summary = None
+    if complete:
+        if summarize:
+            from workbench.studies.results import summarize_study, write_results
+
+            summary = summarize_study(spec, study)
+            files = write_results(summary, Path(spec.results_dir) if spec.results_dir else None)
+            mlruns.log_results(client, parent, files, summary.claims_json())
+        mlruns.set_status(client, parent, "FINISHED")
+    elif prog.running == 0:
+        client.set_tag(parent, "workbench.trial_status", "interrupted" if interrupted else "incomplete")
+        mlruns.set_status(client, parent, "KILLED")
+    wall = time.perf_counter() - t0
+    return RunReport(spec.name, parent, complete, interrupted, prog, wall, summary, tuple(errors))
+
+
+def _run_processes(spec: RunSpec, workers: int) -> list[str]:
+    """``workers`` spawned processes; Ctrl-C is passed on to them and waited for; returns crash notes."""
+    ctx = multiprocessing.get_context("spawn")
+    procs = [
+        ctx.Process(target=_worker_process, args=(spec,), name=f"study-worker-{i}") for i in range(workers)
+    ]
+    for p in procs:
+        p.start()
+    try:
+        while any(p.is_alive() for p in procs):
+            for p in procs:
+                p.join(timeout=0.5)
+    except KeyboardInterrupt:
+        for p in procs:
+            if p.is_alive() and p.pid is not None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p.pid, signal.SIGINT)
+        for p in procs:
+            p.join(timeout=60)
+            if p.is_alive():
+                p.terminate()
+        raise
+    if any(p.exitcode == 130 for p in procs):
+        raise KeyboardInterrupt
+    return [f"{p.name} exited with code {p.exitcode}" for p in procs if p.exitcode != 0]
+
+
+def trials_table(study: optuna.Study) -> list[dict[str, Any]]:
+    """One row per trial: number, slot, status, reason, value, metrics, timings (for status/summary)."""
+    rows = []
+    for t in study.get_trials(deepcopy=False):
+        rows.append(
+            {
+                "number": t.number,
+                "slot": t.user_attrs.get(st.SLOT),
+                "status": st.status_of(t),
+                "reason": t.user_attrs.get(st.REASON),
+                "value": t.value if t.state == TrialState.COMPLETE else None,
+                "params": dict(t.params),
+                "cell": t.user_attrs.get(CELL),
+                "metrics": dict(t.user_attrs.get(METRICS) or {}),
+                "timings": dict(t.user_attrs.get(TIMINGS) or {}),
+                "info": dict(t.user_attrs.get(INFO) or {}),
+                "run_id": t.user_attrs.get(RUN_ID),
+                "host": t.user_attrs.get(st.HOST),
+                "pid": t.user_attrs.get(st.PID),
+                "heartbeat": t.user_attrs.get(st.HEARTBEAT),
+                "reference": t.user_attrs.get(REFERENCE),
+            }
+        )
+    return rows

@@ -1,0 +1,218 @@
+"""Optuna storage and the exactly-once claim protocol shared by grid cells, TPE trials and experts.
+
+Storage: an Optuna journal file (default ``studies/storage/studies.journal``, git-ignored; one file for
+all studies so that experts are shared between them) or any Optuna RDB URL (``postgresql://...`` for
+workers on several machines, ``sqlite:///...``). Optuna's own heartbeat is RDB-only, so liveness is
+recorded here in trial user attributes, the same way for every storage.
+
+Protocol (storage-agnostic; it relies only on the storage's atomic WAITING -> RUNNING transition and on
+trial numbers increasing with creation):
+
+* every trial belongs to a *slot* (``workbench.slot``: a grid cell key, ``tpe`` or an expert key) that
+  is fixed when the trial is created;
+* a trial *counts* for its slot while it is WAITING, RUNNING, COMPLETE or PRUNED, or FAIL with status
+  ``failed`` (a recorded failure). FAIL with status ``interrupted``/``duplicate``/``superseded`` does not
+  count, and neither does a ``failed`` trial numbered below the study's ``workbench.retry_below``;
+* a worker that has claimed a trial runs it only if fewer than ``budget`` counting trials of its slot have
+  a lower number (budget 1 for a cell or an expert, ``n_trials`` for TPE); otherwise it marks the trial
+  ``duplicate``. Lower-numbered trials can only stop counting (never start), so two workers can never
+  both run a slot beyond its budget, whatever the interleaving.
+* a RUNNING trial whose worker died is *stale*: same host and its pid is gone, or no heartbeat for
+  ``GRACE_S``. Stale trials are marked ``interrupted`` (FAIL) and their slot is enqueued again.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import socket
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.exceptions import UpdateFinishedTrialError
+from optuna.storages.journal import JournalFileBackend
+from optuna.trial import FrozenTrial, TrialState
+
+from workbench.paths import studies_dir
+
+SLOT = "workbench.slot"
+STATUS = "workbench.status"
+REASON = "workbench.failure_reason"
+HEARTBEAT = "workbench.heartbeat"
+HOST = "workbench.host"
+PID = "workbench.pid"
+RETRY_BELOW = "workbench.retry_below"
+
+HEARTBEAT_S = 10.0
+GRACE_S = 120.0  # a worker on another machine is presumed dead after this long without a heartbeat
+NOT_COUNTING = frozenset({"interrupted", "duplicate", "superseded"})
+
+
+def default_storage_url() -> str:
+    """The journal file all studies share unless ``--storage`` says otherwise."""
+    return str(studies_dir() / "storage" / "studies.journal")
+
+
+def open_storage(url: str | None = None) -> optuna.storages.BaseStorage:
+    """An Optuna storage: an RDB for URLs (``postgresql://``, ``sqlite:///``), else a journal file path."""
+    url = url or default_storage_url()
+    if "://" in url:
+        return optuna.storages.RDBStorage(url, engine_kwargs={"pool_pre_ping": True})
+    path = Path(url).expanduser()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return optuna.storages.JournalStorage(JournalFileBackend(str(path)))
+
+
+def storage_id(url: str | None) -> str:
+    """Short stable id of a storage, tagged on every MLflow run created for it."""
+    text = url or default_storage_url()
+    if "://" not in text:
+        text = str(Path(text).expanduser().resolve())
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def status_of(trial: FrozenTrial) -> str:
+    """The workbench status of a trial: waiting, running, done, pruned, failed or a non-counting one."""
+    if trial.state == TrialState.WAITING:
+        return "waiting"
+    if trial.state == TrialState.RUNNING:
+        return "running"
+    if trial.state == TrialState.COMPLETE:
+        return "done"
+    if trial.state == TrialState.PRUNED:
+        return "pruned"
+    status = str(trial.user_attrs.get(STATUS, "interrupted"))
+    return status if status in NOT_COUNTING else "failed"
+
+
+def counts(trial: FrozenTrial, retry_below: int = -1) -> bool:
+    """Whether a trial holds its slot (see the module docstring)."""
+    status = status_of(trial)
+    if status in NOT_COUNTING:
+        return False
+    return not (status == "failed" and trial.number < retry_below)
+
+
+def retry_below(study: optuna.Study) -> int:
+    return int(study.user_attrs.get(RETRY_BELOW, -1))
+
+
+def within_budget(study: optuna.Study, trial_id: int, budget: int = 1) -> bool:
+    """Whether claimed trial ``trial_id`` may run: fewer than ``budget`` counting slot-mates before it."""
+    trials = study._storage.get_all_trials(study._study_id, deepcopy=False)
+    mine = next(t for t in trials if t._trial_id == trial_id)
+    slot = mine.user_attrs.get(SLOT)
+    below = retry_below(study)
+    earlier = [t for t in trials if t.user_attrs.get(SLOT) == slot and t.number < mine.number]
+    return sum(counts(t, below) for t in earlier) < budget
+
+
+def host() -> str:
+    return socket.gethostname()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def is_stale(trial: FrozenTrial, now: float | None = None) -> bool:
+    """A RUNNING trial whose worker is gone (dead pid on this host, or no heartbeat for GRACE_S)."""
+    if trial.state != TrialState.RUNNING:
+        return False
+    attrs = trial.user_attrs
+    same_host = attrs.get(HOST) == host() and PID in attrs and attrs.get(PID) != os.getpid()
+    if same_host and not _pid_alive(int(attrs[PID])):
+        return True
+    beat = attrs.get(HEARTBEAT)
+    if beat is None:
+        start = trial.datetime_start
+        beat = start.timestamp() if start is not None else time.time()
+    return (now or time.time()) - float(beat) > GRACE_S
+
+
+def finish(
+    storage: optuna.storages.BaseStorage,
+    trial_id: int,
+    state: TrialState,
+    status: str,
+    reason: str | None = None,
+    value: float | None = None,
+) -> bool:
+    """End a trial with a workbench status (and reason); False when it was already finished elsewhere."""
+    try:
+        storage.set_trial_user_attr(trial_id, STATUS, status)
+        if reason is not None:
+            storage.set_trial_user_attr(trial_id, REASON, reason[:2000])
+        storage.set_trial_state_values(trial_id, state, None if value is None else [value])
+    except UpdateFinishedTrialError:
+        return False
+    return True
+
+
+def fail_stale(study: optuna.Study) -> list[FrozenTrial]:
+    """Mark stale RUNNING trials ``interrupted`` and return them (as they were)."""
+    stale = [t for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)) if is_stale(t)]
+    for t in stale:
+        finish(study._storage, t._trial_id, TrialState.FAIL, "interrupted", "the worker stopped (stale)")
+    return stale
+
+
+def mark_claimed(storage: optuna.storages.BaseStorage, trial_id: int) -> None:
+    """Record who runs a trial (host, pid) and a first heartbeat."""
+    storage.set_trial_user_attr(trial_id, HOST, host())
+    storage.set_trial_user_attr(trial_id, PID, os.getpid())
+    storage.set_trial_user_attr(trial_id, HEARTBEAT, time.time())
+
+
+def claim_waiting(study: optuna.Study, budget: int = 1) -> int | None:
+    """Claim the lowest WAITING trial that may run (see the protocol); None when none is left."""
+    storage = study._storage
+    for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+        try:
+            if not storage.set_trial_state_values(t._trial_id, TrialState.RUNNING):
+                continue
+        except UpdateFinishedTrialError:
+            continue
+        mark_claimed(storage, t._trial_id)
+        if within_budget(study, t._trial_id, budget):
+            return int(t._trial_id)
+        finish(storage, t._trial_id, TrialState.FAIL, "duplicate", "another trial holds this slot")
+    return None
+
+
+def create_running(study: optuna.Study, slot: str, user_attrs: dict[str, Any] | None = None) -> int:
+    """Create a RUNNING trial of ``slot`` owned by this process (slot fixed at creation)."""
+    attrs = {SLOT: slot, HOST: host(), PID: os.getpid(), HEARTBEAT: time.time(), **(user_attrs or {})}
+    template = optuna.trial.create_trial(state=TrialState.RUNNING, user_attrs=attrs)
+    return int(study._storage.create_new_trial(study._study_id, template_trial=template))
+
+
+@contextlib.contextmanager
+def heartbeat(storage: optuna.storages.BaseStorage, trial_ids: Sequence[int]) -> Iterator[None]:
+    """Record a heartbeat on ``trial_ids`` every HEARTBEAT_S seconds while the block runs."""
+    stop = threading.Event()
+
+    def beat() -> None:
+        while not stop.wait(HEARTBEAT_S):
+            for tid in trial_ids:
+                with contextlib.suppress(Exception):  # a finished trial or a storage hiccup: next beat
+                    storage.set_trial_user_attr(tid, HEARTBEAT, time.time())
+
+    thread = threading.Thread(target=beat, name="workbench-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=5)

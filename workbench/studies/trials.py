@@ -1,0 +1,223 @@
+"""The real trial functions: expert -> transfer -> evaluation (paper studies), and PPO tuning.
+
+A transfer cell ``(n_source, include_targets, init, target, seed)``: the expert of the source split
+(``make_split(pool, n_source, include_targets, seed=split seed)``, both TDC as targets) is fetched from
+the expert cache or trained; its zero-shot rollout on the target is recorded as ``expert_*`` metrics; a
+student is trained on the target for ``student_episodes`` episodes (``init`` = expert | hidden | scratch;
+scratch needs no expert) and evaluated deterministically. The learning-efficiency metrics come from the
+student's episode rewards (:func:`workbench.metrics.learning_efficiency`).
+
+A tune trial: PPO with the sampled hyperparameters trained on ``tune.n_source`` non-target cycles, one
+run per seed, each scored on ``tune.n_validation`` held-out non-target cycles (never the TDC); the mean
+over validation cycles so far is reported after every seed, for the median pruner.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from typing import Any
+
+from workbench.config import WorkbenchConfig
+from workbench.metrics import learning_efficiency
+from workbench.paths import project_root
+from workbench.studies import experts as ex
+from workbench.studies import mlruns
+from workbench.studies.context import TrialContext, TrialOutcome
+from workbench.tracking import resolve_tracking_uri
+
+EVAL_METRICS = (
+    "total_reward",
+    "fuel_l_per_100km",
+    "soc_corrected_fuel_l_per_100km",
+    "final_soc",
+    "gap_to_dp_pct",
+)
+
+
+def run_trial(ctx: TrialContext) -> TrialOutcome:
+    """The default trial function of every committed study."""
+    if ctx.spec.definition.kind == "tune":
+        return tune_trial(ctx)
+    return transfer_trial(ctx)
+
+
+def _pool(cfg: WorkbenchConfig) -> Any:
+    from pathlib import Path
+
+    from workbench.data import load_pool
+
+    path = Path(cfg.data.pool_manifest)
+    return load_pool(path if path.is_absolute() else project_root() / path)
+
+
+def resolve_target(pool: Any, name: str) -> str:
+    """``TDC1``/``TDC2`` name the pool's targets; any other name is a cycle id."""
+    aliases = {f"TDC{i + 1}": t for i, t in enumerate(pool.targets)}
+    return str(aliases.get(name, name))
+
+
+def _finite(metrics: dict[str, Any]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for k, v in metrics.items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            out[k] = float(v)
+    return out
+
+
+def expert_run(ctx: TrialContext, split: Any, seed: int) -> str:
+    """The expert of ``split`` and ``seed`` under this study's budget: cached, awaited or trained here."""
+    from workbench.agents import train
+    from workbench.data import dataset_hash
+
+    cfg, prof = ctx.cfg, ctx.spec.budget
+    key = ex.expert_key(
+        cfg,
+        split.split_id,
+        seed,
+        prof.expert_steps,
+        prof.expert_episodes,
+        dataset_hash(cfg.data.dataset),
+        resolve_tracking_uri(cfg.tracking.mlflow_uri),
+    )
+    keep = ("workbench.study", "workbench.profile", "workbench.storage")
+    base_tags = {k: v for k, v in ctx.tags.items() if k in keep}
+
+    def train_it(claim_tid: int) -> str:
+        number = ctx.experts._storage.get_trial(claim_tid).number
+        tags = {
+            **base_tags,
+            "workbench.claim": mlruns.claim_tag(ex.REGISTRY_STUDY, number),
+            "workbench.expert_key": key,
+            "workbench.split_id": split.split_id,
+            "workbench.seed": str(seed),
+        }
+        res = train(
+            cfg,
+            list(split.source_ids),
+            seed=seed,
+            steps=prof.expert_steps,
+            episodes=prof.expert_episodes,
+            split=split,
+            role="expert",
+            tags=tags,
+            parent_run_id=ctx.run_id,
+        )
+        if res.status != "FINISHED":
+            raise ex.ExpertFailedError(f"expert {res.run_id} failed: {res.failure_reason}")
+        return res.run_id
+
+    t0 = time.perf_counter()
+    run_id, trained = ex.get_or_train(
+        ctx.experts, key, train_it, {"split_id": split.split_id, "seed": str(seed)}
+    )
+    ctx.timings["expert_s" if trained else "expert_wait_s"] = time.perf_counter() - t0
+    ctx.info.update({"expert_run_id": run_id, "expert_trained_here": trained, "expert_key": key})
+    return run_id
+
+
+def transfer_trial(ctx: TrialContext) -> TrialOutcome:
+    """One cell of a paper study (see the module docstring)."""
+    from workbench.agents import evaluate, transfer
+    from workbench.data import make_split
+
+    assert ctx.cell is not None, "transfer trials run grid cells"
+    defn, prof, cfg = ctx.spec.definition, ctx.spec.budget, ctx.cfg
+    lv, seed = ctx.cell.params, ctx.cell.seed
+    pool = _pool(cfg)
+    target = resolve_target(pool, str(lv["target"]))
+    ctx.info["target_cycle"] = target
+    metrics: dict[str, float] = {}
+    from_run: str | None = None
+    if lv["init"] != "scratch":
+        split_seed = seed if defn.split_seed is None else defn.split_seed
+        split = make_split(pool, int(lv["n_source"]), bool(lv["include_targets"]), pool.targets, split_seed)
+        ctx.info["split_id"] = split.split_id
+        from_run = expert_run(ctx, split, seed)
+        with ctx.timed("eval_s"):
+            zero = evaluate(from_run, target, cfg=cfg, log=False)
+        metrics.update({f"expert_{k}": v for k, v in _finite(zero.metrics).items()})
+    with ctx.timed("student_s"):
+        res = transfer(
+            cfg,
+            from_run,
+            target,
+            episodes=prof.student_episodes,
+            seed=seed,
+            init=lv["init"],
+            tags=ctx.tags,
+            parent_run_id=ctx.run_id,
+        )
+    ctx.info["student_run_id"] = res.run_id
+    if res.status != "FINISHED":
+        return TrialOutcome(math.nan, metrics, f"student {res.run_id} failed: {res.failure_reason}")
+    with ctx.timed("eval_s"):
+        ev = evaluate(res.run_id, target, cfg=cfg, log=True)
+    metrics.update(_finite(ev.metrics))
+    eff = learning_efficiency(res.episode_rewards, res.episode_end_wall_s)
+    metrics.update({k: (math.nan if v is None else float(v)) for k, v in eff.to_dict().items()})
+    metrics["student_train_wall_s"] = float(res.metrics.get("train_wall_s", math.nan))
+    return TrialOutcome(metrics.get(defn.metric, math.nan), metrics)
+
+
+def validation_cycles(pool: Any, source_ids: tuple[str, ...], n: int, seed: int) -> list[str]:
+    """``n`` non-target pool cycles outside the source set, drawn with ``seed``, in pool order."""
+    rest = [c for c in pool.non_targets if c not in source_ids]
+    if len(rest) < n:
+        raise ValueError(
+            f"tune needs {n} validation cycles outside the {len(source_ids)} source cycles and the targets, "
+            f"but the pool has only {len(rest)}; lower tune.n_source or tune.n_validation"
+        )
+    chosen = set(random.Random(seed).sample(rest, n))
+    return [c for c in rest if c in chosen]
+
+
+def tune_trial(ctx: TrialContext) -> TrialOutcome:
+    """One TPE trial (see the module docstring); the value is the mean validation ``tune.metric``."""
+    from mlflow.entities import Param
+
+    from workbench.agents import evaluate, train
+    from workbench.data import make_split
+    from workbench.studies.tuning import apply, suggest, to_ppo
+
+    defn, prof = ctx.spec.definition, ctx.spec.budget
+    tune = defn.tune
+    params = suggest(ctx.trial, tune.space)
+    cfg = apply(ctx.cfg, params)
+    real = to_ppo(params)
+    ctx.info["ppo"] = {k: list(v) if isinstance(v, tuple) else v for k, v in real.items()}
+    client, _ = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
+    client.log_batch(ctx.run_id, params=[Param(f"ppo.{k}", str(v)) for k, v in real.items()])
+    pool = _pool(cfg)
+    split = make_split(pool, tune.n_source, False, pool.targets, tune.split_seed)
+    validation = validation_cycles(pool, split.source_ids, tune.n_validation, tune.split_seed)
+    ctx.info.update({"split_id": split.split_id, "validation": validation})
+    scores: list[float] = []
+    metrics: dict[str, float] = {}
+    for step, seed in enumerate(range(prof.seeds)):
+        tags = {**ctx.tags, "workbench.seed": str(seed), "workbench.tuning": "true"}
+        with ctx.timed("expert_s"):
+            res = train(
+                cfg,
+                list(split.source_ids),
+                seed=seed,
+                steps=prof.expert_steps,
+                episodes=prof.expert_episodes,
+                split=split,
+                role="expert",
+                tags=tags,
+                parent_run_id=ctx.run_id,
+            )
+        if res.status != "FINISHED":
+            return TrialOutcome(
+                math.nan, metrics, f"run {res.run_id} (seed {seed}) failed: {res.failure_reason}"
+            )
+        with ctx.timed("eval_s"):
+            values = [evaluate(res.run_id, c, cfg=cfg, log=True).metrics[tune.metric] for c in validation]
+        score = sum(values) / len(values)
+        scores.append(score)
+        metrics[f"validation_{tune.metric}_seed{seed}"] = score
+        metrics[f"validation_{tune.metric}"] = sum(scores) / len(scores)
+        ctx.report(sum(scores) / len(scores), step)
+    return TrialOutcome(sum(scores) / len(scores), metrics)
