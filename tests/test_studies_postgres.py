@@ -7,7 +7,6 @@ binaries (``.ci/run`` installs it); the test skips, saying so, only where they a
 
 from __future__ import annotations
 
-import glob
 import os
 import shutil
 import socket
@@ -19,18 +18,17 @@ from pathlib import Path
 
 import pytest
 from optuna.trial import TrialState
-
-from workbench.studies import run, runner
-from workbench.studies import experts as ex
-from workbench.studies import storage as st
-
 from test_studies_runner import _assert_grid_exactly_once, _spec
+
+from workbench.studies import experts as ex
+from workbench.studies import run, runner
+from workbench.studies import storage as st
 
 
 def _pg_bin() -> Path | None:
-    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    found = sorted(Path("/usr/lib/postgresql").glob("*/bin/initdb"))
     if found:
-        return Path(found[-1]).parent
+        return found[-1].parent
     initdb = shutil.which("initdb")
     return Path(initdb).parent if initdb else None
 
