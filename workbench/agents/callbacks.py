@@ -97,6 +97,9 @@ class DivergenceGuard(BaseCallback):
 class EpisodeRecorder(BaseCallback):
     """Records every finished episode (total reward, fuel, final SOC, wall-clock end) and can stop training.
 
+    Reads the episode-end infos of :class:`workbench.envs.BatchedHybridEnv` (``episode["r"]``,
+    ``episode_fuel_g``, ``episode_final_soc``).
+
     Episode ``i`` (numbered from 0 in the order episodes end; ties within one step by env index) is
     logged as ``episode/total_reward``, ``episode/fuel_g``, ``episode/final_soc`` and
     ``episode/end_wall_s`` at step ``i``. With ``max_episodes``, training stops at the start of the first
@@ -126,12 +129,11 @@ class EpisodeRecorder(BaseCallback):
     def _record(self, info: Mapping[str, Any]) -> None:
         if self.done:
             return
-        episode = info["episode"]
         index = len(self.rewards)
         values = {
-            "episode/total_reward": float(episode["r"]),
-            "episode/fuel_g": float(episode["fuel_g"]),
-            "episode/final_soc": float(episode["final_soc"]),
+            "episode/total_reward": float(info["episode"]["r"]),
+            "episode/fuel_g": float(info["episode_fuel_g"]),
+            "episode/final_soc": float(info["episode_final_soc"]),
             "episode/end_wall_s": time.perf_counter() - self._t0,
         }
         self.rewards.append(values["episode/total_reward"])

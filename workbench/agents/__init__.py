@@ -1,0 +1,88 @@
+"""The PPO energy-management agent: training, transfer learning and evaluation, tracked in MLflow.
+
+Public API (the CLI ``workbench train|transfer|evaluate`` and the study runner call exactly this)::
+
+    train(cfg, cycle_ids, *, seed, episodes=None, steps=None, split=None, role="expert",
+          tags=None, run_name=None, parent_run_id=None) -> TrainResult
+    transfer(cfg, from_run_id, cycle_id, *, episodes, seed, init="expert", tags=None,
+             run_name=None, parent_run_id=None) -> TrainResult      # init: expert | hidden | scratch
+    evaluate(run_id, cycle_id, *, cfg=None, log=True) -> EvalResult
+    load_model(run_id, cfg) -> PPO          # the trained SB3 model of a run
+    load_spec(run_id, cfg) -> dict          # its model/model.json
+    run_config(run_id, cfg) -> WorkbenchConfig   # cfg with the run's ppo and env sections
+    parse_split_spec("n20-incl-s0") / split_from_spec(...)   # CLI split specs
+
+``TrainResult(run_id, model_path, status, failure_reason, metrics, episode_rewards,
+episode_end_wall_s)``; ``EvalResult(run_id, cycle_id, trajectory, metrics)``. A cycle may be given as
+an id of the data layer (``udds``, a pool id) or as an in-memory :class:`workbench.cycles.Cycle`.
+
+Training: SB3 PPO with ``cfg.ppo`` (the paper's defaults: lr 0.01, gamma 0.9, K = 512, minibatch 64,
+clip 0.2, GAE lambda 0.92, c1 0.5, c2 0.01) on :class:`workbench.envs.BatchedHybridEnv` with
+``cfg.ppo.n_envs`` envs, CPU, one torch thread, seeded (same seed and budget => the same parameters).
+A budget is ``steps`` (env steps over all envs) or ``episodes``: training stops at the start of the
+first rollout after that many episodes ended, and the first ``episodes`` episodes are kept.
+
+Transfer (section 3.3): a fresh, seeded agent on the target cycle; ``init="expert"`` loads every
+actor and critic tensor of the expert with ``policy.load_state_dict`` (strict), ``"hidden"`` only the
+hidden layers (``mlp_extractor``) with ``load_state_dict(strict=False)``, ``"scratch"`` nothing.
+The optimizer state is reset (a new, empty Adam), and the hyperparameters and env are the expert's.
+
+Divergence guard: a NaN or inf in a loss, a parameter, a value, an action or a reward stops training;
+the run ends FAILED with tag ``failure_reason`` and ``train``/``transfer`` return status FAILED. Any
+other exception also marks the run FAILED (KILLED on Ctrl-C) and is re-raised; no run is left RUNNING.
+
+MLflow convention (store ``cfg.tracking.mlflow_uri``, experiment ``cfg.tracking.experiment``):
+
+* run names ``<role>-<split id | cycle ids>-seed<S>`` for training, ``<role>-<init>-<cycle>-seed<S>``
+  for transfer (overridable with ``run_name``); ``parent_run_id`` nests a run (``mlflow.parentRunId``);
+* tags ``workbench.role`` (expert | student | scratch), ``workbench.seed``, ``workbench.init``,
+  ``workbench.split_id`` (when a split is given), ``workbench.cycle`` and ``workbench.expert_run_id``
+  (transfer), ``failure_reason`` (FAILED runs), plus the caller's ``tags`` (``workbench.study``,
+  ``factor.<name>``);
+* params: the flattened config ``cfg.*``, ``split.*``, ``data_hash``, ``cycles_hash``, ``cycle_ids``,
+  ``git_sha``, ``version.*``, ``seed``, ``budget.*`` (and ``init``, ``from_run_id``); ``provenance.json``;
+* metrics per update (SB3's names, step = env timesteps): ``train/policy_gradient_loss``,
+  ``train/value_loss``, ``train/entropy_loss``, ``train/loss``, ``train/approx_kl``,
+  ``train/clip_fraction``, ``train/explained_variance``, ``train/std``, ``rollout/ep_rew_mean``,
+  ``time/fps``; per episode (step = episode index): ``episode/total_reward``, ``episode/fuel_g``,
+  ``episode/final_soc``, ``episode/end_wall_s``; per run (step 0): ``jumpstart_reward``,
+  ``final_reward``, ``episodes_to_95pct``, ``seconds_to_95pct``, ``normalized_auc``, ``episodes``,
+  ``timesteps``, ``train_wall_s``, ``steps_per_s``, ``final_<loss>``; all sent with ``log_batch``;
+* artifacts ``model/model.zip`` (SB3) and ``model/model.json`` (cycles, ppo and env config, versions);
+  evaluation adds ``trajectories/<cycle_id>.parquet`` and metrics ``eval/<cycle_id>/<name>`` to the
+  evaluated run, without changing its status.
+"""
+
+from __future__ import annotations
+
+from workbench.agents.callbacks import TrainingDivergedError
+from workbench.agents.ppo import (
+    EvalResult,
+    TrainResult,
+    build_model,
+    evaluate,
+    init_from_expert,
+    load_model,
+    load_spec,
+    run_config,
+    train,
+    transfer,
+)
+from workbench.agents.splits import SplitSpec, parse_split_spec, split_from_spec
+
+__all__ = [
+    "EvalResult",
+    "SplitSpec",
+    "TrainResult",
+    "TrainingDivergedError",
+    "build_model",
+    "evaluate",
+    "init_from_expert",
+    "load_model",
+    "load_spec",
+    "parse_split_spec",
+    "run_config",
+    "split_from_spec",
+    "train",
+    "transfer",
+]

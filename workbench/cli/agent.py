@@ -1,0 +1,178 @@
+"""``workbench train``, ``workbench transfer`` and ``workbench evaluate``: the PPO agent on the CLI.
+
+Thin shells over :mod:`workbench.agents` (imported inside the commands, so ``workbench --help`` stays
+fast). With ``--json`` each prints ``{"run_id": ..., "status": ..., "metrics": {...}}``; a FAILED
+(diverged) run exits with code 1 after printing, a bad argument with code 2.
+
+``--split`` takes a spec ``n<N>-<incl|excl>-s<SEED>`` (see :mod:`workbench.agents.splits`):
+``n20-incl-s0`` is ``make_split(load_pool(), 20, True, seed=0)``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+import typer
+
+from workbench.cli._common import (
+    ConfigOption,
+    JsonOption,
+    SetOption,
+    emit_json,
+    emit_table,
+    fail,
+    resolve_config,
+)
+
+if TYPE_CHECKING:
+    from workbench.agents import EvalResult, TrainResult
+
+SeedOption = Annotated[int, typer.Option("--seed", help="Random seed (torch, numpy, env sampling).")]
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    from workbench.config import ConfigError
+    from workbench.data import DataError
+
+    return (ValueError, ConfigError, DataError)
+
+
+def _report(result: TrainResult | EvalResult, as_json: bool, title: str) -> None:
+    from workbench.agents import TrainResult
+
+    payload: dict[str, Any] = {"run_id": result.run_id}
+    if isinstance(result, TrainResult):
+        payload["status"] = result.status
+        payload["failure_reason"] = result.failure_reason
+        payload["model_path"] = str(result.model_path)
+    else:
+        payload["cycle_id"] = result.cycle_id
+    payload["metrics"] = result.metrics
+    if as_json:
+        emit_json(payload)
+    else:
+        typer.echo(f"run {result.run_id}" + (f" ({payload['status']})" if "status" in payload else ""))
+        emit_table([{"metric": k, "value": v} for k, v in result.metrics.items()], title=title)
+    if isinstance(result, TrainResult) and result.status == "FAILED":
+        if not as_json:
+            typer.echo(f"FAILED: {result.failure_reason}", err=True)
+        raise typer.Exit(1)
+
+
+def train_cmd(
+    split: Annotated[
+        str | None, typer.Option("--split", help="Split spec n<N>-<incl|excl>-s<SEED>, e.g. n20-incl-s0.")
+    ] = None,
+    cycles: Annotated[
+        str | None, typer.Option("--cycles", help="Comma-separated cycle ids, e.g. udds,hwfet.")
+    ] = None,
+    episodes: Annotated[int | None, typer.Option("--episodes", help="Budget in episodes.")] = None,
+    steps: Annotated[int | None, typer.Option("--steps", help="Budget in env steps (all envs).")] = None,
+    seed: SeedOption = 0,
+    run_name: Annotated[str | None, typer.Option("--run-name", help="MLflow run name.")] = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Train a PPO expert on source cycles (a split's or a list) and log it to MLflow."""
+    if (split is None) == (cycles is None):
+        fail("give exactly one of --split SPEC or --cycles IDS", code=2)
+    if (episodes is None) == (steps is None):
+        fail("give exactly one budget: --episodes N or --steps N", code=2)
+    cfg = resolve_config(config, set_)
+    from workbench import agents
+
+    try:
+        the_split = agents.split_from_spec(split, cfg.data.pool_manifest) if split is not None else None
+        ids = list(the_split.source_ids) if the_split is not None else _ids(cycles or "")
+        result = agents.train(
+            cfg, ids, seed=seed, episodes=episodes, steps=steps, split=the_split, run_name=run_name
+        )
+    except _user_errors() as exc:
+        fail(str(exc), code=2)
+        return
+    _report(result, as_json, "training")
+
+
+def _ids(text: str) -> list[str]:
+    ids = [t.strip() for t in text.split(",") if t.strip()]
+    if not ids:
+        fail("--cycles needs at least one cycle id", code=2)
+    return ids
+
+
+def transfer_cmd(
+    from_run: Annotated[
+        str | None, typer.Option("--from", help="Run id of the expert (ignored with --init scratch).")
+    ] = None,
+    cycle: Annotated[str, typer.Option("--cycle", help="Target driving cycle id.")] = "",
+    episodes: Annotated[int, typer.Option("--episodes", help="Training episodes on the target.")] = 100,
+    init: Annotated[
+        str,
+        typer.Option(
+            "--init",
+            help="expert: all actor+critic parameters (the paper); hidden: hidden layers only; "
+            "scratch: random initialisation.",
+        ),
+    ] = "expert",
+    seed: SeedOption = 0,
+    run_name: Annotated[str | None, typer.Option("--run-name", help="MLflow run name.")] = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Train a student on a target cycle from an expert (or from scratch, for the comparison).
+
+    Without --config/--set and with --from, the expert's ppo and env configuration is used, so the
+    hyperparameters stay the same (section 3.3).
+    """
+    if not cycle:
+        fail("--cycle TDC is required", code=2)
+    if init not in ("expert", "hidden", "scratch"):
+        fail(f"--init must be expert, hidden or scratch, got {init!r}", code=2)
+    if init != "scratch" and from_run is None:
+        fail(f"--init {init} needs --from RUN_ID (the expert's run)", code=2)
+    cfg = resolve_config(config, set_)
+    from workbench import agents
+
+    mode: Literal["expert", "scratch", "hidden"] = init  # type: ignore[assignment]
+    try:
+        if from_run is not None and config is None and not set_:
+            cfg = agents.run_config(from_run, cfg)
+        result = agents.transfer(
+            cfg, from_run, cycle, episodes=episodes, seed=seed, init=mode, run_name=run_name
+        )
+    except _user_errors() as exc:
+        fail(str(exc), code=2)
+        return
+    _report(result, as_json, f"transfer ({init}) on {cycle}")
+
+
+def evaluate_cmd(
+    run: Annotated[str, typer.Option("--run", help="Run id of a trained model.")] = "",
+    cycle: Annotated[str, typer.Option("--cycle", help="Cycle id to evaluate on.")] = "",
+    log: Annotated[
+        bool, typer.Option("--log/--no-log", help="Log trajectory and metrics to the run.")
+    ] = True,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Deterministic rollout of a trained model over a cycle: metrics and a per-second trajectory."""
+    if not run or not cycle:
+        fail("--run RUN_ID and --cycle ID are required", code=2)
+    cfg = resolve_config(config, set_)
+    from workbench import agents
+
+    try:
+        result = agents.evaluate(run, cycle, cfg=cfg, log=log)
+    except _user_errors() as exc:
+        fail(str(exc), code=2)
+        return
+    _report(result, as_json, f"evaluation on {cycle}")
+
+
+def register(root: typer.Typer) -> None:
+    root.command("train")(train_cmd)
+    root.command("transfer")(transfer_cmd)
+    root.command("evaluate")(evaluate_cmd)
