@@ -388,3 +388,27 @@ def test_a_changed_definition_does_not_resume_silently(tmp_path: Path) -> None:
     other = dict(GRID, profiles={**GRID["profiles"], "quick": {"seeds": 3, "expert_steps": 10}})  # type: ignore[dict-item]
     with pytest.raises(ConfigError, match="another definition/profile"):
         runner.prepare(_spec(tmp_path, other))
+
+
+def test_ctrl_c_mid_trial_closes_every_run_and_resumes(tmp_path: Path) -> None:
+    spec = _spec(tmp_path)
+    hang = cells(spec.definition, spec.budget)[2].key
+    flag = tmp_path / "hanging"
+    env = {**os.environ, "WB_FAKE_HANG": hang, "WB_FAKE_HANG_FLAG": str(flag)}
+    code = textwrap.dedent(_KILLED_WORKER).format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env)
+    deadline = time.time() + 60
+    while not flag.exists():
+        assert proc.poll() is None and time.time() < deadline, "the study did not reach the hanging cell"
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 0  # run() returns a report marked interrupted
+    client, exp_id = _client(spec)
+    runs = client.search_runs([exp_id])
+    assert not [r for r in runs if r.info.status == "RUNNING"], "Ctrl-C left a run RUNNING"
+    parent = [r for r in runs if r.data.tags.get("workbench.role") == "study"]
+    assert [r.info.status for r in parent] == ["KILLED"]
+    interrupted = [t for t in runner.load_study(spec).get_trials() if st.status_of(t) == "interrupted"]
+    assert [t.user_attrs[st.SLOT] for t in interrupted] == [hang]
+    assert run(spec, workers=1, progress=False).complete
+    _assert_grid_exactly_once(spec)

@@ -30,6 +30,10 @@ StorageOption = Annotated[
         "e.g. postgresql://user@host/db to share a study between machines.",
     ),
 ]
+ResultsOption = Annotated[
+    Path | None,
+    typer.Option("--results-dir", help="Where results go (default studies/results/NAME-PROFILE)."),
+]
 StudyNameOption = Annotated[
     str | None, typer.Option("--study-name", help="Optuna study name (default NAME-PROFILE).")
 ]
@@ -43,6 +47,7 @@ def _spec(
     set_: list[str] | None,
     study_name: str | None,
     retry_failed: bool = False,
+    results_dir: Path | None = None,
 ) -> Any:
     from workbench.studies import RunSpec, load_definition
 
@@ -57,6 +62,7 @@ def _spec(
             overrides=tuple(set_ or ()),
             study_name=study_name,
             retry_failed=retry_failed,
+            results_dir=str(results_dir) if results_dir is not None else None,
         )
         spec.config()
     except ConfigError as exc:
@@ -77,11 +83,12 @@ def run_cmd(
     study_name: StudyNameOption = None,
     retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Run failed cells again.")] = False,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar with ETA.")] = True,
+    results_dir: ResultsOption = None,
 ) -> None:
     """Run (or resume: the same command) a study: only missing cells run, nothing is duplicated."""
     from workbench.studies import results, runner
 
-    spec = _spec(name, profile, storage, config, set_, study_name, retry_failed)
+    spec = _spec(name, profile, storage, config, set_, study_name, retry_failed, results_dir)
     try:
         report = runner.run(spec, workers=max(1, workers), progress=progress)
     except ConfigError as exc:
@@ -94,7 +101,7 @@ def run_cmd(
     )
     if report.summary is not None:
         _print_summary(report.summary)
-        console.print(f"results in {results.results_dir(spec.name)}")
+        console.print(f"results in {spec.results_dir or results.results_dir(spec.name)}")
     for error in report.errors:
         console.print(f"[red]{error}[/] (its traceback is above)")
     if report.interrupted:
@@ -211,23 +218,25 @@ def summary_cmd(
     set_: SetOption = None,
     study_name: StudyNameOption = None,
     as_json: JsonOption = False,
+    results_dir: ResultsOption = None,
 ) -> None:
     """Mean and 95 % CI per condition, the paper's claims with verdicts; writes studies/results/<study>/."""
     from workbench.studies import results, runner
 
-    spec = _spec(name, profile, storage, config, set_, study_name)
+    spec = _spec(name, profile, storage, config, set_, study_name, results_dir=results_dir)
     try:
         study = runner.load_study(spec)
     except KeyError:
         fail(f"study {spec.name!r} does not exist in this storage yet")
         return
     summary = results.summarize_study(spec, study)
-    files = results.write_results(summary)
+    folder = Path(spec.results_dir) if spec.results_dir else results.results_dir(spec.name)
+    files = results.write_results(summary, folder)
     if as_json:
         emit_json({**summary.to_json(), "files": files})
         return
     _print_summary(summary)
-    console.print(f"results in {results.results_dir(spec.name)}")
+    console.print(f"results in {folder}")
 
 
 @app.command("best")

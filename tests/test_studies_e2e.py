@@ -1,0 +1,149 @@
+"""Quick-profile studies end to end with the real PPO agents, on temp Optuna journals and SQLite stores.
+
+The committed definitions are used with their quick profile shrunk further (tiny networks, a few
+hundred expert steps, one student episode, one target) so the suite stays fast; nothing is mocked:
+experts and students are trained by :mod:`workbench.agents` and evaluated on real pool cycles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections import Counter
+from pathlib import Path
+
+import mlflow
+import pytest
+from optuna.trial import TrialState
+from test_studies_runner import _assert_grid_exactly_once
+
+from workbench.studies import RunSpec, load_definition, run, runner
+from workbench.studies import experts as ex
+from workbench.studies import storage as st
+from workbench.studies.definition import Design, Profile, Profiles
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.realdata,
+    pytest.mark.skipif(
+        importlib.util.find_spec("workbench.envs") is None
+        or importlib.util.find_spec("workbench.agents") is None,
+        reason="workbench.agents (and the env it trains in) are not importable yet",
+    ),
+]
+
+TINY = (
+    "ppo.net_arch=8,8",
+    "ppo.n_steps=64",
+    "ppo.batch_size=64",
+    "ppo.n_epochs=2",
+    "ppo.n_envs=2",
+)
+
+
+def _tiny(name: str, tmp_path: Path, **design: object) -> RunSpec:
+    defn = load_definition(name)
+    quick = Profile(seeds=1, expert_steps=256, student_episodes=1)
+    defn = dataclasses.replace(
+        defn,
+        profiles=Profiles(quick=quick, paper=defn.profiles.paper),
+        design=dataclasses.replace(defn.design, target=("TDC2",), **design),  # type: ignore[arg-type]
+    )
+    assert isinstance(defn.design, Design)
+    return RunSpec(
+        definition=defn,
+        profile="quick",
+        storage_url=str(tmp_path / "journal.log"),
+        overrides=(
+            *TINY,
+            f"tracking.mlflow_uri=sqlite:///{tmp_path / 'mlflow.db'}",
+            "tracking.experiment=e2e",
+        ),
+        results_dir=str(tmp_path / "results" / name),
+    )
+
+
+def _experts(spec: RunSpec) -> list[str]:
+    reg = ex.registry(st.open_storage(spec.storage_url))
+    return [str(t.user_attrs[ex.RUN_ID]) for t in reg.get_trials(states=(TrialState.COMPLETE,))]
+
+
+def test_quick_studies_end_to_end_share_experts(tmp_path: Path) -> None:
+    spec = _tiny("source_count", tmp_path)
+    report = run(spec, workers=2, progress=False)
+    assert report.complete and report.progress.failed == 0, runner.trials_table(runner.load_study(spec))
+    _assert_grid_exactly_once(spec)
+    assert len(_experts(spec)) == 3  # 5, 10 and 20 SDC
+    client = mlflow.MlflowClient(spec.config().tracking.mlflow_uri)
+    for t in runner.load_study(spec).get_trials(states=(TrialState.COMPLETE,)):
+        m = t.user_attrs[runner.METRICS]
+        for key in ("total_reward", "fuel_l_per_100km", "soc_corrected_fuel_l_per_100km", "final_soc"):
+            assert key in m and m[key] is not None, key
+        assert "jumpstart_reward" in m and "expert_total_reward" in m
+        student = client.get_run(t.user_attrs[runner.INFO]["student_run_id"])
+        assert student.data.tags["mlflow.parentRunId"] == t.user_attrs[runner.RUN_ID]
+        assert student.data.tags["workbench.study"] == "source_count"
+        assert student.info.status == "FINISHED"
+    summary = report.summary
+    assert summary is not None
+    assert set(summary.table["n_source"].to_list()) == {"5", "10", "20"}
+    assert all("undecidable" in v.text for v in summary.verdicts)  # one seed: no test is possible
+    assert (tmp_path / "results" / "source_count" / "summary.parquet").exists()
+
+    # target_inclusion reuses source_count's 20-SDC-including expert: only the excluding one is new
+    incl = _tiny("target_inclusion", tmp_path)
+    assert run(incl, workers=1, progress=False).complete
+    assert len(_experts(spec)) == 4
+    rows = runner.trials_table(runner.load_study(incl))
+    reused = [r["info"]["expert_trained_here"] for r in rows if r["cell"]["levels"]["include_targets"]]
+    assert reused == [False]
+    # transfer_vs_scratch needs no new expert at all
+    tvs = _tiny("transfer_vs_scratch", tmp_path)
+    tvs_report = run(tvs, workers=1, progress=False)
+    assert tvs_report.complete and len(_experts(spec)) == 4
+    assert tvs_report.summary is not None
+    assert {r["init"] for r in tvs_report.summary.trials.to_dicts()} == {"expert", "scratch"}
+
+
+_KILLED = """
+import sys
+from pathlib import Path
+sys.path.insert(0, {tests!r})
+from workbench.studies import runner
+import test_studies_e2e as t
+if __name__ == "__main__":
+    runner.run(t._tiny("transfer_vs_scratch", Path({tmp!r})), workers=1, progress=False)
+"""
+
+
+def test_real_study_killed_during_training_resumes_once(tmp_path: Path) -> None:
+    spec = _tiny("transfer_vs_scratch", tmp_path)
+    code = textwrap.dedent(_KILLED).format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
+    proc = subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ))
+    uri = spec.config().tracking.mlflow_uri
+    try:
+        deadline = time.time() + 120
+        while True:  # wait for a student (or scratch) run of the agents to be training
+            assert proc.poll() is None and time.time() < deadline, "the study did not start training"
+            if (tmp_path / "mlflow.db").exists():
+                with_runs = mlflow.MlflowClient(uri).search_runs(
+                    [e.experiment_id for e in mlflow.MlflowClient(uri).search_experiments()],
+                    "attributes.status = 'RUNNING' and tags.`workbench.role` != 'study'",
+                )
+                if any(r.data.tags.get("workbench.role") in ("student", "scratch") for r in with_runs):
+                    break
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    report = run(spec, workers=1, progress=False)
+    assert report.complete
+    _assert_grid_exactly_once(spec)
+    statuses = Counter(st.status_of(t) for t in runner.load_study(spec).get_trials())
+    assert statuses["done"] == 2 and statuses["interrupted"] == 1

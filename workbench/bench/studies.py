@@ -1,0 +1,137 @@
+"""Benchmark: wall-clock of the paper studies (``make studies``) and where the time goes.
+
+``python -m workbench.bench studies [--profile paper|quick] [--workers 2] [--studies a,b,c]`` runs the
+studies one after the other, as ``make studies`` does, on fresh temporary stores (a journal and a SQLite
+MLflow store; ``--keep`` leaves them) so that nothing is cached from earlier runs, except that the
+studies share experts with each other as they do in the project. It prints, per study and in total:
+wall-clock; the summed worker time in expert training, waiting for an expert another worker trains,
+student training and evaluation; the per-trial bookkeeping (MLflow and Optuna calls); and the
+remaining overhead (process start-up, idle workers at the end of a study). The experts' learning
+curves are summarised (mean episode reward per fifth of training) to show whether the budget plateaus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+PAPER_STUDIES = ("source_count", "target_inclusion", "transfer_vs_scratch")
+PARTS = ("expert_s", "expert_wait_s", "student_s", "eval_s")
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m workbench.bench studies", description=__doc__)
+    ap.add_argument("--profile", choices=("quick", "paper"), default="paper")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--studies", default=",".join(PAPER_STUDIES), help="comma-separated study names")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
+    ap.add_argument("--keep", action="store_true", help="keep the temporary stores and print where")
+    return ap.parse_args(argv)
+
+
+def _times(spec: Any) -> dict[str, float]:
+    from workbench.studies import runner
+
+    totals = dict.fromkeys((*PARTS, "trial_s"), 0.0)
+    totals["trials"] = 0.0
+    for row in runner.trials_table(runner.load_study(spec)):
+        if row["status"] not in ("done", "failed", "pruned"):
+            continue
+        totals["trials"] += 1
+        for key in totals:
+            if key != "trials":
+                totals[key] += float(row["timings"].get(key, 0.0))
+    return totals
+
+
+def _curves(spec: Any) -> list[str]:
+    """One line per expert: mean episode reward in each fifth of its training."""
+    import mlflow
+
+    from workbench.studies import experts as ex
+    from workbench.studies import storage as st
+
+    cfg = spec.config()
+    client = mlflow.MlflowClient(cfg.tracking.mlflow_uri)
+    reg = ex.registry(st.open_storage(spec.storage_url))
+    lines = []
+    for t in reg.get_trials(deepcopy=False):
+        run_id = t.user_attrs.get(ex.RUN_ID)
+        if run_id is None:
+            continue
+        hist = sorted(client.get_metric_history(run_id, "episode/total_reward"), key=lambda m: m.step)
+        values = [m.value for m in hist]
+        if len(values) < 5:
+            continue
+        fifths = [values[i * len(values) // 5 : (i + 1) * len(values) // 5] for i in range(5)]
+        means = " ".join(f"{sum(f) / len(f):9.2f}" for f in fifths)
+        lines.append(f"  expert {run_id[:8]} ({len(values)} episodes): {means}")
+    return lines
+
+
+def _fmt(seconds: float) -> str:
+    return f"{seconds:8.1f} s" if math.isfinite(seconds) else "       -"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the benchmark and print the numbers."""
+    from workbench.studies import RunSpec, load_definition, run
+
+    args = _parse(list(argv or []))
+    root = Path(tempfile.mkdtemp(prefix="wb-bench-studies-"))
+    overrides = (
+        f"tracking.mlflow_uri=sqlite:///{root / 'mlflow.db'}",
+        "tracking.experiment=bench-studies",
+        *args.overrides,
+    )
+    names = [n.strip() for n in args.studies.split(",") if n.strip()]
+    print(f"studies benchmark: profile {args.profile}, {args.workers} workers, stores in {root}")
+    grand = dict.fromkeys((*PARTS, "trial_s", "wall"), 0.0)
+    specs = []
+    for name in names:
+        spec = RunSpec(
+            definition=load_definition(name),
+            profile=args.profile,
+            storage_url=str(root / "studies.journal"),
+            overrides=overrides,
+            results_dir=str(root / "results" / name),
+        )
+        specs.append(spec)
+        t0 = time.perf_counter()
+        report = run(spec, workers=args.workers, progress=False)
+        wall = time.perf_counter() - t0
+        t = _times(spec)
+        busy = sum(t[p] for p in PARTS)
+        bookkeeping = t["trial_s"] - busy
+        overhead = args.workers * wall - t["trial_s"]
+        print(f"\n{name}: {int(t['trials'])} trials, complete={report.complete}, wall-clock {wall:.1f} s")
+        for part in PARTS:
+            print(f"  {part:<14}{_fmt(t[part])}  (summed over workers)")
+        print(f"  {'bookkeeping':<14}{_fmt(bookkeeping)}  (MLflow/Optuna calls inside trials)")
+        print(f"  {'overhead':<14}{_fmt(overhead)}  (workers x wall - trial time: start-up, idle tail)")
+        for key in (*PARTS, "trial_s"):
+            grand[key] += t[key]
+        grand["wall"] += wall
+        if report.summary is not None:
+            for v in report.summary.verdicts:
+                print(f"  - {v.text}")
+    print(f"\ntotal wall-clock {grand['wall']:.1f} s ({grand['wall'] / 60:.1f} min) for {', '.join(names)}")
+    busy_total = sum(grand[p] for p in PARTS)
+    for part in PARTS:
+        share = grand[part] / (args.workers * grand["wall"]) * 100 if grand["wall"] else math.nan
+        print(f"  {part:<14}{_fmt(grand[part])}  {share:5.1f} % of worker time")
+    other = args.workers * grand["wall"] - busy_total
+    print(f"  {'other':<14}{_fmt(other)}  (bookkeeping + start-up + idle)")
+    curves = _curves(specs[0]) if specs else []
+    if curves:
+        print("\nexpert learning curves: mean episode reward per fifth of training")
+        print("\n".join(curves))
+    if args.keep:
+        print(f"\nstores kept in {root}")
+    else:
+        shutil.rmtree(root, ignore_errors=True)
