@@ -278,12 +278,12 @@ def _mg_torque_for_power(
     disc = b * b - 4.0 * c2 * c
     root = np.sqrt(np.maximum(disc, 0.0))
     vertex = -b / (2.0 * c2)
-    # Larger root: (-b + root) / (2 c2); when b > 0 use -2c / (b + root) to avoid cancellation.
-    den = b + root
-    safe = np.abs(den) > 0.0
-    larger = np.where(b > 0.0, -2.0 * c / np.where(safe, den, 1.0), (root - b) / (2.0 * c2))
-    larger = np.where(safe | (b <= 0.0), larger, vertex)
-    return np.where(disc >= 0.0, larger, vertex)
+    # Larger root: (-b + root) / (2 c2); when b > 0 use -2c / (b + root) to avoid cancellation
+    # (there b + root >= b > 0; other lanes divide by 1 and are not selected).
+    real = disc >= 0.0
+    stable = (b > 0.0) & real
+    larger = np.where(stable, -2.0 * c / np.where(stable, b + root, 1.0), (root - b) / (2.0 * c2))
+    return np.where(real, larger, vertex)
 
 
 def battery_current_a(pt: Powertrain, power_kw: npt.ArrayLike) -> FloatArray:
@@ -578,7 +578,9 @@ def feasible_engine_torque(
     is_nominal = (p_lo == nominal.battery_power_lo_kw) & (p_hi == nominal.battery_power_hi_kw)
     if bool(np.all(is_nominal)):
         return nominal
-    shape = np.broadcast_shapes(is_nominal.shape, np.shape(nominal.engine_on_ok))
+    shape = np.broadcast_shapes(np.shape(is_nominal), np.shape(nominal.engine_on_ok))
+    if shape == ():
+        return _feasible_for_bounds(pt, demand, p_lo, p_hi, b_lo_code, b_hi_code)
     idx = np.nonzero(~np.broadcast_to(is_nominal, shape))
     sub_d = Demand._make(np.broadcast_to(x, shape)[idx] for x in demand)
     solved = _feasible_for_bounds(
@@ -680,7 +682,9 @@ def step(
     p_bat = p1 + p2
     current = battery_current_a(pt, p_bat)
     soc_next = soc_a - current * DT_S / bat.capacity_as  # eq. (3) with eq. (5)'s current
-    friction_kw = -1e-3 * (f.friction_ring_torque_nm + np.minimum(residual, 0.0)) * w_r
+    friction_kw = (
+        0.0 - 1e-3 * (f.friction_ring_torque_nm + np.minimum(residual, 0.0)) * w_r
+    )  # 0.0 - : no -0.0
     unmet_kw = 1e-3 * np.maximum(residual, 0.0) * w_r
     fuel_kw = fuel * LHV_J_PER_G * 1e-3
     shape = np.broadcast_shapes(

@@ -1,0 +1,89 @@
+"""BatchedHybridEnv: SB3 VecEnv semantics and bit-identical results to N single envs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+from workbench.config import EnvConfig
+from workbench.cycles import Cycle
+from workbench.envs import BatchedHybridEnv, HybridEnergyEnv
+
+
+def _cycle(name: str, n: int, seed: int) -> Cycle:
+    rng = np.random.default_rng(seed)
+    speed = np.clip(np.cumsum(rng.normal(0.0, 0.9, n)), 0.0, 30.0)
+    return Cycle.from_speed(name, speed)
+
+
+POOL = [_cycle("a", 40, 1), _cycle("b", 25, 2), _cycle("c", 33, 3)]
+
+
+@pytest.mark.parametrize("order", ["sampled", "sequential"])
+@pytest.mark.parametrize("preset", ["paper", "prius-nhw20"])
+def test_batched_equals_single_envs_exactly(order: str, preset: str) -> None:
+    n_envs, n_steps, seed = 5, 150, 11
+    cfg = EnvConfig(preset=preset, cycle_order=order, initial_soc=0.6)  # type: ignore[arg-type]
+    sets = [POOL, POOL[:2], [POOL[2]], POOL, POOL[::-1]]
+    batched = BatchedHybridEnv(sets, config=cfg, full_info=True)
+    singles = DummyVecEnv([lambda s=s: HybridEnergyEnv(s, config=cfg) for s in sets])  # type: ignore[misc]
+    assert isinstance(batched, VecEnv)
+    batched.seed(seed)
+    singles.seed(seed)
+    np.testing.assert_array_equal(batched.reset(), singles.reset())
+    rng = np.random.default_rng(0)
+    episodes = 0
+    for _ in range(n_steps):
+        actions = rng.uniform(-1.0, 1.0, (n_envs, 1)).astype(np.float32)
+        ob, rb, db, ib = batched.step(actions)
+        os_, rs, ds, is_ = singles.step(actions)
+        np.testing.assert_array_equal(ob, os_)
+        np.testing.assert_array_equal(rb, rs)
+        np.testing.assert_array_equal(db, ds)
+        for i in range(n_envs):
+            if ds[i]:
+                episodes += 1
+                np.testing.assert_array_equal(ib[i]["terminal_observation"], is_[i]["terminal_observation"])
+                assert ib[i]["TimeLimit.truncated"] == is_[i]["TimeLimit.truncated"]
+            for key, value in is_[i].items():
+                if key in ("terminal_observation", "episode"):
+                    continue
+                assert ib[i][key] == value, (i, key)
+    assert episodes >= 10  # auto-resets were exercised
+
+
+def test_lightweight_infos_and_episode_stats() -> None:
+    env = BatchedHybridEnv.from_pool(POOL, 3, config=EnvConfig(cycle_order="sequential"))
+    env.seed(0)
+    obs = env.reset()
+    assert obs.shape == (3, 3) and obs.dtype == np.float32
+    total = np.zeros(3)
+    for t in range(POOL[0].duration_s):
+        obs, rewards, dones, infos = env.step(np.zeros((3, 1), dtype=np.float32))
+        total += rewards
+        assert rewards.dtype == np.float32
+        if t < POOL[0].duration_s - 1:
+            assert not dones.any() and infos == [{}, {}, {}]
+    assert dones.all()
+    for i in range(3):
+        ep = infos[i]["episode"]
+        assert ep["l"] == POOL[0].duration_s
+        assert ep["r"] == pytest.approx(total[i], rel=1e-5)
+        assert infos[i]["episode_cycle_id"] == "a"
+        assert infos[i]["episode_fuel_g"] >= 0.0
+        assert infos[i]["terminal_observation"].shape == (3,)
+    assert env.cycle_ids == ["b", "b", "b"]  # sequential: next episode started on the next cycle
+    np.testing.assert_allclose(env.soc, 0.65)
+
+
+def test_step_torque_and_bad_options() -> None:
+    env = BatchedHybridEnv([POOL[0], POOL[1]])
+    env.reset()
+    _, rewards, _, _ = env.step_torque(np.array([0.0, 115.0]))
+    assert rewards[0] >= rewards[1]  # engine off burns nothing; 115 Nm burns fuel
+    env.set_options({"cycle_id": "a"})
+    with pytest.raises(ValueError, match="does not take reset options"):
+        env.reset()
+    with pytest.raises(ValueError, match="at least one env"):
+        BatchedHybridEnv([])

@@ -1,0 +1,50 @@
+"""``workbench env rollout``: metrics output, trajectory file, policy parsing."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from workbench.cli import app
+
+runner = CliRunner()
+
+
+def _have_udds() -> bool:
+    try:
+        from workbench.data import load_cycle
+
+        load_cycle("udds")
+    except Exception:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _have_udds(), reason="UDDS needs `workbench data fetch`")
+def test_rollout_json_and_trajectory(tmp_path: Path) -> None:
+    out = tmp_path / "traj.parquet"
+    result = runner.invoke(
+        app, ["env", "rollout", "--cycle", "udds", "--policy", "constant:0", "--json", "--out", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.output)
+    df = pl.read_parquet(out)
+    assert payload["duration_s"] == df.height == 1370
+    assert payload["fuel_g"] == pytest.approx(df["fuel_g"].sum())
+    assert payload["final_soc"] == pytest.approx(df["soc_next"][-1])
+    assert payload["distance_km"] == pytest.approx(11.99, abs=0.01)
+    assert sum(payload["binding_constraints"].values()) == 1370
+
+
+@pytest.mark.parametrize(
+    ("policy", "message"),
+    [("constant:abc", "needs a torque"), ("greedy", "unknown policy"), ("constant:-1", "must lie")],
+)
+def test_bad_policy(policy: str, message: str) -> None:
+    result = runner.invoke(app, ["env", "rollout", "--cycle", "udds", "--policy", policy])
+    assert result.exit_code == 2
+    assert message in result.output

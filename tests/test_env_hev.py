@@ -1,0 +1,198 @@
+"""HybridEnergyEnv: API checks, spec, determinism, energy balance over a real cycle, rollout."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import polars as pl
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import workbench.envs
+from workbench.config import EnvConfig
+from workbench.cycles import Cycle
+from workbench.envs import INFO_KEYS, HybridEnergyEnv, engine_torque_to_action, rollout
+
+REQUIRED_INFO_KEYS = (
+    "t_s",
+    "speed_m_per_s",
+    "accel_m_per_s2",
+    "soc",
+    "soc_next",
+    "engine_torque_requested_nm",
+    "engine_torque_nm",
+    "engine_speed_rpm",
+    "engine_power_kw",
+    "battery_power_kw",
+    "battery_current_a",
+    "mg1_torque_nm",
+    "mg1_speed_rpm",
+    "mg2_torque_nm",
+    "mg2_speed_rpm",
+    "wheel_power_kw",
+    "friction_brake_power_kw",
+    "fuel_rate_g_per_s",
+    "fuel_g",
+    "reward",
+    "reward_fuel",
+    "reward_soc",
+    "binding_constraint",
+)
+
+
+def _cycle(name: str = "syn", n: int = 120, seed: int = 0, top: float = 25.0) -> Cycle:
+    rng = np.random.default_rng(seed)
+    speed = np.clip(np.cumsum(rng.normal(0.0, 0.7, n)), 0.0, top)
+    speed[0] = speed[-1] = 0.0
+    return Cycle.from_speed(name, speed)
+
+
+CYCLES = [_cycle("a", 80, 1), _cycle("b", 60, 2), _cycle("c", 100, 3)]
+
+
+def test_gymnasium_check_env_warnings_as_errors() -> None:
+    env = HybridEnergyEnv(CYCLES)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gym_check_env(env, skip_render_check=True)
+
+
+def test_sb3_check_env_warnings_as_errors() -> None:
+    env = HybridEnergyEnv(CYCLES)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sb3_check_env(env, warn=True)
+
+
+def test_registered_and_default_cycle_is_udds() -> None:
+    assert workbench.envs.ENV_ID in gym.registry
+    env = gym.make("workbench/HEV-v0")
+    _, info = env.reset(seed=0)
+    assert info["cycle_id"] == "udds"
+    env.close()
+
+
+def test_make_with_arguments() -> None:
+    env = gym.make(
+        "workbench/HEV-v0", cycles=CYCLES[0], config=EnvConfig(preset="prius-nhw20", initial_soc=0.6)
+    )
+    obs, info = env.reset(seed=1)
+    assert info == {"cycle_id": "a", "soc": 0.6}
+    assert obs[2] == pytest.approx(0.2)
+
+
+def test_info_keys_and_episode_length() -> None:
+    env = HybridEnergyEnv(CYCLES[0])
+    env.reset(seed=0)
+    assert set(REQUIRED_INFO_KEYS) <= set(INFO_KEYS)
+    steps = 0
+    terminated = False
+    while not terminated:
+        _, reward, terminated, truncated, info = env.step(np.array([0.2], dtype=np.float32))
+        assert not truncated
+        assert tuple(info) == INFO_KEYS
+        assert info["t_s"] == steps
+        assert reward == pytest.approx(info["reward_fuel"] + info["reward_soc"])
+        steps += 1
+    assert steps == CYCLES[0].duration_s
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(np.array([0.0], dtype=np.float32))
+
+
+def test_observation_normalisation_and_action_mapping() -> None:
+    env = HybridEnergyEnv(Cycle.from_speed("lin", [9.0, 11.5, 11.5]), config=EnvConfig(initial_soc=0.4))
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_allclose(obs, [2 * 9.0 / 45 - 1, 2.5 / 5, 2 * 0.4 - 1], rtol=1e-6)
+    _, _, _, _, info = env.step(np.array([-1.0], dtype=np.float32))
+    assert info["engine_torque_requested_nm"] == 0.0
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([1.0], dtype=np.float32))
+    assert info["engine_torque_requested_nm"] == pytest.approx(115.0)
+    assert float(engine_torque_to_action(57.5)) == pytest.approx(0.0)
+
+
+def test_soc_penalty_uses_soc_after_the_step() -> None:
+    env = HybridEnergyEnv(CYCLES[0], config=EnvConfig(initial_soc=0.6))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([-1.0], dtype=np.float32))
+    assert info["reward_soc"] == pytest.approx(-1000.0 * (info["soc_next"] - 0.65) ** 2)
+
+
+def _episode(env: HybridEnergyEnv, seed: int, actions: np.ndarray) -> tuple[str, np.ndarray]:
+    _, info = env.reset(seed=seed)
+    rewards = []
+    for a in actions:
+        _, r, terminated, _, _ = env.step(a)
+        rewards.append(r)
+        if terminated:
+            break
+    return info["cycle_id"], np.asarray(rewards)
+
+
+def test_same_seed_same_rollout() -> None:
+    actions = np.random.default_rng(9).uniform(-1, 1, (120, 1)).astype(np.float32)
+    runs = [_episode(HybridEnergyEnv(CYCLES), 42, actions) for _ in range(2)]
+    assert runs[0][0] == runs[1][0]
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    ids = {_episode(HybridEnergyEnv(CYCLES), s, actions[:1])[0] for s in range(12)}
+    assert len(ids) > 1  # sampled cycles depend on the seed
+
+
+def test_sequential_cycle_order_and_options() -> None:
+    env = HybridEnergyEnv(CYCLES, config=EnvConfig(cycle_order="sequential"))
+    assert [env.reset()[1]["cycle_id"] for _ in range(4)] == ["a", "b", "c", "a"]
+    assert env.reset(options={"cycle_id": "c"})[1]["cycle_id"] == "c"
+    assert env.reset(options={"cycle_index": 1, "initial_soc": 0.5})[1] == {"cycle_id": "b", "soc": 0.5}
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"soc": 0.5})
+    with pytest.raises(ValueError, match="outside the 'paper' preset's SOC bounds"):
+        env.reset(options={"initial_soc": 1.5})
+
+
+def _energy_balance(df: pl.DataFrame) -> tuple[float, float]:
+    src = (df["fuel_power_kw"] - df["engine_loss_kw"] + df["battery_chemical_power_kw"]).sum()
+    sink = (
+        df["wheel_power_kw"]
+        - df["unmet_power_kw"]
+        + df["mg1_loss_kw"]
+        + df["mg2_loss_kw"]
+        + df["battery_loss_kw"]
+        + df["friction_brake_power_kw"]
+    ).sum()
+    return float(src), float(sink)
+
+
+def test_energy_balance_over_udds() -> None:
+    """Fuel minus engine losses plus battery energy = wheel energy + losses + friction, within 0.1 %."""
+    from workbench.data import load_cycle
+
+    try:
+        udds = load_cycle("udds")
+    except Exception as exc:  # the certification cycles need `workbench data fetch`
+        pytest.skip(f"UDDS not available: {exc}")
+    rng = np.random.default_rng(0)
+    df = rollout(udds, lambda obs, t: rng.uniform(-1.0, 1.0, 1), seed=0)
+    assert df.height == udds.duration_s
+    src, sink = _energy_balance(df)
+    assert src == pytest.approx(sink, rel=1e-3)
+    assert df["unmet_power_kw"].sum() == 0.0  # UDDS is within the powertrain's reach
+    # Wheel energy is the cycle's road load: kinetic energy returns to zero over UDDS.
+    assert float(df["distance_m"][-1]) == pytest.approx(udds.distance_m, rel=1e-3)
+    chem_kj = float(df["battery_chemical_power_kw"].sum())
+    soc0, soc1 = float(df["soc"][0]), float(df["soc_next"][-1])
+    assert chem_kj == pytest.approx(150.0 * 8.1 * 3.6 * (soc0 - soc1), rel=1e-9)
+
+
+def test_rollout_with_torque_policy_and_metrics() -> None:
+    df = rollout(CYCLES[2], lambda obs, t: 0.0, action_in_nm=True)
+    assert df.columns == list(INFO_KEYS)
+    assert (df["engine_torque_requested_nm"] == 0.0).all()
+    assert df["fuel_g"].sum() == 0.0 or (df["binding_constraint"] != "none").any()
+    from workbench.metrics import summarize
+
+    m = summarize(df)
+    assert m.duration_s == CYCLES[2].duration_s
+    assert m.final_soc == float(df["soc_next"][-1])

@@ -1,0 +1,69 @@
+"""``python -m workbench.bench env``: single-env steps/s and batched env-steps/s, random actions.
+
+Targets (issue 4): single env >= 20,000 steps/s, batched env >= 1,000,000 env-steps/s at N = 256, on
+the 2-core machine. Runs on UDDS when the data layer has it, else on a synthetic 1370 s cycle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from workbench.cycles import Cycle
+
+
+def _cycle() -> Cycle:
+    try:
+        from workbench.data import load_cycle
+
+        return load_cycle("udds")
+    except Exception:  # data not fetched: a synthetic urban cycle of the same length
+        rng = np.random.default_rng(0)
+        speed = np.clip(np.cumsum(rng.normal(0.0, 0.8, 1370)), 0.0, 25.0)
+        return Cycle.from_speed("synthetic-1370", speed)
+
+
+def bench_single(cycle: Cycle, steps: int, seed: int = 0) -> float:
+    """Steps per second of one :class:`HybridEnergyEnv` (the env itself, no wrappers), random actions."""
+    from workbench.envs import HybridEnergyEnv
+
+    env = HybridEnergyEnv(cycle)
+    actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (steps, 1)).astype(np.float32)
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for k in range(steps):
+        _, _, terminated, _, _ = env.step(actions[k])
+        if terminated:
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def bench_batched(cycle: Cycle, num_envs: int, steps: int, seed: int = 0) -> float:
+    """Env-steps per second of :class:`BatchedHybridEnv` with ``num_envs`` envs, random actions."""
+    from workbench.envs import BatchedHybridEnv
+
+    env = BatchedHybridEnv.from_pool([cycle], num_envs)
+    env.seed(seed)
+    env.reset()
+    actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (steps, num_envs, 1)).astype(np.float32)
+    start = time.perf_counter()
+    for k in range(steps):
+        env.step(actions[k])
+    return num_envs * steps / (time.perf_counter() - start)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m workbench.bench env", description=__doc__)
+    parser.add_argument("--single-steps", type=int, default=20_000)
+    parser.add_argument("--num-envs", type=int, default=256)
+    parser.add_argument("--batched-steps", type=int, default=2_000)
+    args = parser.parse_args(argv)
+    cycle = _cycle()
+    print(f"cycle: {cycle.cycle_id} ({cycle.duration_s} s), preset paper, random actions")
+    single = bench_single(cycle, args.single_steps)
+    print(f"single env:  {single:>12,.0f} steps/s      (target >= 20,000)")
+    batched = bench_batched(cycle, args.num_envs, args.batched_steps)
+    print(f"batched env: {batched:>12,.0f} env-steps/s  at N = {args.num_envs} (target >= 1,000,000)")

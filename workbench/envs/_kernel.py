@@ -1,0 +1,159 @@
+"""The shared stepping kernel of the single and the batched env: a packed pool of cycles.
+
+Every cycle's cycle-only quantities (:class:`~workbench.powertrain.model.Demand` and the nominal
+:class:`~workbench.powertrain.model.Feasible` cache) are computed once and packed into one matrix per
+dtype, so a step of any number of envs is one gather plus the model calls. Both envs call the same
+:meth:`CyclePool.advance`, which calls :func:`workbench.powertrain.step`, so they are the same model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+from workbench.config import EnvConfig
+from workbench.cycles import Cycle
+from workbench.powertrain import (
+    Demand,
+    Feasible,
+    Powertrain,
+    RewardTerms,
+    StepResult,
+    cycle_demand,
+    feasible_engine_torque,
+    nominal_feasible,
+    reward_terms,
+    step,
+)
+from workbench.powertrain.maps import FloatArray
+
+# Fixed observation bounds of eq. (8).
+SPEED_MAX_M_PER_S = 45.0
+ACCEL_MAX_M_PER_S2 = 5.0
+ENGINE_TORQUE_MAX_NM = 115.0  # eq. (8): T_ICE in [0, 115] Nm
+
+
+def action_to_engine_torque_nm(action: npt.ArrayLike) -> FloatArray:
+    """Normalised action in [-1, 1] (clipped) to engine torque in [0, 115] Nm, eq. (8)."""
+    a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    return np.asarray((a + 1.0) * (0.5 * ENGINE_TORQUE_MAX_NM))
+
+
+def engine_torque_to_action(torque_nm: npt.ArrayLike) -> FloatArray:
+    """Inverse of :func:`action_to_engine_torque_nm` (torque clipped to [0, 115] Nm)."""
+    t = np.clip(np.asarray(torque_nm, dtype=np.float64), 0.0, ENGINE_TORQUE_MAX_NM)
+    return np.asarray(t / (0.5 * ENGINE_TORQUE_MAX_NM) - 1.0)
+
+
+def normalise_observation(
+    speed_m_per_s: npt.ArrayLike, accel_m_per_s2: npt.ArrayLike, soc: npt.ArrayLike
+) -> npt.NDArray[np.float32]:
+    """(v, a, SOC) to [-1, 1]^3 with the fixed bounds of eq. (8), clipped; shape (..., 3), float32."""
+    obs = np.stack(
+        [
+            np.asarray(speed_m_per_s, dtype=np.float64) * (2.0 / SPEED_MAX_M_PER_S) - 1.0,
+            np.asarray(accel_m_per_s2, dtype=np.float64) * (1.0 / ACCEL_MAX_M_PER_S2),
+            np.asarray(soc, dtype=np.float64) * 2.0 - 1.0,
+        ],
+        axis=-1,
+    )
+    return np.clip(obs, -1.0, 1.0).astype(np.float32)
+
+
+class Advance(NamedTuple):
+    """One step of the kernel: the model's result and the reward terms of eq. (7)."""
+
+    result: StepResult
+    reward: RewardTerms
+
+
+class CyclePool:
+    """Cycles packed for fast stepping; global index ``offset[c] + t`` is step ``t`` of cycle ``c``."""
+
+    def __init__(self, pt: Powertrain, cycles: Sequence[Cycle], config: EnvConfig) -> None:
+        if not cycles:
+            raise ValueError("the env needs at least one cycle")
+        for c in cycles:
+            if not isinstance(c, Cycle):
+                raise TypeError(f"expected workbench.cycles.Cycle objects, got {type(c).__name__}")
+        self.pt = pt
+        self.config = config
+        self.cycles = list(cycles)
+        lengths = np.array([c.duration_s for c in self.cycles], dtype=np.int64)
+        self.lengths = lengths
+        self.offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+        self.speed_m_per_s = np.concatenate([c.speed_m_per_s for c in self.cycles])
+        self.accel_m_per_s2 = np.concatenate([c.accel_m_per_s2 for c in self.cycles])
+        demand = cycle_demand(pt, self.speed_m_per_s, self.accel_m_per_s2)
+        nominal = nominal_feasible(pt, demand)
+        self._demand_float, self._demand_bool, self._demand_layout = _pack(demand)
+        self._nominal_float, self._nominal_bool, self._nominal_layout = _pack(nominal)
+        self.demand = demand
+        self.nominal = nominal
+
+    def demand_at(self, index: npt.NDArray[np.int64] | np.int64) -> tuple[Demand, Feasible]:
+        """Demand and nominal feasibility of the steps at global ``index`` (one gather per dtype)."""
+        d = _unpack(self._demand_float, self._demand_bool, self._demand_layout, index)
+        f = _unpack(self._nominal_float, self._nominal_bool, self._nominal_layout, index)
+        return Demand._make(d), Feasible._make(f)
+
+    def advance(
+        self,
+        index: npt.NDArray[np.int64] | np.int64,
+        soc: FloatArray | np.float64,
+        torque_nm: FloatArray | np.float64,
+    ) -> Advance:
+        """Step the model at global ``index`` from ``soc`` with requested engine torque ``torque_nm``."""
+        d, nominal = self.demand_at(index)
+        f = feasible_engine_torque(self.pt, d, soc, nominal=nominal)
+        r = step(self.pt, d, soc, torque_nm, feasible=f)
+        terms = reward_terms(
+            r.fuel_rate_g_per_s, r.soc_next, self.config.soc_ref, self.config.soc_penalty_weight
+        )
+        return Advance(r, terms)
+
+
+_Layout = list[tuple[str, int, type]]
+
+
+def _pack(
+    nt: Demand | Feasible,
+) -> tuple[FloatArray, npt.NDArray[np.bool_], _Layout]:
+    """Stack a NamedTuple's 1-D fields into a float64 and a bool matrix; int8 fields go as float."""
+    floats: list[FloatArray] = []
+    bools: list[npt.NDArray[np.bool_]] = []
+    layout: _Layout = []
+    for value in nt:
+        arr = np.asarray(value)
+        if arr.dtype == np.bool_:
+            layout.append(("b", len(bools), bool))
+            bools.append(arr.astype(np.bool_))
+        elif arr.dtype == np.int8:
+            layout.append(("i", len(floats), int))
+            floats.append(arr.astype(np.float64))
+        else:
+            layout.append(("f", len(floats), float))
+            floats.append(arr.astype(np.float64))
+    n = np.asarray(nt[0]).shape[0]
+    f_mat = np.stack(floats) if floats else np.zeros((0, n))
+    b_mat = np.stack(bools) if bools else np.zeros((0, n), dtype=np.bool_)
+    return np.ascontiguousarray(f_mat), np.ascontiguousarray(b_mat), layout
+
+
+def _unpack(
+    f_mat: FloatArray, b_mat: npt.NDArray[np.bool_], layout: _Layout, index: npt.NDArray[np.int64] | np.int64
+) -> list[npt.NDArray[np.generic]]:
+    f_rows = f_mat[:, index]
+    b_rows = b_mat[:, index]
+    out: list[npt.NDArray[np.generic]] = []
+    for kind, i, _ in layout:
+        if kind == "f":
+            out.append(f_rows[i])
+        elif kind == "b":
+            out.append(b_rows[i])
+        else:
+            out.append(f_rows[i].astype(np.int8))
+    return out

@@ -1,0 +1,311 @@
+"""``HybridEnergyEnv``: the paper's energy-management problem as a Gymnasium env (``workbench/HEV-v0``)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+
+from workbench.config import EnvConfig
+from workbench.cycles import Cycle
+from workbench.envs._kernel import (
+    ACCEL_MAX_M_PER_S2,
+    ENGINE_TORQUE_MAX_NM,
+    SPEED_MAX_M_PER_S,
+    CyclePool,
+    action_to_engine_torque_nm,
+    normalise_observation,
+)
+from workbench.powertrain import CONSTRAINT_NAMES, Powertrain, StepResult, load_powertrain
+from workbench.powertrain.model import RewardTerms
+
+DEFAULT_CYCLE_ID = "udds"
+
+INFO_KEYS = (
+    "cycle_id",
+    "t_s",
+    "speed_m_per_s",
+    "accel_m_per_s2",
+    "soc",
+    "soc_next",
+    "engine_torque_requested_nm",
+    "engine_torque_nm",
+    "engine_on",
+    "engine_speed_rpm",
+    "engine_power_kw",
+    "engine_loss_kw",
+    "fuel_power_kw",
+    "battery_power_kw",
+    "battery_current_a",
+    "battery_chemical_power_kw",
+    "battery_loss_kw",
+    "mg1_torque_nm",
+    "mg1_speed_rpm",
+    "mg1_power_kw",
+    "mg1_loss_kw",
+    "mg2_torque_nm",
+    "mg2_speed_rpm",
+    "mg2_power_kw",
+    "mg2_loss_kw",
+    "wheel_power_kw",
+    "friction_brake_power_kw",
+    "unmet_power_kw",
+    "fuel_rate_g_per_s",
+    "fuel_g",
+    "fuel_total_g",
+    "distance_m",
+    "reward",
+    "reward_fuel",
+    "reward_soc",
+    "binding_constraint",
+    "binding_code",
+)
+"""The per-step ``info`` keys (trajectory columns), in order; see :class:`HybridEnergyEnv`."""
+
+_RESULT_KEYS = tuple(k for k in INFO_KEYS if k in StepResult._fields and k != "binding_constraint")
+
+
+def step_info(
+    cycle_id: str,
+    t_s: int,
+    speed_m_per_s: float,
+    accel_m_per_s2: float,
+    result: StepResult,
+    terms: RewardTerms,
+    fuel_total_g: float,
+    distance_m: float,
+    i: int | None = None,
+) -> dict[str, Any]:
+    """The ``info`` dict of one step from the model result (entry ``i`` of a batched result)."""
+
+    def pick(x: Any) -> Any:
+        return x if i is None else x[i]
+
+    info: dict[str, Any] = {"cycle_id": cycle_id, "t_s": t_s, "speed_m_per_s": speed_m_per_s}
+    info["accel_m_per_s2"] = accel_m_per_s2
+    for key in _RESULT_KEYS:
+        info[key] = float(pick(getattr(result, key)))
+    info["engine_on"] = bool(pick(result.engine_on))
+    fuel_g = float(pick(result.fuel_rate_g_per_s))  # x dt = 1 s
+    info["fuel_g"] = fuel_g
+    info["fuel_total_g"] = fuel_total_g
+    info["distance_m"] = distance_m
+    info["reward"] = float(pick(terms.reward))
+    info["reward_fuel"] = float(pick(terms.reward_fuel))
+    info["reward_soc"] = float(pick(terms.reward_soc))
+    code = int(pick(result.binding_constraint))
+    info["binding_constraint"] = CONSTRAINT_NAMES[code]
+    info["binding_code"] = code
+    return info
+
+
+def _as_cycles(cycles: Cycle | Sequence[Cycle] | None) -> list[Cycle]:
+    if cycles is None:
+        from workbench.data import load_cycle  # the default cycle; the data layer must provide it
+
+        return [load_cycle(DEFAULT_CYCLE_ID)]
+    if isinstance(cycles, Cycle):
+        return [cycles]
+    return list(cycles)
+
+
+class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
+    """Energy management of the paper's power-split HEV (Chen et al., section 2), one cycle per episode.
+
+    Backward-facing, 1 s steps: the cycle fixes speed and acceleration; the agent picks the engine
+    torque; the powertrain model (:mod:`workbench.powertrain`) gives the engine speed (on its optimal
+    operating line), MG1/MG2 torques and speeds, battery power and the next SOC (eq. (5)).
+
+    ## Observation: ``Box(-1, 1, (3,), float32)``, fixed bounds of eq. (8), clipped
+
+    | index | quantity | unit | physical range | normalisation |
+    |---|---|---|---|---|
+    | 0 | speed v[k] of the current sample | m/s | [0, 45] | 2 v / 45 - 1 |
+    | 1 | acceleration a[k] = v[k+1] - v[k] of the coming step | m/s^2 | [-5, 5] | a / 5 |
+    | 2 | battery SOC at the start of the step | - | [0, 1] | 2 SOC - 1 |
+
+    ## Action: ``Box(-1, 1, (1,), float32)``
+
+    | index | quantity | unit | mapping |
+    |---|---|---|---|
+    | 0 | requested engine torque | Nm | T = (action + 1) / 2 * 115, i.e. [-1, 1] -> [0, 115] (eq. (8)) |
+
+    Torque 0 is engine off. The request is projected onto the feasible set (MG1/MG2 limits, battery
+    power/current limits, SOC bounds; see :func:`workbench.powertrain.project_engine_torque`); ``info``
+    reports the requested and applied torque and the binding constraint.
+
+    ## Reward (eq. (7)), per 1 s step
+
+    | term | value | unit |
+    |---|---|---|
+    | ``reward_fuel`` | -fuel rate x 1 s | g |
+    | ``reward_soc`` | -lambda min(SOC_next - SOC_ref, 0)^2, lambda = ``soc_penalty_weight`` | g-equiv. |
+    | ``reward`` | ``reward_fuel + reward_soc`` | g-equiv. |
+
+    The penalty uses the SOC *after* the step (the state the action produced); SOC_ref = 0.65.
+
+    ## Episode
+
+    | | |
+    |---|---|
+    | start | a cycle of the set (``cycle_order``: ``sequential``, or ``sampled`` with the env's seed); |
+    |  | t = 0; SOC = ``initial_soc`` (default SOC_ref) |
+    | length | one step per cycle sample (``Cycle.duration_s``); the last step holds the last speed |
+    | end | ``terminated = True`` after the cycle's last step; never truncated |
+
+    ``reset(options=...)`` accepts ``cycle_index`` (int), ``cycle_id`` (str) and ``initial_soc``.
+
+    ## Info (every step)
+
+    The keys of :data:`INFO_KEYS`: ``t_s`` (s), ``speed_m_per_s`` and ``accel_m_per_s2`` (the sample),
+    ``soc``/``soc_next``, engine torque requested/applied (Nm), speed (rpm), power and loss (kW), fuel
+    power (kW), battery power/chemical power/loss (kW, positive discharging) and current (A), MG1/MG2
+    torque (Nm), speed (rpm), electrical power and loss (kW), wheel power demand, friction braking and
+    unmet traction (kW), ``fuel_rate_g_per_s``, ``fuel_g`` (this step), ``fuel_total_g`` (episode so
+    far), ``distance_m`` (episode so far), the reward terms, and the binding constraint (name and code).
+
+    ## Version history
+
+    - v0: initial version (issue 4).
+    """
+
+    metadata = {"render_modes": []}  # noqa: RUF012 (Gymnasium declares it an instance attribute)
+
+    def __init__(
+        self,
+        cycles: Cycle | Sequence[Cycle] | None = None,
+        config: EnvConfig | None = None,
+        powertrain: Powertrain | None = None,
+        maps_dir: str | Path | None = None,
+    ) -> None:
+        super().__init__()
+        self.config = config if config is not None else EnvConfig()
+        _check_config(self.config)
+        self.powertrain = (
+            powertrain if powertrain is not None else load_powertrain(self.config.preset, maps_dir)
+        )
+        self.pool = CyclePool(self.powertrain, _as_cycles(cycles), self.config)
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._cycle = 0
+        self._next_sequential = 0
+        self._t = 0
+        self._soc = self.config.initial_soc
+        self._fuel_total_g = 0.0
+        self._distance_m = 0.0
+        self._done = True
+
+    @property
+    def cycle(self) -> Cycle:
+        """The cycle of the current episode."""
+        return self.pool.cycles[self._cycle]
+
+    @property
+    def t_s(self) -> int:
+        """Steps taken in the current episode."""
+        return self._t
+
+    @property
+    def soc(self) -> float:
+        return self._soc
+
+    def _observation(self) -> npt.NDArray[np.float32]:
+        g = int(self.pool.offsets[self._cycle]) + min(self._t, int(self.pool.lengths[self._cycle]) - 1)
+        return normalise_observation(
+            np.asarray(self.pool.speed_m_per_s[g]),
+            np.asarray(self.pool.accel_m_per_s2[g]),
+            np.asarray(self._soc),
+        )
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
+        super().reset(seed=seed)
+        options = dict(options or {})
+        n = len(self.pool.cycles)
+        if "cycle_index" in options:
+            index = int(options.pop("cycle_index"))
+            if not 0 <= index < n:
+                raise ValueError(f"cycle_index {index} out of range: the env has {n} cycle(s)")
+        elif "cycle_id" in options:
+            cid = options.pop("cycle_id")
+            ids = [c.cycle_id for c in self.pool.cycles]
+            if cid not in ids:
+                raise ValueError(f"cycle_id {cid!r} is not in the env's cycles: {', '.join(ids)}")
+            index = ids.index(cid)
+        elif self.config.cycle_order == "sequential":
+            index = self._next_sequential % n
+            self._next_sequential += 1
+        else:
+            index = int(self.np_random.integers(n))
+        soc = float(options.pop("initial_soc", self.config.initial_soc))
+        if options:
+            raise ValueError(
+                f"unknown reset option(s) {sorted(options)}; valid: cycle_index, cycle_id, initial_soc"
+            )
+        _check_soc(self.powertrain, soc, "initial_soc")
+        self._cycle = index
+        self._t = 0
+        self._soc = soc
+        self._fuel_total_g = 0.0
+        self._distance_m = 0.0
+        self._done = False
+        return self._observation(), {"cycle_id": self.cycle.cycle_id, "soc": soc}
+
+    def step(
+        self, action: npt.ArrayLike
+    ) -> tuple[npt.NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
+        if self._done:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        torque = float(action_to_engine_torque_nm(np.asarray(action, dtype=np.float64).reshape(-1)[0]))
+        return self.step_torque(torque)
+
+    def step_torque(
+        self, engine_torque_nm: float
+    ) -> tuple[npt.NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        """Like :meth:`step` with the engine torque request in Nm instead of the normalised action."""
+        if self._done:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        g = int(self.pool.offsets[self._cycle]) + self._t
+        adv = self.pool.advance(np.int64(g), np.float64(self._soc), np.float64(engine_torque_nm))
+        r, terms = adv.result, adv.reward
+        v = float(self.pool.speed_m_per_s[g])
+        a = float(self.pool.accel_m_per_s2[g])
+        self._fuel_total_g += float(r.fuel_rate_g_per_s)
+        self._distance_m += float(self.pool.demand.speed_m_per_s[g])
+        info = step_info(self.cycle.cycle_id, self._t, v, a, r, terms, self._fuel_total_g, self._distance_m)
+        self._soc = float(r.soc_next)
+        self._t += 1
+        terminated = self._t >= self.cycle.duration_s
+        self._done = terminated
+        return self._observation(), float(terms.reward), terminated, False, info
+
+
+def _check_config(cfg: EnvConfig) -> None:
+    if cfg.soc_penalty_weight < 0:
+        raise ValueError(f"soc_penalty_weight must be >= 0, got {cfg.soc_penalty_weight}")
+    if not 0.0 <= cfg.soc_ref <= 1.0:
+        raise ValueError(f"soc_ref must be in [0, 1], got {cfg.soc_ref}")
+
+
+def _check_soc(pt: Powertrain, soc: float, name: str) -> None:
+    b = pt.params.battery
+    if not b.soc_min <= soc <= b.soc_max:
+        raise ValueError(
+            f"{name} = {soc} lies outside the {pt.name!r} preset's SOC bounds [{b.soc_min}, {b.soc_max}]"
+        )
+
+
+__all__ = [
+    "ACCEL_MAX_M_PER_S2",
+    "DEFAULT_CYCLE_ID",
+    "ENGINE_TORQUE_MAX_NM",
+    "INFO_KEYS",
+    "SPEED_MAX_M_PER_S",
+    "HybridEnergyEnv",
+    "step_info",
+]
