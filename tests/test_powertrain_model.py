@@ -15,6 +15,7 @@ from workbench.powertrain import (
     Powertrain,
     battery_power_bounds,
     cycle_demand,
+    feasible_cache,
     feasible_engine_torque,
     load_powertrain,
     nominal_feasible,
@@ -266,11 +267,19 @@ def test_nominal_cache_and_broadcasting_are_identical() -> None:
     cycle = Cycle.from_speed("b", speed)
     d = cycle_demand(PAPER, cycle.speed_m_per_s, cycle.accel_m_per_s2)
     nominal = nominal_feasible(PAPER, d)
+    cache = feasible_cache(PAPER, d)
     soc_grid = np.array([0.0, 1e-5, 0.3, 0.65, 0.99999, 1.0])[:, None]
     torque_grid = np.linspace(0.0, 115.0, 7)[None, :]
     for k in (0, 7, 23, 49):
         dk = d.take(k)
-        f_grid = feasible_engine_torque(PAPER, dk, soc_grid, nominal=nominal.take(k))
+        plain = feasible_engine_torque(PAPER, dk, soc_grid)
+        for cached in (
+            feasible_engine_torque(PAPER, dk, soc_grid, nominal=nominal.take(k)),
+            feasible_engine_torque(PAPER, dk, soc_grid, nominal=[c.take(k) for c in cache]),
+        ):
+            for name, x, y in zip(pm.Feasible._fields, cached, plain, strict=True):
+                np.testing.assert_array_equal(np.broadcast_to(x, np.shape(y)), y, err_msg=name)
+        f_grid = feasible_engine_torque(PAPER, dk, soc_grid, nominal=[c.take(k) for c in cache])
         grid = step(PAPER, dk, soc_grid, torque_grid, feasible=f_grid)
         for i in range(soc_grid.shape[0]):
             for j in range(torque_grid.shape[1]):

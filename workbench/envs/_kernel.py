@@ -23,8 +23,8 @@ from workbench.powertrain import (
     RewardTerms,
     StepResult,
     cycle_demand,
+    feasible_cache,
     feasible_engine_torque,
-    nominal_feasible,
     reward_terms,
     step,
 )
@@ -88,17 +88,21 @@ class CyclePool:
         self.speed_m_per_s = np.concatenate([c.speed_m_per_s for c in self.cycles])
         self.accel_m_per_s2 = np.concatenate([c.accel_m_per_s2 for c in self.cycles])
         demand = cycle_demand(pt, self.speed_m_per_s, self.accel_m_per_s2)
-        nominal = nominal_feasible(pt, demand)
-        self._demand_float, self._demand_bool, self._demand_layout = _pack(demand)
-        self._nominal_float, self._nominal_bool, self._nominal_layout = _pack(nominal)
+        caches = feasible_cache(pt, demand)
+        n_d, n_f = len(Demand._fields), len(Feasible._fields)
+        self._float, self._bool, self._layout = _pack([*demand, *caches[0], *caches[1], *caches[2]])
+        self._splits = (n_d, n_d + n_f, n_d + 2 * n_f)
         self.demand = demand
-        self.nominal = nominal
 
-    def demand_at(self, index: npt.NDArray[np.int64] | np.int64) -> tuple[Demand, Feasible]:
-        """Demand and nominal feasibility of the steps at global ``index`` (one gather per dtype)."""
-        d = _unpack(self._demand_float, self._demand_bool, self._demand_layout, index)
-        f = _unpack(self._nominal_float, self._nominal_bool, self._nominal_layout, index)
-        return Demand._make(d), Feasible._make(f)
+    def demand_at(self, index: npt.NDArray[np.int64] | np.int64) -> tuple[Demand, tuple[Feasible, ...]]:
+        """Demand and feasibility caches of the steps at global ``index`` (one gather per dtype)."""
+        values = _unpack(self._float, self._bool, self._layout, index)
+        a, b, c = self._splits
+        return Demand._make(values[:a]), (
+            Feasible._make(values[a:b]),
+            Feasible._make(values[b:c]),
+            Feasible._make(values[c:]),
+        )
 
     def advance(
         self,
@@ -120,13 +124,13 @@ _Layout = list[tuple[str, int, type]]
 
 
 def _pack(
-    nt: Demand | Feasible,
+    columns: Sequence[npt.ArrayLike],
 ) -> tuple[FloatArray, npt.NDArray[np.bool_], _Layout]:
-    """Stack a NamedTuple's 1-D fields into a float64 and a bool matrix; int8 fields go as float."""
+    """Stack 1-D columns into a float64 and a bool matrix; int8 columns go as float."""
     floats: list[FloatArray] = []
     bools: list[npt.NDArray[np.bool_]] = []
     layout: _Layout = []
-    for value in nt:
+    for value in columns:
         arr = np.asarray(value)
         if arr.dtype == np.bool_:
             layout.append(("b", len(bools), bool))
@@ -137,7 +141,7 @@ def _pack(
         else:
             layout.append(("f", len(floats), float))
             floats.append(arr.astype(np.float64))
-    n = np.asarray(nt[0]).shape[0]
+    n = np.asarray(columns[0]).shape[0]
     f_mat = np.stack(floats) if floats else np.zeros((0, n))
     b_mat = np.stack(bools) if bools else np.zeros((0, n), dtype=np.bool_)
     return np.ascontiguousarray(f_mat), np.ascontiguousarray(b_mat), layout

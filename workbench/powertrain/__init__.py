@@ -4,9 +4,9 @@ Usage::
 
     pt = load_powertrain("paper")                      # or "prius-nhw20"; maps from data/maps
     demand = cycle_demand(pt, cycle.speed_m_per_s, cycle.accel_m_per_s2)   # once per cycle
-    nominal = nominal_feasible(pt, demand)             # optional per-cycle cache
+    cache = feasible_cache(pt, demand)                 # optional per-cycle cache (3 Feasible)
     d_k = demand.take(k)                               # step k (or an index array for a batch)
-    f = feasible_engine_torque(pt, d_k, soc, nominal=nominal.take(k))    # interval [lo, hi], engine-off
+    f = feasible_engine_torque(pt, d_k, soc, [c.take(k) for c in cache])  # interval [lo, hi], engine-off
     r = step(pt, d_k, soc, engine_torque_nm, feasible=f)                 # StepResult (projects first)
     terms = reward_terms(r.fuel_rate_g_per_s, r.soc_next, soc_ref=0.65, weight=1000.0)  # eq. (7)
 
@@ -30,6 +30,7 @@ from workbench.powertrain.model import (
     cycle_demand,
     engine_fuel_rate_g_per_s,
     engine_ool,
+    feasible_cache,
     feasible_engine_torque,
     nominal_feasible,
     project_engine_torque,
@@ -59,6 +60,7 @@ __all__ = [
     "cycle_demand",
     "engine_fuel_rate_g_per_s",
     "engine_ool",
+    "feasible_cache",
     "feasible_engine_torque",
     "load_powertrain",
     "nominal_feasible",

@@ -46,6 +46,7 @@ power is within :data:`BATTERY_TOLERANCE_KW` of its limit.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple, TypeVar
 
 import numpy as np
@@ -61,7 +62,8 @@ IntArray = npt.NDArray[np.int8]
 DT_S = 1.0  # the paper's 1 s step
 RAD_PER_S_TO_RPM = 30.0 / np.pi
 BATTERY_TOLERANCE_KW = 1e-6  # battery power at a battery-limited bound is within this of the limit
-_SECANT_ITERATIONS = 6
+_SECANT_ITERATIONS = 5
+_SOC_SNAP = 1e-12  # SOC within this of a bound is set to the bound
 
 # Binding-constraint codes (int8): the constraint on which the applied torque sits after projection.
 NONE = 0  # the request was feasible and applied as is
@@ -483,8 +485,9 @@ def _feasible_for_bounds(
     t_mg2_lo = (ring_net - t2_max) / k_r
     t_mg2_hi = (ring_net + t2_max) / k_r
     t_mg1 = pt.mg1.min_envelope_torque_nm / k_s
-    t_a, g_a = _solve_battery_limited_torque(pt, d, ring_net, p_hi)
-    t_b, g_b = _solve_battery_limited_torque(pt, d, ring_net, p_lo)
+    targets = np.stack(np.broadcast_arrays(p_hi, p_lo, ring_net)[:2])  # both bounds in one solve
+    t_ab, g_ab = _solve_battery_limited_torque(pt, d, ring_net, targets)
+    t_a, t_b, g_a, g_b = t_ab[0], t_ab[1], g_ab[0], g_ab[1]
     t_a = np.where(g_a <= BATTERY_TOLERANCE_KW, t_a, np.inf)
     t_b = np.where(g_b >= -BATTERY_TOLERANCE_KW, t_b, -np.inf)
 
@@ -557,8 +560,23 @@ def nominal_feasible(pt: Powertrain, demand: Demand) -> Feasible:
     )
 
 
+def feasible_cache(pt: Powertrain, demand: Demand) -> tuple[Feasible, Feasible, Feasible]:
+    """Cycle-only caches for :func:`feasible_engine_torque`: at the nominal battery bounds and with the
+    SOC exactly at ``soc_max`` and at ``soc_min`` (where a charge-sustaining or random policy sits)."""
+    b = pt.params.battery
+    shape = np.shape(demand.ring_speed_rad_per_s)
+    pinned = []
+    for soc in (b.soc_max, b.soc_min):
+        p_lo, p_hi, lo_code, hi_code = battery_power_bounds(pt, np.full(shape, soc))
+        pinned.append(_feasible_for_bounds(pt, demand, p_lo, p_hi, lo_code, hi_code))
+    return nominal_feasible(pt, demand), pinned[0], pinned[1]
+
+
 def feasible_engine_torque(
-    pt: Powertrain, demand: Demand, soc: npt.ArrayLike, nominal: Feasible | None = None
+    pt: Powertrain,
+    demand: Demand,
+    soc: npt.ArrayLike,
+    nominal: Feasible | Sequence[Feasible] | None = None,
 ) -> Feasible:
     """Feasible engine torque for each (demand, SOC): engine-on interval ``[lo, hi]`` and engine-off flag.
 
@@ -568,20 +586,32 @@ def feasible_engine_torque(
     cut the interval where the battery power meets its limits (solved to :data:`BATTERY_TOLERANCE_KW`).
     See the module docstring for the braking split and :func:`project_engine_torque`.
 
-    ``nominal`` (from :func:`nominal_feasible` for the same demand) is a cache: states whose battery
-    bounds equal the nominal ones take it (identical values, the SOC enters only through the bounds),
+    ``nominal`` is an optional cache for the same demand: a :class:`Feasible` from
+    :func:`nominal_feasible` or the tuple of :func:`feasible_cache`. The SOC enters only through the
+    battery bounds, so states whose bounds equal a cache entry's take that entry (identical values);
     only the others are solved.
     """
     p_lo, p_hi, b_lo_code, b_hi_code = battery_power_bounds(pt, soc)
     if nominal is None:
         return _feasible_for_bounds(pt, demand, p_lo, p_hi, b_lo_code, b_hi_code)
-    is_nominal = (p_lo == nominal.battery_power_lo_kw) & (p_hi == nominal.battery_power_hi_kw)
-    if bool(np.all(is_nominal)):
-        return nominal
-    shape = np.broadcast_shapes(np.shape(is_nominal), np.shape(nominal.engine_on_ok))
-    if shape == ():
+    caches = [nominal] if isinstance(nominal, Feasible) else list(nominal)
+    hits: list[BoolArray] = []
+    for cache in caches:
+        hit = (p_lo == cache.battery_power_lo_kw) & (p_hi == cache.battery_power_hi_kw)
+        if not hits and bool(np.all(hit)):
+            return cache
+        hits.append(hit)
+    shape = np.broadcast_shapes(np.shape(hits[0]), np.shape(caches[0].engine_on_ok))
+    covered = np.logical_or.reduce(hits) if len(hits) > 1 else hits[0]
+    if shape == () and not bool(covered):
         return _feasible_for_bounds(pt, demand, p_lo, p_hi, b_lo_code, b_hi_code)
-    idx = np.nonzero(~np.broadcast_to(is_nominal, shape))
+    # Merge the cache entries (later entries first, so the first hit wins).
+    fields = [np.asarray(x) for x in caches[-1]]
+    for cache, hit in zip(caches[-2::-1], hits[-2::-1], strict=True):
+        fields = [np.where(hit, np.asarray(x), y) for x, y in zip(cache, fields, strict=True)]
+    if bool(np.all(covered)):
+        return Feasible._make(fields)
+    idx = np.nonzero(~np.broadcast_to(covered, shape))
     sub_d = Demand._make(np.broadcast_to(x, shape)[idx] for x in demand)
     solved = _feasible_for_bounds(
         pt,
@@ -591,12 +621,12 @@ def feasible_engine_torque(
         np.broadcast_to(b_lo_code, shape)[idx],
         np.broadcast_to(b_hi_code, shape)[idx],
     )
-    fields = []
-    for base, part in zip(nominal, solved, strict=True):
-        full = np.array(np.broadcast_to(np.asarray(base), shape))
-        full[idx] = part
-        fields.append(full)
-    return Feasible._make(fields)
+    out = []
+    for base, part in zip(fields, solved, strict=True):
+        full = np.array(np.broadcast_to(base, shape))
+        full[idx] = np.asarray(part)
+        out.append(full)
+    return Feasible._make(out)
 
 
 class Projection(NamedTuple):
@@ -682,6 +712,10 @@ def step(
     p_bat = p1 + p2
     current = battery_current_a(pt, p_bat)
     soc_next = soc_a - current * DT_S / bat.capacity_as  # eq. (3) with eq. (5)'s current
+    # A step that ends on a SOC bound lands on it up to rounding; snap it there exactly (<= 1e-12), so
+    # that the next step's battery bounds hit the cache of feasible_cache().
+    soc_next = np.where(np.abs(soc_next - bat.soc_max) <= _SOC_SNAP, bat.soc_max, soc_next)
+    soc_next = np.where(np.abs(soc_next - bat.soc_min) <= _SOC_SNAP, bat.soc_min, soc_next)
     friction_kw = (
         0.0 - 1e-3 * (f.friction_ring_torque_nm + np.minimum(residual, 0.0)) * w_r
     )  # 0.0 - : no -0.0
