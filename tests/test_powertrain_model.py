@@ -290,3 +290,8 @@ def test_nominal_cache_and_broadcasting_are_identical() -> None:
     cube = step(PAPER, d.reshape(-1, 1, 1), soc_grid[None], torque_grid[None])
     one = step(PAPER, d.take(7), 0.3, torque_grid[0, 3])
     np.testing.assert_array_equal(cube.soc_next[7, 2, 3], one.soc_next)
+    d3 = d.reshape(-1, 1, 1)
+    f3 = feasible_engine_torque(PAPER, d3, soc_grid[None], nominal=[c.reshape(-1, 1, 1) for c in cache])
+    cube_cached = step(PAPER, d3, soc_grid[None], torque_grid[None], feasible=f3)
+    for name, x, y in zip(pm.StepResult._fields, cube_cached, cube, strict=True):
+        np.testing.assert_array_equal(x, y, err_msg=name)

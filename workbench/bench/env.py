@@ -26,12 +26,18 @@ def _cycle() -> Cycle:
         return Cycle.from_speed("synthetic-1370", speed)
 
 
-def bench_single(cycle: Cycle, steps: int, seed: int = 0) -> float:
-    """Steps per second of one :class:`HybridEnergyEnv` (the env itself, no wrappers), random actions."""
+def _actions(shape: tuple[int, ...], constant: float | None, seed: int) -> np.ndarray:
+    if constant is not None:
+        return np.full(shape, constant, dtype=np.float32)
+    return np.random.default_rng(seed).uniform(-1.0, 1.0, shape).astype(np.float32)
+
+
+def bench_single(cycle: Cycle, steps: int, seed: int = 0, constant: float | None = None) -> float:
+    """Steps per second of one :class:`HybridEnergyEnv` (no wrappers); random or constant actions."""
     from workbench.envs import HybridEnergyEnv
 
     env = HybridEnergyEnv(cycle)
-    actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (steps, 1)).astype(np.float32)
+    actions = _actions((steps, 1), constant, seed)
     env.reset(seed=seed)
     start = time.perf_counter()
     for k in range(steps):
@@ -41,14 +47,16 @@ def bench_single(cycle: Cycle, steps: int, seed: int = 0) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def bench_batched(cycle: Cycle, num_envs: int, steps: int, seed: int = 0) -> float:
-    """Env-steps per second of :class:`BatchedHybridEnv` with ``num_envs`` envs, random actions."""
+def bench_batched(
+    cycle: Cycle, num_envs: int, steps: int, seed: int = 0, constant: float | None = None
+) -> float:
+    """Env-steps per second of :class:`BatchedHybridEnv` (``num_envs`` envs), random or constant actions."""
     from workbench.envs import BatchedHybridEnv
 
     env = BatchedHybridEnv.from_pool([cycle], num_envs)
     env.seed(seed)
     env.reset()
-    actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (steps, num_envs, 1)).astype(np.float32)
+    actions = _actions((steps, num_envs, 1), constant, seed)
     start = time.perf_counter()
     for k in range(steps):
         env.step(actions[k])
@@ -67,3 +75,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"single env:  {single:>12,.0f} steps/s      (target >= 20,000)")
     batched = bench_batched(cycle, args.num_envs, args.batched_steps)
     print(f"batched env: {batched:>12,.0f} env-steps/s  at N = {args.num_envs} (target >= 1,000,000)")
+    # Random actions charge the battery to SOC = 1 and keep it within one step of the bound, where the
+    # battery-limited torque bounds must be solved; a charge-sustaining policy stays in the cached regime.
+    print("for comparison, constant action -0.3 (SOC stays away from its bounds):")
+    single = bench_single(cycle, args.single_steps, constant=-0.3)
+    print(f"single env:  {single:>12,.0f} steps/s")
+    batched = bench_batched(cycle, args.num_envs, args.batched_steps, constant=-0.3)
+    print(f"batched env: {batched:>12,.0f} env-steps/s  at N = {args.num_envs}")

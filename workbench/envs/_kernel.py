@@ -1,9 +1,10 @@
 """The shared stepping kernel of the single and the batched env: a packed pool of cycles.
 
-Every cycle's cycle-only quantities (:class:`~workbench.powertrain.model.Demand` and the nominal
-:class:`~workbench.powertrain.model.Feasible` cache) are computed once and packed into one matrix per
-dtype, so a step of any number of envs is one gather plus the model calls. Both envs call the same
-:meth:`CyclePool.advance`, which calls :func:`workbench.powertrain.step`, so they are the same model.
+Every cycle's cycle-only quantities (:class:`~workbench.powertrain.model.Demand` and the three
+:class:`~workbench.powertrain.model.Feasible` caches of :func:`~workbench.powertrain.feasible_cache`)
+are computed once and packed into one matrix per dtype, so a step of any number of envs is one gather
+plus the model calls. Both envs call the same :meth:`CyclePool.advance`, which calls
+:func:`workbench.powertrain.step`, so they are the same model.
 """
 
 from __future__ import annotations
@@ -111,8 +112,8 @@ class CyclePool:
         torque_nm: FloatArray | np.float64,
     ) -> Advance:
         """Step the model at global ``index`` from ``soc`` with requested engine torque ``torque_nm``."""
-        d, nominal = self.demand_at(index)
-        f = feasible_engine_torque(self.pt, d, soc, nominal=nominal)
+        d, caches = self.demand_at(index)
+        f = feasible_engine_torque(self.pt, d, soc, nominal=caches)
         r = step(self.pt, d, soc, torque_nm, feasible=f)
         terms = reward_terms(
             r.fuel_rate_g_per_s, r.soc_next, self.config.soc_ref, self.config.soc_penalty_weight

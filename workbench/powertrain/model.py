@@ -40,8 +40,9 @@ engine-on interval); the applied torque always lies in it. If the set is empty (
 the powertrain can deliver or absorb) the engine runs at the highest torque its mechanical limits allow,
 MG2 and the battery go to their limits, and the remainder of the wheel demand is reported as
 ``unmet_power_kw`` (traction the vehicle could not deliver) or extra friction braking, with binding
-code ``INFEASIBLE``. Battery-limited bounds are solved by Newton's method; at the bound the battery
-power is within :data:`BATTERY_TOLERANCE_KW` of its limit.
+code ``INFEASIBLE``. Battery-limited bounds are solved by the secant method in engine power; at the
+bound the battery power is within :data:`BATTERY_TOLERANCE_KW` of its limit (typically 1e-12 kW).
+A SOC that ends within 1e-12 of a bound is set onto it.
 """
 
 from __future__ import annotations
@@ -144,6 +145,10 @@ class Feasible(NamedTuple):
     def take(self, index: int | slice | npt.NDArray[np.intp]) -> Feasible:
         """The entries of some steps, e.g. ``nominal.take(k)`` (fields indexed alike)."""
         return Feasible._make(np.asarray(field[index]) for field in self)
+
+    def reshape(self, *shape: int) -> Feasible:
+        """All fields reshaped, e.g. ``cache.reshape(-1, 1, 1)`` alongside ``demand.reshape(-1, 1, 1)``."""
+        return Feasible._make(np.reshape(field, shape) for field in self)
 
 
 class StepResult(NamedTuple):
