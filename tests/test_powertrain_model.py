@@ -59,10 +59,8 @@ def test_inertial_energy_equals_kinetic_energy_change() -> None:
     d = cycle_demand(PAPER, cycle.speed_m_per_s, cycle.accel_m_per_s2)
     inertial_j = np.sum(1325.0 * d.accel_m_per_s2 * d.speed_m_per_s)
     assert inertial_j == pytest.approx(0.5 * 1325.0 * (speed[-1] ** 2 - speed[0] ** 2), abs=1e-9)
-    moving = speed[1:-1]
     d2 = cycle_demand(PAPER, np.array([3.0, 12.0]), np.array([4.5, -3.0]))
-    np.testing.assert_allclose(d2.speed_m_per_s, [5.25, 10.5])
-    assert moving.size > 0
+    np.testing.assert_allclose(d2.speed_m_per_s, [5.25, 10.5])  # the step's mean speed v + a/2
 
 
 @pytest.mark.parametrize("power_kw", [-21.0, -5.0, 0.0, 3.0, 15.0, 20.0])

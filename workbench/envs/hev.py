@@ -156,6 +156,7 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
     |  | t = 0; SOC = ``initial_soc`` (default SOC_ref) |
     | length | one step per cycle sample (``Cycle.duration_s``); the last step holds the last speed |
     | end | ``terminated = True`` after the cycle's last step; never truncated |
+    | final observation | the last sample's v and a with the final SOC |
 
     ``reset(options=...)`` accepts ``cycle_index`` (int), ``cycle_id`` (str) and ``initial_soc``.
 
