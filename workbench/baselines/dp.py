@@ -1,0 +1,545 @@
+"""Dynamic programming: the global optimum of one known cycle, the yardstick of every other EMS.
+
+Backward DP (Bellman) over a uniform SOC grid x the requested-engine-torque grid of
+:mod:`workbench.baselines._actions`, with linear interpolation of the cost-to-go between SOC nodes.
+Infeasible torques never enter: each grid torque is replaced by its projection onto the model's
+feasible set (engine-off, the interval ``[lo, hi]``), exactly what the env applies.
+
+Objectives
+    ``reward``: the paper's cost, eq. (7): per step ``fuel_g + lambda min(soc_next - soc_ref, 0)^2``,
+    no terminal cost, so ``-cost`` is directly comparable with a PPO episode's total reward.
+    ``fuel``: fuel only, charge-sustaining: the terminal cost is 0 for ``soc_N >= soc_0`` and infinite
+    below (with surplus charge never free, the optimum ends within about a grid step of ``soc_0``).
+
+Fast path. With V_oc and r0 constant (eq. (5)), ``delta_soc`` of a torque does not depend on the SOC at
+nominal states (see :mod:`workbench.baselines._actions`), so on the uniform grid ``soc_i + delta_soc``
+is the grid shifted by a constant per torque: one integer offset and one weight per torque, the same
+for every node. The cost-to-go update is then a gather of shifted rows (no per-node interpolation
+search) in float32. The penalty of eq. (7) is added at the nodes and interpolated with it; the
+interpolation error of the quadratic, ``-lambda h^2 w (1 - w)`` per interval below ``soc_ref``, is
+subtracted exactly (``soc_ref`` is a grid node on the default grids). SOC nodes whose battery bounds are
+not nominal (within a step's charge of the SOC limits) are evaluated exactly with the model, reusing
+the table where the braking split is unchanged. If the property fails for a preset
+(:func:`~workbench.baselines._actions.soc_independent`), a general path evaluates the model at every
+node and step (correct, about 20x slower).
+
+The optimal trajectory is obtained by replaying the DP policy (argmin of stage cost + interpolated
+cost-to-go at the env's own SOC) closed-loop through the env: :func:`run_dp`. Both the DP's own cost and
+the replayed one are reported; they agree within :data:`REPLAY_TOLERANCE_PCT`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+import polars as pl
+from numpy.lib.stride_tricks import sliding_window_view
+
+from workbench.baselines._actions import (
+    ActionTable,
+    Controller,
+    _column,
+    build_action_table,
+    run_controller,
+    soc_independent,
+)
+from workbench.config import EnvConfig, WorkbenchConfig
+from workbench.cycles import Cycle
+from workbench.metrics import EmsMetrics, summarize
+from workbench.powertrain import Powertrain, feasible_engine_torque, load_powertrain, step
+
+FloatArray = npt.NDArray[np.float64]
+Objective = Literal["reward", "fuel"]
+OBJECTIVES: tuple[Objective, ...] = ("reward", "fuel")
+
+BIG = 1e30  # cost of an infeasible state (finite, so that 0 * BIG = 0 in the interpolation)
+INFEASIBLE_COST = 1e20  # costs above this are infeasible
+REPLAY_TOLERANCE_PCT = 0.2  # DP's own cost vs the env replay of its policy, default grid (measured)
+GRID_TOLERANCE_PCT = 0.5  # how far a policy through the env may beat the DP cost (grid error)
+
+
+@dataclasses.dataclass(frozen=True)
+class DpGrid:
+    """The DP grid: SOC step (fraction) and requested-torque step (Nm).
+
+    The SOC nodes are ``soc_min + i * soc_step`` over the preset's SOC bounds; choose a step that
+    divides ``soc_max - soc_min`` and puts ``soc_ref`` and the initial SOC on nodes (0.001 does, for
+    both presets and the defaults 0.65).
+    """
+
+    soc_step: float = 0.001
+    torque_step_nm: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.soc_step <= 0.1:
+            raise ValueError(f"soc_step must be in (0, 0.1], got {self.soc_step}")
+        if not self.torque_step_nm > 0.0:
+            raise ValueError(f"torque_step_nm must be > 0, got {self.torque_step_nm}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DpSolution:
+    """The cost-to-go of one cycle and what is needed to act on it.
+
+    ``cost_to_go[k, i]``: optimal cost from node ``i`` at the start of step ``k`` (``k = n_steps`` is
+    the terminal cost); ``cost``: the DP's own optimal cost from the initial SOC.
+    """
+
+    table: ActionTable
+    grid: DpGrid
+    objective: Objective
+    env: EnvConfig
+    soc_nodes: FloatArray
+    cost_to_go: npt.NDArray[np.float32]
+    cost: float
+    fast_path: bool
+    solve_s: float
+
+    def stage_and_future(self, k: int, soc: float) -> tuple[FloatArray, FloatArray]:
+        """(requests Nm, stage cost + interpolated cost-to-go) of every candidate at step ``k``."""
+        requests, fuel_g, soc_next = self.table.evaluate(k, soc)
+        nodes = self.soc_nodes
+        soc_next = np.where(np.abs(soc_next - nodes[-1]) < 1e-12, nodes[-1], soc_next)
+        soc_next = np.where(np.abs(soc_next - nodes[0]) < 1e-12, nodes[0], soc_next)
+        future = np.interp(soc_next, nodes, self.cost_to_go[k + 1].astype(np.float64), left=BIG, right=BIG)
+        return requests, fuel_g + _penalty(self.objective, self.env, soc_next) + future
+
+    def controller(self) -> Controller:
+        """The DP policy: at (step, SOC) the torque minimising stage cost + interpolated cost-to-go."""
+
+        def act(k: int, soc: float) -> float:
+            requests, q = self.stage_and_future(k, soc)
+            return float(requests[int(np.argmin(q))])
+
+        return act
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DpResult:
+    """DP solution, the env replay of its policy, and the replay's metrics.
+
+    ``dp_cost`` is the DP's own arithmetic; ``replayed_cost`` is the same objective from the env's
+    trajectory (``-total_reward`` for ``reward``, ``fuel_g`` for ``fuel``).
+    """
+
+    solution: DpSolution
+    trajectory: pl.DataFrame
+    metrics: EmsMetrics
+    dp_cost: float
+    replayed_cost: float
+
+
+def _penalty(objective: Objective, env: EnvConfig, soc_next: npt.ArrayLike) -> FloatArray:
+    """Eq. (7)'s SOC term ``lambda min(soc_next - soc_ref, 0)^2`` (zero for the fuel objective)."""
+    s = np.asarray(soc_next, dtype=np.float64)
+    if objective == "fuel":
+        return np.zeros_like(s)
+    delta = np.minimum(s - env.soc_ref, 0.0)  # eq. (7)
+    return np.asarray(env.soc_penalty_weight * delta * delta)
+
+
+def soc_nodes(pt: Powertrain, soc_step: float) -> FloatArray:
+    """``soc_min + i * soc_step`` for all nodes within the preset's SOC bounds."""
+    b = pt.params.battery
+    n = math.floor((b.soc_max - b.soc_min) / soc_step + 1e-9) + 1
+    return b.soc_min + np.arange(n, dtype=np.float64) * soc_step
+
+
+def _on_node(nodes: FloatArray, soc: float, step: float) -> int | None:
+    pos = (soc - nodes[0]) / step
+    i = round(pos)
+    return i if abs(pos - i) < 1e-6 and 0 <= i < nodes.size else None
+
+
+def _check_objective(objective: str) -> Objective:
+    if objective not in OBJECTIVES:
+        raise ValueError(f"unknown DP objective {objective!r}; choose one of {', '.join(OBJECTIVES)}")
+    return objective
+
+
+def solve(
+    cycle: Cycle,
+    env: EnvConfig | None = None,
+    grid: DpGrid | None = None,
+    objective: Objective = "reward",
+    pt: Powertrain | None = None,
+    force_general: bool = False,
+) -> DpSolution:
+    """Backward DP over ``cycle`` (see the module docstring); ``force_general`` skips the fast path."""
+    env = env or EnvConfig()
+    grid = grid or DpGrid()
+    objective = _check_objective(objective)
+    pt = pt or load_powertrain(env.preset)
+    t0 = time.perf_counter()
+    table = build_action_table(pt, cycle, grid.torque_step_nm)
+    nodes = soc_nodes(pt, grid.soc_step)
+    b = pt.params.battery
+    if not b.soc_min <= env.initial_soc <= b.soc_max:
+        raise ValueError(
+            f"initial_soc {env.initial_soc} is outside the preset's bounds [{b.soc_min}, {b.soc_max}]"
+        )
+    terminal = np.zeros(nodes.size, dtype=np.float32)
+    if objective == "fuel":  # charge-sustaining: soc_N >= soc_0
+        terminal[nodes < env.initial_soc - 1e-9] = BIG
+    probe = table.soc_nominal_lo + 0.25 * (table.soc_nominal_hi - table.soc_nominal_lo)
+    fast = not force_general and soc_independent(table, probe)
+    if fast:
+        v = _backward_fast(table, nodes, grid.soc_step, objective, env, terminal)
+    else:
+        v = _backward_general(table, nodes, grid.soc_step, objective, env, terminal)
+    cost = float(np.interp(env.initial_soc, nodes, v[0].astype(np.float64)))
+    return DpSolution(
+        table=table,
+        grid=grid,
+        objective=objective,
+        env=env,
+        soc_nodes=nodes,
+        cost_to_go=v,
+        cost=cost,
+        fast_path=fast,
+        solve_s=time.perf_counter() - t0,
+    )
+
+
+def _candidates(table: ActionTable) -> npt.NDArray[np.bool_]:
+    """Mask of the distinct outcomes per step (equal outcomes are adjacent: the projection is monotone)."""
+    keep = np.ones(table.fuel_g.shape, dtype=np.bool_)
+    keep[:, 1:] = (table.fuel_g[:, 1:] != table.fuel_g[:, :-1]) | (
+        table.delta_soc[:, 1:] != table.delta_soc[:, :-1]
+    )
+    return keep
+
+
+def _interp_index(
+    soc_next: FloatArray, nodes: FloatArray, h: float
+) -> tuple[npt.NDArray[np.intp], FloatArray, npt.NDArray[np.bool_]]:
+    """Lower node index, weight and in-grid flag of ``soc_next`` on the uniform grid."""
+    pos = (soc_next - nodes[0]) / h
+    n = nodes.size
+    pos = np.where(np.abs(pos - (n - 1)) < 1e-7, n - 1, np.where(np.abs(pos) < 1e-7, 0.0, pos))
+    inside = (pos >= 0.0) & (pos <= n - 1)
+    m = np.clip(np.floor(pos), 0, n - 2).astype(np.intp)
+    return m, np.clip(pos - m, 0.0, 1.0), inside
+
+
+def _special_tables(
+    table: ActionTable,
+    nodes: FloatArray,
+    special: npt.NDArray[np.intp],
+    h: float,
+    objective: Objective,
+    env: EnvConfig,
+) -> tuple[FloatArray, npt.NDArray[np.intp], FloatArray]:
+    """Exact (stage cost, lower index, weight) of every candidate at the non-nominal nodes, all steps.
+
+    Shapes ``(n_steps, n_special, n_torque + 2)``: the table's outcomes where the node's feasible set
+    admits them and the braking split equals the nominal one (then the outcome of an applied torque is
+    the same), the node's own interval ends, and a full model evaluation where the split differs.
+    Infeasible entries cost :data:`BIG`.
+    """
+    pt, nominal = table.pt, table.nominal
+    socs = nodes[special]
+    n_steps, n_torque = table.applied_nm.shape
+    d2 = table.demand.reshape(-1, 1)
+    f = feasible_engine_torque(pt, d2, socs[None, :], nominal=_column(nominal))
+    same = f.friction_ring_torque_nm == np.asarray(nominal.friction_ring_torque_nm)[:, None]
+    app = table.applied_nm[:, None, :]
+    on = table.engine_on[:, None, :]
+    lo = f.engine_on_lo_nm[..., None]
+    hi = f.engine_on_hi_nm[..., None]
+    on_ok = f.engine_on_ok[..., None]
+    off_ok = f.engine_off_ok[..., None]
+    valid_on = on & on_ok & (app >= lo) & (app <= hi) & ((app > 0.0) | ~off_ok)
+    valid = same[..., None] & (valid_on | (~on & off_ok))
+    fuel = np.where(valid, table.fuel_g[:, None, :], np.nan)
+    soc_next = socs[None, :, None] + table.delta_soc[:, None, :]
+    # The node's own interval ends (also covers "nothing feasible": both requests give the relaxed torque).
+    ends = np.stack(
+        [
+            np.nan_to_num(f.engine_on_lo_nm, nan=0.0),
+            np.nan_to_num(f.engine_on_hi_nm, nan=pt.engine_max_torque_nm),
+        ],
+        axis=-1,
+    )
+    f3 = _column(f)
+    r_end = step(pt, table.demand.reshape(-1, 1, 1), socs[None, :, None], ends, feasible=f3)
+    # Full evaluation where the braking split differs from the nominal one.
+    ks, js = np.nonzero(~same)
+    if ks.size:
+        sub_d = table.demand.take(ks).reshape(-1, 1)
+        sub_f = feasible_engine_torque(pt, sub_d, socs[js][:, None])
+        r_full = step(pt, sub_d, socs[js][:, None], table.requested_nm[None, :], feasible=sub_f)
+        fuel[ks, js, :] = r_full.fuel_rate_g_per_s
+        soc_next[ks, js, :] = r_full.soc_next
+    fuel = np.concatenate([fuel, r_end.fuel_rate_g_per_s], axis=-1)
+    soc_next = np.concatenate([soc_next, r_end.soc_next], axis=-1)
+    m, w, inside = _interp_index(soc_next, nodes, h)
+    cost = fuel + _penalty(objective, env, soc_next)
+    cost = np.where(np.isfinite(cost) & inside, cost, BIG)
+    assert cost.shape == (n_steps, socs.size, n_torque + 2)
+    return cost, m, w
+
+
+def _backward_fast(
+    table: ActionTable,
+    nodes: FloatArray,
+    h: float,
+    objective: Objective,
+    env: EnvConfig,
+    terminal: npt.NDArray[np.float32],
+) -> npt.NDArray[np.float32]:
+    """The shifted-row backward recursion (module docstring); returns the cost-to-go, float32."""
+    n_steps = table.n_steps
+    n = nodes.size
+    keep = _candidates(table)
+    pos = table.delta_soc / h
+    offset = np.floor(pos).astype(np.intp)
+    weight = (pos - offset).astype(np.float32)
+    pad = int(np.max(np.abs(offset[keep]))) + 2
+    fuel32 = table.fuel_g.astype(np.float32)
+    reward = objective == "reward"
+    i_ref = _on_node(nodes, env.soc_ref, h) if reward else None
+    lam = env.soc_penalty_weight
+    pen_nodes = _penalty(objective, env, nodes).astype(np.float32)
+    # Exact correction of the interpolated quadratic (module docstring): per candidate, on node columns
+    # whose interval lies below soc_ref, i.e. i < i_ref - offset.
+    corr = (lam * h * h * weight * (1.0 - weight)).astype(np.float32) if reward else None
+    special = np.flatnonzero(~table.is_nominal(nodes))
+    sp_cost, sp_m, sp_w = (
+        _special_tables(table, nodes, special, h, objective, env)
+        if special.size
+        else (
+            np.empty((n_steps, 0, 0)),
+            np.empty((n_steps, 0, 0), dtype=np.intp),
+            np.empty((n_steps, 0, 0)),
+        )
+    )
+
+    v = np.empty((n_steps + 1, n), dtype=np.float32)
+    v[n_steps] = terminal
+    w_pad = np.full(n + 2 * pad + 1, BIG, dtype=np.float32)
+    d_pad = np.empty(n + 2 * pad, dtype=np.float32)
+    win_w = sliding_window_view(w_pad[:-1], n)
+    win_d = sliding_window_view(d_pad, n)
+    cols = np.arange(n)
+    for k in range(n_steps - 1, -1, -1):
+        v_next = v[k + 1]
+        np.add(v_next, pen_nodes, out=w_pad[pad : pad + n])
+        np.subtract(w_pad[1:], w_pad[:-1], out=d_pad)
+        sel = keep[k]
+        rows = pad + offset[k, sel]
+        wk = weight[k, sel]
+        q = win_w[rows]
+        dq = win_d[rows]
+        dq *= wk[:, None]
+        q += dq
+        q += fuel32[k, sel][:, None]
+        if corr is not None:
+            if i_ref is None:  # soc_ref off the grid: exact penalty on the shifted grid instead
+                soc_next = nodes[None, :] + table.delta_soc[k, sel][:, None]
+                q += (_penalty(objective, env, soc_next) - np.interp(soc_next, nodes, pen_nodes)).astype(
+                    np.float32
+                )
+            else:
+                length = np.clip(i_ref - offset[k, sel], 0, n)
+                ck = corr[k, sel]
+                lo_len, hi_len = int(length.min()), int(length.max())
+                q[:, :lo_len] -= ck[:, None]
+                if hi_len > lo_len:
+                    band = cols[None, lo_len:hi_len] < length[:, None]
+                    q[:, lo_len:hi_len] -= ck[:, None] * band
+        vk = q.min(axis=0)
+        if special.size:
+            vn = v_next.astype(np.float64)
+            m, wgt = sp_m[k], sp_w[k]
+            qs = sp_cost[k] + vn[m] + wgt * (vn[m + 1] - vn[m])
+            vk[special] = qs.min(axis=-1)
+        np.minimum(vk, BIG, out=vk)
+        v[k] = vk
+    return v
+
+
+def _backward_general(
+    table: ActionTable,
+    nodes: FloatArray,
+    h: float,
+    objective: Objective,
+    env: EnvConfig,
+    terminal: npt.NDArray[np.float32],
+) -> npt.NDArray[np.float32]:
+    """The model at every (node, torque) and step, exact interpolation: for presets without the property."""
+    pt = table.pt
+    n_steps = table.n_steps
+    v = np.empty((n_steps + 1, nodes.size), dtype=np.float32)
+    v[n_steps] = terminal
+    socs = nodes[:, None]
+    for k in range(n_steps - 1, -1, -1):
+        d = table.demand.take(k)
+        f = feasible_engine_torque(pt, d, socs, nominal=table.nominal.take(k))
+        ends = np.stack(
+            [
+                np.nan_to_num(f.engine_on_lo_nm, nan=0.0),
+                np.nan_to_num(f.engine_on_hi_nm, nan=pt.engine_max_torque_nm),
+            ],
+            axis=-1,
+        )[:, 0, :]
+        requests = np.concatenate(
+            [np.broadcast_to(table.requested_nm, (nodes.size, table.requested_nm.size)), ends], 1
+        )
+        r = step(pt, d, socs, requests, feasible=f)
+        m, w, inside = _interp_index(r.soc_next, nodes, h)
+        vn = v[k + 1].astype(np.float64)
+        q = r.fuel_rate_g_per_s + _penalty(objective, env, r.soc_next) + vn[m] + w * (vn[m + 1] - vn[m])
+        q = np.where(inside, q, BIG)
+        v[k] = np.minimum(q.min(axis=1), BIG)
+    return v
+
+
+def replayed_cost(objective: Objective, trajectory: pl.DataFrame) -> float:
+    """The objective of a trajectory as the env computed it (``-total_reward`` or ``fuel_g``)."""
+    if objective == "reward":
+        return -float(trajectory["reward"].sum())
+    return float(trajectory["fuel_g"].sum())
+
+
+def run_dp(
+    cycle: Cycle,
+    env: EnvConfig | None = None,
+    grid: DpGrid | None = None,
+    objective: Objective = "reward",
+    pt: Powertrain | None = None,
+) -> DpResult:
+    """Solve the DP and replay its policy closed-loop through the env (the reported trajectory)."""
+    env = env or EnvConfig()
+    pt = pt or load_powertrain(env.preset)
+    sol = solve(cycle, env, grid, objective, pt)
+    trajectory = run_controller(cycle, sol.controller(), env, pt)
+    b = pt.params.battery
+    metrics = summarize(trajectory, b.capacity_ah, b.open_circuit_voltage_v)
+    return DpResult(sol, trajectory, metrics, sol.cost, replayed_cost(sol.objective, trajectory))
+
+
+# --------------------------------------------------------------------------------------------------
+# The cached DP reference for other modules (PPO evaluation, studies, figures)
+# --------------------------------------------------------------------------------------------------
+
+_CODE_FILES = (
+    "workbench/baselines/dp.py",
+    "workbench/baselines/_actions.py",
+    "workbench/metrics.py",
+)
+_CODE_DIRS = ("workbench/powertrain", "workbench/envs")
+
+
+def code_version() -> str:
+    """Short hash of the code and maps a DP result depends on (the cache key's code part)."""
+    from workbench.paths import maps_dir, project_root
+
+    root = project_root()
+    h = hashlib.sha256()
+    files = [root / p for p in _CODE_FILES]
+    for folder in _CODE_DIRS:
+        files.extend(sorted((root / folder).glob("*.py")))
+    files.extend(sorted(maps_dir().glob("*.csv")))
+    for path in files:
+        if path.is_file():
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    """``data/cache/dp/`` (git-ignored)."""
+    from workbench.paths import data_dir
+
+    return data_dir() / "cache" / "dp"
+
+
+def cache_key(cycle: Cycle, env: EnvConfig, grid: DpGrid, objective: Objective) -> str:
+    """Key of a DP result: cycle content, preset and env config, grid, objective, code version."""
+    payload = {
+        "cycle": cycle.content_hash(),
+        "cycle_id": cycle.cycle_id,
+        "env": dataclasses.asdict(env),
+        "grid": dataclasses.asdict(grid),
+        "objective": objective,
+        "code": code_version(),
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:24]
+
+
+def _resolve(cycle_or_id: Cycle | str, cfg: WorkbenchConfig | EnvConfig) -> tuple[Cycle, EnvConfig]:
+    env = cfg if isinstance(cfg, EnvConfig) else cfg.env
+    if isinstance(cycle_or_id, Cycle):
+        return cycle_or_id, env
+    from workbench.data import load_cycle
+
+    dataset = cfg.data.dataset if isinstance(cfg, WorkbenchConfig) else "cmap"
+    return load_cycle(cycle_or_id, dataset), env
+
+
+def _cached(
+    cycle_or_id: Cycle | str, cfg: WorkbenchConfig | EnvConfig, objective: str, grid: DpGrid | None
+) -> tuple[dict[str, float], Path]:
+    objective = _check_objective(objective)
+    grid = grid or DpGrid()
+    cycle, env = _resolve(cycle_or_id, cfg)
+    key = cache_key(cycle, env, grid, objective)
+    folder = cache_dir()
+    meta_path, traj_path = folder / f"{key}.json", folder / f"{key}.parquet"
+    if meta_path.is_file() and traj_path.is_file():
+        record = json.loads(meta_path.read_text())
+        return {k: float(v) for k, v in record["metrics"].items()}, traj_path
+    result = run_dp(cycle, env, grid, objective)
+    folder.mkdir(parents=True, exist_ok=True)
+    metrics = {k: float(v) for k, v in result.metrics.to_dict().items()}
+    tmp = traj_path.with_suffix(".parquet.tmp")
+    result.trajectory.write_parquet(tmp)
+    tmp.replace(traj_path)
+    record = {
+        "cycle_id": cycle.cycle_id,
+        "objective": objective,
+        "grid": dataclasses.asdict(grid),
+        "env": dataclasses.asdict(env),
+        "dp_cost": result.dp_cost,
+        "replayed_cost": result.replayed_cost,
+        "metrics": metrics,
+    }
+    tmp_meta = meta_path.with_suffix(".json.tmp")
+    tmp_meta.write_text(json.dumps(record, indent=2))
+    tmp_meta.replace(meta_path)
+    return metrics, traj_path
+
+
+def dp_reference(
+    cycle_or_id: Cycle | str,
+    cfg: WorkbenchConfig | EnvConfig,
+    objective: str = "reward",
+    grid: DpGrid | None = None,
+) -> dict[str, float]:
+    """The DP optimum's :class:`~workbench.metrics.EmsMetrics` (as a dict) on a cycle, cached on disk.
+
+    Cached under ``data/cache/dp/`` keyed by the cycle's content hash, the env config (preset
+    included), the grid, the objective and :func:`code_version`; the first call solves and replays
+    (about 1-3 s per cycle), later ones read a file. ``cfg`` may be a whole :class:`WorkbenchConfig` (its
+    ``data.dataset`` resolves cycle ids) or just the :class:`EnvConfig` a model was trained with.
+    """
+    return _cached(cycle_or_id, cfg, objective, grid)[0]
+
+
+def dp_trajectory(
+    cycle_or_id: Cycle | str,
+    cfg: WorkbenchConfig | EnvConfig,
+    objective: str = "reward",
+    grid: DpGrid | None = None,
+) -> pl.DataFrame:
+    """The DP optimum's per-second env trajectory on a cycle (cached like :func:`dp_reference`)."""
+    return pl.read_parquet(_cached(cycle_or_id, cfg, objective, grid)[1])
