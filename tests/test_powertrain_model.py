@@ -293,3 +293,19 @@ def test_nominal_cache_and_broadcasting_are_identical() -> None:
     cube_cached = step(PAPER, d3, soc_grid[None], torque_grid[None], feasible=f3)
     for name, x, y in zip(pm.StepResult._fields, cube_cached, cube, strict=True):
         np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+def test_feasible_does_not_depend_on_the_batch() -> None:
+    """The solver's iterations of a state depend on that state only: batch = one by one, bit for bit."""
+    rng = np.random.default_rng(8)
+    n = 150
+    v = rng.uniform(0.0, 40.0, n)
+    a = np.maximum(rng.uniform(-3.0, 3.0, n), -v)
+    soc = np.where(rng.random(n) < 0.5, rng.uniform(0.0, 1.0, n), 1.0 - rng.uniform(0.0, 0.004, n))
+    d = cycle_demand(PRIUS, v, a)
+    soc = 0.4 + 0.4 * soc
+    batch = feasible_engine_torque(PRIUS, d, soc)
+    for k in range(0, n, 7):
+        one = feasible_engine_torque(PRIUS, d.take(k), soc[k])
+        for name, x, y in zip(pm.Feasible._fields, batch, one, strict=True):
+            np.testing.assert_array_equal(np.asarray(x)[k], y, err_msg=name)

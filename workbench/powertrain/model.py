@@ -63,7 +63,9 @@ IntArray = npt.NDArray[np.int8]
 DT_S = 1.0  # the paper's 1 s step
 RAD_PER_S_TO_RPM = 30.0 / np.pi
 BATTERY_TOLERANCE_KW = 1e-6  # battery power at a battery-limited bound is within this of the limit
-_SECANT_ITERATIONS = 5
+_SECANT_ITERATIONS = 3  # always done; most states are solved to 1e-9 kW by then
+_SECANT_MAX_ITERATIONS = 12  # then more only while some point is unsolved
+_SECANT_TOLERANCE_KW = 1e-9
 _SOC_SNAP = 1e-12  # SOC within this of a bound is set to the bound
 
 # Binding-constraint codes (int8): the constraint on which the applied torque sits after projection.
@@ -447,13 +449,21 @@ def _solve_battery_limited_torque(
     _, g0 = residual(x0)
     x1 = np.clip(x0 + g0, 0.0, p_top)
     t1, g1 = residual(x1)
-    for _ in range(_SECANT_ITERATIONS):
+    for i in range(_SECANT_MAX_ITERATIONS):
         dx = x1 - x0
         dg = g1 - g0
         ok = dx * dg < 0.0  # a falling secant; otherwise use slope -1
         slope = np.where(ok, dg / np.where(ok, dx, 1.0), -1.0)
+        x_new = np.clip(x1 - g1 / slope, 0.0, p_top)
+        if i >= _SECANT_ITERATIONS:
+            # Rarely needed: only interior points not yet solved move on. Each point's iterations
+            # depend on its own values only, so a result does not depend on the batch it is in.
+            unsolved = (np.abs(g1) > _SECANT_TOLERANCE_KW) & (x1 > 0.0) & (x1 < p_top)
+            if not bool(np.any(unsolved)):
+                break
+            x_new = np.where(unsolved, x_new, x1)
         x0, g0 = x1, g1
-        x1 = np.clip(x1 - g1 / slope, 0.0, p_top)
+        x1 = x_new
         t1, g1 = residual(x1)
     return t1, g1
 
