@@ -244,8 +244,19 @@ def _total_timesteps(
     return per_env * cfg.n_envs, episodes
 
 
+def probe_observations() -> np.ndarray[Any, np.dtype[np.float32]]:
+    """A fixed grid of normalised observations (speed x acceleration x SOC) to fingerprint a policy."""
+    grid = np.array(np.meshgrid([-1.0, -0.5, 0.0, 0.5], [-0.4, 0.0, 0.4], [-0.2, 0.3, 0.8]))
+    return grid.reshape(3, -1).T.astype(np.float32)
+
+
 def _spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: PPO) -> dict[str, Any]:
-    """The JSON logged next to the model: what is needed to rebuild its env and reuse it."""
+    """The JSON logged next to the model: what is needed to rebuild its env and reuse it.
+
+    ``probe`` holds the deterministic actions of the in-memory model on :func:`probe_observations`, so a
+    reloaded model can be checked to act identically.
+    """
+    probe_actions, _ = model.predict(probe_observations(), deterministic=True)
     return {
         "format": SPEC_FORMAT,
         "algorithm": "PPO",
@@ -259,6 +270,7 @@ def _spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: PPO) 
         "observation_space": repr(model.observation_space),
         "action_space": repr(model.action_space),
         "num_timesteps": int(model.num_timesteps),
+        "probe": {"actions": np.asarray(probe_actions, dtype=np.float64).ravel().tolist()},
     }
 
 

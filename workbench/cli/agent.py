@@ -123,8 +123,8 @@ def transfer_cmd(
 ) -> None:
     """Train a student on a target cycle from an expert (or from scratch, for the comparison).
 
-    Without --config/--set and with --from, the expert's ppo and env configuration is used, so the
-    hyperparameters stay the same (section 3.3).
+    With --from and without --config or a --set of ppo.*/env.*, the expert's ppo and env
+    configuration is used, so the hyperparameters stay the same (section 3.3).
     """
     if not cycle:
         fail("--cycle TDC is required", code=2)
@@ -137,7 +137,7 @@ def transfer_cmd(
 
     mode: Literal["expert", "scratch", "hidden"] = init  # type: ignore[assignment]
     try:
-        if from_run is not None and config is None and not set_:
+        if from_run is not None and config is None and not _overrides_model(set_):
             cfg = agents.run_config(from_run, cfg)
         result = agents.transfer(
             cfg, from_run, cycle, episodes=episodes, seed=seed, init=mode, run_name=run_name
@@ -146,6 +146,11 @@ def transfer_cmd(
         fail(str(exc), code=2)
         return
     _report(result, as_json, f"transfer ({init}) on {cycle}")
+
+
+def _overrides_model(overrides: list[str] | None) -> bool:
+    """Whether ``--set`` values touch the ``ppo`` or ``env`` sections."""
+    return any(o.strip().startswith(("ppo.", "env.")) for o in overrides or [])
 
 
 def evaluate_cmd(

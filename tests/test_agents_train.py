@@ -1,0 +1,228 @@
+"""PPO training through the batched env, tracked in a real temporary MLflow store (tiny networks).
+
+Also the helpers the other ``test_agents_*`` modules import: the tiny config and short synthetic cycles.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+
+from workbench import agents
+from workbench.agents.ppo import probe_observations
+from workbench.config import WorkbenchConfig, load_config
+from workbench.cycles import Cycle
+from workbench.data import Split
+from workbench.envs import rollout
+from workbench.metrics import summarize
+
+TINY = (
+    "ppo.net_arch=16,16",
+    "ppo.n_envs=2",
+    "ppo.n_steps=64",
+    "ppo.batch_size=32",
+    "ppo.n_epochs=4",
+)
+
+
+def tiny_config(store: Path, *overrides: str) -> WorkbenchConfig:
+    """The paper's hyperparameters on tiny networks and rollouts, tracked in ``store``/mlflow.db."""
+    uri = f"sqlite:///{store / 'mlflow.db'}"
+    return load_config(
+        None, [f"tracking.mlflow_uri={uri}", "tracking.experiment=agents-test", *TINY, *overrides]
+    )
+
+
+def creep_cycle(cycle_id: str = "synthetic-creep", duration_s: int = 120, peak_m_per_s: float = 3.0) -> Cycle:
+    """A short stop-and-creep trace: little traction power, so burning fuel is mostly waste."""
+    t = np.arange(duration_s)
+    v = peak_m_per_s * np.sin(np.pi * t / (duration_s / 2)) ** 2
+    v[-1] = 0.0
+    return Cycle.from_speed(cycle_id, v)
+
+
+def urban_cycle(cycle_id: str = "synthetic-urban") -> Cycle:
+    """Two short urban trips (accelerate, cruise, brake, stop), 120 s."""
+    v = np.concatenate(
+        [
+            np.linspace(0, 12, 13),
+            np.full(40, 12.0),
+            np.linspace(12, 0, 13),
+            np.zeros(5),
+            np.linspace(0, 8, 9),
+            np.full(30, 8.0),
+            np.linspace(8, 0, 9),
+            np.zeros(1),
+        ]
+    )
+    return Cycle.from_speed(cycle_id, v)
+
+
+SPLIT = Split(
+    split_id="test-split-0",
+    source_ids=("synthetic-creep",),
+    target_ids=("synthetic-urban",),
+    n_source=1,
+    include_targets=False,
+    seed=0,
+)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("agents-train")
+
+
+@pytest.fixture(scope="module")
+def cfg(store: Path) -> WorkbenchConfig:
+    return tiny_config(store)
+
+
+@pytest.fixture(scope="module")
+def trained(cfg: WorkbenchConfig) -> agents.TrainResult:
+    return agents.train(
+        cfg, [creep_cycle()], seed=0, steps=512, split=SPLIT, tags={"workbench.study": "unit"}
+    )
+
+
+def _client(cfg: WorkbenchConfig) -> MlflowClient:
+    return MlflowClient(cfg.tracking.mlflow_uri)
+
+
+def test_training_logs_params_metrics_and_model(cfg: WorkbenchConfig, trained: agents.TrainResult) -> None:
+    assert trained.status == "FINISHED" and trained.failure_reason is None
+    client = _client(cfg)
+    run = client.get_run(trained.run_id)
+    assert run.info.status == "FINISHED"
+    params = run.data.params
+    assert params["cfg.ppo.learning_rate"] == "0.01"  # the paper's defaults, unchanged
+    assert params["cfg.ppo.gamma"] == "0.9"
+    assert params["cfg.ppo.gae_lambda"] == "0.92"
+    assert params["cfg.ppo.net_arch"] == "16,16"
+    assert params["split.split_id"] == "test-split-0"
+    assert params["split.source_ids"] == "synthetic-creep"
+    assert params["cycle_ids"] == "synthetic-creep"
+    assert params["seed"] == "0" and params["git_sha"] and params["version.stable-baselines3"]
+    assert params["data_hash"] == "in-memory cycles" and len(params["cycles_hash"]) == 16
+    tags = run.data.tags
+    assert tags["workbench.role"] == "expert"
+    assert tags["workbench.seed"] == "0"
+    assert tags["workbench.split_id"] == "test-split-0"
+    assert tags["workbench.study"] == "unit"
+
+    # 512 steps over 2 envs x 64 steps = 4 updates, each logged once at its rollout's timestep.
+    for key in (
+        "train/policy_gradient_loss",
+        "train/value_loss",
+        "train/entropy_loss",
+        "train/loss",
+        "train/approx_kl",
+        "train/clip_fraction",
+        "train/explained_variance",
+    ):
+        history = client.get_metric_history(trained.run_id, key)
+        assert sorted(m.step for m in history) == [128, 256, 384, 512], key
+        assert all(math.isfinite(m.value) for m in history)
+    # 512 steps over 2 envs on a 120 s cycle: each env ends 2 episodes.
+    rewards = client.get_metric_history(trained.run_id, "episode/total_reward")
+    assert [m.step for m in sorted(rewards, key=lambda m: m.step)] == [0, 1, 2, 3]
+    assert [m.value for m in sorted(rewards, key=lambda m: m.step)] == trained.episode_rewards
+    assert len(client.get_metric_history(trained.run_id, "episode/fuel_g")) == 4
+    assert len(client.get_metric_history(trained.run_id, "episode/final_soc")) == 4
+    metrics = run.data.metrics
+    for key in ("jumpstart_reward", "final_reward", "normalized_auc", "episodes", "timesteps"):
+        assert key in metrics and trained.metrics[key] == pytest.approx(metrics[key])
+    assert metrics["jumpstart_reward"] == trained.episode_rewards[0]
+    assert metrics["timesteps"] == 512
+
+    artifacts = {a.path for a in client.list_artifacts(trained.run_id, "model")}
+    assert artifacts == {"model/model.zip", "model/model.json"}
+    assert trained.model_path.is_file() and trained.model_path.name == "model.zip"
+
+
+def test_reloaded_model_acts_as_the_trained_one(cfg: WorkbenchConfig, trained: agents.TrainResult) -> None:
+    spec = agents.load_spec(trained.run_id, cfg)
+    model = agents.load_model(trained.run_id, cfg)
+    actions, _ = model.predict(probe_observations(), deterministic=True)
+    # The spec's probe actions were computed by the in-memory model before it was saved.
+    assert np.asarray(actions, dtype=np.float64).ravel().tolist() == spec["probe"]["actions"]
+    assert spec["cycle_ids"] == ["synthetic-creep"] and spec["ppo"]["learning_rate"] == 0.01
+    again = agents.load_model(trained.run_id, cfg)
+    for a, b in zip(model.policy.state_dict().values(), again.policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_same_seed_same_result_other_seed_differs(cfg: WorkbenchConfig, trained: agents.TrainResult) -> None:
+    same = agents.train(cfg, [creep_cycle()], seed=0, steps=512)
+    other = agents.train(cfg, [creep_cycle()], seed=1, steps=512)
+    assert same.episode_rewards == trained.episode_rewards
+    assert other.episode_rewards != trained.episode_rewards
+    first = agents.load_model(trained.run_id, cfg).policy.state_dict()
+    for key, value in agents.load_model(same.run_id, cfg).policy.state_dict().items():
+        assert torch.equal(value, first[key]), key
+    assert not torch.equal(
+        agents.load_model(other.run_id, cfg).policy.state_dict()["action_net.weight"],
+        first["action_net.weight"],
+    )
+
+
+def test_episode_budget_keeps_exactly_that_many_episodes(cfg: WorkbenchConfig) -> None:
+    result = agents.train(cfg, [creep_cycle()], seed=3, episodes=3)
+    assert result.status == "FINISHED"
+    assert len(result.episode_rewards) == len(result.episode_end_wall_s) == 3
+    assert result.metrics["episodes"] == 3
+    assert result.episode_end_wall_s == sorted(result.episode_end_wall_s)
+    # Episodes 3-4 end at step 240 of each env, in the 4th rollout; training stops as the 5th starts.
+    assert result.metrics["timesteps"] == 4 * 128 + 2  # SB3 counts the one step of the 5th rollout
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_short_training_beats_a_random_policy_on_its_cycle(cfg: WorkbenchConfig, seed: int) -> None:
+    cycle = creep_cycle()
+    rng = np.random.default_rng(seed)
+    random_rewards = [
+        summarize(rollout(cycle, lambda obs, t: rng.uniform(-1.0, 1.0, size=1))).total_reward
+        for _ in range(5)
+    ]
+    result = agents.train(cfg, [cycle], seed=seed, steps=512)
+    trained_reward = agents.evaluate(result.run_id, cycle, cfg=cfg, log=False).metrics["total_reward"]
+    # Random torque burns ~65 g here for a charge that is not rewarded; 512 steps learn to hold back.
+    assert trained_reward > float(np.mean(random_rewards)) + 20.0, (trained_reward, random_rewards)
+
+
+def test_divergence_ends_the_run_failed_with_the_reason(cfg: WorkbenchConfig) -> None:
+    bad = tiny_config(
+        Path(cfg.tracking.mlflow_uri.removeprefix("sqlite:///")).parent, "ppo.learning_rate=1e6"
+    )
+    result = agents.train(bad, [urban_cycle()], seed=0, steps=512)
+    assert result.status == "FAILED"
+    assert result.failure_reason is not None and result.failure_reason.startswith("diverged: ")
+    run = _client(cfg).get_run(result.run_id)
+    assert run.info.status == "FAILED"
+    assert run.data.tags["failure_reason"] == result.failure_reason
+    assert not _client(cfg).list_artifacts(result.run_id, "model")  # no model of a diverged run
+
+
+def test_no_run_is_left_running(cfg: WorkbenchConfig, trained: agents.TrainResult) -> None:
+    del trained
+    client = _client(cfg)
+    experiment = client.get_experiment_by_name(cfg.tracking.experiment)
+    assert experiment is not None
+    runs = client.search_runs([experiment.experiment_id])
+    assert runs and all(r.info.status in {"FINISHED", "FAILED"} for r in runs)
+    assert mlflow.active_run() is None
+
+
+def test_budget_errors_name_the_problem(cfg: WorkbenchConfig) -> None:
+    with pytest.raises(ValueError, match="exactly one budget"):
+        agents.train(cfg, [creep_cycle()], seed=0, steps=64, episodes=1)
+    with pytest.raises(ValueError, match="exactly one budget"):
+        agents.train(cfg, [creep_cycle()], seed=0)
+    with pytest.raises(ValueError, match="at least one cycle"):
+        agents.train(cfg, [], seed=0, steps=64)
