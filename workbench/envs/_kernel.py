@@ -49,19 +49,22 @@ def engine_torque_to_action(torque_nm: npt.ArrayLike) -> FloatArray:
     return np.asarray(t / (0.5 * ENGINE_TORQUE_MAX_NM) - 1.0)
 
 
+_OBS_SCALE = np.array([2.0 / SPEED_MAX_M_PER_S, 1.0 / ACCEL_MAX_M_PER_S2, 2.0])
+_OBS_OFFSET = np.array([-1.0, 0.0, -1.0])
+
+
 def normalise_observation(
     speed_m_per_s: npt.ArrayLike, accel_m_per_s2: npt.ArrayLike, soc: npt.ArrayLike
 ) -> npt.NDArray[np.float32]:
     """(v, a, SOC) to [-1, 1]^3 with the fixed bounds of eq. (8), clipped; shape (..., 3), float32."""
-    obs = np.stack(
-        [
-            np.asarray(speed_m_per_s, dtype=np.float64) * (2.0 / SPEED_MAX_M_PER_S) - 1.0,
-            np.asarray(accel_m_per_s2, dtype=np.float64) * (1.0 / ACCEL_MAX_M_PER_S2),
-            np.asarray(soc, dtype=np.float64) * 2.0 - 1.0,
-        ],
-        axis=-1,
-    )
-    return np.clip(obs, -1.0, 1.0).astype(np.float32)
+    x = np.stack(np.broadcast_arrays(speed_m_per_s, accel_m_per_s2, soc), axis=-1).astype(np.float64)
+    return normalise_stacked(x)
+
+
+def normalise_stacked(x: FloatArray) -> npt.NDArray[np.float32]:
+    """:func:`normalise_observation` of an array whose last axis is (v, a, SOC)."""
+    clipped: FloatArray = np.clip(x * _OBS_SCALE + _OBS_OFFSET, -1.0, 1.0)
+    return clipped.astype(np.float32)
 
 
 class Advance(NamedTuple):

@@ -18,7 +18,7 @@ from workbench.envs._kernel import (
     SPEED_MAX_M_PER_S,
     CyclePool,
     action_to_engine_torque_nm,
-    normalise_observation,
+    normalise_stacked,
 )
 from workbench.powertrain import CONSTRAINT_NAMES, Powertrain, StepResult, load_powertrain
 from workbench.powertrain.model import RewardTerms
@@ -216,10 +216,8 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
 
     def _observation(self) -> npt.NDArray[np.float32]:
         g = int(self.pool.offsets[self._cycle]) + min(self._t, int(self.pool.lengths[self._cycle]) - 1)
-        return normalise_observation(
-            np.asarray(self.pool.speed_m_per_s[g]),
-            np.asarray(self.pool.accel_m_per_s2[g]),
-            np.asarray(self._soc),
+        return normalise_stacked(
+            np.array([self.pool.speed_m_per_s[g], self.pool.accel_m_per_s2[g], self._soc], dtype=np.float64)
         )
 
     def reset(
