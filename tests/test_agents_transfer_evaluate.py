@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 
 from workbench import agents
 from workbench.agents.ppo import build_model
+from workbench.baselines.dp import GRID_TOLERANCE_PCT
 from workbench.cli import app
 from workbench.config import WorkbenchConfig
 from workbench.envs import BatchedHybridEnv
@@ -162,7 +163,9 @@ def test_evaluation_has_one_row_per_second_and_matches_its_metrics(
     assert result.metrics["duration_s"] == cycle.duration_s
     for key, value in summarize(traj).to_dict().items():
         assert result.metrics[key] == pytest.approx(value, rel=1e-12), key
-    assert "gap_to_dp_pct" in result.metrics
+    # DP of the same objective on the same cycle is the optimum: no policy beats it beyond grid error.
+    assert math.isfinite(result.metrics["gap_to_dp_pct"])
+    assert result.metrics["reward_gap_to_dp_pct"] >= -GRID_TOLERANCE_PCT
 
     client = MlflowClient(cfg.tracking.mlflow_uri)
     local = client.download_artifacts(run_id, "trajectories/synthetic-urban.parquet", str(tmp_path))

@@ -565,14 +565,24 @@ def run_config(run_id: str, cfg: WorkbenchConfig) -> WorkbenchConfig:
     )
 
 
-def dp_reference(cycle: Cycle, env_config: EnvConfig) -> Mapping[str, float] | None:
-    """The DP optimum's ``total_reward``, ``fuel_g`` and ``soc_corrected_fuel_g`` on ``cycle``, if available.
+def dp_gaps(metrics: Mapping[str, float], cycle: Cycle, env_config: EnvConfig) -> dict[str, float]:
+    """The % gaps of an evaluation to the DP optimum of eq. (7) on the same cycle and env config.
 
-    The single place where evaluation meets the DP baseline; None while ``workbench.baselines.dp``
-    offers nothing for this, so the gap metrics are NaN.
+    The one place where evaluation meets :func:`workbench.baselines.dp.dp_reference` (objective
+    ``reward``, cached on disk), with the baseline suite's definitions: ``gap_to_dp_pct`` (fuel_g),
+    ``soc_corrected_gap_to_dp_pct`` (soc_corrected_fuel_g), ``reward_gap_to_dp_pct`` (total_reward).
     """
-    del cycle, env_config
-    return None
+    from workbench.baselines.dp import dp_reference
+
+    reference = dp_reference(cycle, env_config, objective="reward")
+    return {
+        "gap_to_dp_pct": _gap_pct(metrics["fuel_g"], reference["fuel_g"]),
+        "soc_corrected_gap_to_dp_pct": _gap_pct(
+            metrics["soc_corrected_fuel_g"], reference["soc_corrected_fuel_g"]
+        ),
+        "reward_gap_to_dp_pct": reward_gap_to_dp_pct(metrics["total_reward"], reference["total_reward"]),
+        "dp_total_reward": reference["total_reward"],
+    }
 
 
 def evaluate(
@@ -581,7 +591,8 @@ def evaluate(
     """Deterministic rollout of run ``run_id``'s model over cycle ``cycle_id``.
 
     The env is rebuilt from the run's recorded env config; ``cfg`` (default: :func:`load_config`)
-    gives the tracking store and the dataset. With ``log``, the per-second trajectory is logged to the
+    gives the tracking store and the dataset. Metrics: :func:`workbench.metrics.summarize` plus the
+    gaps to DP of :func:`dp_gaps`. With ``log``, the per-second trajectory is logged to the
     run as ``trajectories/<cycle_id>.parquet`` and the metrics as ``eval/<cycle_id>/<name>``; the run's
     status is not changed.
     """
@@ -597,19 +608,7 @@ def evaluate(
 
     trajectory = rollout(cycle, policy, config=trained.env)
     metrics = {k: float(v) for k, v in summarize(trajectory).to_dict().items()}
-    reference = dp_reference(cycle, trained.env)
-    if reference is None:
-        metrics["gap_to_dp_pct"] = math.nan
-        metrics["soc_corrected_gap_to_dp_pct"] = math.nan
-        metrics["reward_gap_to_dp_pct"] = math.nan
-    else:
-        metrics["gap_to_dp_pct"] = _gap_pct(metrics["fuel_g"], reference["fuel_g"])
-        metrics["soc_corrected_gap_to_dp_pct"] = _gap_pct(
-            metrics["soc_corrected_fuel_g"], reference["soc_corrected_fuel_g"]
-        )
-        metrics["reward_gap_to_dp_pct"] = reward_gap_to_dp_pct(
-            metrics["total_reward"], reference["total_reward"]
-        )
+    metrics.update(dp_gaps(metrics, cycle, trained.env))
     if log:
         client = _tracking_client(cfg)
         with tempfile.TemporaryDirectory(prefix="workbench-eval-") as tmp:
