@@ -32,24 +32,31 @@ def _actions(shape: tuple[int, ...], constant: float | None, seed: int) -> np.nd
     return np.random.default_rng(seed).uniform(-1.0, 1.0, shape).astype(np.float32)
 
 
-def bench_single(cycle: Cycle, steps: int, seed: int = 0, constant: float | None = None) -> float:
+def _rates(n: int, start: float, cpu: float) -> tuple[float, float]:
+    """(per wall-clock second, per CPU second of this process): the second discounts other load."""
+    return n / (time.perf_counter() - start), n / max(time.process_time() - cpu, 1e-9)
+
+
+def bench_single(
+    cycle: Cycle, steps: int, seed: int = 0, constant: float | None = None
+) -> tuple[float, float]:
     """Steps per second of one :class:`HybridEnergyEnv` (no wrappers); random or constant actions."""
     from workbench.envs import HybridEnergyEnv
 
     env = HybridEnergyEnv(cycle)
     actions = _actions((steps, 1), constant, seed)
     env.reset(seed=seed)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for k in range(steps):
         _, _, terminated, _, _ = env.step(actions[k])
         if terminated:
             env.reset()
-    return steps / (time.perf_counter() - start)
+    return _rates(steps, start, cpu)
 
 
 def bench_batched(
     cycle: Cycle, num_envs: int, steps: int, seed: int = 0, constant: float | None = None
-) -> float:
+) -> tuple[float, float]:
     """Env-steps per second of :class:`BatchedHybridEnv` (``num_envs`` envs), random or constant actions."""
     from workbench.envs import BatchedHybridEnv
 
@@ -57,10 +64,10 @@ def bench_batched(
     env.seed(seed)
     env.reset()
     actions = _actions((steps, num_envs, 1), constant, seed)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for k in range(steps):
         env.step(actions[k])
-    return num_envs * steps / (time.perf_counter() - start)
+    return _rates(num_envs * steps, start, cpu)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -70,15 +77,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--batched-steps", type=int, default=2_000)
     args = parser.parse_args(argv)
     cycle = _cycle()
-    print(f"cycle: {cycle.cycle_id} ({cycle.duration_s} s), preset paper, random actions")
-    single = bench_single(cycle, args.single_steps)
-    print(f"single env:  {single:>12,.0f} steps/s      (target >= 20,000)")
-    batched = bench_batched(cycle, args.num_envs, args.batched_steps)
-    print(f"batched env: {batched:>12,.0f} env-steps/s  at N = {args.num_envs} (target >= 1,000,000)")
+    print(f"cycle: {cycle.cycle_id} ({cycle.duration_s} s), preset paper; rates per wall-clock s (per CPU s)")
+    print("random actions:")
+    _report(
+        bench_single(cycle, args.single_steps), bench_batched(cycle, args.num_envs, args.batched_steps), args
+    )
     # Random actions charge the battery to SOC = 1 and keep it within one step of the bound, where the
     # battery-limited torque bounds must be solved; a charge-sustaining policy stays in the cached regime.
-    print("for comparison, constant action -0.3 (SOC stays away from its bounds):")
+    print("constant action -0.3 (SOC stays away from its bounds, as a charge-sustaining policy):")
     single = bench_single(cycle, args.single_steps, constant=-0.3)
-    print(f"single env:  {single:>12,.0f} steps/s")
     batched = bench_batched(cycle, args.num_envs, args.batched_steps, constant=-0.3)
-    print(f"batched env: {batched:>12,.0f} env-steps/s  at N = {args.num_envs}")
+    _report(single, batched, args)
+
+
+def _report(single: tuple[float, float], batched: tuple[float, float], args: argparse.Namespace) -> None:
+    print(f"  single env:  {single[0]:>12,.0f} steps/s ({single[1]:,.0f})          target >= 20,000")
+    print(
+        f"  batched env: {batched[0]:>12,.0f} env-steps/s ({batched[1]:,.0f}) at N = {args.num_envs}"
+        "  target >= 1,000,000"
+    )
