@@ -12,3 +12,7 @@ try:
     __version__ = version("workbench")
 except PackageNotFoundError:  # pragma: no cover - running from a source tree without install
     __version__ = "0.0.0"
+
+# Registers the Gymnasium env id ``workbench/HEV-v0`` (see workbench.envs), so that
+# ``gymnasium.make("workbench/HEV-v0")`` works after ``import workbench``.
+import workbench.envs  # noqa: E402,F401
