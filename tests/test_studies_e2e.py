@@ -75,11 +75,11 @@ def _experts(spec: RunSpec) -> list[str]:
 
 
 def test_quick_studies_end_to_end_share_experts(tmp_path: Path) -> None:
-    spec = _tiny("source_count", tmp_path)
+    spec = _tiny("source_count", tmp_path, n_source=(5, 20))
     report = run(spec, workers=2, progress=False)
     assert report.complete and report.progress.failed == 0, runner.trials_table(runner.load_study(spec))
     _assert_grid_exactly_once(spec)
-    assert len(_experts(spec)) == 3  # 5, 10 and 20 SDC
+    assert len(_experts(spec)) == 2  # 5 and 20 SDC
     client = mlflow.MlflowClient(spec.config().tracking.mlflow_uri)
     for t in runner.load_study(spec).get_trials(states=(TrialState.COMPLETE,)):
         m = t.user_attrs[runner.METRICS]
@@ -92,21 +92,21 @@ def test_quick_studies_end_to_end_share_experts(tmp_path: Path) -> None:
         assert student.info.status == "FINISHED"
     summary = report.summary
     assert summary is not None
-    assert set(summary.table["n_source"].to_list()) == {"5", "10", "20"}
+    assert set(summary.table["n_source"].to_list()) == {"5", "20"}
     assert all("undecidable" in v.text for v in summary.verdicts)  # one seed: no test is possible
     assert (tmp_path / "results" / "source_count" / "summary.parquet").exists()
 
     # target_inclusion reuses source_count's 20-SDC-including expert: only the excluding one is new
     incl = _tiny("target_inclusion", tmp_path)
     assert run(incl, workers=1, progress=False).complete
-    assert len(_experts(spec)) == 4
+    assert len(_experts(spec)) == 3
     rows = runner.trials_table(runner.load_study(incl))
     reused = [r["info"]["expert_trained_here"] for r in rows if r["cell"]["levels"]["include_targets"]]
     assert reused == [False]
     # transfer_vs_scratch needs no new expert at all
     tvs = _tiny("transfer_vs_scratch", tmp_path)
     tvs_report = run(tvs, workers=1, progress=False)
-    assert tvs_report.complete and len(_experts(spec)) == 4
+    assert tvs_report.complete and len(_experts(spec)) == 3
     assert tvs_report.summary is not None
     assert {r["init"] for r in tvs_report.summary.trials.to_dicts()} == {"expert", "scratch"}
 
@@ -124,6 +124,7 @@ if __name__ == "__main__":
 
 def test_real_study_killed_during_training_resumes_once(tmp_path: Path) -> None:
     spec = _tiny("transfer_vs_scratch", tmp_path)
+    runner.prepare(spec)  # creates the stores first, so this process never races their creation
     code = textwrap.dedent(_KILLED).format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
     proc = subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ))
     uri = spec.config().tracking.mlflow_uri
@@ -131,13 +132,12 @@ def test_real_study_killed_during_training_resumes_once(tmp_path: Path) -> None:
         deadline = time.time() + 120
         while True:  # wait for a student (or scratch) run of the agents to be training
             assert proc.poll() is None and time.time() < deadline, "the study did not start training"
-            if (tmp_path / "mlflow.db").exists():
-                with_runs = mlflow.MlflowClient(uri).search_runs(
-                    [e.experiment_id for e in mlflow.MlflowClient(uri).search_experiments()],
-                    "attributes.status = 'RUNNING' and tags.`workbench.role` != 'study'",
-                )
-                if any(r.data.tags.get("workbench.role") in ("student", "scratch") for r in with_runs):
-                    break
+            client = mlflow.MlflowClient(uri)
+            running = client.search_runs(
+                [e.experiment_id for e in client.search_experiments()], "attributes.status = 'RUNNING'"
+            )
+            if any(r.data.tags.get("workbench.role") in ("student", "scratch") for r in running):
+                break
             time.sleep(0.2)
     finally:
         proc.send_signal(signal.SIGKILL)

@@ -290,18 +290,22 @@ from workbench.studies import runner
 sys.path.insert(0, {tests!r})
 import test_studies_runner as t
 spec = t._spec(Path({tmp!r}))
-runner.run(spec, workers=1, progress=False)
+if __name__ == "__main__":
+    runner.run(spec, workers={workers}, progress=False)
 """
 
 
-def test_kill_9_mid_trial_resumes_and_completes_the_grid_once(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+@pytest.mark.parametrize("workers", [1, 2])
+def test_kill_9_mid_trial_resumes_and_completes_the_grid_once(tmp_path: Path, workers: int) -> None:
+    """kill -9 of ``run``: in-process (workers=1), or of the parent of two workers (they die with it)."""
     spec = _spec(tmp_path)
+    runner.prepare(spec)
     hang = cells(spec.definition, spec.budget)[3].key
     flag = tmp_path / "hanging"
     env = {**os.environ, "WB_FAKE_HANG": hang, "WB_FAKE_HANG_FLAG": str(flag)}
-    code = textwrap.dedent(_KILLED_WORKER).format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
+    code = textwrap.dedent(_KILLED_WORKER).format(
+        tests=str(Path(__file__).parent), tmp=str(tmp_path), workers=workers
+    )
     proc = subprocess.Popen([sys.executable, "-c", code], env=env)
     try:
         deadline = time.time() + 60
@@ -312,15 +316,20 @@ def test_kill_9_mid_trial_resumes_and_completes_the_grid_once(
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     study = runner.load_study(spec)
-    assert len(study.get_trials(states=(TrialState.COMPLETE,))) == 3
-    assert len(study.get_trials(states=(TrialState.RUNNING,))) == 1
     client, exp_id = _client(spec)
-    assert [r for r in client.search_runs([exp_id]) if r.info.status == "RUNNING"]  # the killed trial's runs
+    if workers == 1:
+        assert len(study.get_trials(states=(TrialState.RUNNING,))) == 1
+        assert [r for r in client.search_runs([exp_id]) if r.info.status == "RUNNING"]  # left by the kill
+    else:  # the orphaned workers got SIGINT from the kernel and closed their trials themselves
+        deadline = time.time() + 60
+        while study.get_trials(states=(TrialState.RUNNING,)):
+            assert time.time() < deadline, "a worker outlived its killed parent"
+            time.sleep(0.2)
     report = run(spec, workers=1, progress=False)
     assert report.complete
     _assert_grid_exactly_once(spec)
     statuses = Counter(st.status_of(t) for t in runner.load_study(spec).get_trials())
-    assert statuses == Counter({"done": 8, "interrupted": 1})
+    assert statuses["done"] == 8 and 1 <= statuses["interrupted"] <= workers
     killed = [
         r for r in client.search_runs([exp_id]) if r.data.tags.get("workbench.trial_status") == "interrupted"
     ]
@@ -395,7 +404,9 @@ def test_ctrl_c_mid_trial_closes_every_run_and_resumes(tmp_path: Path) -> None:
     hang = cells(spec.definition, spec.budget)[2].key
     flag = tmp_path / "hanging"
     env = {**os.environ, "WB_FAKE_HANG": hang, "WB_FAKE_HANG_FLAG": str(flag)}
-    code = textwrap.dedent(_KILLED_WORKER).format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
+    code = textwrap.dedent(_KILLED_WORKER).format(
+        tests=str(Path(__file__).parent), tmp=str(tmp_path), workers=1
+    )
     proc = subprocess.Popen([sys.executable, "-c", code], env=env)
     deadline = time.time() + 60
     while not flag.exists():

@@ -13,6 +13,7 @@ curves are summarised (mean episode reward per fifth of training) to show whethe
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import shutil
 import tempfile
@@ -29,6 +30,7 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--profile", choices=("quick", "paper"), default="paper")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--studies", default=",".join(PAPER_STUDIES), help="comma-separated study names")
+    ap.add_argument("--seeds", type=int, default=None, help="override the profile's seeds (a cheaper sample)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     ap.add_argument("--keep", action="store_true", help="keep the temporary stores and print where")
     return ap.parse_args(argv)
@@ -90,12 +92,19 @@ def main(argv: list[str] | None = None) -> None:
         *args.overrides,
     )
     names = [n.strip() for n in args.studies.split(",") if n.strip()]
-    print(f"studies benchmark: profile {args.profile}, {args.workers} workers, stores in {root}")
+    seeds = "" if args.seeds is None else f", seeds overridden to {args.seeds}"
+    print(f"studies benchmark: profile {args.profile}{seeds}, {args.workers} workers, stores in {root}")
     grand = dict.fromkeys((*PARTS, "trial_s", "wall"), 0.0)
     specs = []
     for name in names:
+        defn = load_definition(name)
+        if args.seeds is not None:
+            prof = dataclasses.replace(defn.profile(args.profile), seeds=args.seeds)
+            defn = dataclasses.replace(
+                defn, profiles=dataclasses.replace(defn.profiles, **{args.profile: prof})
+            )
         spec = RunSpec(
-            definition=load_definition(name),
+            definition=defn,
             profile=args.profile,
             storage_url=str(root / "studies.journal"),
             overrides=overrides,

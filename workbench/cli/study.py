@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -70,6 +71,10 @@ def _spec(
     return spec
 
 
+def _sigterm(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 @app.command("run")
 def run_cmd(
     name: Annotated[
@@ -89,6 +94,7 @@ def run_cmd(
     from workbench.studies import results, runner
 
     spec = _spec(name, profile, storage, config, set_, study_name, retry_failed, results_dir)
+    signal.signal(signal.SIGTERM, _sigterm)  # `kill PID` is handled like Ctrl-C: runs closed, resumable
     try:
         report = runner.run(spec, workers=max(1, workers), progress=progress)
     except ConfigError as exc:

@@ -270,7 +270,8 @@ def _claim(spec: RunSpec, study: optuna.Study) -> int | None:
     tid = st.claim_waiting(study, budget=n)
     if tid is not None:
         return tid
-    if progress_of(study, spec).done + progress_of(study, spec).running >= n:
+    now = progress_of(study, spec)
+    if now.done + now.running >= n:
         return None
     trial = study.ask()
     st.mark_claimed(study._storage, trial._trial_id)
@@ -427,8 +428,23 @@ def worker(spec: RunSpec, max_trials: int | None = None) -> int:
     return ran
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _die_with_parent() -> None:
+    """Linux: deliver SIGINT to this worker when its parent dies (e.g. kill -9 of ``workbench study run``)."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGINT)
+
+
 def _worker_process(spec: RunSpec) -> None:
-    """Entry point of a spawned worker (exit code 130 on Ctrl-C)."""
+    """Entry point of a spawned worker: SIGTERM and the parent's death act as Ctrl-C (exit code 130)."""
+    _die_with_parent()
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         worker(spec)
     except KeyboardInterrupt:
@@ -536,6 +552,10 @@ def _run_processes(spec: RunSpec, workers: int) -> list[str]:
             for p in procs:
                 p.join(timeout=0.5)
     except KeyboardInterrupt:
+        # A terminal Ctrl-C reached the workers too; give them a moment before passing it on.
+        deadline = time.time() + 5.0
+        while time.time() < deadline and any(p.is_alive() for p in procs):
+            time.sleep(0.1)
         for p in procs:
             if p.is_alive() and p.pid is not None:
                 with contextlib.suppress(ProcessLookupError):
