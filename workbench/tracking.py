@@ -136,11 +136,16 @@ def artifact_root_for(uri: str) -> str:
     return (project_root() / "mlartifacts").resolve().as_uri()
 
 
+def quiet_mlflow() -> None:
+    """No artifact progress bars on the terminal (they flood logs of studies and figure builds)."""
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+
+
 def setup_mlflow(uri: str, experiment: str) -> str:
     """Point MLflow at ``uri`` and return the id of ``experiment`` (created with a local artifact root)."""
     import mlflow
 
-    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    quiet_mlflow()
     resolved = resolve_tracking_uri(uri)
     mlflow.set_tracking_uri(resolved)
     client = mlflow.MlflowClient(resolved)

@@ -51,6 +51,12 @@ class StudyData:
     targets: tuple[str, ...]  # TDC ids in display order (TDC1, TDC2)
     runs: tuple[StudentRun, ...]
     baselines: Mapping[tuple[str, str], pl.DataFrame]  # (baseline name, cycle id) -> trajectory
+    target_labels: Mapping[str, str] = dataclasses.field(default_factory=dict)  # cycle id -> "TDC1"
+
+    def label(self, target: str) -> str:
+        """Display name of a target cycle, e.g. ``TDC1 (4108468_1_022)``."""
+        name = self.target_labels.get(target)
+        return f"{name} ({target})" if name else f"TDC {target}"
 
     def select(self, level: str, target: str) -> list[StudentRun]:
         return [r for r in self.runs if r.level == level and r.target == target]
@@ -173,9 +179,9 @@ def trajectory_figure(
     ncols = 2 if zoom_s else 1
     titles = []
     for target in data.targets:
-        titles.append(f"TDC {target}")
+        titles.append(data.label(target))
         if zoom_s:
-            titles.append(f"TDC {target}, zoom [{zoom_s[0]:g}, {zoom_s[1]:g}] s")
+            titles.append(f"{data.label(target)}, zoom [{zoom_s[0]:g}, {zoom_s[1]:g}] s")
     fig = make_subplots(rows=len(data.targets), cols=ncols, subplot_titles=titles, shared_yaxes=True)
     for i, target in enumerate(data.targets, start=1):
         for col in range(1, ncols + 1):
@@ -201,7 +207,7 @@ def power_split_figure(data: StudyData, title: str) -> go.Figure:
         rows=len(data.targets),
         cols=len(data.levels),
         shared_yaxes=True,
-        subplot_titles=[f"TDC {t}: {lv}" for t in data.targets for lv in data.levels],
+        subplot_titles=[f"{data.label(t)}: {lv}" for t in data.targets for lv in data.levels],
     )
     for i, target in enumerate(data.targets, start=1):
         for j, level in enumerate(data.levels, start=1):
@@ -221,7 +227,7 @@ def power_split_figure(data: StudyData, title: str) -> go.Figure:
 
 def power_boxplot_figure(data: StudyData, title: str) -> go.Figure:
     """Distribution of engine and battery power per level and TDC, all seeds pooled (Fig. 10)."""
-    fig = make_subplots(rows=1, cols=len(data.targets), subplot_titles=[f"TDC {t}" for t in data.targets])
+    fig = make_subplots(rows=1, cols=len(data.targets), subplot_titles=[data.label(t) for t in data.targets])
     for j, target in enumerate(data.targets, start=1):
         for k, level in enumerate(data.levels):
             runs = data.select(level, target)
@@ -270,7 +276,7 @@ def total_reward_heatmap(data: StudyData, title: str) -> go.Figure:
         go.Heatmap(
             z=z,
             x=list(data.levels),
-            y=[f"TDC {t}" for t in data.targets],
+            y=[data.label(t) for t in data.targets],
             text=text,
             texttemplate="%{text}",
             colorscale="Viridis",
@@ -287,7 +293,7 @@ def normalized_learning_curves(data: StudyData, title: str) -> go.Figure:
     Normalisation per TDC: 0 = the worst and 1 = the best episode reward of any run on that TDC, so
     curves of both levels share one scale.
     """
-    fig = make_subplots(rows=1, cols=len(data.targets), subplot_titles=[f"TDC {t}" for t in data.targets])
+    fig = make_subplots(rows=1, cols=len(data.targets), subplot_titles=[data.label(t) for t in data.targets])
     for j, target in enumerate(data.targets, start=1):
         runs = [r for r in data.runs if r.target == target and r.episode_rewards.size]
         if not runs:
@@ -345,7 +351,7 @@ def loss_figure(data: StudyData, title: str, loss_key: str = "loss") -> go.Figur
 
 def target_speed_figure(data: StudyData, title: str = "Fig. 4: target driving cycles") -> go.Figure:
     """Speed traces of the TDC (Fig. 4), taken from the tracked evaluation trajectories."""
-    fig = make_subplots(rows=len(data.targets), cols=1, subplot_titles=[f"TDC {t}" for t in data.targets])
+    fig = make_subplots(rows=len(data.targets), cols=1, subplot_titles=[data.label(t) for t in data.targets])
     for i, target in enumerate(data.targets, start=1):
         runs = [r for r in data.runs if r.target == target and r.trajectory is not None]
         if runs and runs[0].trajectory is not None:
@@ -355,7 +361,7 @@ def target_speed_figure(data: StudyData, title: str = "Fig. 4: target driving cy
                     x=traj["t_s"].to_numpy(),
                     y=traj["speed_m_per_s"].to_numpy() * 3.6,
                     mode="lines",
-                    name=f"TDC {target}",
+                    name=data.label(target),
                     line={"color": "#444"},
                 ),
                 row=i,

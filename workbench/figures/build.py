@@ -1,0 +1,181 @@
+"""Write every figure of the finished studies into ``dashboards/`` and log them to the parent runs.
+
+Layout: ``dashboards/index.html`` links one section per study (``<study>/`` for the paper profile,
+``<study>-<profile>/`` for others) and a ``dataset/`` section (Fig. 3 from the pool manifest). Each
+section has its own ``index.html``, one HTML page per figure and, where Chromium is available, a PNG.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import mlflow
+import plotly.graph_objects as go
+
+from workbench.figures import builders as b
+from workbench.figures.pages import FigurePage, browser_path, write_figure_page, write_index, write_top_index
+from workbench.figures.tracked import LAYOUTS, NoStudyRunsError, load_study, parent_run_id, studies_in_store
+
+Builder = Callable[[b.StudyData], go.Figure]
+
+
+@dataclasses.dataclass(frozen=True)
+class FigureSpec:
+    """One figure of a study: file name, paper figure it reproduces, builder."""
+
+    name: str
+    title: str
+    builder: Builder
+
+
+def _traj(column: str, y_title: str, title: str, zoom: tuple[float, float] | None = None) -> Builder:
+    return lambda data: b.trajectory_figure(data, column, y_title, title, zoom)
+
+
+FIGURES: dict[str, tuple[FigureSpec, ...]] = {
+    "source_count": (
+        FigureSpec(
+            "fig04_targets", "Fig. 4: the two target driving cycles", lambda d: b.target_speed_figure(d)
+        ),
+        FigureSpec(
+            "fig05_soc", "Fig. 5: SOC for 5/10/20 SDC", _traj("soc", "SOC (-)", "Fig. 5: SOC trajectories")
+        ),
+        FigureSpec(
+            "fig06_power_split",
+            "Fig. 6: engine vs battery power",
+            lambda d: b.power_split_figure(d, "Fig. 6: power split between engine and battery"),
+        ),
+        FigureSpec(
+            "fig07_engine_torque",
+            "Fig. 7: engine torque, zoom [0, 300] s",
+            _traj("engine_torque_nm", "engine torque (Nm)", "Fig. 7: engine torque", (0.0, 300.0)),
+        ),
+        FigureSpec(
+            "fig08_total_reward",
+            "Fig. 8: total reward by SDC count and TDC",
+            lambda d: b.total_reward_heatmap(d, "Fig. 8: total reward (eq. 7), mean and 95 % CI over seeds"),
+        ),
+    ),
+    "target_inclusion": (
+        FigureSpec(
+            "fig09_soc",
+            "Fig. 9: SOC, SDC including vs excluding the TDC",
+            _traj("soc", "SOC (-)", "Fig. 9: SOC"),
+        ),
+        FigureSpec(
+            "fig10_power_boxplot",
+            "Fig. 10: engine and battery power distributions",
+            lambda d: b.power_boxplot_figure(d, "Fig. 10: engine (ICE) and battery (Bat) power"),
+        ),
+        FigureSpec(
+            "fig11_engine_torque",
+            "Fig. 11: engine torque, including vs excluding",
+            _traj("engine_torque_nm", "engine torque (Nm)", "Fig. 11: engine torque", (0.0, 300.0)),
+        ),
+        FigureSpec(
+            "fig12_reward",
+            "Fig. 12: reward trajectories",
+            _traj("reward", "reward (-)", "Fig. 12: reward per second"),
+        ),
+    ),
+    "transfer_vs_scratch": (
+        FigureSpec(
+            "fig13_learning_curves",
+            "Fig. 13: normalised cumulative reward, with vs without transfer",
+            lambda d: b.normalized_learning_curves(d, "Fig. 13: normalised cumulative reward per episode"),
+        ),
+        FigureSpec(
+            "fig14_loss",
+            "Fig. 14: PPO loss, with vs without transfer",
+            lambda d: b.loss_figure(d, "Fig. 14: PPO loss per update (points, lines, smoothed, linear fit)"),
+        ),
+    ),
+}
+
+
+def section_folder(study: str, profile: str) -> str:
+    return study if profile == "paper" else f"{study}-{profile}"
+
+
+def _caption(spec: FigureSpec, data: b.StudyData) -> str:
+    seeds = data.seeds()
+    ids = ", ".join(r.run_id[:8] for r in data.runs)
+    return (
+        f"Reproduces the paper's {spec.title.split(':')[0]}. {len(data.runs)} runs, seeds {seeds}, "
+        f"levels {', '.join(data.levels)}; runs {ids}."
+    )
+
+
+def build_study(
+    client: mlflow.MlflowClient, study: str, profile: str, out_root: Path, png: bool = True
+) -> list[FigurePage]:
+    """Write the figures of one study and log them (PNG + plotly JSON) to its parent run."""
+    data = load_study(client, study, profile)
+    folder = out_root / section_folder(study, profile)
+    pages = []
+    for spec in FIGURES[study]:
+        fig = spec.builder(data)
+        pages.append(write_figure_page(fig, folder, spec.name, spec.title, _caption(spec, data), png=png))
+    title = f"{study} ({profile} profile)"
+    write_index(folder, title, pages, intro=f"{len(data.runs)} tracked runs; seeds {data.seeds()}.")
+    parent = parent_run_id(client, study, profile)
+    if parent is not None:
+        for page, spec in zip(pages, FIGURES[study], strict=True):
+            client.log_text(parent, spec.builder(data).to_json(), f"figures/{spec.name}.json")
+            if page.png_path is not None:
+                client.log_artifact(parent, str(page.png_path), "figures")
+    return pages
+
+
+def build_dataset(out_root: Path, png: bool = True) -> list[FigurePage]:
+    """Fig. 3 (speed and acceleration of the cycle pool) from the committed pool manifest."""
+    from workbench.data import load_cycles, load_pool
+    from workbench.data.figures import pool_profiles_figure
+
+    pool = load_pool()
+    fig = pool_profiles_figure(load_cycles(pool.cycle_ids), targets=pool.targets)
+    targets = ", ".join(pool.targets)
+    caption = f"Reproduces the paper's Fig. 3: the {len(pool.cycle_ids)} pool cycles; targets {targets}."
+    page = write_figure_page(
+        fig, out_root / "dataset", "fig03_pool", "Fig. 3: the cycle pool", caption, png=png
+    )
+    write_index(out_root / "dataset", "dataset", [page])
+    return [page]
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildReport:
+    sections: list[tuple[str, str, str]]  # (folder, title, caption) for the top index
+    skipped: list[str]
+    png: bool
+
+
+def build_all(
+    client: mlflow.MlflowClient, out_root: Path, studies: Sequence[str] | None = None, dataset: bool = True
+) -> BuildReport:
+    """Figures of every finished study in the store (or of ``studies``), the dataset, and the top index."""
+    png = browser_path() is not None
+    sections: list[tuple[str, str, str]] = []
+    skipped: list[str] = []
+    if dataset:
+        try:
+            pages = build_dataset(out_root, png=png)
+            sections.append(("dataset", "Dataset: the cycle pool", f"{len(pages)} figure (paper Fig. 3)"))
+        except (FileNotFoundError, ValueError) as exc:
+            skipped.append(f"dataset: {exc}")
+    for study, profile in studies_in_store(client):
+        if study not in LAYOUTS or (studies and study not in studies):
+            continue
+        try:
+            pages = build_study(client, study, profile, out_root, png=png)
+        except NoStudyRunsError as exc:
+            skipped.append(str(exc))
+            continue
+        figs = ", ".join(p.title.split(":")[0] for p in pages)
+        sections.append((section_folder(study, profile), f"{study} ({profile} profile)", figs))
+    write_top_index(out_root, sections)
+    (out_root / "manifest.json").write_text(json.dumps({"sections": sections, "skipped": skipped}, indent=2))
+    return BuildReport(sections, skipped, png)

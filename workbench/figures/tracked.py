@@ -1,0 +1,175 @@
+"""Load a finished study from the MLflow store into :class:`~workbench.figures.builders.StudyData`.
+
+This is the only I/O of the dashboards. It reads what the study runner and the agents logged:
+
+* agent runs tagged ``workbench.study=<study>``, ``workbench.profile=<profile>``, ``workbench.role`` in
+  ``student``/``scratch``, with ``factor.<name>`` level tags, ``workbench.seed``, ``workbench.cycle``
+  (the TDC id) and ``workbench.cell``; only FINISHED runs count and, should a cell have several
+  (a resumed study), the newest;
+* their metric histories ``episode/total_reward`` (learning curve) and ``train/*`` losses, final
+  metrics ``eval/<cycle>/<name>``, and the artifact ``trajectories/<cycle>.parquet``;
+* baseline runs (``workbench.role=baseline``, ``workbench.baseline``, ``workbench.cycle``,
+  ``workbench.objective=reward``) for the DP and ECMS overlays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import polars as pl
+from mlflow.entities import Run
+
+from workbench.figures.builders import StudentRun, StudyData
+from workbench.tracking import quiet_mlflow
+
+LOSS_KEYS = ("loss", "value_loss", "policy_gradient_loss", "entropy_loss")
+BASELINES = ("dp", "ecms")
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyLayout:
+    """How a study's factor levels become figure labels, in display order."""
+
+    factor: str
+    labels: Mapping[str, str]  # factor level (as tagged) -> label
+
+
+LAYOUTS: dict[str, StudyLayout] = {
+    "source_count": StudyLayout("n_source", {"5": "5 SDC", "10": "10 SDC", "20": "20 SDC"}),
+    "target_inclusion": StudyLayout(
+        "include_targets", {"true": "SDC include TDC", "false": "SDC exclude TDC"}
+    ),
+    "transfer_vs_scratch": StudyLayout("init", {"expert": "PPO with TL", "scratch": "PPO without TL"}),
+}
+
+
+class NoStudyRunsError(LookupError):
+    """The store holds no finished runs of the requested study and profile."""
+
+
+def _search(client: mlflow.MlflowClient, filter_string: str) -> list[Run]:
+    experiments = [e.experiment_id for e in client.search_experiments()]
+    runs: list[Run] = []
+    token: str | None = None
+    while True:
+        page = client.search_runs(
+            experiments,
+            filter_string,
+            max_results=1000,
+            order_by=["attributes.start_time DESC"],
+            page_token=token,
+        )
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def studies_in_store(client: mlflow.MlflowClient) -> list[tuple[str, str]]:
+    """``(study, profile)`` pairs that have a parent run in the store, newest first, without repeats."""
+    seen: list[tuple[str, str]] = []
+    for run in _search(client, "tags.`workbench.role` = 'study'"):
+        key = (run.data.tags.get("workbench.study", ""), run.data.tags.get("workbench.profile", ""))
+        if key[0] and key not in seen:
+            seen.append(key)
+    return seen
+
+
+def parent_run_id(client: mlflow.MlflowClient, study: str, profile: str) -> str | None:
+    """The newest parent run of a study and profile."""
+    flt = f"tags.`workbench.role` = 'study' and tags.`workbench.study` = '{study}'"
+    flt += f" and tags.`workbench.profile` = '{profile}'"
+    runs = _search(client, flt)
+    return runs[0].info.run_id if runs else None
+
+
+def _history(client: mlflow.MlflowClient, run_id: str, key: str) -> np.ndarray:
+    points = sorted(client.get_metric_history(run_id, key), key=lambda m: (m.step, m.timestamp))
+    return np.asarray([m.value for m in points], dtype=np.float64)
+
+
+def _trajectory(client: mlflow.MlflowClient, run_id: str, cycle_id: str) -> pl.DataFrame | None:
+    quiet_mlflow()
+    path = f"trajectories/{cycle_id}.parquet"
+    with tempfile.TemporaryDirectory(prefix="wb-fig-") as tmp:
+        try:
+            local = client.download_artifacts(run_id, path, tmp)
+        except (OSError, mlflow.exceptions.MlflowException):
+            return None
+        return pl.read_parquet(Path(local))
+
+
+def baseline_trajectories(
+    client: mlflow.MlflowClient, cycle_ids: tuple[str, ...]
+) -> dict[tuple[str, str], pl.DataFrame]:
+    """The newest tracked trajectory of each baseline (DP, ECMS; objective eq. 7) on each cycle."""
+    out: dict[tuple[str, str], pl.DataFrame] = {}
+    for name in BASELINES:
+        for cycle_id in cycle_ids:
+            flt = (
+                f"tags.`workbench.role` = 'baseline' and tags.`workbench.baseline` = '{name}' "
+                f"and tags.`workbench.cycle` = '{cycle_id}' and tags.`workbench.objective` = 'reward' "
+                "and attributes.status = 'FINISHED'"
+            )
+            runs = _search(client, flt)
+            if runs:
+                traj = _trajectory(client, runs[0].info.run_id, cycle_id)
+                if traj is not None:
+                    out[(name, cycle_id)] = traj
+    return out
+
+
+def load_study(client: mlflow.MlflowClient, study: str, profile: str) -> StudyData:
+    """Every finished student/scratch run of ``study`` and ``profile`` with its curves and trajectory."""
+    layout = LAYOUTS.get(study)
+    if layout is None:
+        raise KeyError(
+            f"no figures are defined for study {study!r}; studies with figures: {', '.join(LAYOUTS)}"
+        )
+    flt = (
+        f"tags.`workbench.study` = '{study}' and tags.`workbench.profile` = '{profile}' "
+        "and attributes.status = 'FINISHED'"
+    )
+    candidates = [
+        r for r in _search(client, flt) if r.data.tags.get("workbench.role") in ("student", "scratch")
+    ]
+    if not candidates:
+        raise NoStudyRunsError(f"no finished runs of study {study!r} (profile {profile!r}) in the store")
+    newest: dict[str, Run] = {}
+    for run in candidates:  # newest first: keep the first run seen per cell
+        newest.setdefault(run.data.tags.get("workbench.cell", run.info.run_id), run)
+    runs: list[StudentRun] = []
+    target_order: dict[str, str] = {}
+    for run in newest.values():
+        tags = run.data.tags
+        level = tags.get(f"factor.{layout.factor}", "")
+        cycle_id = tags.get("workbench.cycle", "")
+        target_order[tags.get("factor.target", cycle_id)] = cycle_id
+        metrics = {
+            k.split("/", 2)[2]: v for k, v in run.data.metrics.items() if k.startswith(f"eval/{cycle_id}/")
+        }
+        losses = {k: _history(client, run.info.run_id, f"train/{k}") for k in LOSS_KEYS}
+        runs.append(
+            StudentRun(
+                run_id=run.info.run_id,
+                level=layout.labels.get(level, level),
+                target=cycle_id,
+                seed=int(tags.get("workbench.seed", "0")),
+                trajectory=_trajectory(client, run.info.run_id, cycle_id),
+                episode_rewards=_history(client, run.info.run_id, "episode/total_reward"),
+                losses={k: v for k, v in losses.items() if v.size},
+                metrics=metrics,
+            )
+        )
+    present = {r.level for r in runs}
+    levels = tuple(label for label in layout.labels.values() if label in present)
+    levels += tuple(sorted(present - set(levels)))
+    targets = tuple(target_order[k] for k in sorted(target_order))
+    runs.sort(key=lambda r: (levels.index(r.level), targets.index(r.target), r.seed))
+    labels = {cycle: name for name, cycle in target_order.items() if name != cycle}
+    return StudyData(study, levels, targets, tuple(runs), baseline_trajectories(client, targets), labels)
