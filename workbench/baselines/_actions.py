@@ -20,7 +20,8 @@ therefore one table per cycle (:class:`ActionTable`); other SOCs are evaluated e
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -34,8 +35,8 @@ from workbench.powertrain import (
     Powertrain,
     battery_power_bounds,
     cycle_demand,
+    feasible_cache,
     feasible_engine_torque,
-    nominal_feasible,
     step,
 )
 from workbench.powertrain.model import nominal_battery_power_bounds
@@ -77,6 +78,7 @@ class ActionTable:
     cycle: Cycle
     demand: Demand
     nominal: Feasible
+    caches: tuple[Feasible, Feasible, Feasible]  # nominal, SOC at soc_max, SOC at soc_min
     requested_nm: FloatArray
     applied_nm: FloatArray
     engine_on: BoolArray
@@ -105,7 +107,7 @@ class ActionTable:
         if self.soc_nominal_lo <= soc <= self.soc_nominal_hi:  # the nominal SOCs form this interval
             return self.applied_nm[k], self.fuel_g[k], soc + self.delta_soc[k]
         d = self.demand.take(k)
-        f = feasible_engine_torque(self.pt, d, soc, nominal=self.nominal.take(k))
+        f = feasible_engine_torque(self.pt, d, soc, nominal=[c.take(k) for c in self.caches])
         ends = np.array(
             [
                 np.nan_to_num(float(f.engine_on_lo_nm), nan=0.0),
@@ -125,7 +127,8 @@ def build_action_table(pt: Powertrain, cycle: Cycle, torque_step_nm: float = 1.0
     """
     requests = torque_grid_nm(pt, torque_step_nm)
     demand = cycle_demand(pt, cycle.speed_m_per_s, cycle.accel_m_per_s2)
-    nominal = nominal_feasible(pt, demand)
+    caches = feasible_cache(pt, demand)
+    nominal = caches[0]
     lo, hi = nominal_soc_range(pt)
     soc_a = 0.5 * (lo + hi)
     d2 = demand.reshape(-1, 1)
@@ -137,6 +140,7 @@ def build_action_table(pt: Powertrain, cycle: Cycle, torque_step_nm: float = 1.0
         cycle=cycle,
         demand=demand,
         nominal=nominal,
+        caches=caches,
         requested_nm=requests,
         applied_nm=np.ascontiguousarray(r.engine_torque_nm),
         engine_on=np.ascontiguousarray(r.engine_on),
@@ -192,3 +196,41 @@ def run_controller(
         return controller(t_s, env.soc)
 
     return rollout(env, policy, action_in_nm=True)
+
+
+class EpisodeSummary(NamedTuple):
+    """Episode totals of one controller from the batched env: eq. (7) reward, fuel, final SOC."""
+
+    total_reward: float
+    fuel_g: float
+    final_soc: float
+
+
+def evaluate_controllers(
+    cycle: Cycle,
+    controllers: Sequence[Controller],
+    config: EnvConfig,
+    pt: Powertrain,
+) -> list[EpisodeSummary]:
+    """Episode totals of several controllers on ``cycle``, stepped together in one batched env.
+
+    :class:`~workbench.envs.BatchedHybridEnv` is the same model as the single env (bit-identical), so
+    this is :func:`run_controller` without the per-second trajectory, for many controllers at once.
+    """
+    from workbench.envs import BatchedHybridEnv
+
+    env = BatchedHybridEnv([cycle] * len(controllers), config=config, powertrain=pt)
+    env.reset()
+    out: list[EpisodeSummary] = []
+    for k in range(cycle.duration_s):
+        soc = env.soc
+        requests = np.array([ctrl(k, float(soc[i])) for i, ctrl in enumerate(controllers)])
+        _, _, dones, infos = env.step_torque(requests)
+        if bool(np.all(dones)):
+            out = [
+                EpisodeSummary(
+                    float(i["episode"]["r"]), float(i["episode_fuel_g"]), float(i["episode_final_soc"])
+                )
+                for i in infos
+            ]
+    return out

@@ -27,8 +27,8 @@ from workbench.powertrain.maps import LHV_J_PER_G
 
 FloatArray = npt.NDArray[np.float64]
 
-ECMS_FACTOR_BRACKET = (1.0, 4.0)  # first bisection interval of s (the factors found lie in 1.5-2.6)
-ECMS_FACTOR_LIMITS = (0.0, 12.0)  # the interval is widened up to these when it does not bracket the target
+ECMS_FACTOR_BRACKET = (2.0, 2.5)  # first interval of s (the factors found on the pool lie in 1.5-2.6)
+ECMS_FACTOR_LIMITS = (0.0, 12.0)  # the interval is widened (by 0.25, 0.5, 1, ...) up to these when needed
 ECMS_SOC_TOLERANCE = 1e-4  # bisection target: |final SOC - target| below this
 ECMS_FACTOR_RESOLUTION = 1e-6  # or the bracket narrower than this (the final SOC jumps: discrete argmin)
 
@@ -128,15 +128,18 @@ def tune_ecms(table: ActionTable, objective: str, env: EnvConfig) -> EcmsTuning:
     (lo, hi), (lo_min, hi_max) = ECMS_FACTOR_BRACKET, ECMS_FACTOR_LIMITS
     f_lo = ecms_final_soc(table, lo, objective, env)
     f_hi = ecms_final_soc(table, hi, objective, env)
-    while (
-        f_lo >= target and lo > lo_min
-    ):  # widen downwards (near s = 0 the battery drains: slow, exact steps)
+    # Widen step by step: a far end drives the SOC onto a bound, where every step is solved exactly (slow).
+    widen = 0.25
+    while f_lo >= target and lo > lo_min:
         hi, f_hi = lo, f_lo
-        lo = lo_min if lo < 0.5 else 0.5 * lo
+        lo = max(lo - widen, lo_min)
+        widen *= 2.0
         f_lo = ecms_final_soc(table, lo, objective, env)
+    widen = 0.25
     while f_hi <= target and hi < hi_max:
         lo, f_lo = hi, f_hi
-        hi = min(2.0 * hi, hi_max)
+        hi = min(hi + widen, hi_max)
+        widen *= 2.0
         f_hi = ecms_final_soc(table, hi, objective, env)
     if f_lo >= target:
         return EcmsTuning(lo, f_lo, 0, abs(f_lo - target) < ECMS_SOC_TOLERANCE)

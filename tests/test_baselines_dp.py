@@ -1,0 +1,164 @@
+"""DP baseline: exhaustive-search oracle, fast path = general path, env replay, grid convergence, cache."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workbench.baselines import dp as dp_module
+from workbench.baselines._actions import build_action_table, torque_grid_nm
+from workbench.baselines.dp import (
+    GRID_TOLERANCE_PCT,
+    REPLAY_TOLERANCE_PCT,
+    DpGrid,
+    dp_reference,
+    dp_trajectory,
+    run_dp,
+    solve,
+)
+from workbench.config import EnvConfig
+from workbench.cycles import Cycle
+from workbench.powertrain import load_powertrain, reward_terms, step
+
+pytestmark = pytest.mark.realdata
+
+# Accelerate, cruise, brake: engine-off, charging, boosting and regenerative steps all occur.
+SHORT_SPEED_M_PER_S = np.array([0.0, 5.0, 11.0, 16.0, 17.0, 12.0, 6.0, 1.0])
+
+
+def _exhaustive(cycle: Cycle, env: EnvConfig, torques: np.ndarray, objective: str) -> float:
+    """Minimum cost over every request sequence, each evaluated with the model (the oracle)."""
+    pt = load_powertrain(env.preset)
+    from workbench.powertrain import cycle_demand
+
+    demand = cycle_demand(pt, cycle.speed_m_per_s, cycle.accel_m_per_s2)
+    n = cycle.duration_s
+    seqs = np.array(list(itertools.product(range(torques.size), repeat=n)))
+    soc = np.full(seqs.shape[0], env.initial_soc)
+    cost = np.zeros(seqs.shape[0])
+    for k in range(n):
+        r = step(pt, demand.take(np.full(seqs.shape[0], k)), soc, torques[seqs[:, k]])
+        terms = reward_terms(r.fuel_rate_g_per_s, r.soc_next, env.soc_ref, env.soc_penalty_weight)
+        cost += -terms.reward if objective == "reward" else r.fuel_rate_g_per_s
+        soc = r.soc_next
+    if objective == "fuel":
+        cost = np.where(soc >= env.initial_soc - 1e-12, cost, np.inf)
+    return float(cost.min())
+
+
+@pytest.mark.parametrize("objective", ["reward", "fuel"])
+def test_dp_equals_exhaustive_search_on_a_short_cycle(objective: str) -> None:
+    cycle = Cycle.from_speed("short", SHORT_SPEED_M_PER_S)
+    env = EnvConfig(initial_soc=0.64)  # below SOC_ref: the eq. (7) penalty is active
+    grid = DpGrid(soc_step=0.0001, torque_step_nm=40.0)
+    pt = load_powertrain(env.preset)
+    torques = torque_grid_nm(pt, grid.torque_step_nm)
+    assert torques.tolist() == [0.0, 40.0, 80.0, 115.0]
+    best = _exhaustive(cycle, env, torques, objective)
+    result = run_dp(cycle, env, grid, objective)
+    # The replayed DP policy is one of the enumerated sequences, so it cannot beat the oracle ...
+    assert result.replayed_cost >= best - 1e-9
+    # ... and it finds the optimum; the DP's own (interpolated) cost agrees to the SOC-grid error.
+    assert result.replayed_cost == pytest.approx(best, rel=1e-9, abs=1e-9)
+    assert result.dp_cost == pytest.approx(best, rel=1e-3)
+
+
+def test_fast_path_equals_general_path() -> None:
+    from workbench.data import load_cycle
+
+    udds = load_cycle("udds")
+    cycle = Cycle.from_speed("udds-150", udds.speed_m_per_s[:150])
+    env = EnvConfig()
+    grid = DpGrid(soc_step=0.002, torque_step_nm=5.0)
+    fast = solve(cycle, env, grid)
+    general = solve(cycle, env, grid, force_general=True)
+    assert fast.fast_path and not general.fast_path
+    finite = general.cost_to_go < dp_module.INFEASIBLE_COST
+    np.testing.assert_array_equal(finite, fast.cost_to_go < dp_module.INFEASIBLE_COST)
+    np.testing.assert_allclose(fast.cost_to_go[finite], general.cost_to_go[finite], rtol=1e-5, atol=1e-3)
+
+
+def test_non_nominal_soc_nodes_are_exact_near_the_soc_bounds() -> None:
+    """prius-nhw20 has SOC bounds [0.4, 0.8]; starting at 0.402, the DP lives on non-nominal nodes."""
+    from workbench.data import load_cycle
+
+    udds = load_cycle("udds")
+    cycle = Cycle.from_speed("udds-120", udds.speed_m_per_s[:120])
+    env = EnvConfig(preset="prius-nhw20", initial_soc=0.402)
+    grid = DpGrid(soc_step=0.002, torque_step_nm=5.0)
+    table = build_action_table(load_powertrain(env.preset), cycle, grid.torque_step_nm)
+    nodes = dp_module.soc_nodes(table.pt, grid.soc_step)
+    assert np.count_nonzero(~table.is_nominal(nodes)) >= 4
+    for objective in ("reward", "fuel"):
+        fast = solve(cycle, env, grid, objective)  # type: ignore[arg-type]
+        general = solve(cycle, env, grid, objective, force_general=True)  # type: ignore[arg-type]
+        assert fast.cost == pytest.approx(general.cost, rel=1e-5)
+        result = run_dp(cycle, env, grid, objective)  # type: ignore[arg-type]
+        assert result.replayed_cost == pytest.approx(result.dp_cost, rel=0.01)  # coarse grid: 1 %
+
+
+@pytest.fixture(scope="module")
+def udds() -> Cycle:
+    from workbench.data import load_cycle
+
+    return load_cycle("udds")
+
+
+@pytest.mark.parametrize("objective", ["reward", "fuel"])
+def test_env_replay_gives_the_dp_cost_at_the_default_grid(udds: Cycle, objective: str) -> None:
+    result = run_dp(udds, EnvConfig(), DpGrid(), objective)  # type: ignore[arg-type]
+    assert result.solution.fast_path
+    assert abs(result.replayed_cost / result.dp_cost - 1.0) * 100 <= REPLAY_TOLERANCE_PCT
+    traj = result.trajectory
+    assert traj.height == udds.duration_s
+    assert {"soc", "soc_next", "engine_torque_nm", "fuel_g", "reward", "binding_constraint"} <= set(
+        traj.columns
+    )
+    assert (traj["binding_constraint"] != "infeasible").all()
+    if objective == "fuel":  # charge-sustaining: ends at the initial SOC, within a fraction of a grid step
+        assert 0.65 - 1e-9 <= result.metrics.final_soc <= 0.65 + DpGrid().soc_step
+
+
+def test_grid_convergence_halving_the_soc_step(udds: Cycle) -> None:
+    coarse = solve(udds, EnvConfig(), DpGrid(soc_step=0.001))
+    fine = solve(udds, EnvConfig(), DpGrid(soc_step=0.0005))
+    assert abs(coarse.cost / fine.cost - 1.0) < 0.01
+    assert abs(coarse.cost / fine.cost - 1.0) * 100 < GRID_TOLERANCE_PCT
+
+
+def test_dp_reference_is_cached_by_content(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(dp_module, "cache_dir", lambda: tmp_path)
+    cycle = Cycle.from_speed("short", SHORT_SPEED_M_PER_S)
+    env = EnvConfig()
+    grid = DpGrid(soc_step=0.002, torque_step_nm=5.0)
+    first = dp_reference(cycle, env, "reward", grid)
+    assert {"total_reward", "fuel_g", "soc_corrected_fuel_g", "final_soc"} <= set(first)
+    assert len(list(tmp_path.glob("*.json"))) == 1
+
+    def no_solve(*args: object, **kwargs: object) -> None:
+        raise AssertionError("dp_reference solved again instead of reading the cache")
+
+    monkeypatch.setattr(dp_module, "run_dp", no_solve)
+    assert dp_reference(cycle, env, "reward", grid) == first
+    assert dp_trajectory(cycle, env, "reward", grid)["reward"].sum() == pytest.approx(first["total_reward"])
+    # Another cycle content, env, grid or objective is another entry.
+    keys = {
+        dp_module.cache_key(cycle, env, grid, "reward"),
+        dp_module.cache_key(Cycle.from_speed("short", SHORT_SPEED_M_PER_S * 0.9), env, grid, "reward"),
+        dp_module.cache_key(cycle, dataclasses.replace(env, soc_penalty_weight=10.0), grid, "reward"),
+        dp_module.cache_key(cycle, env, DpGrid(soc_step=0.001, torque_step_nm=5.0), "reward"),
+        dp_module.cache_key(cycle, env, grid, "fuel"),
+    }
+    assert len(keys) == 5
+
+
+def test_bad_arguments_are_named() -> None:
+    with pytest.raises(ValueError, match="soc_step"):
+        DpGrid(soc_step=0.0)
+    cycle = Cycle.from_speed("short", SHORT_SPEED_M_PER_S)
+    with pytest.raises(ValueError, match="objective 'cost'"):
+        solve(cycle, objective="cost")  # type: ignore[arg-type]
