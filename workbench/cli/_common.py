@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -13,8 +14,11 @@ from rich.table import Table
 
 from workbench.config import ConfigError, WorkbenchConfig, load_config
 
-console = Console()
-err_console = Console(stderr=True)
+# Tables are wide: when output goes to a file or a pipe (no terminal to size them by), use 200 columns
+# instead of rich's default 80 so that logs and CI output stay readable.
+_WIDTH = None if sys.stdout.isatty() else 200
+console = Console(width=_WIDTH)
+err_console = Console(stderr=True, width=_WIDTH)
 
 ConfigOption = Annotated[
     Path | None,
