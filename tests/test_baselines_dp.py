@@ -94,10 +94,10 @@ def test_non_nominal_soc_nodes_are_exact_near_the_soc_bounds() -> None:
     nodes = dp_module.soc_nodes(table.pt, grid.soc_step)
     assert np.count_nonzero(~table.is_nominal(nodes)) >= 4
     for objective in ("reward", "fuel"):
-        fast = solve(cycle, env, grid, objective)  # type: ignore[arg-type]
-        general = solve(cycle, env, grid, objective, force_general=True)  # type: ignore[arg-type]
+        fast = solve(cycle, env, grid, objective)
+        general = solve(cycle, env, grid, objective, force_general=True)
         assert fast.cost == pytest.approx(general.cost, rel=1e-5)
-        result = run_dp(cycle, env, grid, objective)  # type: ignore[arg-type]
+        result = run_dp(cycle, env, grid, objective)
         assert result.replayed_cost == pytest.approx(result.dp_cost, rel=0.01)  # coarse grid: 1 %
 
 
@@ -110,7 +110,7 @@ def udds() -> Cycle:
 
 @pytest.mark.parametrize("objective", ["reward", "fuel"])
 def test_env_replay_gives_the_dp_cost_at_the_default_grid(udds: Cycle, objective: str) -> None:
-    result = run_dp(udds, EnvConfig(), DpGrid(), objective)  # type: ignore[arg-type]
+    result = run_dp(udds, EnvConfig(), DpGrid(), objective)
     assert result.solution.fast_path
     assert abs(result.replayed_cost / result.dp_cost - 1.0) * 100 <= REPLAY_TOLERANCE_PCT
     traj = result.trajectory
@@ -128,6 +128,23 @@ def test_grid_convergence_halving_the_soc_step(udds: Cycle) -> None:
     fine = solve(udds, EnvConfig(), DpGrid(soc_step=0.0005))
     assert abs(coarse.cost / fine.cost - 1.0) < 0.01
     assert abs(coarse.cost / fine.cost - 1.0) * 100 < GRID_TOLERANCE_PCT
+
+
+def test_fuel_dp_equals_tuned_ecms_as_pontryagin_predicts(udds: Cycle) -> None:
+    """With SOC-independent dynamics (eq. (5) with constant V_oc, r0) and fuel-only cost, the costate is
+    constant, so ECMS with the right constant factor is optimal: DP and tuned ECMS must agree to the grid."""
+    from workbench.baselines._actions import run_controller
+    from workbench.baselines.ecms import ecms_controller, tune_ecms
+    from workbench.metrics import summarize
+
+    env = EnvConfig()
+    pt = load_powertrain(env.preset)
+    dp = run_dp(udds, env, DpGrid(), "fuel", pt)
+    table = build_action_table(pt, udds, DpGrid().torque_step_nm)
+    tuning = tune_ecms(table, "fuel", env)
+    ecms = summarize(run_controller(udds, ecms_controller(table, tuning.factor, "fuel", env), env, pt))
+    gap_pct = (ecms.soc_corrected_fuel_g / dp.metrics.soc_corrected_fuel_g - 1.0) * 100
+    assert abs(gap_pct) < GRID_TOLERANCE_PCT
 
 
 def test_dp_reference_is_cached_by_content(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -161,4 +178,4 @@ def test_bad_arguments_are_named() -> None:
         DpGrid(soc_step=0.0)
     cycle = Cycle.from_speed("short", SHORT_SPEED_M_PER_S)
     with pytest.raises(ValueError, match="objective 'cost'"):
-        solve(cycle, objective="cost")  # type: ignore[arg-type]
+        solve(cycle, objective="cost")

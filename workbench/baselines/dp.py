@@ -21,7 +21,7 @@ subtracted exactly (``soc_ref`` is a grid node on the default grids). SOC nodes 
 not nominal (within a step's charge of the SOC limits) are evaluated exactly with the model, reusing
 the table where the braking split is unchanged. If the property fails for a preset
 (:func:`~workbench.baselines._actions.soc_independent`), a general path evaluates the model at every
-node and step (correct, about 20x slower).
+node and step (correct, about 25x slower).
 
 The optimal trajectory is obtained by replaying the DP policy (argmin of stage cost + interpolated
 cost-to-go at the env's own SOC) closed-loop through the env: :func:`run_dp`. Both the DP's own cost and
@@ -62,8 +62,11 @@ OBJECTIVES: tuple[Objective, ...] = ("reward", "fuel")
 
 BIG = 1e30  # cost of an infeasible state (finite, so that 0 * BIG = 0 in the interpolation)
 INFEASIBLE_COST = 1e20  # costs above this are infeasible
-REPLAY_TOLERANCE_PCT = 0.2  # DP's own cost vs the env replay of its policy, default grid (measured)
-GRID_TOLERANCE_PCT = 0.5  # how far a policy through the env may beat the DP cost (grid error)
+# Default grid, measured on the 22 pool cycles: the DP's own cost lies 0.00-0.23 % above the env replay
+# of its policy (the interpolated cost-to-go overestimates), and halving the SOC step changes it by at
+# most 0.17 %. The tolerances below state these with margin.
+REPLAY_TOLERANCE_PCT = 0.5  # DP's own cost vs the env replay of its policy
+GRID_TOLERANCE_PCT = 0.5  # how far a policy through the env may beat the DP (the grid's error)
 
 
 @dataclasses.dataclass(frozen=True)
