@@ -149,17 +149,32 @@ def level_str(value: Any) -> str:
     return str(value)
 
 
+def expert_group(cell: Cell) -> tuple[Any, ...]:
+    """Cells of one group need the same expert (same source split and seed); scratch cells need none."""
+    p = cell.params
+    if p["init"] == "scratch":
+        return ("scratch", cell.key)
+    return (p["n_source"], p["include_targets"], cell.seed)
+
+
 def cells(defn: StudyDefinition, profile: Profile) -> list[Cell]:
-    """Every cell of a transfer study's grid: design levels x seeds ``0..seeds-1``, in a stable order."""
+    """Every cell of a transfer study's grid (design levels x seeds ``0..seeds-1``) in claim order.
+
+    The order is round-robin over expert groups: first one cell of every group, then the second, ...
+    so that workers starting together train different experts instead of waiting for the same one,
+    and later cells find their expert cached. The order is stable (resumes enqueue the same way).
+    """
     if defn.kind != "transfer":
         raise ConfigError(f"study {defn.name}: only transfer studies have a grid (kind = {defn.kind!r})")
     names = [f.name for f in dataclasses.fields(Design)]
     values = [getattr(defn.design, n) for n in names]
-    out: list[Cell] = []
+    groups: dict[tuple[Any, ...], list[Cell]] = {}
     for seed in range(profile.seeds):
         for combo in itertools.product(*values):
-            out.append(Cell(tuple(zip(names, combo, strict=True)), seed))
-    return out
+            cell = Cell(tuple(zip(names, combo, strict=True)), seed)
+            groups.setdefault(expert_group(cell), []).append(cell)
+    rounds = itertools.zip_longest(*groups.values())
+    return [cell for batch in rounds for cell in batch if cell is not None]
 
 
 def _check(defn: StudyDefinition, where: str) -> StudyDefinition:
