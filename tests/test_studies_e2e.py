@@ -28,6 +28,19 @@ from workbench.studies import experts as ex
 from workbench.studies import storage as st
 from workbench.studies.definition import Design, Profile, Profiles
 
+
+def _data_ready() -> bool:
+    """The pool's cycles are ingested (``make data``): the studies train on real pool cycles."""
+    try:
+        from workbench.data import dataset_hash, load_pool
+
+        load_pool()
+        dataset_hash("cmap")
+    except Exception:
+        return False
+    return True
+
+
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.realdata,
@@ -36,6 +49,7 @@ pytestmark = [
         or importlib.util.find_spec("workbench.agents") is None,
         reason="workbench.agents (and the env it trains in) are not importable yet",
     ),
+    pytest.mark.skipif(not _data_ready(), reason="the pool cycles are not ingested: run `make data`"),
 ]
 
 TINY = (
