@@ -13,13 +13,15 @@ import numpy as np
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
+from stable_baselines3.common.logger import Logger
 
 from workbench import agents
-from workbench.agents.ppo import probe_observations
+from workbench.agents.callbacks import DivergenceGuard, TrainingDivergedError
+from workbench.agents.ppo import build_model, probe_observations
 from workbench.config import WorkbenchConfig, load_config
 from workbench.cycles import Cycle
 from workbench.data import Split
-from workbench.envs import rollout
+from workbench.envs import BatchedHybridEnv, rollout
 from workbench.metrics import summarize
 
 TINY = (
@@ -207,6 +209,26 @@ def test_divergence_ends_the_run_failed_with_the_reason(cfg: WorkbenchConfig) ->
     assert run.info.status == "FAILED"
     assert run.data.tags["failure_reason"] == result.failure_reason
     assert not _client(cfg).list_artifacts(result.run_id, "model")  # no model of a diverged run
+
+
+def test_guard_names_the_non_finite_parameter_action_or_reward(cfg: WorkbenchConfig) -> None:
+    model = build_model(cfg.ppo, BatchedHybridEnv.from_pool([creep_cycle()], 2, cfg.env), seed=0)
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    guard = DivergenceGuard()
+    guard.init_callback(model)
+    guard.check_update()  # a fresh model is finite
+    guard.update_locals({"actions": np.zeros((2, 1)), "values": torch.zeros(2, 1), "rewards": np.zeros(2)})
+    assert guard.on_step()
+    guard.update_locals({"rewards": np.array([0.0, np.inf])})
+    with pytest.raises(TrainingDivergedError, match="rewards hold inf"):
+        guard.on_step()
+    guard.update_locals({"rewards": np.zeros(2), "actions": np.array([[np.nan], [0.0]])})
+    with pytest.raises(TrainingDivergedError, match="actions hold nan"):
+        guard.on_step()
+    with torch.no_grad():
+        model.policy.value_net.bias.fill_(float("nan"))
+    with pytest.raises(TrainingDivergedError, match=r"value_net\.bias holds nan"):
+        guard.check_update()
 
 
 def test_no_run_is_left_running(cfg: WorkbenchConfig, trained: agents.TrainResult) -> None:
