@@ -67,12 +67,13 @@ def test_dp_equals_exhaustive_search_on_a_short_cycle(objective: str) -> None:
     assert result.dp_cost == pytest.approx(best, rel=1e-3)
 
 
-def test_fast_path_equals_general_path() -> None:
+@pytest.mark.parametrize("soc_ref", [0.65, 0.6513])  # on a node (exact correction) and off the grid
+def test_fast_path_equals_general_path(soc_ref: float) -> None:
     from workbench.data import load_cycle
 
     udds = load_cycle("udds")
     cycle = Cycle.from_speed("udds-150", udds.speed_m_per_s[:150])
-    env = EnvConfig()
+    env = EnvConfig(soc_ref=soc_ref, initial_soc=0.649)
     grid = DpGrid(soc_step=0.002, torque_step_nm=5.0)
     fast = solve(cycle, env, grid)
     general = solve(cycle, env, grid, force_general=True)

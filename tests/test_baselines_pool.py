@@ -27,11 +27,11 @@ OWN_COST_TOLERANCE_PCT = 1.0  # the DP's own (interpolated) cost may exceed a po
 
 
 def _pool_ids() -> list[str]:
-    try:
-        from workbench.data import load_pool
+    from workbench.data import DataError, load_pool
 
+    try:
         return list(load_pool().cycle_ids)
-    except Exception:  # no data: the parametrisation is empty and the realdata tests are skipped
+    except DataError:  # no data: the parametrisation is empty and the realdata tests are skipped
         return []
 
 

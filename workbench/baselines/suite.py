@@ -135,7 +135,7 @@ def log_run(run: BaselineRun, cfg: WorkbenchConfig, grid: DpGrid, experiment_id:
     import mlflow
     from mlflow.entities import Metric, Param, RunStatus, RunTag
 
-    from workbench.data import dataset_hash
+    from workbench.data import DataError, dataset_hash
     from workbench.data.store import resolve_dataset
     from workbench.tracking import provenance, provenance_params
 
@@ -153,7 +153,7 @@ def log_run(run: BaselineRun, cfg: WorkbenchConfig, grid: DpGrid, experiment_id:
         ds = resolve_dataset(run.cycle_id, cfg.data.dataset)
         try:
             data_hash = f"{ds}:{dataset_hash(ds)}"
-        except Exception:  # an in-memory cycle whose dataset store does not exist
+        except DataError:  # an in-memory cycle whose dataset store does not exist
             data_hash = "in-memory cycle"
         record = provenance(
             to_dict(cfg),

@@ -38,11 +38,11 @@ def synthetic_cycle(duration_s: int = 1800) -> Cycle:
 def _cycle(name: str) -> Cycle:
     if name == "synthetic":
         return synthetic_cycle()
-    try:
-        from workbench.data import load_cycle
+    from workbench.data import DataError, load_cycle
 
+    try:
         return load_cycle(name)
-    except Exception as exc:  # the data were not fetched: the benchmark still runs
+    except DataError as exc:  # the data were not fetched: the benchmark still runs
         print(f"  ({name} unavailable: {exc}; using a synthetic 1800 s cycle)")
         return synthetic_cycle()
 
