@@ -5,6 +5,7 @@ Also the helpers the other ``test_agents_*`` modules import: the tiny config and
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -18,11 +19,12 @@ from stable_baselines3.common.logger import Logger
 from workbench import agents
 from workbench.agents.callbacks import DivergenceGuard, TrainingDivergedError
 from workbench.agents.ppo import build_model, probe_observations
-from workbench.config import WorkbenchConfig, load_config
+from workbench.config import EnvConfig, PPOConfig, WorkbenchConfig, load_config
 from workbench.cycles import Cycle
 from workbench.data import Split
 from workbench.envs import BatchedHybridEnv, rollout
 from workbench.metrics import summarize
+from workbench.paths import project_root
 
 TINY = (
     "ppo.net_arch=16,16",
@@ -33,11 +35,11 @@ TINY = (
 )
 
 
-def tiny_config(store: Path, *overrides: str) -> WorkbenchConfig:
-    """The paper's hyperparameters on tiny networks and rollouts, tracked in ``store``/mlflow.db."""
+def tiny_config(store: Path, *overrides: str, path: Path | None = None) -> WorkbenchConfig:
+    """The paper's hyperparameters (or config file ``path``) on tiny networks, tracked in ``store``."""
     uri = f"sqlite:///{store / 'mlflow.db'}"
     return load_config(
-        None, [f"tracking.mlflow_uri={uri}", "tracking.experiment=agents-test", *TINY, *overrides]
+        path, [f"tracking.mlflow_uri={uri}", "tracking.experiment=agents-test", *TINY, *overrides]
     )
 
 
@@ -184,8 +186,23 @@ def test_episode_budget_keeps_exactly_that_many_episodes(cfg: WorkbenchConfig) -
     assert result.metrics["timesteps"] == 4 * 128 + 2  # SB3 counts the one step of the 5th rollout
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_short_training_beats_a_random_policy_on_its_cycle(cfg: WorkbenchConfig, seed: int) -> None:
+STABLE = project_root() / "studies" / "configs" / "ppo_stable.toml"
+
+
+def test_stable_config_changes_only_the_learning_rate() -> None:
+    stable = load_config(STABLE)
+    assert stable.ppo.learning_rate == 0.001
+    assert dataclasses.replace(stable.ppo, learning_rate=0.01) == PPOConfig()
+    assert stable.env == EnvConfig()
+
+
+@pytest.mark.parametrize(
+    ("seed", "path"), [(0, None), (1, None), (0, STABLE)], ids=["paper-0", "paper-1", "stable-0"]
+)
+def test_short_training_beats_a_random_policy_on_its_cycle(
+    cfg: WorkbenchConfig, store: Path, seed: int, path: Path | None
+) -> None:
+    cfg = tiny_config(store, path=path) if path is not None else cfg
     cycle = creep_cycle()
     rng = np.random.default_rng(seed)
     random_rewards = [
