@@ -423,3 +423,8 @@ def test_ctrl_c_mid_trial_closes_every_run_and_resumes(tmp_path: Path) -> None:
     assert [t.user_attrs[st.SLOT] for t in interrupted] == [hang]
     assert run(spec, workers=1, progress=False).complete
     _assert_grid_exactly_once(spec)
+
+
+def test_eta_uses_this_sessions_pace() -> None:
+    assert runner.eta(100.0, 2, 3) == "0:02:30"
+    assert runner.eta(5.0, 0, 3) == "-" and runner.eta(5.0, 1, 0) == "0:00:00"

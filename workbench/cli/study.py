@@ -199,9 +199,10 @@ def status_cmd(
 def _print_summary(summary: Any) -> None:
     from workbench.studies import results
 
-    rows = results.table_rows(summary)
-    if rows:
-        emit_table(rows, title=f"{summary.name}: mean [95 % CI] over seeds")
+    for columns, what in ((results.EMS_COLUMNS, "EMS metrics"), (results.LEARNING_COLUMNS, "learning")):
+        rows = results.table_rows(summary, columns)
+        if rows:
+            emit_table(rows, title=f"{summary.name}, {what}: mean [95 % CI] over seeds")
     for v in summary.verdicts:
         console.print(f"- {v.text}", highlight=False)
     for f in summary.failed:

@@ -239,17 +239,36 @@ def _json_default(value: Any) -> Any:
     return str(value)
 
 
-def table_rows(summary: Summary) -> list[dict[str, Any]]:
-    """Rows for the printed table: one per condition, ``mean [low, high]`` per metric."""
+EMS_COLUMNS = {
+    "total_reward": "total reward",
+    "fuel_l_per_100km": "fuel L/100km",
+    "soc_corrected_fuel_l_per_100km": "SOC-corr. fuel",
+    "final_soc": "final SOC",
+    "gap_to_dp_pct": "gap to DP %",
+}
+LEARNING_COLUMNS = {
+    "expert_total_reward": "expert zero-shot",
+    "jumpstart_reward": "jumpstart",
+    "final_reward": "final (last 5 ep.)",
+    "episodes_to_95pct": "ep. to 95 %",
+    "seconds_to_95pct": "s to 95 %",
+    "normalized_auc": "norm. AUC",
+}
+
+
+def table_rows(summary: Summary, columns: dict[str, str] | None = None) -> list[dict[str, Any]]:
+    """Rows for a printed table: one per condition, ``mean [low, high]`` for each metric in ``columns``."""
     table = summary.table
     if table.is_empty():
         return []
+    columns = columns or {m: m for m in SUMMARY_METRICS}
     keys = [c for c in table.columns if c in DESIGN_KEYS]
     rows: dict[tuple[Any, ...], dict[str, Any]] = {}
     for r in table.to_dicts():
         k = tuple(r[c] for c in keys)
         row = rows.setdefault(k, {**{c: r[c] for c in keys}, "n": r["n"]})
-        row[r["metric"]] = _fmt_ci(r["mean"], r["ci_low"], r["ci_high"])
+        if r["metric"] in columns:
+            row[columns[r["metric"]]] = _fmt_ci(r["mean"], r["ci_low"], r["ci_high"])
     return list(rows.values())
 
 

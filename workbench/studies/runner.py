@@ -451,19 +451,23 @@ def _worker_process(spec: RunSpec) -> None:
         os._exit(130)
 
 
+def eta(elapsed_s: float, finished: int, remaining: int) -> str:
+    """Time left at this session's pace (trials take minutes, so a moving window would show nothing)."""
+    if remaining <= 0:
+        return "0:00:00"
+    if finished <= 0:
+        return "-"
+    left = int(elapsed_s / finished * remaining)
+    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+
+
 @contextlib.contextmanager
 def _progress_bar(spec: RunSpec, enabled: bool) -> Iterator[None]:
     """A rich progress bar with ETA, fed by polling the storage from a background thread."""
     if not enabled:
         yield
         return
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
     from rich.progress import Progress as RichProgress
 
     stop = threading.Event()
@@ -476,17 +480,22 @@ def _progress_bar(spec: RunSpec, enabled: bool) -> Iterator[None]:
         MofNCompleteColumn(),
         TextColumn("{task.fields[note]}"),
         TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
+        TextColumn("ETA {task.fields[eta]}"),
     )
-    task = bar.add_task(spec.name, total=start.total, completed=start.done, note="")
+    task = bar.add_task(spec.name, total=start.total, completed=start.done, note="", eta="-")
+    t0 = time.monotonic()
 
     def poll() -> None:
         while not stop.wait(1.0):
             with contextlib.suppress(Exception):
                 p = progress_of(study, spec)
                 note = f"running {p.running}" + (f", failed {p.failed}" if p.failed else "")
-                bar.update(task, completed=p.done, note=note)
+                bar.update(
+                    task,
+                    completed=p.done,
+                    note=note,
+                    eta=eta(time.monotonic() - t0, p.done - start.done, p.total - p.done),
+                )
 
     with bar:
         thread = threading.Thread(target=poll, daemon=True)
