@@ -85,8 +85,9 @@ class TrainResult:
     ``metrics`` holds the final per-run metrics: the learning-efficiency ones of
     :func:`workbench.metrics.learning_efficiency` (``jumpstart_reward``, ``final_reward``,
     ``episodes_to_95pct``, ``seconds_to_95pct``, ``normalized_auc``; NaN where undefined) and the budget
-    actually used (``episodes``, ``timesteps``, ``train_wall_s``, ``steps_per_s``). ``model_path`` is the
-    local path of the logged SB3 zip (absent for a FAILED run).
+    actually used (``episodes``, ``timesteps``, ``train_wall_s``, ``steps_per_s``) and the last update's
+    losses (``final_value_loss``, ...). ``model_path`` is the local path of the logged SB3 zip (no file
+    for a FAILED run: a diverged model is not saved).
     """
 
     run_id: str
@@ -127,12 +128,15 @@ def _log_params(client: MlflowClient, run_id: str, params: Mapping[str, str]) ->
         client.log_batch(run_id, params=items[i : i + _MLFLOW_BATCH_PARAMS])
 
 
-def _local_artifact_path(client: MlflowClient, run_id: str, artifact: str) -> Path:
-    """Local path of a run's artifact: in place for a file store, else a downloaded copy."""
+def _local_artifact_path(client: MlflowClient, run_id: str, artifact: str, *, download: bool) -> Path:
+    """Local path of a run's artifact: in place for a file store; else a downloaded copy (``download``)
+    or, before the artifact exists, its path relative to the run's artifact root."""
     uri = client.get_run(run_id).info.artifact_uri
     parsed = urllib.parse.urlparse(uri)
     if parsed.scheme == "file":
         return Path(urllib.request.url2pathname(parsed.path)) / artifact
+    if not download:
+        return Path(artifact)
     return Path(client.download_artifacts(run_id, artifact, tempfile.mkdtemp(prefix="workbench-model-")))
 
 
@@ -340,7 +344,7 @@ def _run_training(
     model_path = Path(MODEL_ARTIFACT)
     metrics: dict[str, float] = {}
     try:
-        model_path = _local_artifact_path(client, run_id, MODEL_ARTIFACT)
+        model_path = _local_artifact_path(client, run_id, MODEL_ARTIFACT, download=False)
         split_record = None
         if split is not None:
             split_record = {k: v for k, v in dataclasses.asdict(split).items() if not k.startswith("_")}
@@ -398,7 +402,7 @@ def _run_training(
                 spec_path.write_text(json.dumps(_spec(cfg, cycles, seed, model), indent=2))
                 client.log_artifact(run_id, str(zip_path), "model")
                 client.log_artifact(run_id, str(spec_path), "model")
-            model_path = _local_artifact_path(client, run_id, MODEL_ARTIFACT)
+            model_path = _local_artifact_path(client, run_id, MODEL_ARTIFACT, download=True)
     except KeyboardInterrupt:
         status, failure = RunStatus.to_string(RunStatus.KILLED), "interrupted"
         raise
