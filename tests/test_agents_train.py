@@ -226,6 +226,8 @@ def test_divergence_ends_the_run_failed_with_the_reason(cfg: WorkbenchConfig) ->
     assert run.info.status == "FAILED"
     assert run.data.tags["failure_reason"] == result.failure_reason
     assert not _client(cfg).list_artifacts(result.run_id, "model")  # no model of a diverged run
+    with pytest.raises(ValueError, match=r"has no model/model\.zip"):
+        agents.load_model(result.run_id, cfg)
 
 
 def test_guard_names_the_non_finite_parameter_action_or_reward(cfg: WorkbenchConfig) -> None:

@@ -180,8 +180,9 @@ def test_evaluation_has_one_row_per_second_and_matches_its_metrics(
 
 
 realdata = pytest.mark.skipif(
-    not (processed_dir() / "cert" / "cycles.parquet").is_file(),
-    reason="certification cycles not ingested: run `make data`",
+    not (processed_dir() / "cert" / "cycles.parquet").is_file()
+    or not (processed_dir() / "cmap" / "cycles.parquet").is_file(),
+    reason="real data not ingested: run `make data`",
 )
 
 
@@ -196,12 +197,16 @@ def test_cli_train_transfer_evaluate_json(store: Path) -> None:
     tiny = [
         f"--set={s}" for s in ("ppo.net_arch=16,16", "ppo.n_envs=2", "ppo.n_steps=64", "ppo.batch_size=32")
     ]
-    out = runner.invoke(
-        app, ["train", "--cycles", "udds", "--steps", "256", "--seed", "0", "--json", *base, *tiny]
-    )
+    args = ["train", "--split", "n5-incl-s0", "--steps", "256", "--seed", "0", "--json", *base, *tiny]
+    out = runner.invoke(app, args)
     assert out.exit_code == 0, out.output
     trained = json.loads(out.stdout)
     assert trained["status"] == "FINISHED" and trained["metrics"]["timesteps"] == 256
+    split = agents.split_from_spec("n5-incl-s0")
+    run = MlflowClient(f"sqlite:///{store / 'mlflow.db'}").get_run(trained["run_id"])
+    assert run.data.tags["workbench.split_id"] == split.split_id
+    assert run.data.params["cycle_ids"] == ",".join(split.source_ids)
+    assert run.data.params["data_hash"].startswith("cmap:")
     # Without --config/--set for ppo, transfer takes the expert's hyperparameters.
     out = runner.invoke(
         app, ["transfer", "--from", trained["run_id"], "--cycle", "hwfet", "--episodes", "2", "--json", *base]
