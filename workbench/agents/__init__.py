@@ -48,9 +48,15 @@ MLflow convention (store ``cfg.tracking.mlflow_uri``, experiment ``cfg.tracking.
   ``episode/final_soc``, ``episode/end_wall_s``; per run (step 0): ``jumpstart_reward``,
   ``final_reward``, ``episodes_to_95pct``, ``seconds_to_95pct``, ``normalized_auc``, ``episodes``,
   ``timesteps``, ``train_wall_s``, ``steps_per_s``, ``final_<loss>``; all sent with ``log_batch``;
-* artifacts ``model/model.zip`` (SB3) and ``model/model.json`` (cycles, ppo and env config, versions);
-  evaluation adds ``trajectories/<cycle_id>.parquet`` and metrics ``eval/<cycle_id>/<name>`` to the
-  evaluated run, without changing its status.
+* artifacts ``model/model.zip`` (SB3) and ``model/model.json`` (cycles, ppo and env config, versions,
+  probe actions); evaluation adds ``trajectories/<cycle_id>.parquet``, metrics ``eval/<cycle_id>/<name>``
+  and tag ``workbench.evaluated.<cycle_id>`` to the evaluated run, without changing its status.
+
+Evaluation metrics: those of :func:`workbench.metrics.summarize` (``total_reward``, ``fuel_g``,
+``fuel_l_per_100km``, ``soc_corrected_fuel_l_per_100km``, ``final_soc``, ...) plus the gaps to the DP
+optimum of eq. (7) on the same cycle (:func:`workbench.baselines.dp.dp_reference`, cached):
+``gap_to_dp_pct`` (fuel), ``soc_corrected_gap_to_dp_pct``, ``reward_gap_to_dp_pct`` and
+``dp_total_reward``.
 """
 
 from __future__ import annotations
