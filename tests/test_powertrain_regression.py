@@ -468,8 +468,8 @@ def _grid_fingerprints(preset: Preset) -> dict[str, tuple[float, float, float, i
     out = {}
     for name, x in zip(Feasible._fields, f, strict=True):
         out[f"feasible/{name}"] = _fp(x)
-    for name, x in zip(StepResult._fields, r, strict=True):
-        out[f"step/{name}"] = _fp(x)
+    for name, y in zip(StepResult._fields, r, strict=True):
+        out[f"step/{name}"] = _fp(y)
     return out
 
 

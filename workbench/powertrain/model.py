@@ -47,14 +47,20 @@ A SOC that ends within 1e-12 of a bound is set onto it.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import NamedTuple, TypeVar
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple, TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
 
 from workbench.powertrain.maps import LHV_J_PER_G, FloatArray
 from workbench.powertrain.params import MotorTables, Powertrain
+
+try:  # numpy's compiled interp: np.interp for real fp minus its Python-level checks (same values)
+    from numpy._core.multiarray import interp as _compiled_interp
+except ImportError:  # pragma: no cover - other numpy layouts
+    _compiled_interp = np.interp
+_interp = cast(Callable[[Any, Any, Any], FloatArray], _compiled_interp)
 
 BoolArray = npt.NDArray[np.bool_]
 _S = TypeVar("_S", bound=np.generic)
@@ -227,9 +233,7 @@ def engine_ool(pt: Powertrain, torque_nm: npt.ArrayLike) -> tuple[FloatArray, Fl
     """(speed rad/s, fuel g/s) of the running engine on its OOL at ``torque_nm`` (1-D tables)."""
     t = np.asarray(torque_nm, dtype=np.float64)
     ool = pt.ool
-    return np.interp(t, ool.torque_nm, ool.speed_rad_per_s), np.interp(
-        t, ool.torque_nm, ool.fuel_rate_g_per_s
-    )
+    return _interp(t, ool.torque_nm, ool.speed_rad_per_s), _interp(t, ool.torque_nm, ool.fuel_rate_g_per_s)
 
 
 def engine_fuel_rate_g_per_s(
@@ -255,16 +259,16 @@ def mg_loss_coefficients(
     w = np.abs(np.asarray(speed_rad_per_s, dtype=np.float64))
     s = tables.speed_rad_per_s
     return (
-        np.interp(w, s, tables.loss_c0_kw),
-        np.interp(w, s, tables.loss_c1_kw_per_nm),
-        np.interp(w, s, tables.loss_c2_kw_per_nm2),
+        _interp(w, s, tables.loss_c0_kw),
+        _interp(w, s, tables.loss_c1_kw_per_nm),
+        _interp(w, s, tables.loss_c2_kw_per_nm2),
     )
 
 
 def mg_max_torque_nm(tables: MotorTables, speed_rad_per_s: npt.ArrayLike) -> FloatArray:
     """MG torque envelope at |speed| (same for motoring and generating)."""
     w = np.abs(np.asarray(speed_rad_per_s, dtype=np.float64))
-    return np.interp(w, tables.speed_rad_per_s, tables.max_torque_nm)
+    return _interp(w, tables.speed_rad_per_s, tables.max_torque_nm)
 
 
 def _mg_electric_kw(
@@ -321,8 +325,16 @@ def battery_power_bounds(
 
     The SOC bound is exact for the 1 s step: ``soc_next = soc - I dt / Q`` stays in [soc_min, soc_max].
     """
+    bounds = _battery_power_kw(pt, np.asarray(soc, dtype=np.float64))
+    return bounds[0], bounds[1], *_battery_bound_codes(pt, bounds)
+
+
+_PowerBounds = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
+
+
+def _battery_power_kw(pt: Powertrain, s: FloatArray) -> _PowerBounds:
+    """(P_lo, P_hi) of :func:`battery_power_bounds` and what its codes need (p_lo_i, p_hi_i, i_soc_lo/hi)."""
     b = pt.params.battery
-    s = np.asarray(soc, dtype=np.float64)
     i_soc_hi = (s - b.soc_min) * b.capacity_as / DT_S  # discharge current that lands on soc_min
     i_soc_lo = (s - b.soc_max) * b.capacity_as / DT_S  # charge current (<= 0) that lands on soc_max
     i_hi = np.minimum(b.current_max_a, i_soc_hi)
@@ -331,6 +343,13 @@ def battery_power_bounds(
     p_lo_i = _battery_power_from_current_kw(pt, i_lo)
     p_hi = np.minimum(b.power_max_kw, p_hi_i)
     p_lo = np.maximum(b.power_min_kw, p_lo_i)
+    return p_lo, p_hi, p_lo_i, p_hi_i, i_soc_lo, i_soc_hi
+
+
+def _battery_bound_codes(pt: Powertrain, bounds: _PowerBounds) -> tuple[IntArray, IntArray]:
+    """(lo_code, hi_code) of :func:`battery_power_bounds` (only needed where the bounds are solved)."""
+    b = pt.params.battery
+    _, _, p_lo_i, p_hi_i, i_soc_lo, i_soc_hi = bounds
     hi_code = np.where(
         b.power_max_kw <= p_hi_i,
         BATTERY_POWER,
@@ -341,7 +360,7 @@ def battery_power_bounds(
         BATTERY_POWER,
         np.where(i_soc_lo > b.current_min_a, SOC_BOUND, BATTERY_CURRENT),
     ).astype(np.int8)
-    return p_lo, p_hi, lo_code, hi_code
+    return lo_code, hi_code
 
 
 # --------------------------------------------------------------------------------------------------
@@ -419,7 +438,7 @@ def _engine_on_battery_power(
 ) -> FloatArray:
     """Battery power (kW) with the engine on the OOL at ``torque`` (the same formulas as :func:`step`)."""
     k_s, k_r = pt.params.gear.sun_share, pt.params.gear.ring_share
-    w_e = np.interp(torque, pt.ool.torque_nm, pt.ool.speed_rad_per_s)
+    w_e = _interp(torque, pt.ool.torque_nm, pt.ool.speed_rad_per_s)
     w_r = d.ring_speed_rad_per_s
     w1 = (w_e - k_r * w_r) / k_s
     a0, a1, a2 = mg_loss_coefficients(pt.mg1, w1)
@@ -442,7 +461,7 @@ def _solve_battery_limited_torque(
     p_top = float(np.interp(t_top, ool.torque_nm, ool.power_kw))
 
     def residual(p_e: FloatArray) -> tuple[FloatArray, FloatArray]:
-        t = np.minimum(np.interp(p_e, ool.power_kw, ool.torque_nm), t_top)
+        t = np.minimum(_interp(p_e, ool.power_kw, ool.torque_nm), t_top)
         return t, _engine_on_battery_power(pt, d, t, ring_net) - target_kw
 
     x0 = np.clip(1e-3 * ring_net * d.ring_speed_rad_per_s - target_kw, 0.0, p_top)
@@ -606,36 +625,51 @@ def feasible_engine_torque(
     battery bounds, so states whose bounds equal a cache entry's take that entry (identical values);
     only the others are solved.
     """
-    p_lo, p_hi, b_lo_code, b_hi_code = battery_power_bounds(pt, soc)
     if nominal is None:
+        p_lo, p_hi, b_lo_code, b_hi_code = battery_power_bounds(pt, soc)
         return _feasible_for_bounds(pt, demand, p_lo, p_hi, b_lo_code, b_hi_code)
+    bounds = _battery_power_kw(pt, np.asarray(soc, dtype=np.float64))
+    p_lo, p_hi = bounds[0], bounds[1]
     caches = [nominal] if isinstance(nominal, Feasible) else list(nominal)
     hits: list[BoolArray] = []
+    any_hit = False  # whether an earlier cache has a hit
     for cache in caches:
         hit = (p_lo == cache.battery_power_lo_kw) & (p_hi == cache.battery_power_hi_kw)
-        if not hits and bool(np.all(hit)):
-            return cache
+        if not any_hit and bool(np.all(hit)):
+            return cache  # every state takes this entry (the first that hits wins)
         hits.append(hit)
+        any_hit = any_hit or bool(np.any(hit))
     shape = np.broadcast_shapes(np.shape(hits[0]), np.shape(caches[0].engine_on_ok))
     covered = np.logical_or.reduce(hits) if len(hits) > 1 else hits[0]
     if shape == () and not bool(covered):
+        b_lo_code, b_hi_code = _battery_bound_codes(pt, bounds)
         return _feasible_for_bounds(pt, demand, p_lo, p_hi, b_lo_code, b_hi_code)
-    # Merge the cache entries (later entries first, so the first hit wins).
-    fields = [np.asarray(x) for x in caches[-1]]
-    for cache, hit in zip(caches[-2::-1], hits[-2::-1], strict=True):
-        fields = [np.where(hit, np.asarray(x), y) for x, y in zip(cache, fields, strict=True)]
+    # Merge the cache entries that have hits (later entries first, so the first hit wins).
+    used = [(c, h) for c, h in zip(caches, hits, strict=True) if bool(np.any(h))]
+    fields: list[npt.NDArray[np.generic]] = []
+    if used:
+        fields = [np.asarray(x) for x in used[-1][0]]
+        for cache, hit in used[-2::-1]:
+            fields = [np.where(hit, np.asarray(x), y) for x, y in zip(cache, fields, strict=True)]
     if bool(np.all(covered)):
         return Feasible._make(fields)
+    b_lo_code, b_hi_code = _battery_bound_codes(pt, bounds)
     idx = np.nonzero(~np.broadcast_to(covered, shape))
-    sub_d = Demand._make(np.broadcast_to(x, shape)[idx] for x in demand)
+
+    def sub(x: npt.NDArray[_S]) -> npt.NDArray[_S]:
+        a = np.asarray(x)
+        return a[idx] if a.shape == shape else np.broadcast_to(a, shape)[idx]
+
     solved = _feasible_for_bounds(
         pt,
-        sub_d,
-        np.broadcast_to(p_lo, shape)[idx],
-        np.broadcast_to(p_hi, shape)[idx],
-        np.broadcast_to(b_lo_code, shape)[idx],
-        np.broadcast_to(b_hi_code, shape)[idx],
+        Demand._make(sub(x) for x in demand),
+        sub(p_lo),
+        sub(p_hi),
+        sub(b_lo_code),
+        sub(b_hi_code),
     )
+    if not used:  # nothing cached: the solved values are all (in C order)
+        return Feasible._make(np.reshape(part, shape) for part in solved)
     out = []
     for base, part in zip(fields, solved, strict=True):
         full = np.array(np.broadcast_to(base, shape))
@@ -701,8 +735,8 @@ def step(
     proj = project_engine_torque(pt, f, requested)
     t_e = proj.engine_torque_nm
     ool = pt.ool
-    w_e = np.where(proj.engine_on, np.interp(t_e, ool.torque_nm, ool.speed_rad_per_s), 0.0)
-    fuel = np.where(proj.engine_on, np.interp(t_e, ool.torque_nm, ool.fuel_rate_g_per_s), 0.0)
+    w_e = np.where(proj.engine_on, _interp(t_e, ool.torque_nm, ool.speed_rad_per_s), 0.0)
+    fuel = np.where(proj.engine_on, _interp(t_e, ool.torque_nm, ool.fuel_rate_g_per_s), 0.0)
     p_e = 1e-3 * t_e * w_e
     w_r = d.ring_speed_rad_per_s
     t1 = -k_s * t_e  # reaction torque of the sun
