@@ -14,6 +14,7 @@ collecting rollouts (the rest is the gradient updates). Last, one full ``workben
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -125,8 +126,17 @@ def main(argv: Sequence[str] | None = None) -> None:
         result = agents.train(tracked, cycles, seed=0, steps=args.steps)
     e2e = result.metrics["steps_per_s"]
     print(f"  agents.train (batched, MLflow logging): {e2e:8.0f} steps/s wall ({result.status})")
-    verdict = "meets" if rows["BatchedHybridEnv"][0] >= TARGET_STEPS_PER_S else "misses"
-    print(f"  target {TARGET_STEPS_PER_S:.0f} steps/s: batched env {verdict} it")
+    wall, per_cpu = rows["BatchedHybridEnv"][0], rows["BatchedHybridEnv"][1]
+
+    def verdict(value: float) -> str:
+        return "meets" if value >= TARGET_STEPS_PER_S else "misses"
+
+    load = os.getloadavg()[0]
+    print(
+        f"  target {TARGET_STEPS_PER_S:.0f} steps/s, batched env: wall {verdict(wall)} it, per CPU second "
+        f"{verdict(per_cpu)} it (1-min load average {load:.1f} on {os.cpu_count()} cores; wall numbers "
+        "drop when other jobs share the cores)"
+    )
 
 
 if __name__ == "__main__":
