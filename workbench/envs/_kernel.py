@@ -10,7 +10,7 @@ plus the model calls. Both envs call the same :meth:`CyclePool.advance`, which c
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -94,13 +94,17 @@ class CyclePool:
         demand = cycle_demand(pt, self.speed_m_per_s, self.accel_m_per_s2)
         caches = feasible_cache(pt, demand)
         n_d, n_f = len(Demand._fields), len(Feasible._fields)
-        self._float, self._bool, self._layout = _pack([*demand, *caches[0], *caches[1], *caches[2]])
+        self._mats, self._order = _pack([*demand, *caches[0], *caches[1], *caches[2]])
         self._splits = (n_d, n_d + n_f, n_d + 2 * n_f)
         self.demand = demand
+        # The normalised observation's (v, a) columns, cycle-only (elementwise the same operations as
+        # normalise_observation); the SOC column is filled per step by observation_soc().
+        zeros = np.zeros_like(self.speed_m_per_s)
+        self.observation_va = normalise_observation(self.speed_m_per_s, self.accel_m_per_s2, zeros)
 
     def demand_at(self, index: npt.NDArray[np.int64] | np.int64) -> tuple[Demand, tuple[Feasible, ...]]:
         """Demand and feasibility caches of the steps at global ``index`` (one gather per dtype)."""
-        values = _unpack(self._float, self._bool, self._layout, index)
+        values = _unpack(self._mats, self._order, index)
         a, b, c = self._splits
         return Demand._make(values[:a]), (
             Feasible._make(values[a:b]),
@@ -124,44 +128,43 @@ class CyclePool:
         return Advance(r, terms)
 
 
-_Layout = list[tuple[str, int, type]]
+def observation_soc(soc: float) -> float:
+    """The normalised SOC column of :func:`normalise_observation` for one SOC (before the float32 cast)."""
+    return min(max(soc * _OBS_SCALE_SOC + _OBS_OFFSET_SOC, -1.0), 1.0)
 
 
-def _pack(
-    columns: Sequence[npt.ArrayLike],
-) -> tuple[FloatArray, npt.NDArray[np.bool_], _Layout]:
-    """Stack 1-D columns into a float64 and a bool matrix; int8 columns go as float."""
-    floats: list[FloatArray] = []
-    bools: list[npt.NDArray[np.bool_]] = []
-    layout: _Layout = []
+def observation_soc_array(soc: FloatArray) -> FloatArray:
+    """:func:`observation_soc` of an array of SOCs."""
+    return np.minimum(np.maximum(soc * _OBS_SCALE_SOC + _OBS_OFFSET_SOC, -1.0), 1.0)
+
+
+_OBS_SCALE_SOC = float(_OBS_SCALE[2])
+_OBS_OFFSET_SOC = float(_OBS_OFFSET[2])
+
+_Mats = tuple[FloatArray, npt.NDArray[np.bool_], npt.NDArray[np.int8]]
+
+
+def _pack(columns: Sequence[npt.ArrayLike]) -> tuple[_Mats, list[int]]:
+    """Stack 1-D columns into a float64, a bool and an int8 matrix, and the order that restores them."""
+    groups: dict[str, list[npt.NDArray[np.generic]]] = {"f": [], "b": [], "i": []}
+    kinds = []
     for value in columns:
         arr = np.asarray(value)
-        if arr.dtype == np.bool_:
-            layout.append(("b", len(bools), bool))
-            bools.append(arr.astype(np.bool_))
-        elif arr.dtype == np.int8:
-            layout.append(("i", len(floats), int))
-            floats.append(arr.astype(np.float64))
-        else:
-            layout.append(("f", len(floats), float))
-            floats.append(arr.astype(np.float64))
+        kind = "b" if arr.dtype == np.bool_ else "i" if arr.dtype == np.int8 else "f"
+        kinds.append((kind, len(groups[kind])))
+        groups[kind].append(arr)
     n = np.asarray(columns[0]).shape[0]
-    f_mat = np.stack(floats) if floats else np.zeros((0, n))
-    b_mat = np.stack(bools) if bools else np.zeros((0, n), dtype=np.bool_)
-    return np.ascontiguousarray(f_mat), np.ascontiguousarray(b_mat), layout
+
+    def stack(kind: str, dtype: type) -> npt.NDArray[Any]:
+        cols = groups[kind]
+        return np.ascontiguousarray(np.stack(cols).astype(dtype) if cols else np.zeros((0, n), dtype=dtype))
+
+    base = {"f": 0, "b": len(groups["f"]), "i": len(groups["f"]) + len(groups["b"])}
+    order = [base[kind] + i for kind, i in kinds]
+    return (stack("f", np.float64), stack("b", np.bool_), stack("i", np.int8)), order
 
 
-def _unpack(
-    f_mat: FloatArray, b_mat: npt.NDArray[np.bool_], layout: _Layout, index: npt.NDArray[np.int64] | np.int64
-) -> list[npt.NDArray[np.generic]]:
-    f_rows = f_mat[:, index]
-    b_rows = b_mat[:, index]
-    out: list[npt.NDArray[np.generic]] = []
-    for kind, i, _ in layout:
-        if kind == "f":
-            out.append(f_rows[i])
-        elif kind == "b":
-            out.append(b_rows[i])
-        else:
-            out.append(f_rows[i].astype(np.int8))
-    return out
+def _unpack(mats: _Mats, order: list[int], index: npt.NDArray[np.int64] | np.int64) -> list[Any]:
+    """The columns at ``index`` (rows of each matrix, one gather per dtype), in the packed order."""
+    rows = [*mats[0][:, index], *mats[1][:, index], *mats[2][:, index]]
+    return [rows[i] for i in order]

@@ -32,7 +32,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
-from workbench.envs._kernel import CyclePool, action_to_engine_torque_nm, normalise_observation
+from workbench.envs._kernel import CyclePool, action_to_engine_torque_nm, observation_soc_array
 from workbench.envs.hev import _as_cycles, _check_config, _check_soc, step_info
 from workbench.powertrain import Powertrain, load_powertrain
 
@@ -123,7 +123,9 @@ class BatchedHybridEnv(VecEnv):
 
     def _observations(self) -> npt.NDArray[np.float32]:
         g = self._offset + np.minimum(self._t, self._length - 1)
-        return normalise_observation(self.pool.speed_m_per_s[g], self.pool.accel_m_per_s2[g], self._soc)
+        obs = self.pool.observation_va[g]  # a copy (fancy index); as normalise_observation
+        obs[:, 2] = observation_soc_array(self._soc)
+        return obs
 
     # ------------------------------------------------------------------ VecEnv API
 

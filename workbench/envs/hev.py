@@ -17,8 +17,7 @@ from workbench.envs._kernel import (
     ENGINE_TORQUE_MAX_NM,
     SPEED_MAX_M_PER_S,
     CyclePool,
-    action_to_engine_torque_nm,
-    normalise_stacked,
+    observation_soc,
 )
 from workbench.powertrain import CONSTRAINT_NAMES, Powertrain, StepResult, load_powertrain
 from workbench.powertrain.model import RewardTerms
@@ -216,9 +215,9 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
 
     def _observation(self) -> npt.NDArray[np.float32]:
         g = int(self.pool.offsets[self._cycle]) + min(self._t, int(self.pool.lengths[self._cycle]) - 1)
-        return normalise_stacked(
-            np.array([self.pool.speed_m_per_s[g], self.pool.accel_m_per_s2[g], self._soc], dtype=np.float64)
-        )
+        obs: npt.NDArray[np.float32] = self.pool.observation_va[g].copy()
+        obs[2] = observation_soc(self._soc)  # as normalise_observation: clip, then float32
+        return obs
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -260,7 +259,9 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
     ) -> tuple[npt.NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        torque = float(action_to_engine_torque_nm(np.asarray(action, dtype=np.float64).reshape(-1)[0]))
+        # action_to_engine_torque_nm on one float (the same operations, without array overhead)
+        a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
+        torque = (min(max(a, -1.0), 1.0) + 1.0) * (0.5 * ENGINE_TORQUE_MAX_NM)
         return self.step_torque(torque)
 
     def step_torque(
