@@ -9,6 +9,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import tempfile
 import time
 import urllib.parse
@@ -119,6 +120,8 @@ def _client(cfg: WorkbenchConfig) -> tuple[MlflowClient, str]:
 
 
 def _tracking_client(cfg: WorkbenchConfig) -> MlflowClient:
+    """A client of ``cfg``'s store for reading runs (no progress bars on artifact downloads)."""
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     return MlflowClient(resolve_tracking_uri(cfg.tracking.mlflow_uri))
 
 
