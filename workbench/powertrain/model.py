@@ -519,7 +519,10 @@ def _feasible_for_bounds(
     t_mg2_lo = (ring_net - t2_max) / k_r
     t_mg2_hi = (ring_net + t2_max) / k_r
     t_mg1 = pt.mg1.min_envelope_torque_nm / k_s
-    targets = np.stack(np.broadcast_arrays(p_hi, p_lo, ring_net)[:2])  # both bounds in one solve
+    if np.shape(p_hi) == np.shape(p_lo) == np.shape(ring_net):
+        targets = np.stack((p_hi, p_lo))  # both bounds in one solve
+    else:
+        targets = np.stack(np.broadcast_arrays(p_hi, p_lo, ring_net)[:2])
     t_ab, g_ab = _solve_battery_limited_torque(pt, d, ring_net, targets)
     t_a, t_b, g_a, g_b = t_ab[0], t_ab[1], g_ab[0], g_ab[1]
     t_a = np.where(g_a <= BATTERY_TOLERANCE_KW, t_a, np.inf)
@@ -557,11 +560,16 @@ def _feasible_for_bounds(
         relaxed_torque_nm=relaxed,
         friction_ring_torque_nm=friction,
         ring_torque_net_nm=ring_net,
-        battery_power_lo_kw=np.broadcast_to(p_lo, on_ok.shape),
-        battery_power_hi_kw=np.broadcast_to(p_hi, on_ok.shape),
-        battery_lo_code=np.broadcast_to(b_lo_code, on_ok.shape),
-        battery_hi_code=np.broadcast_to(b_hi_code, on_ok.shape),
+        battery_power_lo_kw=_broadcast(p_lo, on_ok.shape),
+        battery_power_hi_kw=_broadcast(p_hi, on_ok.shape),
+        battery_lo_code=_broadcast(b_lo_code, on_ok.shape),
+        battery_hi_code=_broadcast(b_hi_code, on_ok.shape),
     )
+
+
+def _broadcast(x: npt.NDArray[_S], shape: tuple[int, ...]) -> npt.NDArray[_S]:
+    """``np.broadcast_to`` without its cost when ``x`` already has the shape."""
+    return x if np.shape(x) == shape else np.broadcast_to(x, shape)
 
 
 def nominal_battery_power_bounds(pt: Powertrain) -> tuple[float, float]:
@@ -632,26 +640,28 @@ def feasible_engine_torque(
     p_lo, p_hi = bounds[0], bounds[1]
     caches = [nominal] if isinstance(nominal, Feasible) else list(nominal)
     hits: list[BoolArray] = []
-    any_hit = False  # whether an earlier cache has a hit
+    has_hit: list[bool] = []
     for cache in caches:
         hit = (p_lo == cache.battery_power_lo_kw) & (p_hi == cache.battery_power_hi_kw)
-        if not any_hit and bool(np.all(hit)):
+        if not any(has_hit) and bool(hit.all()):
             return cache  # every state takes this entry (the first that hits wins)
         hits.append(hit)
-        any_hit = any_hit or bool(np.any(hit))
+        has_hit.append(bool(hit.any()))
     shape = np.broadcast_shapes(np.shape(hits[0]), np.shape(caches[0].engine_on_ok))
     covered = np.logical_or.reduce(hits) if len(hits) > 1 else hits[0]
     if shape == () and not bool(covered):
         b_lo_code, b_hi_code = _battery_bound_codes(pt, bounds)
         return _feasible_for_bounds(pt, demand, p_lo, p_hi, b_lo_code, b_hi_code)
     # Merge the cache entries that have hits (later entries first, so the first hit wins).
-    used = [(c, h) for c, h in zip(caches, hits, strict=True) if bool(np.any(h))]
+    used = [(c, h) for c, h, has in zip(caches, hits, has_hit, strict=True) if has]
     fields: list[npt.NDArray[np.generic]] = []
+    fresh = False  # whether the merged fields are new arrays (np.where) that may be written to
     if used:
         fields = [np.asarray(x) for x in used[-1][0]]
         for cache, hit in used[-2::-1]:
             fields = [np.where(hit, np.asarray(x), y) for x, y in zip(cache, fields, strict=True)]
-    if bool(np.all(covered)):
+            fresh = True
+    if bool(covered.all()):
         return Feasible._make(fields)
     b_lo_code, b_hi_code = _battery_bound_codes(pt, bounds)
     idx = np.nonzero(~np.broadcast_to(covered, shape))
@@ -672,8 +682,11 @@ def feasible_engine_torque(
         return Feasible._make(np.reshape(part, shape) for part in solved)
     out = []
     for base, part in zip(fields, solved, strict=True):
-        full = np.array(np.broadcast_to(base, shape))
-        full[idx] = np.asarray(part)
+        if base.shape != shape:
+            full = np.array(np.broadcast_to(base, shape))
+        else:
+            full = base if fresh else base.copy()  # never write into the caller's cache
+        full[idx] = part
         out.append(full)
     return Feasible._make(out)
 
@@ -695,11 +708,11 @@ def project_engine_torque(pt: Powertrain, feasible: Feasible, requested_nm: npt.
     engine-off is feasible and nearer. If nothing is feasible, the engine runs at ``relaxed_torque_nm``.
     """
     f = feasible
-    r = np.clip(np.asarray(requested_nm, dtype=np.float64), 0.0, pt.engine_max_torque_nm)
+    r = np.minimum(np.maximum(np.asarray(requested_nm, dtype=np.float64), 0.0), pt.engine_max_torque_nm)
     on_ok, off_ok = f.engine_on_ok, f.engine_off_ok
     lo = np.where(on_ok, f.engine_on_lo_nm, 0.0)
     hi = np.where(on_ok, f.engine_on_hi_nm, 0.0)
-    c_on = np.clip(r, lo, hi)
+    c_on = np.minimum(np.maximum(r, lo), hi)  # = np.clip(r, lo, hi)
     dist_on = np.abs(c_on - r)
     want_on = r > 0.0
     use_on = on_ok & (~off_ok | (want_on & (dist_on <= r)))
@@ -746,7 +759,7 @@ def step(
     c0, c1, c2 = d.mg2_loss_c0_kw, d.mg2_loss_c1_kw_per_nm, d.mg2_loss_c2_kw_per_nm2
     t2_nominal = f.ring_torque_net_nm - k_r * t_e
     # Only when nothing is feasible: MG2 to its envelope and the battery's limits; the rest is unmet.
-    if bool(np.any(proj.infeasible)):
+    if bool(proj.infeasible.any()):
         t2_min = np.maximum(
             -d.mg2_max_torque_nm, _mg_torque_for_power(f.battery_power_lo_kw - p1, w_r, c0, c1, c2)
         )
@@ -770,9 +783,7 @@ def step(
     )  # 0.0 - : no -0.0
     unmet_kw = 1e-3 * np.maximum(residual, 0.0) * w_r
     fuel_kw = fuel * LHV_J_PER_G * 1e-3
-    shape = np.broadcast_shapes(
-        t_e.shape, soc_a.shape, requested.shape, np.shape(d.wheel_power_kw), w_r.shape
-    )
+    shape = np.broadcast(t_e, soc_a, requested, d.wheel_power_kw, w_r).shape
 
     def b(x: npt.NDArray[_S]) -> npt.NDArray[_S]:
         return x if x.shape == shape else np.broadcast_to(x, shape)
