@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, SupportsFloat
@@ -66,6 +67,7 @@ INFO_KEYS = (
 """The per-step ``info`` keys (trajectory columns), in order; see :class:`HybridEnergyEnv`."""
 
 _RESULT_KEYS = tuple(k for k in INFO_KEYS if k in StepResult._fields and k != "binding_constraint")
+_get_result_values = operator.attrgetter(*_RESULT_KEYS)
 
 
 def step_info(
@@ -86,8 +88,11 @@ def step_info(
 
     info: dict[str, Any] = {"cycle_id": cycle_id, "t_s": t_s, "speed_m_per_s": speed_m_per_s}
     info["accel_m_per_s2"] = accel_m_per_s2
-    for key in _RESULT_KEYS:
-        info[key] = float(pick(getattr(result, key)))
+    values = _get_result_values(result)
+    if i is None:
+        info.update(zip(_RESULT_KEYS, map(float, values), strict=True))
+    else:
+        info.update(zip(_RESULT_KEYS, [float(x[i]) for x in values], strict=True))
     info["engine_on"] = bool(pick(result.engine_on))
     fuel_g = float(pick(result.fuel_rate_g_per_s))  # x dt = 1 s
     info["fuel_g"] = fuel_g

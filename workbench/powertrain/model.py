@@ -458,27 +458,27 @@ def _solve_battery_limited_torque(
     """
     ool = pt.ool
     t_top = pt.engine_max_torque_nm
-    p_top = float(np.interp(t_top, ool.torque_nm, ool.power_kw))
+    p_top = float(_interp(t_top, ool.torque_nm, ool.power_kw))
 
     def residual(p_e: FloatArray) -> tuple[FloatArray, FloatArray]:
         t = np.minimum(_interp(p_e, ool.power_kw, ool.torque_nm), t_top)
         return t, _engine_on_battery_power(pt, d, t, ring_net) - target_kw
 
-    x0 = np.clip(1e-3 * ring_net * d.ring_speed_rad_per_s - target_kw, 0.0, p_top)
+    x0 = np.minimum(np.maximum(1e-3 * ring_net * d.ring_speed_rad_per_s - target_kw, 0.0), p_top)  # clip
     _, g0 = residual(x0)
-    x1 = np.clip(x0 + g0, 0.0, p_top)
+    x1 = np.minimum(np.maximum(x0 + g0, 0.0), p_top)
     t1, g1 = residual(x1)
     for i in range(_SECANT_MAX_ITERATIONS):
         dx = x1 - x0
         dg = g1 - g0
         ok = dx * dg < 0.0  # a falling secant; otherwise use slope -1
         slope = np.where(ok, dg / np.where(ok, dx, 1.0), -1.0)
-        x_new = np.clip(x1 - g1 / slope, 0.0, p_top)
+        x_new = np.minimum(np.maximum(x1 - g1 / slope, 0.0), p_top)
         if i >= _SECANT_ITERATIONS:
             # Rarely needed: only interior points not yet solved move on. Each point's iterations
             # depend on its own values only, so a result does not depend on the batch it is in.
             unsolved = (np.abs(g1) > _SECANT_TOLERANCE_KW) & (x1 > 0.0) & (x1 < p_top)
-            if not bool(np.any(unsolved)):
+            if not bool(unsolved.any()):
                 break
             x_new = np.where(unsolved, x_new, x1)
         x0, g0 = x1, g1
