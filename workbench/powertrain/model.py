@@ -567,6 +567,19 @@ def _feasible_for_bounds(
     )
 
 
+def _where(cond: Any, a: Any, b: Any, kind: type[np.generic]) -> Any:
+    """``np.where(cond, a, b)``; for a numpy-bool scalar ``cond`` and scalar ``a``, ``b`` the selected value
+    as a ``kind`` scalar (the same value, without the cost of a 0-d array, e.g. in the single env)."""
+    if type(cond) is np.bool_ and not isinstance(a, np.ndarray) and not isinstance(b, np.ndarray):
+        return kind(a if cond else b)
+    return np.where(cond, a, b)
+
+
+def _any(x: Any) -> bool:
+    """``bool(np.any(x))``, cheap for a numpy-bool scalar."""
+    return bool(x) if type(x) is np.bool_ else bool(np.any(x))
+
+
 def _broadcast(x: npt.NDArray[_S], shape: tuple[int, ...]) -> npt.NDArray[_S]:
     """``np.broadcast_to`` without its cost when ``x`` already has the shape."""
     return x if np.shape(x) == shape else np.broadcast_to(x, shape)
@@ -710,20 +723,24 @@ def project_engine_torque(pt: Powertrain, feasible: Feasible, requested_nm: npt.
     f = feasible
     r = np.minimum(np.maximum(np.asarray(requested_nm, dtype=np.float64), 0.0), pt.engine_max_torque_nm)
     on_ok, off_ok = f.engine_on_ok, f.engine_off_ok
-    lo = np.where(on_ok, f.engine_on_lo_nm, 0.0)
-    hi = np.where(on_ok, f.engine_on_hi_nm, 0.0)
+    lo = _where(on_ok, f.engine_on_lo_nm, 0.0, np.float64)
+    hi = _where(on_ok, f.engine_on_hi_nm, 0.0, np.float64)
     c_on = np.minimum(np.maximum(r, lo), hi)  # = np.clip(r, lo, hi)
     dist_on = np.abs(c_on - r)
     want_on = r > 0.0
-    use_on = on_ok & (~off_ok | (want_on & (dist_on <= r)))
-    use_off = ~use_on & off_ok
-    infeasible = ~on_ok & ~off_ok
-    torque = np.where(use_on, c_on, np.where(use_off, 0.0, f.relaxed_torque_nm))
-    engine_on = ~use_off
-    code = np.where(c_on < r, f.hi_code, np.where(c_on > r, f.lo_code, NONE))
-    code = np.where(use_on & ~want_on, np.where(lo > 0.0, f.lo_code, f.off_code), code)
-    code = np.where(use_off, np.where(want_on, ENGINE_ON_INFEASIBLE, NONE), code)
-    code = np.where(infeasible, INFEASIBLE, code).astype(np.int8)
+    not_ = np.logical_not  # = ~ on bools (cheaper on numpy scalars)
+    use_on = on_ok & (not_(off_ok) | (want_on & (dist_on <= r)))
+    use_off = not_(use_on) & off_ok
+    infeasible = not_(on_ok) & not_(off_ok)
+    torque = _where(use_on, c_on, _where(use_off, 0.0, f.relaxed_torque_nm, np.float64), np.float64)
+    engine_on = not_(use_off)
+    i8 = np.int8
+    code = _where(c_on < r, f.hi_code, _where(c_on > r, f.lo_code, NONE, i8), i8)
+    code = _where(use_on & not_(want_on), _where(lo > 0.0, f.lo_code, f.off_code, i8), code, i8)
+    code = _where(use_off, _where(want_on, ENGINE_ON_INFEASIBLE, NONE, i8), code, i8)
+    code = _where(infeasible, INFEASIBLE, code, i8)
+    if isinstance(code, np.ndarray):
+        code = code.astype(np.int8)
     return Projection(torque, engine_on, code, infeasible)
 
 
@@ -748,8 +765,8 @@ def step(
     proj = project_engine_torque(pt, f, requested)
     t_e = proj.engine_torque_nm
     ool = pt.ool
-    w_e = np.where(proj.engine_on, _interp(t_e, ool.torque_nm, ool.speed_rad_per_s), 0.0)
-    fuel = np.where(proj.engine_on, _interp(t_e, ool.torque_nm, ool.fuel_rate_g_per_s), 0.0)
+    w_e = _where(proj.engine_on, _interp(t_e, ool.torque_nm, ool.speed_rad_per_s), 0.0, np.float64)
+    fuel = _where(proj.engine_on, _interp(t_e, ool.torque_nm, ool.fuel_rate_g_per_s), 0.0, np.float64)
     p_e = 1e-3 * t_e * w_e
     w_r = d.ring_speed_rad_per_s
     t1 = -k_s * t_e  # reaction torque of the sun
@@ -759,7 +776,7 @@ def step(
     c0, c1, c2 = d.mg2_loss_c0_kw, d.mg2_loss_c1_kw_per_nm, d.mg2_loss_c2_kw_per_nm2
     t2_nominal = f.ring_torque_net_nm - k_r * t_e
     # Only when nothing is feasible: MG2 to its envelope and the battery's limits; the rest is unmet.
-    if bool(proj.infeasible.any()):
+    if _any(proj.infeasible):
         t2_min = np.maximum(
             -d.mg2_max_torque_nm, _mg_torque_for_power(f.battery_power_lo_kw - p1, w_r, c0, c1, c2)
         )
@@ -776,8 +793,8 @@ def step(
     soc_next = soc_a - current * DT_S / bat.capacity_as  # eq. (3) with eq. (5)'s current
     # A step that ends on a SOC bound lands on it up to rounding; snap it there exactly (<= 1e-12), so
     # that the next step's battery bounds hit the cache of feasible_cache().
-    soc_next = np.where(np.abs(soc_next - bat.soc_max) <= _SOC_SNAP, bat.soc_max, soc_next)
-    soc_next = np.where(np.abs(soc_next - bat.soc_min) <= _SOC_SNAP, bat.soc_min, soc_next)
+    soc_next = _where(np.abs(soc_next - bat.soc_max) <= _SOC_SNAP, bat.soc_max, soc_next, np.float64)
+    soc_next = _where(np.abs(soc_next - bat.soc_min) <= _SOC_SNAP, bat.soc_min, soc_next, np.float64)
     friction_kw = (
         0.0 - 1e-3 * (f.friction_ring_torque_nm + np.minimum(residual, 0.0)) * w_r
     )  # 0.0 - : no -0.0
