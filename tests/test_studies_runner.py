@@ -320,10 +320,11 @@ def test_kill_9_mid_trial_resumes_and_completes_the_grid_once(tmp_path: Path, wo
     if workers == 1:
         assert len(study.get_trials(states=(TrialState.RUNNING,))) == 1
         assert [r for r in client.search_runs([exp_id]) if r.info.status == "RUNNING"]  # left by the kill
-    else:  # the orphaned workers got SIGINT from the kernel and closed their trials themselves
-        deadline = time.time() + 60
-        while study.get_trials(states=(TrialState.RUNNING,)):
-            assert time.time() < deadline, "a worker outlived its killed parent"
+    else:  # the orphaned workers get SIGTERM from the kernel (PR_SET_PDEATHSIG) and stop
+        pids = {int(t.user_attrs[st.PID]) for t in study.get_trials() if st.PID in t.user_attrs}
+        deadline = time.time() + 120
+        while alive := [p for p in pids if st._pid_alive(p)]:
+            assert time.time() < deadline, f"workers {alive} outlived their killed parent"
             time.sleep(0.2)
     report = run(spec, workers=1, progress=False)
     assert report.complete

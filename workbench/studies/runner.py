@@ -433,19 +433,26 @@ def _interrupt(signum: int, frame: Any) -> None:
 
 
 def _die_with_parent() -> None:
-    """Linux: deliver SIGINT to this worker when its parent dies (e.g. kill -9 of ``workbench study run``)."""
+    """Linux: SIGTERM to this worker when its parent dies (e.g. kill -9 of ``workbench study run``)."""
     with contextlib.suppress(Exception):
         import ctypes
 
         pr_set_pdeathsig = 1
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGINT)
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+        if os.getppid() == 1:  # the parent died before the call
+            raise KeyboardInterrupt("the parent process is gone")
 
 
 def _worker_process(spec: RunSpec) -> None:
-    """Entry point of a spawned worker: SIGTERM and the parent's death act as Ctrl-C (exit code 130)."""
-    _die_with_parent()
+    """Entry point of a spawned worker: Ctrl-C, SIGTERM and the parent's death interrupt it cleanly.
+
+    Both handlers are installed explicitly: a background job inherits SIGINT ignored, and the parent's
+    death is signalled with SIGTERM, which a shell never ignores. Exit code 130 when interrupted.
+    """
     signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
+        _die_with_parent()
         worker(spec)
     except KeyboardInterrupt:
         os._exit(130)
