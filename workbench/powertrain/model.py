@@ -580,6 +580,11 @@ def _any(x: Any) -> bool:
     return bool(x) if type(x) is np.bool_ else bool(np.any(x))
 
 
+def _all(x: Any) -> bool:
+    """``bool(np.all(x))``, cheap for a numpy-bool scalar."""
+    return bool(x) if type(x) is np.bool_ else bool(np.all(x))
+
+
 def _broadcast(x: npt.NDArray[_S], shape: tuple[int, ...]) -> npt.NDArray[_S]:
     """``np.broadcast_to`` without its cost when ``x`` already has the shape."""
     return x if np.shape(x) == shape else np.broadcast_to(x, shape)
@@ -656,10 +661,10 @@ def feasible_engine_torque(
     has_hit: list[bool] = []
     for cache in caches:
         hit = (p_lo == cache.battery_power_lo_kw) & (p_hi == cache.battery_power_hi_kw)
-        if not any(has_hit) and bool(hit.all()):
+        if not any(has_hit) and _all(hit):
             return cache  # every state takes this entry (the first that hits wins)
         hits.append(hit)
-        has_hit.append(bool(hit.any()))
+        has_hit.append(_any(hit))
     shape = np.broadcast_shapes(np.shape(hits[0]), np.shape(caches[0].engine_on_ok))
     covered = np.logical_or.reduce(hits) if len(hits) > 1 else hits[0]
     if shape == () and not bool(covered):
