@@ -3,8 +3,9 @@
 Runs are created with :class:`mlflow.MlflowClient` (never the fluent "active run"), so the agents'
 own runs can nest under a trial run from the same process. Every run made for a study carries
 ``workbench.study``, ``workbench.storage`` (the Optuna storage id) and ``workbench.claim``
-(``<optuna study>#<trial number>``, the Optuna trial that owns it); on resume, RUNNING runs whose
-owning trial is no longer RUNNING are marked KILLED, so no run is left RUNNING by a killed worker.
+(``<optuna study>#<trial number>``, the Optuna trial that owns it); on resume,
+:func:`workbench.studies.runner.close_stale_runs` ends RUNNING runs whose owning trial is no longer
+RUNNING (FINISHED if it completed, else KILLED), so no run is left RUNNING by a killed worker.
 """
 
 from __future__ import annotations
