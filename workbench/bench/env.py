@@ -75,18 +75,29 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--single-steps", type=int, default=20_000)
     parser.add_argument("--num-envs", type=int, default=256)
     parser.add_argument("--batched-steps", type=int, default=2_000)
+    parser.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="runs of each measurement; the best is reported (shared machines)",
+    )
     args = parser.parse_args(argv)
     cycle = _cycle()
     print(f"cycle: {cycle.cycle_id} ({cycle.duration_s} s), preset paper; rates per wall-clock s (per CPU s)")
+    n = max(args.repeat, 1)
+
+    def best(runs: list[tuple[float, float]]) -> tuple[float, float]:
+        return max(r[0] for r in runs), max(r[1] for r in runs)
+
     print("random actions:")
-    _report(
-        bench_single(cycle, args.single_steps), bench_batched(cycle, args.num_envs, args.batched_steps), args
-    )
+    single = best([bench_single(cycle, args.single_steps) for _ in range(n)])
+    batched = best([bench_batched(cycle, args.num_envs, args.batched_steps) for _ in range(n)])
+    _report(single, batched, args)
     # Random actions charge the battery to SOC = 1 and keep it within one step of the bound, where the
     # battery-limited torque bounds must be solved; a charge-sustaining policy stays in the cached regime.
     print("constant action -0.3 (SOC stays away from its bounds, as a charge-sustaining policy):")
-    single = bench_single(cycle, args.single_steps, constant=-0.3)
-    batched = bench_batched(cycle, args.num_envs, args.batched_steps, constant=-0.3)
+    single = best([bench_single(cycle, args.single_steps, constant=-0.3) for _ in range(n)])
+    batched = best([bench_batched(cycle, args.num_envs, args.batched_steps, constant=-0.3) for _ in range(n)])
     _report(single, batched, args)
 
 
