@@ -7,6 +7,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import signal
+import subprocess
+import sys
+import textwrap
+import time
 from pathlib import Path
 
 import mlflow
@@ -256,8 +261,36 @@ def test_no_run_is_left_running(cfg: WorkbenchConfig, trained: agents.TrainResul
     experiment = client.get_experiment_by_name(cfg.tracking.experiment)
     assert experiment is not None
     runs = client.search_runs([experiment.experiment_id])
-    assert runs and all(r.info.status in {"FINISHED", "FAILED"} for r in runs)
+    assert runs and all(r.info.status in {"FINISHED", "FAILED", "KILLED"} for r in runs)
     assert mlflow.active_run() is None
+
+
+def test_sigterm_ends_the_run_killed_not_running(cfg: WorkbenchConfig, trained: agents.TrainResult) -> None:
+    del trained  # the store exists, so the child does not create it
+    script = textwrap.dedent(
+        f"""
+        from test_agents_train import creep_cycle, tiny_config
+        from workbench import agents
+        from pathlib import Path
+        cfg = tiny_config(Path({str(Path(cfg.tracking.mlflow_uri.removeprefix("sqlite:///")).parent)!r}))
+        agents.train(cfg, [creep_cycle()], seed=5, steps=10_000_000, run_name="to-be-terminated")
+        """
+    )
+    child = subprocess.Popen([sys.executable, "-c", script], cwd=Path(__file__).parent)
+    client = _client(cfg)
+    experiment = client.get_experiment_by_name(cfg.tracking.experiment)
+    assert experiment is not None
+    query = "attributes.run_name = 'to-be-terminated'"
+    deadline = time.monotonic() + 60
+    while not client.search_runs([experiment.experiment_id], query) and time.monotonic() < deadline:
+        assert child.poll() is None, "the training child exited early"
+        time.sleep(0.2)
+    time.sleep(1.0)  # inside learn()
+    child.send_signal(signal.SIGTERM)
+    assert child.wait(timeout=30) == 143
+    (run,) = client.search_runs([experiment.experiment_id], query)
+    assert run.info.status == "KILLED"
+    assert run.data.tags["failure_reason"] == "terminated (143)"
 
 
 def test_budget_errors_name_the_problem(cfg: WorkbenchConfig) -> None:

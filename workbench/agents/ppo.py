@@ -5,16 +5,20 @@ See the package docstring (:mod:`workbench.agents`) for the API and the MLflow c
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import math
 import os
+import signal
 import tempfile
+import threading
 import time
+import types
 import urllib.parse
 import urllib.request
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -311,6 +315,30 @@ def _final_metrics(
     return metrics
 
 
+@contextlib.contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    """While a run is open, SIGTERM raises ``SystemExit(143)`` so that the run is closed (KILLED).
+
+    Only in the main thread and only over the default handler: a caller's own handler is left alone.
+    """
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
+    ):
+        yield
+        return
+
+    def handler(signum: int, frame: types.FrameType | None) -> None:
+        del frame
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _run_training(
     cfg: WorkbenchConfig,
     refs: Sequence[CycleRef],
@@ -339,7 +367,46 @@ def _run_training(
         all_tags[TAG_SPLIT] = split.split_id
     if parent_run_id is not None:
         all_tags[TAG_PARENT] = parent_run_id
-    run_id = client.create_run(experiment_id, run_name=run_name, tags=all_tags).info.run_id
+    with _sigterm_raises():
+        run_id = client.create_run(experiment_id, run_name=run_name, tags=all_tags).info.run_id
+        return _train_in_run(
+            cfg,
+            client,
+            run_id,
+            cycles,
+            seed=seed,
+            episodes=episodes,
+            steps=steps,
+            total_timesteps=total_timesteps,
+            max_episodes=max_episodes,
+            role=role,
+            split=split,
+            data=data,
+            expert=expert,
+            init=init,
+            extra_params=extra_params,
+        )
+
+
+def _train_in_run(
+    cfg: WorkbenchConfig,
+    client: MlflowClient,
+    run_id: str,
+    cycles: Sequence[Cycle],
+    *,
+    seed: int,
+    episodes: int | None,
+    steps: int | None,
+    total_timesteps: int,
+    max_episodes: int | None,
+    role: str,
+    split: Split | None,
+    data: Mapping[str, str],
+    expert: PPO | None,
+    init: Init,
+    extra_params: Mapping[str, str] | None,
+) -> TrainResult:
+    """The body of :func:`_run_training` inside the open run ``run_id``, which it always terminates."""
     status = RunStatus.to_string(RunStatus.FAILED)
     failure: str | None = None
     buffer = MetricBuffer(client, run_id)
@@ -406,8 +473,9 @@ def _run_training(
                 client.log_artifact(run_id, str(zip_path), "model")
                 client.log_artifact(run_id, str(spec_path), "model")
             model_path = _local_artifact_path(client, run_id, MODEL_ARTIFACT, download=True)
-    except KeyboardInterrupt:
-        status, failure = RunStatus.to_string(RunStatus.KILLED), "interrupted"
+    except (KeyboardInterrupt, SystemExit) as exc:
+        status = RunStatus.to_string(RunStatus.KILLED)
+        failure = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else f"terminated ({exc.code})"
         raise
     except BaseException as exc:
         failure = f"{type(exc).__name__}: {exc}"
