@@ -29,7 +29,9 @@ The optimizer state is reset (a new, empty Adam), and the hyperparameters and en
 
 Divergence guard: a NaN or inf in a loss, a parameter, a value, an action or a reward stops training;
 the run ends FAILED with tag ``failure_reason`` and ``train``/``transfer`` return status FAILED. Any
-other exception also marks the run FAILED (KILLED on Ctrl-C) and is re-raised; no run is left RUNNING.
+other exception also marks the run FAILED (KILLED on Ctrl-C or SIGTERM, which training turns into
+``SystemExit(143)`` when no other handler is installed) and is re-raised; no run is left RUNNING
+(only SIGKILL can do that).
 
 MLflow convention (store ``cfg.tracking.mlflow_uri``, experiment ``cfg.tracking.experiment``):
 
