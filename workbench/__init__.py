@@ -15,4 +15,4 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree wi
 
 # Registers the Gymnasium env id ``workbench/HEV-v0`` (see workbench.envs), so that
 # ``gymnasium.make("workbench/HEV-v0")`` works after ``import workbench``.
-import workbench.envs  # noqa: E402,F401
+import workbench.envs  # noqa: F401
