@@ -9,13 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
-import os
-import signal
-import subprocess
-import sys
-import textwrap
-import time
-from collections import Counter
 from pathlib import Path
 
 import mlflow
@@ -117,47 +110,4 @@ def test_quick_studies_end_to_end_share_experts(tmp_path: Path) -> None:
     rows = runner.trials_table(runner.load_study(incl))
     reused = [r["info"]["expert_trained_here"] for r in rows if r["cell"]["levels"]["include_targets"]]
     assert reused == [False]
-    # transfer_vs_scratch needs no new expert at all
-    tvs = _tiny("transfer_vs_scratch", tmp_path)
-    tvs_report = run(tvs, workers=1, progress=False)
-    assert tvs_report.complete and len(_experts(spec)) == 3
-    assert tvs_report.summary is not None
-    assert {r["init"] for r in tvs_report.summary.trials.to_dicts()} == {"expert", "scratch"}
-
-
-_KILLED = """
-import sys
-from pathlib import Path
-sys.path.insert(0, {tests!r})
-from workbench.studies import runner
-import test_studies_e2e as t
-if __name__ == "__main__":
-    runner.run(t._tiny("transfer_vs_scratch", Path({tmp!r})), workers=1, progress=False)
-"""
-
-
-def test_real_study_killed_during_training_resumes_once(tmp_path: Path) -> None:
-    spec = _tiny("transfer_vs_scratch", tmp_path)
-    runner.prepare(spec)  # creates the stores first, so this process never races their creation
-    code = textwrap.dedent(_KILLED).format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
-    proc = subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ))
-    uri = spec.config().tracking.mlflow_uri
-    try:
-        deadline = time.time() + 120
-        while True:  # wait for a student (or scratch) run of the agents to be training
-            assert proc.poll() is None and time.time() < deadline, "the study did not start training"
-            client = mlflow.MlflowClient(uri)
-            running = client.search_runs(
-                [e.experiment_id for e in client.search_experiments()], "attributes.status = 'RUNNING'"
-            )
-            if any(r.data.tags.get("workbench.role") in ("student", "scratch") for r in running):
-                break
-            time.sleep(0.2)
-    finally:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    report = run(spec, workers=1, progress=False)
-    assert report.complete
-    _assert_grid_exactly_once(spec)
-    statuses = Counter(st.status_of(t) for t in runner.load_study(spec).get_trials())
-    assert statuses["done"] == 2 and statuses["interrupted"] == 1
+    # (transfer_vs_scratch, which needs no new expert, runs end to end in test_studies_e2e_kill.py)

@@ -258,7 +258,7 @@ def test_racing_enqueues_are_deduplicated_by_the_claim_protocol(tmp_path: Path) 
 def test_two_workers_take_different_cells_and_lose_no_metrics(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setenv("WB_FAKE_SLEEP", "0.4")
+    monkeypatch.setenv("WB_FAKE_SLEEP", "0.2")
     monkeypatch.setenv("WB_FAKE_EXPERT_SLEEP", "0.5")
     spec = _spec(tmp_path)
     report = run(spec, workers=2, progress=False)
