@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 from pathlib import Path
@@ -16,6 +17,7 @@ from workbench.cli._common import (
     console,
     emit_json,
     emit_table,
+    err_console,
     fail,
 )
 from workbench.config import ConfigError
@@ -95,6 +97,9 @@ def run_cmd(
 
     spec = _spec(name, profile, storage, config, set_, study_name, retry_failed, results_dir)
     signal.signal(signal.SIGTERM, _sigterm)  # `kill PID` is handled like Ctrl-C: runs closed, resumable
+    cores = os.cpu_count() or 1
+    if workers > cores:
+        err_console.print(f"warning: {workers} workers on {cores} cores; one worker per core is fastest")
     try:
         report = runner.run(spec, workers=max(1, workers), progress=progress)
     except ConfigError as exc:
