@@ -5,11 +5,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 WB := $(BIN)/workbench
 PROFILE ?= paper
+CONFIG ?=
 WORKERS ?= 2
 STAMP := $(VENV)/.setup-stamp
+STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-train \
+.PHONY: help setup test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-train bench-studies \
 	study-source-count study-target-inclusion study-transfer tune studies figures dashboard ui baselines
 
 help: ## List the targets
@@ -61,17 +63,20 @@ bench-dp: setup ## Benchmark: DP on an 1800 s cycle (SOC step 0.001, 1 Nm torque
 bench-train: data ## Benchmark: PPO training throughput, batched env vs DummyVecEnv
 	$(BIN)/python -m workbench.bench train
 
+bench-studies: data ## Benchmark: wall-clock of the paper studies and where the time goes (PROFILE=quick|paper)
+	$(BIN)/python -m workbench.bench studies --profile $(PROFILE) --workers $(WORKERS)
+
 study-source-count: data ## Study 4.1: 5/10/20 source cycles (PROFILE=quick|paper)
-	$(WB) study run source_count --profile $(PROFILE) --workers $(WORKERS)
+	$(WB) study run source_count --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
 
 study-target-inclusion: data ## Study 4.2: 20 SDC including vs excluding the targets (PROFILE=quick|paper)
-	$(WB) study run target_inclusion --profile $(PROFILE) --workers $(WORKERS)
+	$(WB) study run target_inclusion --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
 
 study-transfer: data ## Study 4.3: transfer vs from scratch over 100 episodes (PROFILE=quick|paper)
-	$(WB) study run transfer_vs_scratch --profile $(PROFILE) --workers $(WORKERS)
+	$(WB) study run transfer_vs_scratch --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
 
 tune: data ## Hyperparameter tuning of PPO with Optuna (PROFILE=quick|paper)
-	$(WB) study run tune_ppo --profile $(PROFILE) --workers $(WORKERS)
+	$(WB) study run tune_ppo --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
 
 studies: study-source-count study-target-inclusion study-transfer ## All three paper studies
 

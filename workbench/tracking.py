@@ -2,8 +2,11 @@
 
 Conventions (documented in the README): runs live in a local SQLite store (``sqlite:///mlflow.db`` at
 the project root, no server needed) with artifacts under ``mlartifacts/``. Tags: ``workbench.role``
-(``expert``, ``student``, ``scratch``, ``baseline``, ``study``, ``evaluation``), ``workbench.study``,
-``workbench.seed``, ``workbench.split_id`` and one ``factor.<name>`` tag per study factor level. Params
+(``expert``, ``student``, ``scratch``, ``baseline``, ``study``, ``trial``), ``workbench.study``,
+``workbench.profile``, ``workbench.seed``, ``workbench.cycle``, ``workbench.split_id``, one
+``factor.<name>`` tag per study factor level, and for study runs ``workbench.cell`` (the grid cell),
+``workbench.trial``, ``workbench.claim`` (the Optuna trial owning the run) and ``workbench.storage``
+(see :mod:`workbench.agents` and :mod:`workbench.studies.mlruns` for the full convention). Params
 hold the flattened config, the split's cycle ids and hash, the data hash, the git sha, package versions
 and the seed (see :func:`provenance`).
 """
