@@ -300,3 +300,40 @@ def test_budget_errors_name_the_problem(cfg: WorkbenchConfig) -> None:
         agents.train(cfg, [creep_cycle()], seed=0)
     with pytest.raises(ValueError, match="at least one cycle"):
         agents.train(cfg, [], seed=0, steps=64)
+
+
+def test_log_std_init_default_is_sb3s_and_is_saved_with_the_model(store: Path) -> None:
+    env = BatchedHybridEnv.from_pool([creep_cycle()], 2, EnvConfig())
+    paper = build_model(PPOConfig(net_arch=(8,)), env, seed=0)
+    assert torch.equal(paper.policy.log_std.detach(), torch.zeros(1))  # SB3's default, the paper's runs
+    cfg = tiny_config(store, "ppo.log_std_init=-1.0")
+    fresh = build_model(cfg.ppo, env, seed=0)
+    assert torch.equal(fresh.policy.log_std.detach(), torch.full((1,), -1.0))
+    result = agents.train(cfg, [creep_cycle()], seed=0, steps=128)
+    loaded = agents.load_model(result.run_id, cfg)
+    assert loaded.policy_kwargs["log_std_init"] == -1.0
+    assert agents.run_config(result.run_id, cfg).ppo.log_std_init == -1.0
+
+
+def test_reward_scale_scales_only_what_ppo_learns_from(store: Path) -> None:
+    from workbench.agents.ppo import ScaledReward, _env_for
+
+    cfg = tiny_config(store)
+    assert isinstance(_env_for([creep_cycle()], cfg), BatchedHybridEnv)  # the paper: no wrapper
+    bare = BatchedHybridEnv.from_pool([creep_cycle()], 2, cfg.env)
+    scaled = _env_for([creep_cycle()], tiny_config(store, "ppo.reward_scale=0.01"))
+    assert isinstance(scaled, ScaledReward)
+    bare.seed(3)
+    scaled.seed(3)
+    bare.reset()
+    scaled.reset()
+    actions = np.full((2, 1), 0.3, dtype=np.float32)
+    for _ in range(130):  # past the end of the 120 s episode
+        _, r_bare, done, info_bare = bare.step(actions)
+        _, r_scaled, _, info_scaled = scaled.step(actions)
+        np.testing.assert_allclose(r_scaled, 0.01 * r_bare, rtol=1e-6)
+        for i in np.flatnonzero(done):
+            assert info_scaled[i]["episode"]["r"] == info_bare[i]["episode"]["r"]  # unscaled eq. (7)
+    result = agents.train(tiny_config(store, "ppo.reward_scale=0.01"), [creep_cycle()], seed=0, steps=256)
+    assert agents.run_config(result.run_id, cfg).ppo.reward_scale == 0.01
+    assert min(result.episode_rewards) < -1.0  # the recorded curve is in the paper's units

@@ -237,3 +237,15 @@ def test_split_spec_parser() -> None:
     assert agents.parse_split_spec("n5-excl-s12") == agents.SplitSpec(5, False, 12)
     with pytest.raises(ValueError, match=r"e\.g\. n20-incl-s0"):
         agents.parse_split_spec("n20-incl")
+
+
+def test_same_setup_check_reads_keys_missing_from_older_experts_as_defaults(tmp_path: Path) -> None:
+    from workbench.agents.ppo import _check_same_setup
+    from workbench.config import to_dict
+
+    cfg = tiny_config(tmp_path)
+    old = {"ppo": to_dict(cfg.ppo), "env": to_dict(cfg.env)}
+    del old["ppo"]["log_std_init"], old["ppo"]["reward_scale"]  # saved before these options existed
+    _check_same_setup(cfg, old, "old-run")
+    with pytest.raises(ValueError, match=r"ppo\.reward_scale"):
+        _check_same_setup(tiny_config(tmp_path, "ppo.reward_scale=0.01"), old, "old-run")

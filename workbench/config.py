@@ -51,6 +51,13 @@ class PPOConfig:
     net_arch: tuple[int, ...] = (64, 64)
     activation: Literal["tanh", "relu"] = "tanh"
     n_envs: int = 8
+    # Not in the paper (SB3's defaults, which the paper's runs used): the initial log standard deviation
+    # of the Gaussian policy; 0.0 gives std 1 over the action range [-1, 1].
+    log_std_init: float = 0.0
+    # Not in the paper: PPO learns from reward * reward_scale (1.0: the paper's eq. (7) as is). Smaller
+    # values and value loss, so the value gradient weighs less in the joint max_grad_norm clip; episode
+    # metrics and evaluation always report the unscaled eq. (7).
+    reward_scale: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -31,7 +31,7 @@ from mlflow.tracking import MlflowClient
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from workbench.agents.callbacks import (
     DivergenceGuard,
@@ -200,6 +200,7 @@ def build_model(ppo: PPOConfig, env: VecEnv, seed: int) -> PPO:
         policy_kwargs={
             "net_arch": {"pi": arch, "vf": arch},
             "activation_fn": _activation(ppo.activation),
+            "log_std_init": ppo.log_std_init,
             "optimizer_kwargs": {"eps": 1e-5, "fused": True},
         },
         seed=seed,
@@ -233,12 +234,36 @@ def init_from_expert(student: PPO, expert: PPO, init: Literal["expert", "hidden"
     return sorted(hidden)
 
 
-def _env_for(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> BatchedHybridEnv:
+class ScaledReward(VecEnvWrapper):
+    """The rewards PPO learns from multiplied by a constant; observations and infos untouched.
+
+    The episode infos (``episode["r"]``, fuel, final SOC) keep the env's unscaled eq. (7), so the
+    recorded learning curves and every evaluation are in the paper's units.
+    """
+
+    def __init__(self, venv: VecEnv, scale: float) -> None:
+        super().__init__(venv)
+        self.scale = scale
+
+    def reset(self) -> Any:
+        return self.venv.reset()
+
+    def step_wait(self) -> Any:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        return obs, rewards * np.float32(self.scale), dones, infos
+
+
+def _env_for(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> VecEnv:
     """``cfg.ppo.n_envs`` envs that each draw their episodes from all ``cycles``.
 
-    PPO's ``seed`` seeds them (SB3's ``VecEnv.seed``: env ``i`` gets ``seed + i``).
+    PPO's ``seed`` seeds them (SB3's ``VecEnv.seed``: env ``i`` gets ``seed + i``). With
+    ``cfg.ppo.reward_scale != 1`` they are wrapped in :class:`ScaledReward` (training only; evaluation
+    rolls out the bare env and reports eq. (7) unscaled).
     """
-    return BatchedHybridEnv.from_pool(list(cycles), cfg.ppo.n_envs, cfg.env)
+    env = BatchedHybridEnv.from_pool(list(cycles), cfg.ppo.n_envs, cfg.env)
+    if cfg.ppo.reward_scale != 1.0:
+        return ScaledReward(env, cfg.ppo.reward_scale)
+    return env
 
 
 def _total_timesteps(
@@ -544,10 +569,14 @@ def train(
 def _check_same_setup(cfg: WorkbenchConfig, spec: Mapping[str, Any], from_run_id: str) -> None:
     """The paper keeps the hyperparameters (and the MDP) the same for expert and student."""
     diffs = []
-    for section, mine in (("ppo", to_dict(cfg.ppo)), ("env", to_dict(cfg.env))):
+    for section, mine, defaults in (
+        ("ppo", to_dict(cfg.ppo), to_dict(PPOConfig())),
+        ("env", to_dict(cfg.env), to_dict(EnvConfig())),
+    ):
         theirs = spec[section]
         for key, value in mine.items():
-            if theirs.get(key) != value:
+            # a key added after the expert was saved: the expert was trained with its default
+            if theirs.get(key, defaults[key]) != value:
                 diffs.append(f"{section}.{key}: expert {theirs.get(key)!r}, given {value!r}")
     if diffs:
         raise ValueError(
