@@ -16,6 +16,8 @@ import pytest
 from optuna.trial import TrialState
 from test_studies_runner import _assert_grid_exactly_once
 
+from workbench.figures.build import build_study
+from workbench.figures.tracked import load_study
 from workbench.studies import RunSpec, load_definition, run, runner
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
@@ -111,3 +113,17 @@ def test_quick_studies_end_to_end_share_experts(tmp_path: Path) -> None:
     reused = [r["info"]["expert_trained_here"] for r in rows if r["cell"]["levels"]["include_targets"]]
     assert reused == [False]
     # (transfer_vs_scratch, which needs no new expert, runs end to end in test_studies_e2e_kill.py)
+
+    # the dashboards read both studies back from the same real store (their tag and artifact conventions)
+    for name, levels in (
+        ("source_count", ("5 SDC", "20 SDC")),
+        ("target_inclusion", ("SDC include TDC", "SDC exclude TDC")),
+    ):
+        data = load_study(client, name, "quick")
+        assert data.levels == levels
+        assert len(data.targets) == 1 and data.label(data.targets[0]).startswith("TDC2 (")
+        for r in data.runs:
+            assert r.trajectory is not None and r.trajectory.height > 0
+            assert r.episode_rewards.size >= 1 and "total_reward" in r.metrics
+        pages = build_study(client, name, "quick", tmp_path / "dash", png=False)
+        assert all(p.html_path.exists() for p in pages)

@@ -88,6 +88,12 @@ def parent_run_id(client: mlflow.MlflowClient, study: str, profile: str) -> str 
     return runs[0].info.run_id if runs else None
 
 
+def cell_levels(cell: str) -> dict[str, str]:
+    """Factor levels of a ``workbench.cell`` tag (``n_source=20,target=TDC1,seed=0``): the cell names every
+    factor, also those with a single level, which get no ``factor.<name>`` tag."""
+    return dict(part.split("=", 1) for part in cell.split(",") if "=" in part)
+
+
 def _history(client: mlflow.MlflowClient, run_id: str, key: str) -> np.ndarray:
     points = sorted(client.get_metric_history(run_id, key), key=lambda m: (m.step, m.timestamp))
     return np.asarray([m.value for m in points], dtype=np.float64)
@@ -147,9 +153,10 @@ def load_study(client: mlflow.MlflowClient, study: str, profile: str) -> StudyDa
     target_order: dict[str, str] = {}
     for run in newest.values():
         tags = run.data.tags
-        level = tags.get(f"factor.{layout.factor}", "")
+        levels_of_cell = cell_levels(tags.get("workbench.cell", ""))
+        level = tags.get(f"factor.{layout.factor}", levels_of_cell.get(layout.factor, ""))
         cycle_id = tags.get("workbench.cycle", "")
-        target_order[tags.get("factor.target", cycle_id)] = cycle_id
+        target_order[tags.get("factor.target", levels_of_cell.get("target", cycle_id))] = cycle_id
         metrics = {
             k.split("/", 2)[2]: v for k, v in run.data.metrics.items() if k.startswith(f"eval/{cycle_id}/")
         }
