@@ -51,8 +51,10 @@ def test_aecms_writes_its_trajectory_and_its_gap_to_dp(tmp_path: Path) -> None:
     # The gap refers to the DP of the same objective and grid, solved once and cached.
     assert len(list((tmp_path / "dp-cache").glob("*.json"))) == 1
     ref = dp_module.dp_reference("us06", load_config(), "fuel", dp_module.DpGrid(0.005, 5.0))
-    expected = (payload["metrics"]["fuel_g"] / ref["fuel_g"] - 1.0) * 100
+    expected = (payload["metrics"]["soc_corrected_fuel_g"] / ref["soc_corrected_fuel_g"] - 1.0) * 100
     assert payload["metrics"]["gap_to_dp_pct"] == pytest.approx(expected)
+    expected_raw = (payload["metrics"]["fuel_g"] / ref["fuel_g"] - 1.0) * 100
+    assert payload["metrics"]["fuel_gap_to_dp_pct"] == pytest.approx(expected_raw)
     assert ref["final_soc"] >= 0.65 - 1e-9  # the fuel DP is charge-sustaining
 
 

@@ -12,6 +12,7 @@ from workbench.metrics import (
     GASOLINE_DENSITY_G_PER_L,
     GASOLINE_LHV_J_PER_G,
     SOC_TO_FUEL_EFFICIENCY,
+    dp_gaps,
     fuel_equivalent_of_soc_change_g,
     gap_to_dp_pct,
     learning_efficiency,
@@ -67,6 +68,16 @@ def test_gap_to_dp() -> None:
     assert gap_to_dp_pct(105.0, 100.0) == pytest.approx(5.0)
     assert reward_gap_to_dp_pct(-110.0, -100.0) == pytest.approx(10.0)
     assert math.isnan(gap_to_dp_pct(1.0, 0.0))
+
+
+def test_dp_gaps_use_soc_corrected_fuel() -> None:
+    dp = {"fuel_g": 100.0, "soc_corrected_fuel_g": 100.0, "total_reward": -100.0}
+    drained = {"fuel_g": 50.0, "soc_corrected_fuel_g": 120.0, "total_reward": -400.0}
+    gaps = dp_gaps(drained, dp)
+    assert gaps["gap_to_dp_pct"] == pytest.approx(20.0)  # not -50 %: the drained battery is charged
+    assert gaps["fuel_gap_to_dp_pct"] == pytest.approx(-50.0)
+    assert gaps["reward_gap_to_dp_pct"] == pytest.approx(300.0)
+    assert gaps["dp_total_reward"] == -100.0
 
 
 def test_learning_efficiency_on_a_known_curve() -> None:

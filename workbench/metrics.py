@@ -2,7 +2,7 @@
 
 The same names are used everywhere (tables, ``--json``, MLflow): ``total_reward`` (eq. 7, summed over
 the cycle), ``fuel_g``, ``fuel_l_per_100km``, ``soc_corrected_fuel_l_per_100km``, ``final_soc`` and
-``gap_to_dp_pct``.
+``gap_to_dp_pct`` (SOC-corrected fuel above the DP optimum, see :func:`dp_gaps`).
 
 SOC correction: a cycle that ends with less charge than it started with has borrowed energy from the
 battery, which the engine must later put back. The SOC change is converted to fuel with
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -110,6 +110,21 @@ def gap_to_dp_pct(value: float, dp_value: float) -> float:
 def reward_gap_to_dp_pct(total_reward: float, dp_total_reward: float) -> float:
     """Percent by which a total reward (negative cost) falls short of the DP optimum's."""
     return gap_to_dp_pct(-total_reward, -dp_total_reward)
+
+
+def dp_gaps(metrics: Mapping[str, float], dp_metrics: Mapping[str, float]) -> dict[str, float]:
+    """The gaps of a rollout to the DP optimum on the same cycle, one definition for every caller.
+
+    ``gap_to_dp_pct`` is on SOC-corrected fuel, the honest HEV comparison (a policy that drains the
+    battery does not look better than DP); ``fuel_gap_to_dp_pct`` is on raw fuel and
+    ``reward_gap_to_dp_pct`` on the eq. (7) total reward.
+    """
+    return {
+        "gap_to_dp_pct": gap_to_dp_pct(metrics["soc_corrected_fuel_g"], dp_metrics["soc_corrected_fuel_g"]),
+        "fuel_gap_to_dp_pct": gap_to_dp_pct(metrics["fuel_g"], dp_metrics["fuel_g"]),
+        "reward_gap_to_dp_pct": reward_gap_to_dp_pct(metrics["total_reward"], dp_metrics["total_reward"]),
+        "dp_total_reward": float(dp_metrics["total_reward"]),
+    }
 
 
 @dataclasses.dataclass(frozen=True)

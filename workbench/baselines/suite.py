@@ -3,8 +3,8 @@
 Every baseline's reported numbers come from the env replay of its decisions
 (:func:`workbench.baselines._actions.run_controller`). Metrics use the shared names of
 :mod:`workbench.metrics` plus the gaps to the DP optimum of the same objective on the same cycle, with
-the definitions the PPO evaluation uses: ``gap_to_dp_pct`` (fuel_g), ``soc_corrected_gap_to_dp_pct``
-(soc_corrected_fuel_g) and ``reward_gap_to_dp_pct`` (total_reward).
+the definitions the PPO evaluation uses (:func:`workbench.metrics.dp_gaps`): ``gap_to_dp_pct``
+(SOC-corrected fuel), ``fuel_gap_to_dp_pct`` (raw fuel) and ``reward_gap_to_dp_pct`` (total reward).
 """
 
 from __future__ import annotations
@@ -25,12 +25,12 @@ from workbench.baselines.ecms import aecms_controller, ecms_controller, tune_ecm
 from workbench.baselines.rule import rule_controller
 from workbench.config import EnvConfig, WorkbenchConfig, to_dict
 from workbench.cycles import Cycle
-from workbench.metrics import gap_to_dp_pct, reward_gap_to_dp_pct, summarize
+from workbench.metrics import dp_gaps, summarize
 from workbench.powertrain import Powertrain, load_powertrain
 
 BASELINES = ("dp", "ecms", "aecms", "rule")
 CERT_BASELINE_IDS = ("udds", "hwfet", "us06", "wltc3b")  # the whole certification cycles (no phases)
-GAP_METRICS = ("gap_to_dp_pct", "soc_corrected_gap_to_dp_pct", "reward_gap_to_dp_pct")
+GAP_METRICS = ("gap_to_dp_pct", "fuel_gap_to_dp_pct", "reward_gap_to_dp_pct")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -94,13 +94,9 @@ def run_baseline(
 
 
 def add_gaps(run: BaselineRun, dp_metrics: dict[str, float]) -> BaselineRun:
-    """``run`` with the three gap metrics to the DP metrics of the same cycle and objective."""
+    """``run`` with the gap metrics to the DP metrics of the same cycle and objective."""
     m = dict(run.metrics)
-    m["gap_to_dp_pct"] = gap_to_dp_pct(m["fuel_g"], dp_metrics["fuel_g"])
-    m["soc_corrected_gap_to_dp_pct"] = gap_to_dp_pct(
-        m["soc_corrected_fuel_g"], dp_metrics["soc_corrected_fuel_g"]
-    )
-    m["reward_gap_to_dp_pct"] = reward_gap_to_dp_pct(m["total_reward"], dp_metrics["total_reward"])
+    m.update(dp_gaps(m, dp_metrics))
     return dataclasses.replace(run, metrics=m)
 
 

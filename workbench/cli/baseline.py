@@ -45,7 +45,7 @@ _TABLE_KEYS = (
     "soc_corrected_fuel_l_per_100km",
     "final_soc",
     "reward_gap_to_dp_pct",
-    "soc_corrected_gap_to_dp_pct",
+    "gap_to_dp_pct",
 )
 
 
