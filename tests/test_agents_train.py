@@ -192,6 +192,7 @@ def test_episode_budget_keeps_exactly_that_many_episodes(cfg: WorkbenchConfig) -
 
 
 STABLE = project_root() / "studies" / "configs" / "ppo_stable.toml"
+TUNED = project_root() / "studies" / "configs" / "ppo_tuned.toml"
 
 
 def test_stable_config_changes_only_the_learning_rate() -> None:
@@ -201,11 +202,20 @@ def test_stable_config_changes_only_the_learning_rate() -> None:
     assert stable.env == EnvConfig()
 
 
+def test_tuned_config_changes_only_its_documented_fields() -> None:
+    tuned = load_config(TUNED)
+    changed = {k: v for k, v in dataclasses.asdict(tuned.ppo).items() if v != getattr(PPOConfig(), k)}
+    assert set(changed) == {"learning_rate", "gamma", "log_std_init", "reward_scale"}, changed
+    assert tuned.env == EnvConfig()
+
+
 @pytest.mark.parametrize(
-    ("seed", "path"), [(0, None), (1, None), (0, STABLE)], ids=["paper-0", "paper-1", "stable-0"]
+    ("seed", "path", "steps"),
+    [(0, None, 512), (1, None, 512), (0, STABLE, 512), (0, TUNED, 2048)],
+    ids=["paper-0", "paper-1", "stable-0", "tuned-0"],
 )
 def test_short_training_beats_a_random_policy_on_its_cycle(
-    cfg: WorkbenchConfig, store: Path, seed: int, path: Path | None
+    cfg: WorkbenchConfig, store: Path, seed: int, path: Path | None, steps: int
 ) -> None:
     cfg = tiny_config(store, path=path) if path is not None else cfg
     cycle = creep_cycle()
@@ -214,9 +224,10 @@ def test_short_training_beats_a_random_policy_on_its_cycle(
         summarize(rollout(cycle, lambda obs, t: rng.uniform(-1.0, 1.0, size=1))).total_reward
         for _ in range(5)
     ]
-    result = agents.train(cfg, [cycle], seed=seed, steps=512)
+    result = agents.train(cfg, [cycle], seed=seed, steps=steps)
     trained_reward = agents.evaluate(result.run_id, cycle, cfg=cfg, log=False).metrics["total_reward"]
-    # Random torque burns ~65 g here for a charge that is not rewarded; 512 steps learn to hold back.
+    # Random torque burns ~65 g here for a charge that is not rewarded; 512 steps learn to hold back
+    # (the tuned config's smaller steps from lr 1e-3 and std 0.37 take longer: -47 after 512 steps).
     assert trained_reward > float(np.mean(random_rewards)) + 20.0, (trained_reward, random_rewards)
 
 
