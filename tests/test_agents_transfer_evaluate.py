@@ -166,6 +166,14 @@ def test_evaluation_has_one_row_per_second_and_matches_its_metrics(
     # DP of the same objective on the same cycle is the optimum: no policy beats it beyond grid error.
     assert math.isfinite(result.metrics["gap_to_dp_pct"])
     assert result.metrics["reward_gap_to_dp_pct"] >= -GRID_TOLERANCE_PCT
+    # The shared definitions of metrics.dp_gaps (the baseline suite's): gap_to_dp_pct is SOC-corrected.
+    from workbench.baselines.dp import dp_reference
+    from workbench.metrics import dp_gaps
+
+    shared = dp_gaps(result.metrics, dp_reference(cycle, cfg.env, objective="reward"))
+    for key, value in shared.items():
+        assert result.metrics[key] == value, key
+    assert result.metrics["soc_corrected_gap_to_dp_pct"] == result.metrics["gap_to_dp_pct"]
 
     client = MlflowClient(cfg.tracking.mlflow_uri)
     local = client.download_artifacts(run_id, "trajectories/synthetic-urban.parquet", str(tmp_path))

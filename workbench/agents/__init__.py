@@ -62,7 +62,8 @@ MLflow convention (store ``cfg.tracking.mlflow_uri``, experiment ``cfg.tracking.
 Evaluation metrics: those of :func:`workbench.metrics.summarize` (``total_reward``, ``fuel_g``,
 ``fuel_l_per_100km``, ``soc_corrected_fuel_l_per_100km``, ``final_soc``, ...) plus the gaps to the DP
 optimum of eq. (7) on the same cycle (:func:`workbench.baselines.dp.dp_reference`, cached):
-``gap_to_dp_pct`` (fuel), ``soc_corrected_gap_to_dp_pct``, ``reward_gap_to_dp_pct`` and
+``gap_to_dp_pct`` (SOC-corrected fuel, as in :func:`workbench.metrics.dp_gaps`), ``fuel_gap_to_dp_pct``
+(raw fuel), ``reward_gap_to_dp_pct``, ``soc_corrected_gap_to_dp_pct`` (= ``gap_to_dp_pct``) and
 ``dp_total_reward``.
 """
 

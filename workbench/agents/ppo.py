@@ -52,8 +52,8 @@ from workbench.cycles import Cycle
 from workbench.data import Split, dataset_hash, load_cycle
 from workbench.data.store import resolve_dataset
 from workbench.envs import BatchedHybridEnv, rollout
-from workbench.metrics import gap_to_dp_pct as _gap_pct
-from workbench.metrics import learning_efficiency, reward_gap_to_dp_pct, summarize
+from workbench.metrics import dp_gaps as shared_dp_gaps
+from workbench.metrics import learning_efficiency, summarize
 from workbench.tracking import provenance, provenance_params, resolve_tracking_uri, setup_mlflow
 
 Role = Literal["expert", "student", "scratch"]
@@ -681,20 +681,15 @@ def dp_gaps(metrics: Mapping[str, float], cycle: Cycle, env_config: EnvConfig) -
     """The % gaps of an evaluation to the DP optimum of eq. (7) on the same cycle and env config.
 
     The one place where evaluation meets :func:`workbench.baselines.dp.dp_reference` (objective
-    ``reward``, cached on disk), with the baseline suite's definitions: ``gap_to_dp_pct`` (fuel_g),
-    ``soc_corrected_gap_to_dp_pct`` (soc_corrected_fuel_g), ``reward_gap_to_dp_pct`` (total_reward).
+    ``reward``, cached on disk), with the shared definitions of :func:`workbench.metrics.dp_gaps` (the
+    baseline suite's): ``gap_to_dp_pct`` (soc_corrected_fuel_g), ``fuel_gap_to_dp_pct`` (fuel_g),
+    ``reward_gap_to_dp_pct`` (total_reward), ``dp_total_reward``; plus ``soc_corrected_gap_to_dp_pct``,
+    the same value as ``gap_to_dp_pct`` under its earlier name.
     """
     from workbench.baselines.dp import dp_reference
 
-    reference = dp_reference(cycle, env_config, objective="reward")
-    return {
-        "gap_to_dp_pct": _gap_pct(metrics["fuel_g"], reference["fuel_g"]),
-        "soc_corrected_gap_to_dp_pct": _gap_pct(
-            metrics["soc_corrected_fuel_g"], reference["soc_corrected_fuel_g"]
-        ),
-        "reward_gap_to_dp_pct": reward_gap_to_dp_pct(metrics["total_reward"], reference["total_reward"]),
-        "dp_total_reward": reference["total_reward"],
-    }
+    gaps = shared_dp_gaps(metrics, dp_reference(cycle, env_config, objective="reward"))
+    return {**gaps, "soc_corrected_gap_to_dp_pct": gaps["gap_to_dp_pct"]}
 
 
 def evaluate(
