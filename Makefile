@@ -21,6 +21,14 @@ $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	@# Debian's chromium serves kaleido (PNG export) and the page tests; installed where root apt can.
+	@if ! command -v chromium >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "setup: installing Debian's chromium (PNG export, page tests)"; \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+	      || echo "setup: could not install chromium: PNG export and page tests will be skipped"; \
+	  else echo "setup: no chromium (and no root apt): PNG export and page tests will be skipped"; fi; \
+	fi
 	@touch $(STAMP)
 
 setup: $(STAMP) ## Create .venv and install the project with the dev extra (quick when already done)
