@@ -10,7 +10,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import signal
 import tempfile
 import threading
@@ -54,7 +53,7 @@ from workbench.data.store import resolve_dataset
 from workbench.envs import BatchedHybridEnv, rollout
 from workbench.metrics import dp_gaps as shared_dp_gaps
 from workbench.metrics import learning_efficiency, summarize
-from workbench.tracking import provenance, provenance_params, resolve_tracking_uri, setup_mlflow
+from workbench.tracking import provenance, provenance_params, quiet_mlflow, resolve_tracking_uri, setup_mlflow
 
 Role = Literal["expert", "student", "scratch"]
 Init = Literal["expert", "scratch", "hidden"]
@@ -125,7 +124,7 @@ def _client(cfg: WorkbenchConfig) -> tuple[MlflowClient, str]:
 
 def _tracking_client(cfg: WorkbenchConfig) -> MlflowClient:
     """A client of ``cfg``'s store for reading runs (no progress bars on artifact downloads)."""
-    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    quiet_mlflow()
     return MlflowClient(resolve_tracking_uri(cfg.tracking.mlflow_uri))
 
 
@@ -637,32 +636,30 @@ def transfer(
     )
 
 
+def _download_training_artifact(cfg: WorkbenchConfig, run_id: str, artifact: str, folder: str) -> Path:
+    """Download one artifact of a training run into ``folder``; a clear error when the run lacks it."""
+    try:
+        return Path(_tracking_client(cfg).download_artifacts(run_id, artifact, folder))
+    except Exception as exc:
+        raise ValueError(
+            f"run {run_id} has no {artifact} in {cfg.tracking.mlflow_uri}: is it a FINISHED "
+            "training run of this store?"
+        ) from exc
+
+
 def load_spec(run_id: str, cfg: WorkbenchConfig) -> dict[str, Any]:
     """The ``model/model.json`` of a training run (cycle ids, ppo and env config, versions)."""
-    client = _tracking_client(cfg)
     with tempfile.TemporaryDirectory(prefix="workbench-spec-") as tmp:
-        try:
-            local = client.download_artifacts(run_id, SPEC_ARTIFACT, tmp)
-        except Exception as exc:
-            raise ValueError(
-                f"run {run_id} has no {SPEC_ARTIFACT} in {cfg.tracking.mlflow_uri}: is it a FINISHED "
-                "training run of this store?"
-            ) from exc
-        spec: dict[str, Any] = json.loads(Path(local).read_text())
+        spec: dict[str, Any] = json.loads(
+            _download_training_artifact(cfg, run_id, SPEC_ARTIFACT, tmp).read_text()
+        )
     return spec
 
 
 def load_model(run_id: str, cfg: WorkbenchConfig) -> PPO:
     """The trained SB3 PPO of a run (``model/model.zip``), on CPU, without an env attached."""
-    client = _tracking_client(cfg)
     with tempfile.TemporaryDirectory(prefix="workbench-model-") as tmp:
-        try:
-            local = client.download_artifacts(run_id, MODEL_ARTIFACT, tmp)
-        except Exception as exc:
-            raise ValueError(
-                f"run {run_id} has no {MODEL_ARTIFACT} in {cfg.tracking.mlflow_uri}: is it a FINISHED "
-                "training run of this store?"
-            ) from exc
+        local = _download_training_artifact(cfg, run_id, MODEL_ARTIFACT, tmp)
         torch.set_num_threads(1)
         return PPO.load(local, device="cpu")
 
