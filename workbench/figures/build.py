@@ -115,16 +115,17 @@ def build_study(
     """Write the figures of one study and log them (PNG + plotly JSON) to its parent run."""
     data = load_study(client, study, profile)
     folder = out_root / section_folder(study, profile)
-    pages = []
-    for spec in FIGURES[study]:
-        fig = spec.builder(data)
-        pages.append(write_figure_page(fig, folder, spec.name, spec.title, _caption(spec, data), png=png))
+    figures = [spec.builder(data) for spec in FIGURES[study]]
+    pages = [
+        write_figure_page(fig, folder, spec.name, spec.title, _caption(spec, data), png=png)
+        for spec, fig in zip(FIGURES[study], figures, strict=True)
+    ]
     title = f"{study} ({profile} profile)"
     write_index(folder, title, pages, intro=f"{len(data.runs)} tracked runs; seeds {data.seeds()}.")
     parent = parent_run_id(client, study, profile)
     if parent is not None:
-        for page, spec in zip(pages, FIGURES[study], strict=True):
-            client.log_text(parent, spec.builder(data).to_json(), f"figures/{spec.name}.json")
+        for page, fig in zip(pages, figures, strict=True):
+            client.log_text(parent, fig.to_json(), f"figures/{page.name}.json")
             if page.png_path is not None:
                 client.log_artifact(parent, str(page.png_path), "figures")
     return pages
