@@ -182,6 +182,36 @@ def test_unknown_keys_and_bad_claims_are_errors() -> None:
         parse_definition({**GRID, "profiles": {"quick": {"seeds": 1}}}, "t")
 
 
+def test_paper_studies_default_to_the_tuned_ppo_config_and_config_overrides_it(tmp_path: Path) -> None:
+    """The profiles' ``config`` key names studies/configs/ppo_tuned.toml; --config replaces it."""
+    tuned = {"learning_rate": 1e-3, "gamma": 0.98, "log_std_init": -1.0, "reward_scale": 0.01}
+    for name in ("source_count", "target_inclusion", "transfer_vs_scratch"):
+        for profile in ("quick", "paper"):
+            spec = RunSpec(load_definition(name), profile)
+            assert spec.config_file() is not None and spec.config_file().endswith("configs/ppo_tuned.toml")
+            ppo = spec.config().ppo
+            assert {k: getattr(ppo, k) for k in tuned} == tuned
+    tune = RunSpec(load_definition("tune_ppo"), "paper")
+    assert tune.config_file() is None and tune.config().ppo.learning_rate == 0.01  # the paper's defaults
+    paper = RunSpec(load_definition("source_count"), "paper", config_path="studies/configs/paper.toml")
+    assert paper.config().ppo.learning_rate == 0.01 and paper.config().ppo.gamma == 0.9
+    # the expert keys of the studies agree, so they share experts
+    keys = {
+        ex.expert_key(RunSpec(load_definition(n), "paper").config(), "s", 0, 1, None, "h", "u")
+        for n in ("source_count", "target_inclusion", "transfer_vs_scratch")
+    }
+    assert len(keys) == 1
+    with pytest.raises(ConfigError, match=r"profiles\.quick\.config 'nope\.toml' is not a file"):
+        parse_definition(
+            {**GRID, "profiles": {"quick": {**GRID["profiles"]["quick"], "config": "nope.toml"}}}
+        )  # type: ignore[dict-item]
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[ppo]\nlearning_rat = 0.1\n")
+    spec = dataclasses.replace(paper, config_path=str(bad))
+    with pytest.raises(ConfigError, match="learning_rat"):
+        spec.config()
+
+
 def test_grid_runs_every_cell_once_and_resume_adds_nothing(tmp_path: Path) -> None:
     spec = _spec(tmp_path)
     report = run(spec, workers=1, progress=False)

@@ -22,7 +22,7 @@ class RunSpec:
     definition: StudyDefinition
     profile: str
     storage_url: str | None = None  # None: the default journal file
-    config_path: str | None = None
+    config_path: str | None = None  # --config: replaces the profile's config file
     overrides: tuple[str, ...] = ()  # CLI --set, applied after the profile's overrides
     study_name: str | None = None  # None: <name>-<profile>
     trial_fn: str = "workbench.studies.trials:run_trial"  # "module:function" taking a TrialContext
@@ -37,9 +37,17 @@ class RunSpec:
     def budget(self) -> Profile:
         return self.definition.profile(self.profile)
 
+    def config_file(self) -> str | None:
+        """The config file used: ``--config`` if given, else the profile's ``config`` (None: defaults)."""
+        if self.config_path is not None:
+            return self.config_path
+        path = self.budget.config_path()
+        return None if path is None else str(path)
+
     def config(self) -> WorkbenchConfig:
-        """The resolved config: defaults < --config file < the profile's overrides < --set."""
-        return load_config(self.config_path, [*self.budget.overrides, *self.overrides])
+        """The resolved config: defaults < config file (--config, else the profile's) < the profile's
+        overrides < --set."""
+        return load_config(self.config_file(), [*self.budget.overrides, *self.overrides])
 
     def config_hash(self) -> str:
         import hashlib

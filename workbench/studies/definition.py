@@ -62,7 +62,18 @@ class Profile:
     expert_episodes: int | None = None
     student_episodes: int = 100
     n_trials: int = 0  # tune studies: the number of TPE trials (the paper defaults are trial 0)
+    # A config file (relative to ``studies/``, or absolute) read by the strict loader; the CLI's
+    # --config replaces it. None: the paper's defaults. The committed paper studies name
+    # configs/ppo_tuned.toml: the paper's PPO diverges or fills the battery with this model.
+    config: str | None = None
     overrides: tuple[str, ...] = ()  # config overrides section.key=value applied under the CLI's --set
+
+    def config_path(self) -> Path | None:
+        """The profile's config file as a path (``studies/``-relative names resolved), or None."""
+        if self.config is None:
+            return None
+        path = Path(self.config)
+        return path if path.is_absolute() else studies_dir() / path
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,6 +203,12 @@ def _check(defn: StudyDefinition, where: str) -> StudyDefinition:
                 raise ConfigError(f"{where}: profiles.{name}.student_episodes must be >= 1")
         elif prof.n_trials < 1:
             raise ConfigError(f"{where}: profiles.{name}.n_trials must be >= 1 for a tune study")
+        cfg_path = prof.config_path()
+        if cfg_path is not None and not cfg_path.is_file():
+            raise ConfigError(
+                f"{where}: profiles.{name}.config {prof.config!r} is not a file ({cfg_path}); "
+                "name a config file relative to studies/, e.g. configs/ppo_tuned.toml"
+            )
     for field in dataclasses.fields(Design):
         if not getattr(defn.design, field.name):
             raise ConfigError(f"{where}: design.{field.name} needs at least one level")

@@ -29,7 +29,7 @@ import mlflow
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
-from workbench.config import ConfigError
+from workbench.config import ConfigError, to_dict
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import storage as st
@@ -215,7 +215,12 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
         or not mlruns.run_exists(client, parent)
     ):
         record = mlruns.study_record(
-            {"definition": dataclasses.asdict(spec.definition), "profile": spec.profile},
+            {
+                "definition": dataclasses.asdict(spec.definition),
+                "profile": spec.profile,
+                "config_file": spec.config_file(),
+                "config": to_dict(cfg),
+            },
             {"optuna_study": spec.name, "storage": st.storage_id(spec.storage_url)},
         )
         parent = mlruns.create_parent_run(
@@ -313,6 +318,7 @@ def _run_one(
         "workbench.storage": st.storage_id(spec.storage_url),
         "workbench.claim": mlruns.claim_tag(spec.name, frozen.number),
         "workbench.trial": str(frozen.number),
+        "workbench.config_file": spec.config_file() or "(defaults)",
     }
     params: dict[str, Any] = {}
     if cell is not None:
