@@ -21,6 +21,7 @@ from workbench.figures.tracked import load_study
 from workbench.studies import RunSpec, load_definition, run, runner
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
+from workbench.studies import students as sr
 from workbench.studies.definition import Design, Profile, Profiles
 
 
@@ -127,3 +128,71 @@ def test_quick_studies_end_to_end_share_experts(tmp_path: Path) -> None:
             assert r.episode_rewards.size >= 1 and "total_reward" in r.metrics
         pages = build_study(client, name, "quick", tmp_path / "dash", png=False)
         assert all(p.html_path.exists() for p in pages)
+
+
+def _students(spec: RunSpec) -> list[object]:
+    reg = sr.registry(st.open_storage(spec.storage_url))
+    return list(reg.get_trials())
+
+
+def test_two_studies_sharing_a_cell_train_its_student_once(tmp_path: Path) -> None:
+    """source_count's 20-SDC cell and transfer_vs_scratch's expert cell are one shared computation."""
+    counts = _tiny("source_count", tmp_path, n_source=(20,))
+    transfer = _tiny("transfer_vs_scratch", tmp_path, init=("expert",))
+    assert run(counts, workers=1, progress=False).complete
+    assert run(transfer, workers=1, progress=False).complete
+    (a,) = runner.load_study(counts).get_trials(states=(TrialState.COMPLETE,))
+    (b,) = runner.load_study(transfer).get_trials(states=(TrialState.COMPLETE,))
+    assert a.user_attrs[st.SLOT] == b.user_attrs[st.SLOT]  # the same cell key in both studies
+    assert a.user_attrs[runner.INFO]["student_trained_here"] is True
+    assert b.user_attrs[runner.INFO]["student_trained_here"] is False
+    assert b.user_attrs[runner.METRICS] == a.user_attrs[runner.METRICS] and b.value == a.value
+    student_id = a.user_attrs[runner.INFO]["student_run_id"]
+    assert b.user_attrs[runner.INFO]["student_run_id"] == student_id
+    assert (
+        "student_wait_s" in b.user_attrs[runner.TIMINGS] and "student_s" not in b.user_attrs[runner.TIMINGS]
+    )
+    assert [t.state for t in _students(counts)] == [TrialState.COMPLETE]
+    assert len(_experts(counts)) == 1
+    client = mlflow.MlflowClient(counts.config().tracking.mlflow_uri)
+    students = [
+        r
+        for r in client.search_runs([e.experiment_id for e in client.search_experiments()])
+        if r.data.tags.get("workbench.role") == "student"
+    ]
+    assert [r.info.run_id for r in students] == [student_id]  # trained once, in source_count
+    for t in (a, b):
+        trial_run = client.get_run(t.user_attrs[runner.RUN_ID])
+        assert trial_run.data.tags["workbench.student_run_id"] == student_id
+        assert trial_run.data.tags["workbench.config_file"] == "(defaults)"  # _tiny: no profile config
+        assert trial_run.info.status == "FINISHED"
+    # each study's figures find the shared student through its trial run's link
+    data = load_study(client, "transfer_vs_scratch", "quick")
+    assert [r.run_id for r in data.runs] == [student_id] and data.levels == ("PPO with TL",)
+    assert data.runs[0].trajectory is not None and "total_reward" in data.runs[0].metrics
+
+
+def test_a_failed_shared_student_fails_every_trial_that_needs_it(tmp_path: Path) -> None:
+    """A diverged student (learning rate 1e6) is recorded once and fails both studies' trials."""
+    specs = [
+        dataclasses.replace(
+            _tiny("transfer_vs_scratch", tmp_path, init=("scratch",)),
+            study_name=name,
+            overrides=(*_tiny("transfer_vs_scratch", tmp_path).overrides, "ppo.learning_rate=1e6"),
+        )
+        for name in ("first", "second")
+    ]
+    for spec in specs:
+        report = run(spec, workers=1, progress=False)
+        assert report.complete and report.progress.failed == 1
+    reasons = []
+    client = mlflow.MlflowClient(specs[0].config().tracking.mlflow_uri)
+    for spec in specs:
+        (t,) = runner.load_study(spec).get_trials()
+        assert st.status_of(t) == "failed"
+        reasons.append(t.user_attrs[st.REASON])
+        run_ = client.get_run(t.user_attrs[runner.RUN_ID])
+        assert run_.info.status == "FAILED" and run_.data.tags["failure_reason"] == reasons[-1]
+    assert reasons[0] == reasons[1] and reasons[0].startswith("student ") and "diverged" in reasons[0]
+    (claim,) = _students(specs[0])
+    assert st.status_of(claim) == "failed"  # type: ignore[arg-type]

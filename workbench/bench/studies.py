@@ -3,11 +3,13 @@
 ``python -m workbench.bench studies [--profile paper|quick] [--workers 2] [--studies a,b,c]`` runs the
 studies one after the other, as ``make studies`` does, on fresh temporary stores (a journal and a SQLite
 MLflow store; ``--keep`` leaves them) so that nothing is cached from earlier runs, except that the
-studies share experts with each other as they do in the project. It prints, per study and in total:
-wall-clock; the summed worker time in expert training, waiting for an expert another worker trains,
-student training and evaluation; the per-trial bookkeeping (MLflow and Optuna calls); and the
-remaining overhead (process start-up, idle workers at the end of a study). The experts' learning
-curves are summarised (mean episode reward per fifth of training) to show whether the budget plateaus.
+studies share experts and students with each other as they do in the project. It prints, per study and
+in total: wall-clock; the summed worker time in expert training, waiting for an expert another worker
+trains, student training, waiting for (or reusing) a student another study shares, and evaluation; the
+per-trial bookkeeping (MLflow and Optuna calls); and the remaining overhead (process start-up, idle
+workers at the end of a study). Per condition: total reward, gap to DP and the experts' zero-shot gap
+to DP (mean [95 % CI]). The experts' learning curves are summarised (mean episode reward per fifth of
+training) to show whether the budget plateaus.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 PAPER_STUDIES = ("source_count", "target_inclusion", "transfer_vs_scratch")
-PARTS = ("expert_s", "expert_wait_s", "student_s", "eval_s")
+PARTS = ("expert_s", "expert_wait_s", "student_s", "student_wait_s", "eval_s")
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -76,6 +78,25 @@ def _curves(spec: Any) -> list[str]:
     return lines
 
 
+GAP_COLUMNS = {
+    "total_reward": "reward",
+    "gap_to_dp_pct": "gap to DP %",
+    "expert_total_reward": "expert reward",
+    "expert_gap_to_dp_pct": "expert gap to DP %",
+    "final_soc": "final SOC",
+}
+
+
+def _print_conditions(summary: Any) -> None:
+    """One line per condition: the student's and the expert's (zero-shot) reward and gap to DP."""
+    from workbench.studies.results import table_rows
+
+    for row in table_rows(summary, GAP_COLUMNS):
+        levels = " ".join(f"{k}={v}" for k, v in row.items() if k not in (*GAP_COLUMNS.values(), "n"))
+        values = "; ".join(f"{label} {row[label]}" for label in GAP_COLUMNS.values() if label in row)
+        print(f"  {levels} (n={row['n']}): {values}")
+
+
 def _fmt(seconds: float) -> str:
     return f"{seconds:8.1f} s" if math.isfinite(seconds) else "       -"
 
@@ -127,6 +148,7 @@ def main(argv: list[str] | None = None) -> None:
             grand[key] += t[key]
         grand["wall"] += wall
         if report.summary is not None:
+            _print_conditions(report.summary)
             for v in report.summary.verdicts:
                 print(f"  - {v.text}")
     print(f"\ntotal wall-clock {grand['wall']:.1f} s ({grand['wall'] / 60:.1f} min) for {', '.join(names)}")

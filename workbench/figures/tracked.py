@@ -2,10 +2,13 @@
 
 This is the only I/O of the dashboards. It reads what the study runner and the agents logged:
 
-* agent runs tagged ``workbench.study=<study>``, ``workbench.profile=<profile>``, ``workbench.role`` in
-  ``student``/``scratch``, with ``factor.<name>`` level tags, ``workbench.seed``, ``workbench.cycle``
-  (the TDC id) and ``workbench.cell``; only FINISHED runs count and, should a cell have several
-  (a resumed study), the newest;
+* the study's FINISHED trial runs (``workbench.role=trial``, ``workbench.study=<study>``,
+  ``workbench.profile=<profile>``, ``workbench.cell``) and the student run each links
+  (``workbench.student_run_id``; a student shared between studies is trained by one of them and linked
+  by all); stores without links: agent runs tagged with the study, ``workbench.role`` in
+  ``student``/``scratch``. Either way the student's ``factor.<name>`` tags (else its cell's levels),
+  ``workbench.seed``, ``workbench.cycle`` (the TDC id) and ``workbench.cell`` place it; only FINISHED
+  runs count and, should a cell have several (a resumed study), the newest;
 * their metric histories ``episode/total_reward`` (learning curve) and ``train/*`` losses, final
   metrics ``eval/<cycle>/<name>``, and the artifact ``trajectories/<cycle>.parquet``;
 * baseline runs (``workbench.role=baseline``, ``workbench.baseline``, ``workbench.cycle``,
@@ -141,14 +144,22 @@ def load_study(client: mlflow.MlflowClient, study: str, profile: str) -> StudyDa
         f"tags.`workbench.study` = '{study}' and tags.`workbench.profile` = '{profile}' "
         "and attributes.status = 'FINISHED'"
     )
-    candidates = [
-        r for r in _search(client, flt) if r.data.tags.get("workbench.role") in ("student", "scratch")
-    ]
-    if not candidates:
-        raise NoStudyRunsError(f"no finished runs of study {study!r} (profile {profile!r}) in the store")
+    found = _search(client, flt)
     newest: dict[str, Run] = {}
-    for run in candidates:  # newest first: keep the first run seen per cell
-        newest.setdefault(run.data.tags.get("workbench.cell", run.info.run_id), run)
+    for trial in found:  # newest first: a trial run links the student it used (maybe another study's)
+        linked = trial.data.tags.get("workbench.student_run_id")
+        cell = trial.data.tags.get("workbench.cell")
+        if trial.data.tags.get("workbench.role") != "trial" or linked is None or cell is None:
+            continue
+        if cell not in newest:
+            student = client.get_run(linked)
+            if student.info.status == "FINISHED":
+                newest[cell] = student
+    for run in found:  # stores from before the link: the study's own student runs, newest first
+        if run.data.tags.get("workbench.role") in ("student", "scratch"):
+            newest.setdefault(run.data.tags.get("workbench.cell", run.info.run_id), run)
+    if not newest:
+        raise NoStudyRunsError(f"no finished runs of study {study!r} (profile {profile!r}) in the store")
     runs: list[StudentRun] = []
     target_order: dict[str, str] = {}
     for run in newest.values():

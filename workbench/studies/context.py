@@ -86,6 +86,7 @@ class TrialContext:
     tags: dict[str, str]  # tags for every agent run of this trial
     experts: optuna.Study  # the expert registry (see workbench.studies.experts)
     storage_key: str
+    students: optuna.Study | None = None  # the student registry (see workbench.studies.students)
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     info: dict[str, Any] = dataclasses.field(default_factory=dict)  # extra user attrs (e.g. expert run id)
 

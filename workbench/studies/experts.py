@@ -26,7 +26,14 @@ RUN_ID = "workbench.run_id"
 POLL_S = 0.5
 
 
-class ExpertFailedError(RuntimeError):
+RESULT = "workbench.result"
+
+
+class SharedFailedError(RuntimeError):
+    """A shared computation of a registry key failed; every trial that needs it fails with its reason."""
+
+
+class ExpertFailedError(SharedFailedError):
     """The shared expert of a key failed (diverged or raised); every trial that needs it fails too."""
 
 
@@ -61,16 +68,20 @@ def registry(storage: optuna.storages.BaseStorage) -> optuna.Study:
     )
 
 
-def get_or_train(
+def get_or_run(
     reg: optuna.Study,
     key: str,
-    train: Callable[[int], str],
+    compute: Callable[[int], tuple[str, dict[str, Any]]],
     describe: dict[str, str] | None = None,
-) -> tuple[str, bool]:
-    """The run id of expert ``key``: cached, awaited from another worker, or trained by ``train(claim)``.
+    error: type[SharedFailedError] = ExpertFailedError,
+) -> tuple[str, dict[str, Any], bool]:
+    """The result of registry slot ``key``: cached, awaited from another worker, or computed here.
 
-    ``train`` receives the registry trial id it holds and returns the expert's MLflow run id, or raises
-    :class:`ExpertFailedError` with the reason. Returns ``(run_id, trained_here)``.
+    ``compute(claim)`` receives the registry trial id it holds and returns ``(run_id, result)`` (the
+    result a JSON-able dict stored with the run id), or raises :class:`SharedFailedError` with the
+    reason. A recorded failure is raised as ``error`` to every caller. Claims follow
+    :mod:`workbench.studies.storage` (budget 1 per key; stale claims are taken over, so a kill -9
+    resumes). Returns ``(run_id, result, computed_here)``.
     """
     storage = reg._storage
     while True:
@@ -84,19 +95,19 @@ def get_or_train(
         if holders:
             first = holders[0]
             if first.state == TrialState.COMPLETE:
-                return str(first.user_attrs[RUN_ID]), False
+                return str(first.user_attrs[RUN_ID]), dict(first.user_attrs.get(RESULT) or {}), False
             if st.status_of(first) == "failed":
-                raise ExpertFailedError(str(first.user_attrs.get(st.REASON, "the expert failed")))
-            time.sleep(POLL_S)  # another worker trains it
+                raise error(str(first.user_attrs.get(st.REASON, "the shared computation failed")))
+            time.sleep(POLL_S)  # another worker computes it
             continue
         tid = st.create_running(reg, key, dict(describe or {}))
         if not st.within_budget(reg, tid, 1):
-            st.finish(storage, tid, TrialState.FAIL, "duplicate", "another worker claimed this expert")
+            st.finish(storage, tid, TrialState.FAIL, "duplicate", "another worker claimed this key")
             continue
         try:
             with st.heartbeat(storage, [tid]):
-                run_id = train(tid)
-        except ExpertFailedError as exc:
+                run_id, result = compute(tid)
+        except SharedFailedError as exc:
             st.finish(storage, tid, TrialState.FAIL, "failed", str(exc))
             raise
         except BaseException as exc:
@@ -105,5 +116,22 @@ def get_or_train(
             st.finish(storage, tid, TrialState.FAIL, status, f"{type(exc).__name__}: {exc}")
             raise
         storage.set_trial_user_attr(tid, RUN_ID, run_id)
+        if result:
+            storage.set_trial_user_attr(tid, RESULT, result)
         st.finish(storage, tid, TrialState.COMPLETE, "done", value=0.0)
-        return run_id, True
+        return run_id, result, True
+
+
+def get_or_train(
+    reg: optuna.Study,
+    key: str,
+    train: Callable[[int], str],
+    describe: dict[str, str] | None = None,
+) -> tuple[str, bool]:
+    """The run id of expert ``key``: cached, awaited from another worker, or trained by ``train(claim)``.
+
+    ``train`` receives the registry trial id it holds and returns the expert's MLflow run id, or raises
+    :class:`ExpertFailedError` with the reason. Returns ``(run_id, trained_here)``.
+    """
+    run_id, _result, trained = get_or_run(reg, key, lambda tid: (train(tid), {}), describe)
+    return run_id, trained

@@ -32,6 +32,7 @@ SUMMARY_METRICS = (
     "final_soc",
     "gap_to_dp_pct",
     "expert_total_reward",
+    "expert_gap_to_dp_pct",
     "jumpstart_reward",
     "final_reward",
     "episodes_to_95pct",

@@ -33,6 +33,7 @@ from workbench.config import ConfigError, to_dict
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import storage as st
+from workbench.studies import students as sr
 from workbench.studies.context import RunSpec, TrialContext, TrialOutcome
 from workbench.studies.definition import Cell, cells, level_str
 from workbench.tracking import resolve_tracking_uri
@@ -191,12 +192,14 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
                 f"study {spec.name!r} in this storage was created with another {what} ({have} != {want}); "
                 "resume with the same files and options, or pass --study-name NEW to start a new study"
             )
-    registry = ex.registry(storage)
+    registries = (ex.registry(storage), sr.registry(storage))
     st.fail_stale(study)
-    st.fail_stale(registry)
+    for reg in registries:
+        st.fail_stale(reg)
     if spec.retry_failed:
         study.set_user_attr(st.RETRY_BELOW, len(study.get_trials(deepcopy=False)))
-        registry.set_user_attr(st.RETRY_BELOW, len(registry.get_trials(deepcopy=False)))
+        for reg in registries:
+            reg.set_user_attr(st.RETRY_BELOW, len(reg.get_trials(deepcopy=False)))
     study.set_user_attr(TOTAL, slot_total(spec))
 
     cfg = spec.config()
@@ -301,6 +304,7 @@ def _run_one(
     spec: RunSpec,
     study: optuna.Study,
     registry: optuna.Study,
+    students: optuna.Study,
     tid: int,
     parent_run_id: str,
     client: mlflow.MlflowClient,
@@ -343,6 +347,7 @@ def _run_one(
         run_id=run_id,
         tags=tags,
         experts=registry,
+        students=students,
         storage_key=st.storage_id(spec.storage_url),
     )
     fn = spec.load_trial_fn()
@@ -423,13 +428,14 @@ def worker(spec: RunSpec, max_trials: int | None = None) -> int:
     storage = st.open_storage(spec.storage_url)
     study = load_study(spec, storage)
     registry = ex.registry(storage)
+    students = sr.registry(storage)
     parent = str(study.user_attrs[mlruns.PARENT_ATTR])
     ran = 0
     while max_trials is None or ran < max_trials:
         tid = _claim(spec, study)
         if tid is None:
             break
-        _run_one(spec, study, registry, tid, parent, client, exp_id)
+        _run_one(spec, study, registry, students, tid, parent, client, exp_id)
         ran += 1
     return ran
 

@@ -5,7 +5,9 @@ A transfer cell ``(n_source, include_targets, init, target, seed)``: the expert 
 the expert cache or trained; its zero-shot rollout on the target is recorded as ``expert_*`` metrics; a
 student is trained on the target for ``student_episodes`` episodes (``init`` = expert | hidden | scratch;
 scratch needs no expert) and evaluated deterministically. The learning-efficiency metrics come from the
-student's episode rewards (:func:`workbench.metrics.learning_efficiency`).
+student's episode rewards (:func:`workbench.metrics.learning_efficiency`). All of that is one shared
+computation per student key (:mod:`workbench.studies.students`): a cell that another study also has
+(e.g. source_count's 20-SDC cells and target_inclusion's "include" cells) is computed once and reused.
 
 A tune trial: PPO with the sampled hyperparameters trained on ``tune.n_source`` non-target cycles, one
 run per seed, each scored on ``tune.n_validation`` held-out non-target cycles (never the TDC); the mean
@@ -24,6 +26,7 @@ from workbench.metrics import learning_efficiency
 from workbench.paths import project_root
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
+from workbench.studies import students as sr
 from workbench.studies.context import TrialContext, TrialOutcome
 from workbench.tracking import resolve_tracking_uri
 
@@ -66,13 +69,12 @@ def _finite(metrics: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def expert_run(ctx: TrialContext, split: Any, seed: int) -> str:
-    """The expert of ``split`` and ``seed`` under this study's budget: cached, awaited or trained here."""
-    from workbench.agents import train
+def _expert_key(ctx: TrialContext, split: Any, seed: int) -> str:
+    """The registry key of the expert of ``split`` and ``seed`` under this study's budget and config."""
     from workbench.data import dataset_hash
 
     cfg, prof = ctx.cfg, ctx.spec.budget
-    key = ex.expert_key(
+    return ex.expert_key(
         cfg,
         split.split_id,
         seed,
@@ -81,7 +83,15 @@ def expert_run(ctx: TrialContext, split: Any, seed: int) -> str:
         dataset_hash(cfg.data.dataset),
         resolve_tracking_uri(cfg.tracking.mlflow_uri),
     )
-    keep = ("workbench.study", "workbench.profile", "workbench.storage")
+
+
+def expert_run(ctx: TrialContext, split: Any, seed: int, key: str | None = None) -> str:
+    """The expert of ``split`` and ``seed`` under this study's budget: cached, awaited or trained here."""
+    from workbench.agents import train
+
+    cfg, prof = ctx.cfg, ctx.spec.budget
+    key = key or _expert_key(ctx, split, seed)
+    keep = ("workbench.study", "workbench.profile", "workbench.storage", "workbench.config_file")
     base_tags = {k: v for k, v in ctx.tags.items() if k in keep}
 
     def train_it(claim_tid: int) -> str:
@@ -117,27 +127,30 @@ def expert_run(ctx: TrialContext, split: Any, seed: int) -> str:
     return run_id
 
 
-def transfer_trial(ctx: TrialContext) -> TrialOutcome:
-    """One cell of a paper study (see the module docstring)."""
-    from workbench.agents import evaluate, transfer
-    from workbench.data import make_split
+def _student_cell(
+    ctx: TrialContext, target: str, split: Any, expert_key: str | None, key: str, claim_tid: int | None
+) -> tuple[str, dict[str, Any]]:
+    """The shared part of a cell: expert, zero-shot rollout, student, evaluation, efficiency metrics.
 
-    assert ctx.cell is not None, "transfer trials run grid cells"
-    defn, prof, cfg = ctx.spec.definition, ctx.spec.budget, ctx.cfg
+    Returns the student's run id and ``{"metrics", "info"}`` (JSON-able: NaN as None) for the student
+    registry; raises :class:`StudentFailedError` when the student fails.
+    """
+    from workbench.agents import evaluate, transfer
+
+    assert ctx.cell is not None
+    prof, cfg = ctx.spec.budget, ctx.cfg
     lv, seed = ctx.cell.params, ctx.cell.seed
-    pool = _pool(cfg)
-    target = resolve_target(pool, str(lv["target"]))
-    ctx.info["target_cycle"] = target
     metrics: dict[str, float] = {}
     from_run: str | None = None
-    if lv["init"] != "scratch":
-        split_seed = seed if defn.split_seed is None else defn.split_seed
-        split = make_split(pool, int(lv["n_source"]), bool(lv["include_targets"]), pool.targets, split_seed)
-        ctx.info["split_id"] = split.split_id
-        from_run = expert_run(ctx, split, seed)
+    if split is not None:
+        from_run = expert_run(ctx, split, seed, expert_key)
         with ctx.timed("eval_s"):
             zero = evaluate(from_run, target, cfg=cfg, log=False)
         metrics.update({f"expert_{k}": v for k, v in _finite(zero.metrics).items()})
+    tags = {**ctx.tags, "workbench.student_key": key}
+    if claim_tid is not None and ctx.students is not None:
+        number = ctx.students._storage.get_trial(claim_tid).number
+        tags["workbench.claim"] = mlruns.claim_tag(sr.REGISTRY_STUDY, number)
     with ctx.timed("student_s"):
         res = transfer(
             cfg,
@@ -146,18 +159,69 @@ def transfer_trial(ctx: TrialContext) -> TrialOutcome:
             episodes=prof.student_episodes,
             seed=seed,
             init=lv["init"],
-            tags=ctx.tags,
+            tags=tags,
             parent_run_id=ctx.run_id,
         )
     ctx.info["student_run_id"] = res.run_id
     if res.status != "FINISHED":
-        return TrialOutcome(math.nan, metrics, f"student {res.run_id} failed: {res.failure_reason}")
+        raise sr.StudentFailedError(f"student {res.run_id} failed: {res.failure_reason}")
     with ctx.timed("eval_s"):
         ev = evaluate(res.run_id, target, cfg=cfg, log=True)
     metrics.update(_finite(ev.metrics))
     eff = learning_efficiency(res.episode_rewards, res.episode_end_wall_s)
     metrics.update({k: (math.nan if v is None else float(v)) for k, v in eff.to_dict().items()})
     metrics["student_train_wall_s"] = float(res.metrics.get("train_wall_s", math.nan))
+    info = {k: ctx.info[k] for k in ("expert_run_id", "expert_key", "split_id") if k in ctx.info}
+    jsonable = {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
+    return res.run_id, {"metrics": jsonable, "info": info}
+
+
+def transfer_trial(ctx: TrialContext) -> TrialOutcome:
+    """One cell of a paper study (see the module docstring); a cell another study shares is reused."""
+    from workbench.data import dataset_hash, make_split
+
+    assert ctx.cell is not None, "transfer trials run grid cells"
+    defn, prof, cfg = ctx.spec.definition, ctx.spec.budget, ctx.cfg
+    lv, seed = ctx.cell.params, ctx.cell.seed
+    pool = _pool(cfg)
+    target = resolve_target(pool, str(lv["target"]))
+    ctx.info["target_cycle"] = target
+    split: Any = None
+    ekey: str | None = None
+    if lv["init"] != "scratch":
+        split_seed = seed if defn.split_seed is None else defn.split_seed
+        split = make_split(pool, int(lv["n_source"]), bool(lv["include_targets"]), pool.targets, split_seed)
+        ctx.info["split_id"] = split.split_id
+        ekey = _expert_key(ctx, split, seed)
+    uri = resolve_tracking_uri(cfg.tracking.mlflow_uri)
+    key = sr.student_key(
+        cfg, ekey, target, str(lv["init"]), prof.student_episodes, seed, dataset_hash(cfg.data.dataset), uri
+    )
+    ctx.info["student_key"] = key
+    t0 = time.perf_counter()
+    try:
+        if ctx.students is None:  # no registry (a trial function called directly): compute here
+            run_id, result = _student_cell(ctx, target, split, ekey, key, None)
+            trained = True
+        else:
+            run_id, result, trained = ex.get_or_run(
+                ctx.students,
+                key,
+                lambda tid: _student_cell(ctx, target, split, ekey, key, tid),
+                {"cell": ctx.cell.key, "study": defn.name},
+                error=sr.StudentFailedError,
+            )
+    except sr.StudentFailedError as exc:
+        return TrialOutcome(math.nan, {}, str(exc))
+    if not trained:
+        ctx.timings["student_wait_s"] = time.perf_counter() - t0
+        ctx.info["expert_trained_here"] = False
+    ctx.info.update(result.get("info", {}))
+    ctx.info.update({"student_run_id": run_id, "student_trained_here": trained})
+    client, _ = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
+    client.set_tag(ctx.run_id, "workbench.student_run_id", run_id)
+    client.set_tag(ctx.run_id, "workbench.student_shared", "trained" if trained else "reused")
+    metrics = {k: (math.nan if v is None else float(v)) for k, v in result["metrics"].items()}
     return TrialOutcome(metrics.get(defn.metric, math.nan), metrics)
 
 
