@@ -200,7 +200,13 @@ def _violation(pt: Powertrain, d: pm.Demand, soc: float, torque: float, f: pm.Fe
     t2 = float(f.ring_torque_net_nm) - k_r * torque
     if abs(t2) > float(d.mg2_max_torque_nm) + 1e-9:
         return "mg2_torque"
-    p = float(pm._engine_on_battery_power(pt, d, np.asarray(torque), f.ring_torque_net_nm))
+    # Battery power from the component maps: MG1 and MG2 electrical power = mechanical + loss.
+    a0, a1, a2 = (float(c) for c in pm.mg_loss_coefficients(pt.mg1, w1))
+    t1 = -k_s * torque
+    p1 = 1e-3 * t1 * float(w1) + a0 + a1 * t1 + a2 * t1 * t1
+    c0, c1, c2 = float(d.mg2_loss_c0_kw), float(d.mg2_loss_c1_kw_per_nm), float(d.mg2_loss_c2_kw_per_nm2)
+    p2 = 1e-3 * t2 * float(d.ring_speed_rad_per_s) + c0 + c1 * t2 + c2 * t2 * t2
+    p = p1 + p2
     p_lo, p_hi, _, _ = battery_power_bounds(pt, soc)
     if p > float(p_hi) + BATTERY_TOLERANCE_KW or p < float(p_lo) - BATTERY_TOLERANCE_KW:
         return "battery"

@@ -1,35 +1,27 @@
 """The shared stepping kernel of the single and the batched env: a packed pool of cycles.
 
-Every cycle's cycle-only quantities (:class:`~workbench.powertrain.model.Demand` and the three
-:class:`~workbench.powertrain.model.Feasible` caches of :func:`~workbench.powertrain.feasible_cache`)
-are computed once and packed into one matrix per dtype, so a step of any number of envs is one gather
-plus the model calls. Both envs call the same :meth:`CyclePool.advance`, which calls
-:func:`workbench.powertrain.step`, so they are the same model.
+Every cycle's cycle-only quantities (:class:`~workbench.powertrain.model.Demand`) are computed once and
+packed into one matrix (a row per step, the columns of :data:`workbench.powertrain.kernel.DEMAND_ROWS`),
+so a step of any number of envs is one call of the compiled model
+(:func:`workbench.powertrain.kernel.advance_array`: battery bounds, feasibility, projection, step and
+eq. (7)'s reward, state by state). Both envs call the same :meth:`CyclePool.advance_packed`, and
+:func:`workbench.powertrain.step` runs the same compiled code, so env, DP and API are one model.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
-from workbench.powertrain import (
-    Demand,
-    Feasible,
-    Powertrain,
-    RewardTerms,
-    StepResult,
-    cycle_demand,
-    feasible_cache,
-    feasible_engine_torque,
-    reward_terms,
-    step,
-)
+from workbench.powertrain import Powertrain, RewardTerms, StepResult, cycle_demand, feasible_cache
+from workbench.powertrain import kernel as kn
 from workbench.powertrain.maps import FloatArray
+from workbench.powertrain.model import pack_feasible, step_result
 
 # Fixed observation bounds of eq. (8).
 SPEED_MAX_M_PER_S = 45.0
@@ -92,25 +84,52 @@ class CyclePool:
         self.speed_m_per_s = np.concatenate([c.speed_m_per_s for c in self.cycles])
         self.accel_m_per_s2 = np.concatenate([c.accel_m_per_s2 for c in self.cycles])
         demand = cycle_demand(pt, self.speed_m_per_s, self.accel_m_per_s2)
-        caches = feasible_cache(pt, demand)
-        n_d, n_f = len(Demand._fields), len(Feasible._fields)
-        self._mats, self._order = _pack([*demand, *caches[0], *caches[1], *caches[2]])
-        self._splits = (n_d, n_d + n_f, n_d + 2 * n_f)
         self.demand = demand
+        self._packed = kn.pack_demand(demand._asdict(), self.speed_m_per_s.size)
+        self._tables = kn.kernel_tables(pt)
+        # Feasibility at the nominal battery bounds and with SOC exactly at soc_max / soc_min, where a
+        # charge-sustaining or a random policy spends most steps (see kernel.advance_array).
+        packed = [pack_feasible(f) for f in feasible_cache(pt, demand)]
+        self._cache_f = np.ascontiguousarray(np.stack([f for f, _ in packed]))
+        self._cache_i = np.ascontiguousarray(np.stack([i for _, i in packed]))
         # The normalised observation's (v, a) columns, cycle-only (elementwise the same operations as
         # normalise_observation); the SOC column is filled per step by observation_soc().
         zeros = np.zeros_like(self.speed_m_per_s)
         self.observation_va = normalise_observation(self.speed_m_per_s, self.accel_m_per_s2, zeros)
 
-    def demand_at(self, index: npt.NDArray[np.int64] | np.int64) -> tuple[Demand, tuple[Feasible, ...]]:
-        """Demand and feasibility caches of the steps at global ``index`` (one gather per dtype)."""
-        values = _unpack(self._mats, self._order, index)
-        a, b, c = self._splits
-        return Demand._make(values[:a]), (
-            Feasible._make(values[a:b]),
-            Feasible._make(values[b:c]),
-            Feasible._make(values[c:]),
+    def advance_packed(
+        self, index: npt.NDArray[np.int64], soc: FloatArray, torque_nm: FloatArray
+    ) -> tuple[FloatArray, npt.NDArray[np.bool_], npt.NDArray[np.int8]]:
+        """Step the model at global ``index`` (1-D) from ``soc`` with requested engine torque ``torque_nm``.
+
+        Returns the kernel's output: floats (a row per env; columns ``kernel.STEP_FLOAT_FIELDS`` then
+        ``kernel.REWARD_FIELDS``), engine on, binding-constraint code.
+        """
+        n = index.size
+        out = np.empty((n, kn.N_ADVANCE_FLOATS))
+        on = np.empty(n, dtype=np.bool_)
+        code = np.empty(n, dtype=np.int8)
+        t = self._tables
+        kn.advance_array(
+            t.scalars,
+            t.ool,
+            t.ool_torque_index,
+            t.ool_power_index,
+            t.mg1,
+            t.mg1_speed_index,
+            self._packed,
+            self._cache_f,
+            self._cache_i,
+            index,
+            soc,
+            torque_nm,
+            self.config.soc_ref,
+            self.config.soc_penalty_weight,
+            out,
+            on,
+            code,
         )
+        return out, on, code
 
     def advance(
         self,
@@ -119,12 +138,14 @@ class CyclePool:
         torque_nm: FloatArray | np.float64,
     ) -> Advance:
         """Step the model at global ``index`` from ``soc`` with requested engine torque ``torque_nm``."""
-        d, caches = self.demand_at(index)
-        f = feasible_engine_torque(self.pt, d, soc, nominal=caches)
-        r = step(self.pt, d, soc, torque_nm, feasible=f)
-        terms = reward_terms(
-            r.fuel_rate_g_per_s, r.soc_next, self.config.soc_ref, self.config.soc_penalty_weight
+        shape = np.shape(index)
+        out, on, code = self.advance_packed(
+            np.ascontiguousarray(np.reshape(index, -1), dtype=np.int64),
+            np.ascontiguousarray(np.broadcast_to(soc, shape).reshape(-1), dtype=np.float64),
+            np.ascontiguousarray(np.broadcast_to(torque_nm, shape).reshape(-1), dtype=np.float64),
         )
+        r = step_result(out[:, : kn.N_STEP_FLOATS], on, code, shape)
+        terms = RewardTerms(*(out[:, kn.O_REWARD + i].reshape(shape) for i in range(len(kn.REWARD_FIELDS))))
         return Advance(r, terms)
 
 
@@ -140,31 +161,3 @@ def observation_soc_array(soc: FloatArray) -> FloatArray:
 
 _OBS_SCALE_SOC = float(_OBS_SCALE[2])
 _OBS_OFFSET_SOC = float(_OBS_OFFSET[2])
-
-_Mats = tuple[FloatArray, npt.NDArray[np.bool_], npt.NDArray[np.int8]]
-
-
-def _pack(columns: Sequence[npt.ArrayLike]) -> tuple[_Mats, list[int]]:
-    """Stack 1-D columns into a float64, a bool and an int8 matrix, and the order that restores them."""
-    groups: dict[str, list[npt.NDArray[np.generic]]] = {"f": [], "b": [], "i": []}
-    kinds = []
-    for value in columns:
-        arr = np.asarray(value)
-        kind = "b" if arr.dtype == np.bool_ else "i" if arr.dtype == np.int8 else "f"
-        kinds.append((kind, len(groups[kind])))
-        groups[kind].append(arr)
-    n = np.asarray(columns[0]).shape[0]
-
-    def stack(kind: str, dtype: type) -> npt.NDArray[Any]:
-        cols = groups[kind]
-        return np.ascontiguousarray(np.stack(cols).astype(dtype) if cols else np.zeros((0, n), dtype=dtype))
-
-    base = {"f": 0, "b": len(groups["f"]), "i": len(groups["f"]) + len(groups["b"])}
-    order = [base[kind] + i for kind, i in kinds]
-    return (stack("f", np.float64), stack("b", np.bool_), stack("i", np.int8)), order
-
-
-def _unpack(mats: _Mats, order: list[int], index: npt.NDArray[np.int64] | np.int64) -> list[Any]:
-    """The columns at ``index`` (rows of each matrix, one gather per dtype), in the packed order."""
-    rows = [*mats[0][:, index], *mats[1][:, index], *mats[2][:, index]]
-    return [rows[i] for i in order]

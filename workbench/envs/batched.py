@@ -35,6 +35,7 @@ from workbench.cycles import Cycle
 from workbench.envs._kernel import CyclePool, action_to_engine_torque_nm, observation_soc_array
 from workbench.envs.hev import _as_cycles, _check_config, _check_soc, step_info
 from workbench.powertrain import Powertrain, load_powertrain
+from workbench.powertrain import kernel as kn
 
 
 class BatchedHybridEnv(VecEnv):
@@ -155,32 +156,31 @@ class BatchedHybridEnv(VecEnv):
         """Step all envs with engine torque requests in Nm (shape (N,)) instead of normalised actions."""
         torque = np.asarray(engine_torque_nm, dtype=np.float64).reshape(self.num_envs)
         g = self._offset + self._t
-        adv = self.pool.advance(g, self._soc, torque)
-        r, terms = adv.result, adv.reward
-        rewards = np.asarray(terms.reward, dtype=np.float64)
+        out, on, code = self.pool.advance_packed(g, self._soc, torque)
+        rewards = out[:, kn.O_REWARD].copy()
         self._return += rewards
-        self._fuel_total_g += r.fuel_rate_g_per_s
+        self._fuel_total_g += out[:, kn.O_FUEL]
         self._distance_m += self.pool.demand.speed_m_per_s[g]
         if self.full_info:
-            infos = [
-                step_info(
+            infos = []
+            for i, row in enumerate(out.tolist()):
+                gi = int(g[i])
+                info = step_info(
                     self.pool.cycles[int(self._cycle[i])].cycle_id,
                     int(self._t[i]),
-                    float(self.pool.speed_m_per_s[g[i]]),
-                    float(self.pool.accel_m_per_s2[g[i]]),
-                    r,
-                    terms,
+                    float(self.pool.speed_m_per_s[gi]),
+                    float(self.pool.accel_m_per_s2[gi]),
+                    row,
+                    bool(on[i]),
+                    int(code[i]),
                     float(self._fuel_total_g[i]),
                     float(self._distance_m[i]),
-                    i,
                 )
-                for i in range(self.num_envs)
-            ]
-            for info in infos:
                 info["TimeLimit.truncated"] = False  # as DummyVecEnv, on every step
+                infos.append(info)
         else:
             infos = [{} for _ in range(self.num_envs)]
-        self._soc = np.array(r.soc_next, dtype=np.float64)
+        self._soc = out[:, kn.O_SOC_NEXT].copy()
         self._t += 1
         dones = self._t >= self._length
         obs = self._observations()

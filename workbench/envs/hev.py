@@ -21,7 +21,7 @@ from workbench.envs._kernel import (
     observation_soc,
 )
 from workbench.powertrain import CONSTRAINT_NAMES, Powertrain, StepResult, load_powertrain
-from workbench.powertrain.model import RewardTerms
+from workbench.powertrain import kernel as kn
 
 DEFAULT_CYCLE_ID = "udds"
 
@@ -66,8 +66,12 @@ INFO_KEYS = (
 )
 """The per-step ``info`` keys (trajectory columns), in order; see :class:`HybridEnergyEnv`."""
 
+# INFO_KEYS from "soc" to "fuel_rate_g_per_s" are columns of the kernel's step output ("engine_on" is a
+# placeholder there, set from the boolean output), in INFO_KEYS order.
 _RESULT_KEYS = tuple(k for k in INFO_KEYS if k in StepResult._fields and k != "binding_constraint")
-_get_result_values = operator.attrgetter(*_RESULT_KEYS)
+_RESULT_COLUMNS = operator.itemgetter(
+    *(kn.STEP_FLOAT_FIELDS.index(k) if k != "engine_on" else kn.O_FUEL for k in _RESULT_KEYS)
+)
 
 
 def step_info(
@@ -75,33 +79,23 @@ def step_info(
     t_s: int,
     speed_m_per_s: float,
     accel_m_per_s2: float,
-    result: StepResult,
-    terms: RewardTerms,
+    row: list[float],
+    engine_on: bool,
+    code: int,
     fuel_total_g: float,
     distance_m: float,
-    i: int | None = None,
 ) -> dict[str, Any]:
-    """The ``info`` dict of one step from the model result (entry ``i`` of a batched result)."""
-
-    def pick(x: Any) -> Any:
-        return x if i is None else x[i]
-
+    """The ``info`` dict of one step from one row of the kernel's output (``CyclePool.advance_packed``)."""
     info: dict[str, Any] = {"cycle_id": cycle_id, "t_s": t_s, "speed_m_per_s": speed_m_per_s}
     info["accel_m_per_s2"] = accel_m_per_s2
-    values = _get_result_values(result)
-    if i is None:
-        info.update(zip(_RESULT_KEYS, map(float, values), strict=True))
-    else:
-        info.update(zip(_RESULT_KEYS, [float(x[i]) for x in values], strict=True))
-    info["engine_on"] = bool(pick(result.engine_on))
-    fuel_g = float(pick(result.fuel_rate_g_per_s))  # x dt = 1 s
-    info["fuel_g"] = fuel_g
+    info.update(zip(_RESULT_KEYS, _RESULT_COLUMNS(row), strict=True))
+    info["engine_on"] = engine_on
+    info["fuel_g"] = row[kn.O_FUEL]  # x dt = 1 s
     info["fuel_total_g"] = fuel_total_g
     info["distance_m"] = distance_m
-    info["reward"] = float(pick(terms.reward))
-    info["reward_fuel"] = float(pick(terms.reward_fuel))
-    info["reward_soc"] = float(pick(terms.reward_soc))
-    code = int(pick(result.binding_constraint))
+    info["reward"] = row[kn.O_REWARD]
+    info["reward_fuel"] = row[kn.O_REWARD + 1]
+    info["reward_soc"] = row[kn.O_REWARD + 2]
     info["binding_constraint"] = CONSTRAINT_NAMES[code]
     info["binding_code"] = code
     return info
@@ -203,6 +197,9 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
         self._fuel_total_g = 0.0
         self._distance_m = 0.0
         self._done = True
+        self._index = np.zeros(1, dtype=np.int64)  # one-element buffers of the kernel call
+        self._soc_buf = np.zeros(1)
+        self._torque_buf = np.zeros(1)
 
     @property
     def cycle(self) -> Cycle:
@@ -276,18 +273,31 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         g = int(self.pool.offsets[self._cycle]) + self._t
-        adv = self.pool.advance(np.int64(g), np.float64(self._soc), np.float64(engine_torque_nm))
-        r, terms = adv.result, adv.reward
+        self._index[0] = g
+        self._soc_buf[0] = self._soc
+        self._torque_buf[0] = engine_torque_nm
+        out, on, code = self.pool.advance_packed(self._index, self._soc_buf, self._torque_buf)
+        row: list[float] = out[0].tolist()
         v = float(self.pool.speed_m_per_s[g])
         a = float(self.pool.accel_m_per_s2[g])
-        self._fuel_total_g += float(r.fuel_rate_g_per_s)
+        self._fuel_total_g += row[kn.O_FUEL]
         self._distance_m += float(self.pool.demand.speed_m_per_s[g])
-        info = step_info(self.cycle.cycle_id, self._t, v, a, r, terms, self._fuel_total_g, self._distance_m)
-        self._soc = float(r.soc_next)
+        info = step_info(
+            self.cycle.cycle_id,
+            self._t,
+            v,
+            a,
+            row,
+            bool(on[0]),
+            int(code[0]),
+            self._fuel_total_g,
+            self._distance_m,
+        )
+        self._soc = row[kn.O_SOC_NEXT]
         self._t += 1
         terminated = self._t >= self.cycle.duration_s
         self._done = terminated
-        return self._observation(), float(terms.reward), terminated, False, info
+        return self._observation(), row[kn.O_REWARD], terminated, False, info
 
 
 def _check_config(cfg: EnvConfig) -> None:

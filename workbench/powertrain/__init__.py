@@ -15,11 +15,10 @@ See :mod:`workbench.powertrain.model` for the conventions, the OOL rule, braking
 
 from __future__ import annotations
 
+from workbench.powertrain.kernel import BATTERY_TOLERANCE_KW, DT_S
 from workbench.powertrain.maps import MapError, write_maps
 from workbench.powertrain.model import (
-    BATTERY_TOLERANCE_KW,
     CONSTRAINT_NAMES,
-    DT_S,
     Demand,
     Feasible,
     Projection,

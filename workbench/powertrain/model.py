@@ -1,5 +1,8 @@
 """The backward-facing power-split model: pure array functions shared by the env and the baselines.
 
+The state-dependent part (steps 2-4 below) is computed state by state by the compiled scalar code of
+:mod:`workbench.powertrain.kernel`; these functions broadcast their inputs, call it and reshape.
+
 Time step 1 s. Everything broadcasts elementwise over any shape (one step of a batch of envs, a DP grid
 ``(n_soc, n_torque)`` at one time step, or ``(n_steps, n_soc, n_torque)``). Only +, -, *, /, sqrt,
 min/max/where and linear interpolation are used, so a value does not depend on the shape it was computed
@@ -47,13 +50,32 @@ A SOC that ends within 1e-12 of a bound is set onto it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
 
-from workbench.powertrain.maps import LHV_J_PER_G, FloatArray
+from workbench.powertrain import kernel as kn
+from workbench.powertrain.kernel import (  # noqa: F401 (the constants of the model API, re-exported)
+    BATTERY_CURRENT,
+    BATTERY_POWER,
+    BATTERY_TOLERANCE_KW,
+    DT_S,
+    ENGINE_ON_INFEASIBLE,
+    ENGINE_TORQUE,
+    INFEASIBLE,
+    MG1_SPEED,
+    MG1_TORQUE,
+    MG2_SPEED,
+    MG2_TORQUE,
+    NONE,
+    RAD_PER_S_TO_RPM,
+    SOC_BOUND,
+    kernel_tables,
+)
+from workbench.powertrain.maps import FloatArray
 from workbench.powertrain.params import MotorTables, Powertrain
 
 try:  # numpy's compiled interp: np.interp for real fp minus its Python-level checks (same values)
@@ -66,26 +88,14 @@ BoolArray = npt.NDArray[np.bool_]
 _S = TypeVar("_S", bound=np.generic)
 IntArray = npt.NDArray[np.int8]
 
-DT_S = 1.0  # the paper's 1 s step
-RAD_PER_S_TO_RPM = 30.0 / np.pi
-BATTERY_TOLERANCE_KW = 1e-6  # battery power at a battery-limited bound is within this of the limit
-_SECANT_ITERATIONS = 3  # always done; most states are solved to 1e-9 kW by then
-_SECANT_MAX_ITERATIONS = 12  # then more only while some point is unsolved
-_SECANT_TOLERANCE_KW = 1e-9
-_SOC_SNAP = 1e-12  # SOC within this of a bound is set to the bound
-
-# Binding-constraint codes (int8): the constraint on which the applied torque sits after projection.
-NONE = 0  # the request was feasible and applied as is
-ENGINE_TORQUE = 1  # top of the engine's OOL / action range
-MG1_SPEED = 2  # MG1 speed limit (Willis), incl. engine-off at high vehicle speed
-MG1_TORQUE = 3  # MG1 torque envelope (reaction torque k_s T_e)
-MG2_TORQUE = 4  # MG2 torque/power envelope
-MG2_SPEED = 5  # MG2 (ring) overspeed: the cycle is too fast for the powertrain
-BATTERY_POWER = 6  # battery terminal power limit
-BATTERY_CURRENT = 7  # battery current limit
-SOC_BOUND = 8  # SOC would leave [soc_min, soc_max] within the step
-ENGINE_ON_INFEASIBLE = 9  # engine-on interval empty, engine switched off
-INFEASIBLE = 10  # nothing feasible; see the module docstring
+# The step, tolerances and binding-constraint codes live in the kernel (compile-time constants there).
+# Codes (int8): the constraint on which the applied torque sits after projection:
+# NONE the request was feasible and applied as is; ENGINE_TORQUE top of the engine's OOL / action range;
+# MG1_SPEED MG1 speed limit (Willis), incl. engine-off at high vehicle speed; MG1_TORQUE MG1 torque
+# envelope (reaction torque k_s T_e); MG2_TORQUE MG2 torque/power envelope; MG2_SPEED MG2 (ring)
+# overspeed, the cycle is too fast for the powertrain; BATTERY_POWER battery terminal power limit;
+# BATTERY_CURRENT battery current limit; SOC_BOUND SOC would leave [soc_min, soc_max] within the step;
+# ENGINE_ON_INFEASIBLE engine-on interval empty, engine switched off; INFEASIBLE nothing feasible.
 CONSTRAINT_NAMES = (
     "none",
     "engine_torque",
@@ -271,34 +281,6 @@ def mg_max_torque_nm(tables: MotorTables, speed_rad_per_s: npt.ArrayLike) -> Flo
     return _interp(w, tables.speed_rad_per_s, tables.max_torque_nm)
 
 
-def _mg_electric_kw(
-    torque_nm: FloatArray, speed: FloatArray, c0: FloatArray, c1: FloatArray, c2: FloatArray
-) -> FloatArray:
-    """Electrical power = mechanical + loss (kW); the loss is ``c0 + c1 T + c2 T^2``."""
-    return 1e-3 * torque_nm * speed + c0 + (c1 + c2 * torque_nm) * torque_nm
-
-
-def _mg_torque_for_power(
-    target_kw: FloatArray, speed: FloatArray, c0: FloatArray, c1: FloatArray, c2: FloatArray
-) -> FloatArray:
-    """Largest torque whose electrical power equals ``target_kw`` (the branch where power rises with torque).
-
-    Solves ``c2 T^2 + (w/1000 + c1) T + c0 - target = 0`` for its larger root, in the cancellation-free
-    form; if the target is below the quadratic's minimum, returns the minimising torque (the vertex).
-    """
-    b = 1e-3 * speed + c1
-    c = c0 - target_kw
-    disc = b * b - 4.0 * c2 * c
-    root = np.sqrt(np.maximum(disc, 0.0))
-    vertex = -b / (2.0 * c2)
-    # Larger root: (-b + root) / (2 c2); when b > 0 use -2c / (b + root) to avoid cancellation
-    # (there b + root >= b > 0; other lanes divide by 1 and are not selected).
-    real = disc >= 0.0
-    stable = (b > 0.0) & real
-    larger = np.where(stable, -2.0 * c / np.where(stable, b + root, 1.0), (root - b) / (2.0 * c2))
-    return np.where(real, larger, vertex)
-
-
 def battery_current_a(pt: Powertrain, power_kw: npt.ArrayLike) -> FloatArray:
     """Current from terminal power, eqs. (4)-(5): ``I = (V - sqrt(V^2 - 4 r P)) / (2 r)`` (stable form)."""
     b = pt.params.battery
@@ -325,42 +307,18 @@ def battery_power_bounds(
 
     The SOC bound is exact for the 1 s step: ``soc_next = soc - I dt / Q`` stays in [soc_min, soc_max].
     """
-    bounds = _battery_power_kw(pt, np.asarray(soc, dtype=np.float64))
-    return bounds[0], bounds[1], *_battery_bound_codes(pt, bounds)
-
-
-_PowerBounds = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
-
-
-def _battery_power_kw(pt: Powertrain, s: FloatArray) -> _PowerBounds:
-    """(P_lo, P_hi) of :func:`battery_power_bounds` and what its codes need (p_lo_i, p_hi_i, i_soc_lo/hi)."""
-    b = pt.params.battery
-    i_soc_hi = (s - b.soc_min) * b.capacity_as / DT_S  # discharge current that lands on soc_min
-    i_soc_lo = (s - b.soc_max) * b.capacity_as / DT_S  # charge current (<= 0) that lands on soc_max
-    i_hi = np.minimum(b.current_max_a, i_soc_hi)
-    i_lo = np.maximum(b.current_min_a, i_soc_lo)
-    p_hi_i = _battery_power_from_current_kw(pt, i_hi)
-    p_lo_i = _battery_power_from_current_kw(pt, i_lo)
-    p_hi = np.minimum(b.power_max_kw, p_hi_i)
-    p_lo = np.maximum(b.power_min_kw, p_lo_i)
-    return p_lo, p_hi, p_lo_i, p_hi_i, i_soc_lo, i_soc_hi
-
-
-def _battery_bound_codes(pt: Powertrain, bounds: _PowerBounds) -> tuple[IntArray, IntArray]:
-    """(lo_code, hi_code) of :func:`battery_power_bounds` (only needed where the bounds are solved)."""
-    b = pt.params.battery
-    _, _, p_lo_i, p_hi_i, i_soc_lo, i_soc_hi = bounds
-    hi_code = np.where(
-        b.power_max_kw <= p_hi_i,
-        BATTERY_POWER,
-        np.where(i_soc_hi < b.current_max_a, SOC_BOUND, BATTERY_CURRENT),
-    ).astype(np.int8)
-    lo_code = np.where(
-        b.power_min_kw >= p_lo_i,
-        BATTERY_POWER,
-        np.where(i_soc_lo > b.current_min_a, SOC_BOUND, BATTERY_CURRENT),
-    ).astype(np.int8)
-    return lo_code, hi_code
+    s = np.asarray(soc, dtype=np.float64)
+    flat = np.ascontiguousarray(s.reshape(-1))
+    out_f = np.empty((flat.size, 2))
+    out_i = np.empty((flat.size, 2), dtype=np.int8)
+    kn.battery_bounds_array(kernel_tables(pt).scalars, flat, out_f, out_i)
+    shape = s.shape
+    return (
+        out_f[:, 0].reshape(shape),
+        out_f[:, 1].reshape(shape),
+        out_i[:, 0].reshape(shape),
+        out_i[:, 1].reshape(shape),
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -433,161 +391,104 @@ def cycle_demand(pt: Powertrain, speed_m_per_s: npt.ArrayLike, accel_m_per_s2: n
     )
 
 
-def _engine_on_battery_power(
-    pt: Powertrain, d: Demand, torque: FloatArray, ring_net: FloatArray
-) -> FloatArray:
-    """Battery power (kW) with the engine on the OOL at ``torque`` (the same formulas as :func:`step`)."""
-    k_s, k_r = pt.params.gear.sun_share, pt.params.gear.ring_share
-    w_e = _interp(torque, pt.ool.torque_nm, pt.ool.speed_rad_per_s)
-    w_r = d.ring_speed_rad_per_s
-    w1 = (w_e - k_r * w_r) / k_s
-    a0, a1, a2 = mg_loss_coefficients(pt.mg1, w1)
-    p1 = _mg_electric_kw(-k_s * torque, w1, a0, a1, a2)
-    c0, c1, c2 = d.mg2_loss_c0_kw, d.mg2_loss_c1_kw_per_nm, d.mg2_loss_c2_kw_per_nm2
-    return p1 + _mg_electric_kw(ring_net - k_r * torque, w_r, c0, c1, c2)
-
-
-def _solve_battery_limited_torque(
-    pt: Powertrain, d: Demand, ring_net: FloatArray, target_kw: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """Engine torque at which the battery power meets ``target_kw``, and the residual P_bat - target.
-
-    The secant method runs in engine power ``P_e`` (torque from the OOL), where the battery power falls
-    with slope close to -1 even where the OOL speed rises steeply with torque: from the lossless guess,
-    one step of slope -1, then secant steps, clamped to the OOL's power range.
-    """
-    ool = pt.ool
-    t_top = pt.engine_max_torque_nm
-    p_top = float(_interp(t_top, ool.torque_nm, ool.power_kw))
-
-    def residual(p_e: FloatArray) -> tuple[FloatArray, FloatArray]:
-        t = np.minimum(_interp(p_e, ool.power_kw, ool.torque_nm), t_top)
-        return t, _engine_on_battery_power(pt, d, t, ring_net) - target_kw
-
-    x0 = np.minimum(np.maximum(1e-3 * ring_net * d.ring_speed_rad_per_s - target_kw, 0.0), p_top)  # clip
-    _, g0 = residual(x0)
-    x1 = np.minimum(np.maximum(x0 + g0, 0.0), p_top)
-    t1, g1 = residual(x1)
-    for i in range(_SECANT_MAX_ITERATIONS):
-        dx = x1 - x0
-        dg = g1 - g0
-        ok = dx * dg < 0.0  # a falling secant; otherwise use slope -1
-        slope = np.where(ok, dg / np.where(ok, dx, 1.0), -1.0)
-        x_new = np.minimum(np.maximum(x1 - g1 / slope, 0.0), p_top)
-        if i >= _SECANT_ITERATIONS:
-            # Rarely needed: only interior points not yet solved move on. Each point's iterations
-            # depend on its own values only, so a result does not depend on the batch it is in.
-            unsolved = (np.abs(g1) > _SECANT_TOLERANCE_KW) & (x1 > 0.0) & (x1 < p_top)
-            if not bool(unsolved.any()):
-                break
-            x_new = np.where(unsolved, x_new, x1)
-        x0, g0 = x1, g1
-        x1 = x_new
-        t1, g1 = residual(x1)
-    return t1, g1
-
-
 def _feasible_for_bounds(
     pt: Powertrain, d: Demand, p_lo: FloatArray, p_hi: FloatArray, b_lo_code: IntArray, b_hi_code: IntArray
 ) -> Feasible:
-    """:func:`feasible_engine_torque` for given battery power bounds (the SOC enters only through them)."""
-    k_s, k_r = pt.params.gear.sun_share, pt.params.gear.ring_share
-    w_r = d.ring_speed_rad_per_s
-    c0, c1, c2 = d.mg2_loss_c0_kw, d.mg2_loss_c1_kw_per_nm, d.mg2_loss_c2_kw_per_nm2
-    t2_max = d.mg2_max_torque_nm
+    """:func:`feasible_engine_torque` for given battery power bounds (the SOC enters only through them).
 
-    # Regenerative braking split (engine off): most negative MG2 torque the envelope, the loss-optimal
-    # vertex and the battery's charge limit allow; friction takes the rest of a braking demand.
-    t2_batt = _mg_torque_for_power(p_lo - d.mg1_off_loss_kw, w_r, c0, c1, c2)
-    t2_floor = np.minimum(np.maximum(-t2_max, t2_batt), 0.0)
-    braking = d.ring_torque_nm < 0.0
-    t2_off = np.where(braking, np.maximum(d.ring_torque_nm, t2_floor), d.ring_torque_nm)
-    friction = np.where(braking, d.ring_torque_nm - t2_off, 0.0)
-    ring_net = d.ring_torque_nm - friction
-
-    # Engine off: MG1 spins unloaded, MG2 takes the net ring torque.
-    p_off = _mg_electric_kw(t2_off, w_r, c0, c1, c2) + d.mg1_off_loss_kw
-    off_code = np.where(p_off < p_lo - BATTERY_TOLERANCE_KW, b_lo_code, NONE)
-    off_code = np.where(p_off > p_hi + BATTERY_TOLERANCE_KW, b_hi_code, off_code)
-    off_code = np.where(np.abs(t2_off) > t2_max, MG2_TORQUE, off_code)
-    off_code = np.where(d.mg1_off_overspeed, MG1_SPEED, off_code)
-    off_code = np.where(d.mg2_overspeed, MG2_SPEED, off_code).astype(np.int8)
-
-    # Engine on: mechanical bounds, then the battery's. P_bat falls with engine torque, so
-    # P_bat <= p_hi gives T >= t_a and P_bat >= p_lo gives T <= t_b.
-    t_top = pt.engine_max_torque_nm
-    t_mg2_lo = (ring_net - t2_max) / k_r
-    t_mg2_hi = (ring_net + t2_max) / k_r
-    t_mg1 = pt.mg1.min_envelope_torque_nm / k_s
-    if np.shape(p_hi) == np.shape(p_lo) == np.shape(ring_net):
-        targets = np.stack((p_hi, p_lo))  # both bounds in one solve
-    else:
-        targets = np.stack(np.broadcast_arrays(p_hi, p_lo, ring_net)[:2])
-    t_ab, g_ab = _solve_battery_limited_torque(pt, d, ring_net, targets)
-    t_a, t_b, g_a, g_b = t_ab[0], t_ab[1], g_ab[0], g_ab[1]
-    t_a = np.where(g_a <= BATTERY_TOLERANCE_KW, t_a, np.inf)
-    t_b = np.where(g_b >= -BATTERY_TOLERANCE_KW, t_b, -np.inf)
-
-    lo, lo_code = (
-        np.maximum(d.torque_lo_mg1_speed_nm, 0.0),
-        np.where(d.torque_lo_mg1_speed_nm > 0.0, MG1_SPEED, NONE),
+    Computed state by state by :func:`workbench.powertrain.kernel.feasible` (the secant solve of the
+    battery-limited bounds included).
+    """
+    shape = np.broadcast_shapes(*(np.shape(x) for x in (*d, p_lo, p_hi, b_lo_code, b_hi_code)))
+    n = math.prod(shape)
+    tab = kernel_tables(pt)
+    out_f = np.empty((n, kn.N_FEASIBLE_FLOATS))
+    out_i = np.empty((n, kn.N_FEASIBLE_INTS), dtype=np.int8)
+    kn.feasible_array(
+        tab.scalars,
+        tab.ool,
+        tab.ool_torque_index,
+        tab.ool_power_index,
+        tab.mg1,
+        tab.mg1_speed_index,
+        _pack_demand(d, n, shape),
+        _flat(p_lo, shape, np.float64),
+        _flat(p_hi, shape, np.float64),
+        _flat(b_lo_code, shape, np.int8),
+        _flat(b_hi_code, shape, np.int8),
+        out_f,
+        out_i,
     )
-    lo_code = np.where(t_mg2_lo > lo, MG2_TORQUE, lo_code)
-    lo = np.maximum(lo, t_mg2_lo)
-    lo_code = np.where(t_a > lo, b_hi_code, lo_code).astype(np.int8)
-    lo = np.maximum(lo, t_a)
-    hi, hi_code = (
-        np.minimum(d.torque_hi_mg1_speed_nm, t_top),
-        np.where(d.torque_hi_mg1_speed_nm < t_top, MG1_SPEED, ENGINE_TORQUE),
-    )
-    hi_code = np.where(t_mg1 < hi, MG1_TORQUE, hi_code)
-    mech_hi = np.minimum(hi, t_mg1)
-    hi_code = np.where(t_mg2_hi < mech_hi, MG2_TORQUE, hi_code)
-    hi = np.minimum(mech_hi, t_mg2_hi)
-    hi_code = np.where(t_b < hi, b_lo_code, hi_code).astype(np.int8)
-    hi = np.minimum(hi, t_b)
-    on_ok = (lo <= hi) & ~d.mg2_overspeed
-    mech_lo = np.maximum(d.torque_lo_mg1_speed_nm, 0.0)
-    relaxed = np.clip(t_mg2_hi, mech_lo, np.maximum(mech_hi, mech_lo))
+    return _unpack_feasible(out_f, out_i, shape)
+
+
+def _flat(x: npt.ArrayLike, shape: tuple[int, ...], dtype: type[_S]) -> npt.NDArray[_S]:
+    """``x`` broadcast to ``shape``, as a contiguous 1-D array of ``dtype``."""
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=dtype), shape).reshape(-1))
+
+
+def _pack_demand(d: Demand, n: int, shape: tuple[int, ...]) -> FloatArray:
+    """The kernel's demand matrix (a row per state, columns ``kernel.DEMAND_ROWS``)."""
+    fields = d._asdict()
+    return kn.pack_demand({k: np.broadcast_to(fields[k], shape).reshape(-1) for k in kn.DEMAND_ROWS}, n)
+
+
+def _unpack_feasible(out_f: FloatArray, out_i: IntArray, shape: tuple[int, ...]) -> Feasible:
+    def f(col: int) -> FloatArray:
+        return out_f[:, col].reshape(shape)
+
+    def i(col: int) -> IntArray:
+        return out_i[:, col].reshape(shape)
+
     return Feasible(
-        engine_on_lo_nm=np.where(on_ok, lo, np.nan),
-        engine_on_hi_nm=np.where(on_ok, hi, np.nan),
-        engine_on_ok=on_ok,
-        engine_off_ok=off_code == NONE,
-        lo_code=lo_code,
-        hi_code=hi_code,
-        off_code=off_code,
-        relaxed_torque_nm=relaxed,
-        friction_ring_torque_nm=friction,
-        ring_torque_net_nm=ring_net,
-        battery_power_lo_kw=_broadcast(p_lo, on_ok.shape),
-        battery_power_hi_kw=_broadcast(p_hi, on_ok.shape),
-        battery_lo_code=_broadcast(b_lo_code, on_ok.shape),
-        battery_hi_code=_broadcast(b_hi_code, on_ok.shape),
+        engine_on_lo_nm=f(kn.F_LO),
+        engine_on_hi_nm=f(kn.F_HI),
+        engine_on_ok=i(kn.FI_ON_OK).astype(np.bool_),
+        engine_off_ok=i(kn.FI_OFF_OK).astype(np.bool_),
+        lo_code=i(kn.FI_LO_CODE),
+        hi_code=i(kn.FI_HI_CODE),
+        off_code=i(kn.FI_OFF_CODE),
+        relaxed_torque_nm=f(kn.F_RELAXED),
+        friction_ring_torque_nm=f(kn.F_FRICTION),
+        ring_torque_net_nm=f(kn.F_RING_NET),
+        battery_power_lo_kw=f(kn.F_P_LO),
+        battery_power_hi_kw=f(kn.F_P_HI),
+        battery_lo_code=i(kn.FI_B_LO_CODE),
+        battery_hi_code=i(kn.FI_B_HI_CODE),
     )
 
 
-def _where(cond: Any, a: Any, b: Any, kind: type[np.generic]) -> Any:
-    """``np.where(cond, a, b)``; for a numpy-bool scalar ``cond`` and scalar ``a``, ``b`` the selected value
-    as a ``kind`` scalar (the same value, without the cost of a 0-d array, e.g. in the single env)."""
-    if type(cond) is np.bool_ and not isinstance(a, np.ndarray) and not isinstance(b, np.ndarray):
-        return kind(a if cond else b)
-    return np.where(cond, a, b)
+def pack_feasible(f: Feasible) -> tuple[FloatArray, IntArray]:
+    """The kernel's feasibility matrices (a row per state, C order) of ``f``."""
+    shape = np.broadcast_shapes(*(np.shape(x) for x in f))
+    return _pack_feasible(f, math.prod(shape), shape)
 
 
-def _any(x: Any) -> bool:
-    """``bool(np.any(x))``, cheap for a numpy-bool scalar."""
-    return bool(x) if type(x) is np.bool_ else bool(np.any(x))
-
-
-def _all(x: Any) -> bool:
-    """``bool(np.all(x))``, cheap for a numpy-bool scalar."""
-    return bool(x) if type(x) is np.bool_ else bool(np.all(x))
-
-
-def _broadcast(x: npt.NDArray[_S], shape: tuple[int, ...]) -> npt.NDArray[_S]:
-    """``np.broadcast_to`` without its cost when ``x`` already has the shape."""
-    return x if np.shape(x) == shape else np.broadcast_to(x, shape)
+def _pack_feasible(f: Feasible, n: int, shape: tuple[int, ...]) -> tuple[FloatArray, IntArray]:
+    """The kernel's feasibility matrices of ``f`` broadcast to ``shape`` (inverse of _unpack_feasible)."""
+    out_f = np.empty((n, kn.N_FEASIBLE_FLOATS))
+    out_i = np.empty((n, kn.N_FEASIBLE_INTS), dtype=np.int8)
+    for col, x in (
+        (kn.F_LO, f.engine_on_lo_nm),
+        (kn.F_HI, f.engine_on_hi_nm),
+        (kn.F_RELAXED, f.relaxed_torque_nm),
+        (kn.F_FRICTION, f.friction_ring_torque_nm),
+        (kn.F_RING_NET, f.ring_torque_net_nm),
+        (kn.F_P_LO, f.battery_power_lo_kw),
+        (kn.F_P_HI, f.battery_power_hi_kw),
+    ):
+        out_f[:, col] = np.broadcast_to(x, shape).reshape(-1)
+    for col, y in (
+        (kn.FI_LO_CODE, f.lo_code),
+        (kn.FI_HI_CODE, f.hi_code),
+        (kn.FI_OFF_CODE, f.off_code),
+        (kn.FI_B_LO_CODE, f.battery_lo_code),
+        (kn.FI_B_HI_CODE, f.battery_hi_code),
+        (kn.FI_ON_OK, f.engine_on_ok),
+        (kn.FI_OFF_OK, f.engine_off_ok),
+    ):
+        out_i[:, col] = np.broadcast_to(y, shape).reshape(-1)
+    return out_f, out_i
 
 
 def nominal_battery_power_bounds(pt: Powertrain) -> tuple[float, float]:
@@ -651,24 +552,21 @@ def feasible_engine_torque(
     battery bounds, so states whose bounds equal a cache entry's take that entry (identical values);
     only the others are solved.
     """
+    p_lo, p_hi, b_lo_code, b_hi_code = battery_power_bounds(pt, soc)
     if nominal is None:
-        p_lo, p_hi, b_lo_code, b_hi_code = battery_power_bounds(pt, soc)
         return _feasible_for_bounds(pt, demand, p_lo, p_hi, b_lo_code, b_hi_code)
-    bounds = _battery_power_kw(pt, np.asarray(soc, dtype=np.float64))
-    p_lo, p_hi = bounds[0], bounds[1]
     caches = [nominal] if isinstance(nominal, Feasible) else list(nominal)
     hits: list[BoolArray] = []
     has_hit: list[bool] = []
     for cache in caches:
         hit = (p_lo == cache.battery_power_lo_kw) & (p_hi == cache.battery_power_hi_kw)
-        if not any(has_hit) and _all(hit):
+        if not any(has_hit) and bool(np.all(hit)):
             return cache  # every state takes this entry (the first that hits wins)
         hits.append(hit)
-        has_hit.append(_any(hit))
+        has_hit.append(bool(np.any(hit)))
     shape = np.broadcast_shapes(np.shape(hits[0]), np.shape(caches[0].engine_on_ok))
     covered = np.logical_or.reduce(hits) if len(hits) > 1 else hits[0]
     if shape == () and not bool(covered):
-        b_lo_code, b_hi_code = _battery_bound_codes(pt, bounds)
         return _feasible_for_bounds(pt, demand, p_lo, p_hi, b_lo_code, b_hi_code)
     # Merge the cache entries that have hits (later entries first, so the first hit wins).
     used = [(c, h) for c, h, has in zip(caches, hits, has_hit, strict=True) if has]
@@ -681,7 +579,6 @@ def feasible_engine_torque(
             fresh = True
     if bool(covered.all()):
         return Feasible._make(fields)
-    b_lo_code, b_hi_code = _battery_bound_codes(pt, bounds)
     idx = np.nonzero(~np.broadcast_to(covered, shape))
 
     def sub(x: npt.NDArray[_S]) -> npt.NDArray[_S]:
@@ -724,29 +621,21 @@ def project_engine_torque(pt: Powertrain, feasible: Feasible, requested_nm: npt.
     The request is first clipped to the action range ``[0, engine max]``. A request of 0 (engine off)
     that is infeasible goes to ``lo`` (engine on). A request > 0 goes to ``clip(request, lo, hi)`` unless
     engine-off is feasible and nearer. If nothing is feasible, the engine runs at ``relaxed_torque_nm``.
+    (Computed by :func:`workbench.powertrain.kernel.project`, the rule :func:`step` applies.)
     """
-    f = feasible
-    r = np.minimum(np.maximum(np.asarray(requested_nm, dtype=np.float64), 0.0), pt.engine_max_torque_nm)
-    on_ok, off_ok = f.engine_on_ok, f.engine_off_ok
-    lo = _where(on_ok, f.engine_on_lo_nm, 0.0, np.float64)
-    hi = _where(on_ok, f.engine_on_hi_nm, 0.0, np.float64)
-    c_on = np.minimum(np.maximum(r, lo), hi)  # = np.clip(r, lo, hi)
-    dist_on = np.abs(c_on - r)
-    want_on = r > 0.0
-    not_ = np.logical_not  # = ~ on bools (cheaper on numpy scalars)
-    use_on = on_ok & (not_(off_ok) | (want_on & (dist_on <= r)))
-    use_off = not_(use_on) & off_ok
-    infeasible = not_(on_ok) & not_(off_ok)
-    torque = _where(use_on, c_on, _where(use_off, 0.0, f.relaxed_torque_nm, np.float64), np.float64)
-    engine_on = not_(use_off)
-    i8 = np.int8
-    code = _where(c_on < r, f.hi_code, _where(c_on > r, f.lo_code, NONE, i8), i8)
-    code = _where(use_on & not_(want_on), _where(lo > 0.0, f.lo_code, f.off_code, i8), code, i8)
-    code = _where(use_off, _where(want_on, ENGINE_ON_INFEASIBLE, NONE, i8), code, i8)
-    code = _where(infeasible, INFEASIBLE, code, i8)
-    if isinstance(code, np.ndarray):
-        code = code.astype(np.int8)
-    return Projection(torque, engine_on, code, infeasible)
+    requested = np.asarray(requested_nm, dtype=np.float64)
+    shape = np.broadcast_shapes(requested.shape, *(np.shape(x) for x in feasible))
+    n = math.prod(shape)
+    feas_f, feas_i = _pack_feasible(feasible, n, shape)
+    torque = np.empty(n)
+    on = np.empty(n, dtype=np.bool_)
+    code = np.empty(n, dtype=np.int8)
+    infeasible = np.empty(n, dtype=np.bool_)
+    kn.project_array(pt.engine_max_torque_nm, feas_f, feas_i, _flat(requested, shape, np.float64),
+                     torque, on, code, infeasible)  # fmt: skip
+    return Projection(
+        torque.reshape(shape), on.reshape(shape), code.reshape(shape), infeasible.reshape(shape)
+    )
 
 
 def step(
@@ -759,88 +648,46 @@ def step(
     """One 1 s step: project the requested engine torque, then all torques, speeds, powers and SOC.
 
     ``feasible`` may be passed when already computed for the same (demand, soc) (e.g. by a DP that
-    evaluates many torques per state). ``soc_next`` follows eq. (5) over the step.
+    evaluates many torques per state). ``soc_next`` follows eq. (5) over the step. Computed state by
+    state by :func:`workbench.powertrain.kernel.step_one`.
     """
-    k_s, k_r = pt.params.gear.sun_share, pt.params.gear.ring_share
-    bat = pt.params.battery
-    d = demand
     soc_a = np.asarray(soc, dtype=np.float64)
     requested = np.asarray(engine_torque_nm, dtype=np.float64)
-    f = feasible if feasible is not None else feasible_engine_torque(pt, d, soc_a)
-    proj = project_engine_torque(pt, f, requested)
-    t_e = proj.engine_torque_nm
-    ool = pt.ool
-    w_e = _where(proj.engine_on, _interp(t_e, ool.torque_nm, ool.speed_rad_per_s), 0.0, np.float64)
-    fuel = _where(proj.engine_on, _interp(t_e, ool.torque_nm, ool.fuel_rate_g_per_s), 0.0, np.float64)
-    p_e = 1e-3 * t_e * w_e
-    w_r = d.ring_speed_rad_per_s
-    t1 = -k_s * t_e  # reaction torque of the sun
-    w1 = (w_e - k_r * w_r) / k_s  # Willis
-    a0, a1, a2 = mg_loss_coefficients(pt.mg1, w1)
-    p1 = _mg_electric_kw(t1, w1, a0, a1, a2)
-    c0, c1, c2 = d.mg2_loss_c0_kw, d.mg2_loss_c1_kw_per_nm, d.mg2_loss_c2_kw_per_nm2
-    t2_nominal = f.ring_torque_net_nm - k_r * t_e
-    # Only when nothing is feasible: MG2 to its envelope and the battery's limits; the rest is unmet.
-    if _any(proj.infeasible):
-        t2_min = np.maximum(
-            -d.mg2_max_torque_nm, _mg_torque_for_power(f.battery_power_lo_kw - p1, w_r, c0, c1, c2)
-        )
-        t2_max = np.minimum(
-            d.mg2_max_torque_nm, _mg_torque_for_power(f.battery_power_hi_kw - p1, w_r, c0, c1, c2)
-        )
-        t2 = np.where(proj.infeasible, np.minimum(np.maximum(t2_nominal, t2_min), t2_max), t2_nominal)
-    else:
-        t2 = t2_nominal
-    residual = t2_nominal - t2  # > 0: traction not delivered, < 0: extra friction braking
-    p2 = _mg_electric_kw(t2, w_r, c0, c1, c2)
-    p_bat = p1 + p2
-    current = battery_current_a(pt, p_bat)
-    soc_next = soc_a - current * DT_S / bat.capacity_as  # eq. (3) with eq. (5)'s current
-    # A step that ends on a SOC bound lands on it up to rounding; snap it there exactly (<= 1e-12), so
-    # that the next step's battery bounds hit the cache of feasible_cache().
-    soc_next = _where(np.abs(soc_next - bat.soc_max) <= _SOC_SNAP, bat.soc_max, soc_next, np.float64)
-    soc_next = _where(np.abs(soc_next - bat.soc_min) <= _SOC_SNAP, bat.soc_min, soc_next, np.float64)
-    friction_kw = (
-        0.0 - 1e-3 * (f.friction_ring_torque_nm + np.minimum(residual, 0.0)) * w_r
-    )  # 0.0 - : no -0.0
-    unmet_kw = 1e-3 * np.maximum(residual, 0.0) * w_r
-    fuel_kw = fuel * LHV_J_PER_G * 1e-3
-    shape = np.broadcast(t_e, soc_a, requested, d.wheel_power_kw, w_r).shape
-
-    def b(x: npt.NDArray[_S]) -> npt.NDArray[_S]:
-        return x if x.shape == shape else np.broadcast_to(x, shape)
-
-    return StepResult(
-        engine_torque_requested_nm=b(requested),
-        engine_torque_nm=b(t_e),
-        engine_on=b(proj.engine_on),
-        engine_speed_rad_per_s=b(w_e),
-        engine_speed_rpm=b(w_e * RAD_PER_S_TO_RPM),
-        engine_power_kw=b(p_e),
-        engine_loss_kw=b(fuel_kw - p_e),
-        fuel_rate_g_per_s=b(fuel),
-        fuel_power_kw=b(fuel_kw),
-        mg1_torque_nm=b(t1),
-        mg1_speed_rad_per_s=b(w1),
-        mg1_speed_rpm=b(w1 * RAD_PER_S_TO_RPM),
-        mg1_power_kw=b(p1),
-        mg1_loss_kw=b(p1 - 1e-3 * t1 * w1),
-        mg2_torque_nm=b(t2),
-        mg2_speed_rad_per_s=b(w_r),
-        mg2_speed_rpm=b(w_r * RAD_PER_S_TO_RPM),
-        mg2_power_kw=b(p2),
-        mg2_loss_kw=b(p2 - 1e-3 * t2 * w_r),
-        battery_power_kw=b(p_bat),
-        battery_current_a=b(current),
-        battery_chemical_power_kw=b(1e-3 * bat.open_circuit_voltage_v * current),
-        battery_loss_kw=b(1e-3 * bat.internal_resistance_ohm * current * current),
-        wheel_power_kw=b(np.asarray(d.wheel_power_kw)),
-        friction_brake_power_kw=b(friction_kw),
-        unmet_power_kw=b(unmet_kw),
-        soc=b(soc_a),
-        soc_next=b(soc_next),
-        binding_constraint=b(proj.binding_constraint),
+    f = feasible if feasible is not None else feasible_engine_torque(pt, demand, soc_a)
+    shape = np.broadcast_shapes(
+        soc_a.shape, requested.shape, *(np.shape(x) for x in demand), *(np.shape(x) for x in f)
     )
+    n = math.prod(shape)
+    feas_f, feas_i = _pack_feasible(f, n, shape)
+    out = np.empty((n, kn.N_STEP_FLOATS))
+    on = np.empty(n, dtype=np.bool_)
+    code = np.empty(n, dtype=np.int8)
+    tab = kernel_tables(pt)
+    kn.step_array(
+        tab.scalars,
+        tab.ool,
+        tab.ool_torque_index,
+        tab.mg1,
+        tab.mg1_speed_index,
+        _pack_demand(demand, n, shape),
+        feas_f,
+        feas_i,
+        _flat(soc_a, shape, np.float64),
+        _flat(requested, shape, np.float64),
+        out,
+        on,
+        code,
+    )
+    return step_result(out, on, code, shape)
+
+
+def step_result(
+    out: FloatArray, on: BoolArray, code: IntArray, shape: tuple[int, ...] | None = None
+) -> StepResult:
+    """A :class:`StepResult` from the kernel's step output (a row per state), fields reshaped to ``shape``."""
+    shp = (out.shape[0],) if shape is None else shape
+    values = {name: out[:, i].reshape(shp) for i, name in enumerate(kn.STEP_FLOAT_FIELDS)}
+    return StepResult(engine_on=on.reshape(shp), binding_constraint=code.reshape(shp), **values)
 
 
 def reward_terms(
