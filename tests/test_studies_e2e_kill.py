@@ -17,6 +17,7 @@ from test_studies_runner import _assert_grid_exactly_once
 
 from workbench.studies import run, runner
 from workbench.studies import storage as st
+from workbench.studies import students as sr
 
 _KILLED = """
 import sys
@@ -63,3 +64,10 @@ def test_real_study_killed_during_training_resumes_once(tmp_path: Path) -> None:
         r for r in runs if r.data.tags.get("workbench.role") == "expert" and r.info.status == "FINISHED"
     ]
     assert len(experts) == 1  # trained once, reused by both transfer cells (and across the resume)
+    # the killed student's claim in the student registry is taken over: one done claim per cell
+    claims = Counter(
+        (t.user_attrs[st.SLOT], st.status_of(t))
+        for t in sr.registry(st.open_storage(spec.storage_url)).get_trials()
+    )
+    assert sorted(status for _slot, status in claims) == ["done", "done", "interrupted"]
+    assert len({slot for slot, status in claims if status == "done"}) == 2
