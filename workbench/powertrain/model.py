@@ -433,29 +433,37 @@ def _pack_demand(d: Demand, n: int, shape: tuple[int, ...]) -> FloatArray:
     return kn.pack_demand({k: np.broadcast_to(fields[k], shape).reshape(-1) for k in kn.DEMAND_ROWS}, n)
 
 
+# Where each Feasible field sits in the kernel's feasibility matrices (float columns F_*, int8 FI_*).
+_FEASIBLE_FLOAT_COLUMNS = {
+    "engine_on_lo_nm": kn.F_LO,
+    "engine_on_hi_nm": kn.F_HI,
+    "relaxed_torque_nm": kn.F_RELAXED,
+    "friction_ring_torque_nm": kn.F_FRICTION,
+    "ring_torque_net_nm": kn.F_RING_NET,
+    "battery_power_lo_kw": kn.F_P_LO,
+    "battery_power_hi_kw": kn.F_P_HI,
+}
+_FEASIBLE_INT_COLUMNS = {
+    "engine_on_ok": kn.FI_ON_OK,
+    "engine_off_ok": kn.FI_OFF_OK,
+    "lo_code": kn.FI_LO_CODE,
+    "hi_code": kn.FI_HI_CODE,
+    "off_code": kn.FI_OFF_CODE,
+    "battery_lo_code": kn.FI_B_LO_CODE,
+    "battery_hi_code": kn.FI_B_HI_CODE,
+}
+_FEASIBLE_BOOLS = ("engine_on_ok", "engine_off_ok")
+
+
 def _unpack_feasible(out_f: FloatArray, out_i: IntArray, shape: tuple[int, ...]) -> Feasible:
-    def f(col: int) -> FloatArray:
-        return out_f[:, col].reshape(shape)
-
-    def i(col: int) -> IntArray:
-        return out_i[:, col].reshape(shape)
-
-    return Feasible(
-        engine_on_lo_nm=f(kn.F_LO),
-        engine_on_hi_nm=f(kn.F_HI),
-        engine_on_ok=i(kn.FI_ON_OK).astype(np.bool_),
-        engine_off_ok=i(kn.FI_OFF_OK).astype(np.bool_),
-        lo_code=i(kn.FI_LO_CODE),
-        hi_code=i(kn.FI_HI_CODE),
-        off_code=i(kn.FI_OFF_CODE),
-        relaxed_torque_nm=f(kn.F_RELAXED),
-        friction_ring_torque_nm=f(kn.F_FRICTION),
-        ring_torque_net_nm=f(kn.F_RING_NET),
-        battery_power_lo_kw=f(kn.F_P_LO),
-        battery_power_hi_kw=f(kn.F_P_HI),
-        battery_lo_code=i(kn.FI_B_LO_CODE),
-        battery_hi_code=i(kn.FI_B_HI_CODE),
-    )
+    """A :class:`Feasible` from the kernel's feasibility matrices (a row per state), reshaped to ``shape``."""
+    fields: dict[str, npt.NDArray[Any]] = {
+        k: out_f[:, c].reshape(shape) for k, c in _FEASIBLE_FLOAT_COLUMNS.items()
+    }
+    for k, c in _FEASIBLE_INT_COLUMNS.items():
+        col = out_i[:, c].reshape(shape)
+        fields[k] = col.astype(np.bool_) if k in _FEASIBLE_BOOLS else col
+    return Feasible(**fields)
 
 
 def pack_feasible(f: Feasible) -> tuple[FloatArray, IntArray]:
@@ -468,26 +476,11 @@ def _pack_feasible(f: Feasible, n: int, shape: tuple[int, ...]) -> tuple[FloatAr
     """The kernel's feasibility matrices of ``f`` broadcast to ``shape`` (inverse of _unpack_feasible)."""
     out_f = np.empty((n, kn.N_FEASIBLE_FLOATS))
     out_i = np.empty((n, kn.N_FEASIBLE_INTS), dtype=np.int8)
-    for col, x in (
-        (kn.F_LO, f.engine_on_lo_nm),
-        (kn.F_HI, f.engine_on_hi_nm),
-        (kn.F_RELAXED, f.relaxed_torque_nm),
-        (kn.F_FRICTION, f.friction_ring_torque_nm),
-        (kn.F_RING_NET, f.ring_torque_net_nm),
-        (kn.F_P_LO, f.battery_power_lo_kw),
-        (kn.F_P_HI, f.battery_power_hi_kw),
-    ):
-        out_f[:, col] = np.broadcast_to(x, shape).reshape(-1)
-    for col, y in (
-        (kn.FI_LO_CODE, f.lo_code),
-        (kn.FI_HI_CODE, f.hi_code),
-        (kn.FI_OFF_CODE, f.off_code),
-        (kn.FI_B_LO_CODE, f.battery_lo_code),
-        (kn.FI_B_HI_CODE, f.battery_hi_code),
-        (kn.FI_ON_OK, f.engine_on_ok),
-        (kn.FI_OFF_OK, f.engine_off_ok),
-    ):
-        out_i[:, col] = np.broadcast_to(y, shape).reshape(-1)
+    values = f._asdict()
+    for k, c in _FEASIBLE_FLOAT_COLUMNS.items():
+        out_f[:, c] = np.broadcast_to(values[k], shape).reshape(-1)
+    for k, c in _FEASIBLE_INT_COLUMNS.items():
+        out_i[:, c] = np.broadcast_to(values[k], shape).reshape(-1)
     return out_f, out_i
 
 

@@ -47,11 +47,15 @@ def expert_key(
     tracking_uri: str,
 ) -> str:
     """Hash of what decides an expert (see the module docstring)."""
+    fields = {"split_id": split_id, "seed": seed, "steps": steps, "episodes": episodes}
+    return config_key(cfg, data_hash, tracking_uri, fields)
+
+
+def config_key(cfg: WorkbenchConfig, data_hash: str, tracking_uri: str, fields: dict[str, Any]) -> str:
+    """Hash of ``fields`` plus what decides any trained result: the ``ppo`` and ``env`` config, the
+    dataset and its hash, and the MLflow store (shared by the expert and the student registries)."""
     payload: dict[str, Any] = {
-        "split_id": split_id,
-        "seed": seed,
-        "steps": steps,
-        "episodes": episodes,
+        **fields,
         "ppo": to_dict(cfg.ppo),
         "env": to_dict(cfg.env),
         "dataset": cfg.data.dataset,
@@ -61,11 +65,14 @@ def expert_key(
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def registry_study(storage: optuna.storages.BaseStorage, name: str) -> optuna.Study:
+    """A registry study ``name`` in ``storage`` (created on first use)."""
+    return optuna.create_study(storage=storage, study_name=name, direction="maximize", load_if_exists=True)
+
+
 def registry(storage: optuna.storages.BaseStorage) -> optuna.Study:
-    """The registry study (created on first use)."""
-    return optuna.create_study(
-        storage=storage, study_name=REGISTRY_STUDY, direction="maximize", load_if_exists=True
-    )
+    """The expert registry study (created on first use)."""
+    return registry_study(storage, REGISTRY_STUDY)
 
 
 def get_or_run(

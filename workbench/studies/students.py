@@ -12,14 +12,10 @@ trial that needs the student.
 
 from __future__ import annotations
 
-import hashlib
-import json
-from typing import Any
-
 import optuna
 
-from workbench.config import WorkbenchConfig, to_dict
-from workbench.studies.experts import SharedFailedError
+from workbench.config import WorkbenchConfig
+from workbench.studies.experts import SharedFailedError, config_key, registry_study
 
 REGISTRY_STUDY = "workbench-students"
 
@@ -40,23 +36,10 @@ def student_key(
 ) -> str:
     """Hash of what decides a student's result: its expert's key (None from scratch), target cycle id,
     init, episodes, seed, the ``ppo`` and ``env`` config, the dataset and its hash, and the MLflow store."""
-    payload: dict[str, Any] = {
-        "expert": expert_key,
-        "target": target,
-        "init": init,
-        "episodes": episodes,
-        "seed": seed,
-        "ppo": to_dict(cfg.ppo),
-        "env": to_dict(cfg.env),
-        "dataset": cfg.data.dataset,
-        "data_hash": data_hash,
-        "tracking": [tracking_uri, cfg.tracking.experiment],
-    }
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+    fields = {"expert": expert_key, "target": target, "init": init, "episodes": episodes, "seed": seed}
+    return config_key(cfg, data_hash, tracking_uri, fields)
 
 
 def registry(storage: optuna.storages.BaseStorage) -> optuna.Study:
     """The student registry study (created on first use)."""
-    return optuna.create_study(
-        storage=storage, study_name=REGISTRY_STUDY, direction="maximize", load_if_exists=True
-    )
+    return registry_study(storage, REGISTRY_STUDY)
