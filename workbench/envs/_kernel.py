@@ -11,17 +11,16 @@ eq. (7)'s reward, state by state). Both envs call the same :meth:`CyclePool.adva
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
-from workbench.powertrain import Powertrain, RewardTerms, StepResult, cycle_demand, feasible_cache
+from workbench.powertrain import Powertrain, cycle_demand, feasible_cache
 from workbench.powertrain import kernel as kn
 from workbench.powertrain.maps import FloatArray
-from workbench.powertrain.model import pack_feasible, step_result
+from workbench.powertrain.model import pack_feasible
 
 # Fixed observation bounds of eq. (8).
 SPEED_MAX_M_PER_S = 45.0
@@ -57,13 +56,6 @@ def normalise_stacked(x: FloatArray) -> npt.NDArray[np.float32]:
     """:func:`normalise_observation` of an array whose last axis is (v, a, SOC)."""
     clipped: FloatArray = np.clip(x * _OBS_SCALE + _OBS_OFFSET, -1.0, 1.0)
     return clipped.astype(np.float32)
-
-
-class Advance(NamedTuple):
-    """One step of the kernel: the model's result and the reward terms of eq. (7)."""
-
-    result: StepResult
-    reward: RewardTerms
 
 
 class CyclePool:
@@ -130,23 +122,6 @@ class CyclePool:
             code,
         )
         return out, on, code
-
-    def advance(
-        self,
-        index: npt.NDArray[np.int64] | np.int64,
-        soc: FloatArray | np.float64,
-        torque_nm: FloatArray | np.float64,
-    ) -> Advance:
-        """Step the model at global ``index`` from ``soc`` with requested engine torque ``torque_nm``."""
-        shape = np.shape(index)
-        out, on, code = self.advance_packed(
-            np.ascontiguousarray(np.reshape(index, -1), dtype=np.int64),
-            np.ascontiguousarray(np.broadcast_to(soc, shape).reshape(-1), dtype=np.float64),
-            np.ascontiguousarray(np.broadcast_to(torque_nm, shape).reshape(-1), dtype=np.float64),
-        )
-        r = step_result(out[:, : kn.N_STEP_FLOATS], on, code, shape)
-        terms = RewardTerms(*(out[:, kn.O_REWARD + i].reshape(shape) for i in range(len(kn.REWARD_FIELDS))))
-        return Advance(r, terms)
 
 
 def observation_soc(soc: float) -> float:

@@ -110,7 +110,7 @@ O_SOC_NEXT = STEP_FLOAT_FIELDS.index("soc_next")
 O_REWARD = N_STEP_FLOATS
 N_ADVANCE_FLOATS = N_STEP_FLOATS + len(REWARD_FIELDS)
 
-# The constants of model.py, repeated here as compile-time literals (model.py imports them from here).
+# The model's constants, compile-time literals for the compiled code (model.py re-exports them).
 DT_S = 1.0
 RAD_PER_S_TO_RPM = 30.0 / math.pi
 BATTERY_TOLERANCE_KW = 1e-6
@@ -119,8 +119,18 @@ SECANT_MAX_ITERATIONS = 12
 SECANT_TOLERANCE_KW = 1e-9
 SOC_SNAP = 1e-12
 LHV = LHV_J_PER_G
-NONE, ENGINE_TORQUE, MG1_SPEED, MG1_TORQUE, MG2_TORQUE, MG2_SPEED = 0, 1, 2, 3, 4, 5
-BATTERY_POWER, BATTERY_CURRENT, SOC_BOUND, ENGINE_ON_INFEASIBLE, INFEASIBLE = 6, 7, 8, 9, 10
+# Binding-constraint codes (int8): the constraint on which the applied torque sits after projection.
+NONE = 0  # the request was feasible and applied as is
+ENGINE_TORQUE = 1  # top of the engine's OOL / action range
+MG1_SPEED = 2  # MG1 speed limit (Willis), incl. engine-off at high vehicle speed
+MG1_TORQUE = 3  # MG1 torque envelope (reaction torque k_s T_e)
+MG2_TORQUE = 4  # MG2 torque/power envelope
+MG2_SPEED = 5  # MG2 (ring) overspeed: the cycle is too fast for the powertrain
+BATTERY_POWER = 6  # battery terminal power limit
+BATTERY_CURRENT = 7  # battery current limit
+SOC_BOUND = 8  # SOC would leave [soc_min, soc_max] within the step
+ENGINE_ON_INFEASIBLE = 9  # engine-on interval empty, engine switched off
+INFEASIBLE = 10  # nothing feasible; see workbench.powertrain.model
 
 _F = TypeVar("_F", bound=Callable[..., Any])
 

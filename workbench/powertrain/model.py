@@ -88,14 +88,7 @@ BoolArray = npt.NDArray[np.bool_]
 _S = TypeVar("_S", bound=np.generic)
 IntArray = npt.NDArray[np.int8]
 
-# The step, tolerances and binding-constraint codes live in the kernel (compile-time constants there).
-# Codes (int8): the constraint on which the applied torque sits after projection:
-# NONE the request was feasible and applied as is; ENGINE_TORQUE top of the engine's OOL / action range;
-# MG1_SPEED MG1 speed limit (Willis), incl. engine-off at high vehicle speed; MG1_TORQUE MG1 torque
-# envelope (reaction torque k_s T_e); MG2_TORQUE MG2 torque/power envelope; MG2_SPEED MG2 (ring)
-# overspeed, the cycle is too fast for the powertrain; BATTERY_POWER battery terminal power limit;
-# BATTERY_CURRENT battery current limit; SOC_BOUND SOC would leave [soc_min, soc_max] within the step;
-# ENGINE_ON_INFEASIBLE engine-on interval empty, engine switched off; INFEASIBLE nothing feasible.
+# The step, the tolerances and the binding-constraint codes are defined in the kernel (see there).
 CONSTRAINT_NAMES = (
     "none",
     "engine_torque",
