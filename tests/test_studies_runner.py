@@ -422,6 +422,23 @@ def test_stale_detection_uses_the_pid_on_this_host(tmp_path: Path) -> None:
     assert st.status_of(storage.get_trial(tid)) == "interrupted" and not st.counts(storage.get_trial(tid))
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux procfs to see zombies")
+def test_an_exited_unreaped_worker_counts_as_dead() -> None:
+    """A worker orphaned under an init that never reaps stays a zombie; it must not look alive."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    try:
+        deadline = time.time() + 30
+        while Path(f"/proc/{child.pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z":
+            assert time.time() < deadline, "the child did not exit"
+            time.sleep(0.02)
+        os.kill(child.pid, 0)  # a zombie still answers signal 0 ...
+        assert not st._pid_alive(child.pid)  # ... but is not alive
+    finally:
+        child.wait()
+    assert not st._pid_alive(child.pid)
+    assert st._pid_alive(os.getpid())
+
+
 def test_a_changed_definition_does_not_resume_silently(tmp_path: Path) -> None:
     spec = _spec(tmp_path)
     runner.prepare(spec)

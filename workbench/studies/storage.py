@@ -117,13 +117,23 @@ def host() -> str:
 
 
 def _pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` on this host still runs; a zombie counts as dead.
+
+    An orphaned worker that exited stays a zombie until PID 1 reaps it, and some container
+    inits never do, so ``kill(pid, 0)`` alone would call it alive forever.
+    """
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:  # reaped meanwhile, or no procfs (not Linux: trust kill(pid, 0))
+        return not Path("/proc/self/stat").exists()
+    state = stat[stat.rfind(")") + 2 :][:1]  # the field after "(comm)"; comm may hold spaces or ")"
+    return state not in ("Z", "X")
 
 
 def is_stale(trial: FrozenTrial, now: float | None = None) -> bool:
