@@ -327,13 +327,13 @@ def test_log_std_init_default_is_sb3s_and_is_saved_with_the_model(store: Path) -
 
 
 def test_reward_scale_scales_only_what_ppo_learns_from(store: Path) -> None:
-    from workbench.agents.ppo import ScaledReward, _env_for
+    from workbench.agents.ppo import TrainingReward, _env_for
 
     cfg = tiny_config(store)
     assert isinstance(_env_for([creep_cycle()], cfg), BatchedHybridEnv)  # the paper: no wrapper
     bare = BatchedHybridEnv.from_pool([creep_cycle()], 2, cfg.env)
     scaled = _env_for([creep_cycle()], tiny_config(store, "ppo.reward_scale=0.01"))
-    assert isinstance(scaled, ScaledReward)
+    assert isinstance(scaled, TrainingReward)
     bare.seed(3)
     scaled.seed(3)
     bare.reset()
@@ -348,3 +348,40 @@ def test_reward_scale_scales_only_what_ppo_learns_from(store: Path) -> None:
     result = agents.train(tiny_config(store, "ppo.reward_scale=0.01"), [creep_cycle()], seed=0, steps=256)
     assert agents.run_config(result.run_id, cfg).ppo.reward_scale == 0.01
     assert min(result.episode_rewards) < -1.0  # the recorded curve is in the paper's units
+
+
+def test_charge_value_shaping_telescopes_to_eq7_plus_the_valued_soc_change(store: Path) -> None:
+    """Per step r + k dSOC (times the scale); per episode eq. (7)'s return + k (SOC_T - SOC_0)."""
+    from workbench.agents.ppo import TrainingReward, _env_for
+
+    k, scale = 150.0, 0.01
+    cfg = tiny_config(store, f"ppo.charge_value_g_per_soc={k}", f"ppo.reward_scale={scale}")
+    shaped = _env_for([creep_cycle()], cfg)
+    assert isinstance(shaped, TrainingReward)
+    bare = BatchedHybridEnv.from_pool([creep_cycle()], 2, cfg.env)
+    shaped.seed(5)
+    bare.seed(5)
+    shaped.reset()
+    bare.reset()
+    rng = np.random.default_rng(0)
+    total = np.zeros(2)
+    episodes = 0
+    for _ in range(125):  # past the end of the 120 s episode
+        actions = rng.uniform(-1.0, 1.0, size=(2, 1)).astype(np.float32)
+        soc_before = bare._soc.copy()
+        _, r_bare, done, info_bare = bare.step(actions)
+        _, r_shaped, _, info_shaped = shaped.step(actions)
+        soc_after = np.where(done, [i.get("episode_final_soc", np.nan) for i in info_bare], bare._soc)
+        np.testing.assert_allclose(r_shaped, scale * (r_bare + k * (soc_after - soc_before)), rtol=1e-5)
+        total += r_shaped / scale
+        for i in np.flatnonzero(done):
+            eq7 = info_bare[i]["episode"]["r"]
+            assert info_shaped[i]["episode"]["r"] == eq7  # the curve stays in eq. (7)'s units
+            final_soc = info_bare[i]["episode_final_soc"]
+            assert total[i] == pytest.approx(eq7 + k * (final_soc - cfg.env.initial_soc), rel=1e-4)
+            assert k * abs(final_soc - cfg.env.initial_soc) > 1e-3  # the shaping is not vacuous here
+            total[i] = 0.0
+            episodes += 1
+    assert episodes == 2
+    result = agents.train(cfg, [creep_cycle()], seed=0, steps=256)
+    assert agents.run_config(result.run_id, cfg).ppo.charge_value_g_per_soc == k

@@ -58,6 +58,13 @@ class PPOConfig:
     # values and value loss, so the value gradient weighs less in the joint max_grad_norm clip; episode
     # metrics and evaluation always report the unscaled eq. (7).
     reward_scale: float = 1.0
+    # Not in the paper: PPO learns from eq. (7) + charge_value_g_per_soc * (SOC_{t+1} - SOC_t) per step
+    # (0.0: eq. (7) as is). Over an episode the credits telescope to charge_value_g_per_soc * (SOC_T -
+    # SOC_0), so PPO maximises eq. (7) with the battery's net change valued as fuel; a short-horizon
+    # learner (gamma 0.98, ~50 s) then sees what charge is worth at once instead of only through the
+    # SOC penalty it avoids later. For reference, workbench.metrics' SOC correction values one unit of
+    # SOC at 342 g. Training only, like reward_scale: episode metrics and evaluation report eq. (7).
+    charge_value_g_per_soc: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)

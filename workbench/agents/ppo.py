@@ -233,22 +233,29 @@ def init_from_expert(student: PPO, expert: PPO, init: Literal["expert", "hidden"
     return sorted(hidden)
 
 
-class ScaledReward(VecEnvWrapper):
-    """The rewards PPO learns from multiplied by a constant; observations and infos untouched.
+class TrainingReward(VecEnvWrapper):
+    """The reward PPO learns from: ``(r + charge_value * dSOC) * scale``; observations and infos untouched.
 
-    The episode infos (``episode["r"]``, fuel, final SOC) keep the env's unscaled eq. (7), so the
-    recorded learning curves and every evaluation are in the paper's units.
+    ``r`` is the env's eq. (7) reward and ``dSOC`` the step's SOC change
+    (:attr:`BatchedHybridEnv.last_soc_change`), so over an episode the shaping adds ``charge_value *
+    (SOC_T - SOC_0)``. The episode infos (``episode["r"]``, fuel, final SOC) keep the env's unshaped,
+    unscaled eq. (7), so the recorded learning curves and every evaluation are in the paper's units.
     """
 
-    def __init__(self, venv: VecEnv, scale: float) -> None:
+    def __init__(self, venv: BatchedHybridEnv, scale: float, charge_value_g_per_soc: float) -> None:
         super().__init__(venv)
+        self.env = venv
         self.scale = scale
+        self.charge_value_g_per_soc = charge_value_g_per_soc
 
     def reset(self) -> Any:
         return self.venv.reset()
 
     def step_wait(self) -> Any:
         obs, rewards, dones, infos = self.venv.step_wait()
+        if self.charge_value_g_per_soc != 0.0:
+            shaped = rewards + self.charge_value_g_per_soc * self.env.last_soc_change
+            rewards = shaped.astype(np.float32)
         return obs, rewards * np.float32(self.scale), dones, infos
 
 
@@ -256,12 +263,12 @@ def _env_for(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> VecEnv:
     """``cfg.ppo.n_envs`` envs that each draw their episodes from all ``cycles``.
 
     PPO's ``seed`` seeds them (SB3's ``VecEnv.seed``: env ``i`` gets ``seed + i``). With
-    ``cfg.ppo.reward_scale != 1`` they are wrapped in :class:`ScaledReward` (training only; evaluation
-    rolls out the bare env and reports eq. (7) unscaled).
+    ``cfg.ppo.reward_scale != 1`` or ``cfg.ppo.charge_value_g_per_soc != 0`` they are wrapped in
+    :class:`TrainingReward` (training only; evaluation rolls out the bare env and reports eq. (7)).
     """
     env = BatchedHybridEnv.from_pool(list(cycles), cfg.ppo.n_envs, cfg.env)
-    if cfg.ppo.reward_scale != 1.0:
-        return ScaledReward(env, cfg.ppo.reward_scale)
+    if cfg.ppo.reward_scale != 1.0 or cfg.ppo.charge_value_g_per_soc != 0.0:
+        return TrainingReward(env, cfg.ppo.reward_scale, cfg.ppo.charge_value_g_per_soc)
     return env
 
 

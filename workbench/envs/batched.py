@@ -13,7 +13,8 @@ observation is the first of its next episode. A finished episode's info also hol
 ``episode`` = ``{"r": return, "l": length, "t": seconds since start}`` (as SB3's ``Monitor``)
 and ``episode_fuel_g``, ``episode_final_soc``, ``episode_cycle_id``. Per-step infos are otherwise
 empty unless ``full_info=True``, which gives every env the full info dict of ``HybridEnergyEnv``
-(slow: it builds N dicts of Python floats per step).
+(slow: it builds N dicts of Python floats per step). ``last_soc_change`` holds the last step's SOC
+change of every env.
 """
 
 from __future__ import annotations
@@ -83,6 +84,9 @@ class BatchedHybridEnv(VecEnv):
         self._length = np.ones(n, dtype=np.int64)
         self._t = np.zeros(n, dtype=np.int64)
         self._soc = np.full(n, self.config.initial_soc)
+        # The last step's SOC_{t+1} - SOC_t of every env (of the episode that step belonged to, also
+        # when it ended the episode): what a training-only reward shaping needs.
+        self.last_soc_change = np.zeros(n)
         self._return = np.zeros(n)
         self._fuel_total_g = np.zeros(n)
         self._distance_m = np.zeros(n)
@@ -180,6 +184,7 @@ class BatchedHybridEnv(VecEnv):
                 infos.append(info)
         else:
             infos = [{} for _ in range(self.num_envs)]
+        self.last_soc_change = out[:, kn.O_SOC_NEXT] - self._soc
         self._soc = out[:, kn.O_SOC_NEXT].copy()
         self._t += 1
         dones = self._t >= self._length
