@@ -20,11 +20,19 @@ def _cycle(name: str, n: int, seed: int) -> Cycle:
 POOL = [_cycle("a", 40, 1), _cycle("b", 25, 2), _cycle("c", 33, 3)]
 
 
-@pytest.mark.parametrize("order", ["sampled", "sequential"])
-@pytest.mark.parametrize("preset", ["paper", "prius-nhw20"])
-def test_batched_equals_single_envs_exactly(order: str, preset: str) -> None:
+@pytest.mark.parametrize(
+    ("order", "preset", "action_map"),
+    [
+        ("sampled", "paper", "linear"),
+        ("sequential", "paper", "linear"),
+        ("sampled", "prius-nhw20", "linear"),
+        ("sequential", "prius-nhw20", "linear"),
+        ("sampled", "paper", "on-off"),
+    ],
+)
+def test_batched_equals_single_envs_exactly(order: str, preset: str, action_map: str) -> None:
     n_envs, n_steps, seed = 5, 150, 11
-    cfg = EnvConfig(preset=preset, cycle_order=order, initial_soc=0.6)  # type: ignore[arg-type]
+    cfg = EnvConfig(preset=preset, cycle_order=order, initial_soc=0.6, action_map=action_map)  # type: ignore[arg-type]
     sets = [POOL, POOL[:2], [POOL[2]], POOL, POOL[::-1]]
     batched = BatchedHybridEnv(sets, config=cfg, full_info=True)
     singles = DummyVecEnv([lambda s=s: HybridEnergyEnv(s, config=cfg) for s in sets])  # type: ignore[misc]

@@ -14,7 +14,13 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import workbench.envs
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
-from workbench.envs import INFO_KEYS, HybridEnergyEnv, engine_torque_to_action, rollout
+from workbench.envs import (
+    INFO_KEYS,
+    HybridEnergyEnv,
+    action_to_engine_torque_nm,
+    engine_torque_to_action,
+    rollout,
+)
 
 REQUIRED_INFO_KEYS = (
     "t_s",
@@ -112,6 +118,25 @@ def test_observation_normalisation_and_action_mapping() -> None:
     _, _, _, _, info = env.step(np.array([1.0], dtype=np.float32))
     assert info["engine_torque_requested_nm"] == pytest.approx(115.0)
     assert float(engine_torque_to_action(57.5)) == pytest.approx(0.0)
+
+
+def test_on_off_action_map_stops_the_engine_below_zero_and_runs_it_above_its_minimum_torque() -> None:
+    cfg = EnvConfig(action_map="on-off", engine_on_min_torque_nm=40.0)
+    actions = np.array([-1.0, -0.3, 0.0, 1e-6, 0.5, 1.0, 3.0])
+    expected = [0.0, 0.0, 0.0, 40.0 + 1e-6 * 75.0, 77.5, 115.0, 115.0]
+    np.testing.assert_allclose(action_to_engine_torque_nm(actions, cfg), expected, rtol=0, atol=1e-12)
+    env = HybridEnergyEnv(CYCLES[0], config=cfg)
+    for a, t in zip(actions, expected, strict=True):
+        env.reset(seed=0)
+        _, _, _, _, info = env.step(np.array([a], dtype=np.float64))
+        assert info["engine_torque_requested_nm"] == pytest.approx(t, abs=1e-12)
+    # the inverse: 0 Nm is off (-1); a torque below the running minimum becomes the minimum
+    torques = np.array([0.0, 20.0, 40.0, 77.5, 115.0])
+    back = action_to_engine_torque_nm(engine_torque_to_action(torques, cfg), cfg)
+    np.testing.assert_allclose(back, [0.0, 40.0, 40.0, 77.5, 115.0], atol=1e-9)
+    assert float(engine_torque_to_action(0.0, cfg)) == -1.0
+    with pytest.raises(ValueError, match="engine_on_min_torque_nm"):
+        HybridEnergyEnv(CYCLES[0], config=EnvConfig(action_map="on-off", engine_on_min_torque_nm=115.0))
 
 
 def test_soc_penalty_uses_soc_after_the_step() -> None:

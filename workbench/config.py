@@ -32,6 +32,14 @@ class EnvConfig:
     soc_ref: float = 0.65  # Table 1
     soc_penalty_weight: float = 1000.0  # lambda of eq. (7)
     cycle_order: Literal["sequential", "sampled"] = "sampled"
+    # How the normalised action a in [-1, 1] becomes the engine torque request (workbench.envs):
+    # "linear" (the paper, eq. (8)): T = (a + 1) / 2 * 115 Nm. "on-off" (not in the paper): a <= 0 is
+    # engine off (0 Nm) and a in (0, 1] maps linearly onto [engine_on_min_torque_nm, 115] Nm, so half
+    # the action range stops the engine and the rest runs it where it is efficient: on the 1NZ-FXE map
+    # torques below ~40 Nm are at most ~4 kW on the optimal operating line, where electric drive is
+    # cheaper (workbench.baselines.rule). DP keeps the full torque grid, a superset of both maps.
+    action_map: Literal["linear", "on-off"] = "linear"
+    engine_on_min_torque_nm: float = 40.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -28,16 +28,40 @@ ACCEL_MAX_M_PER_S2 = 5.0
 ENGINE_TORQUE_MAX_NM = 115.0  # eq. (8): T_ICE in [0, 115] Nm
 
 
-def action_to_engine_torque_nm(action: npt.ArrayLike) -> FloatArray:
-    """Normalised action in [-1, 1] (clipped) to engine torque in [0, 115] Nm, eq. (8)."""
+def action_to_engine_torque_nm(action: npt.ArrayLike, config: EnvConfig | None = None) -> FloatArray:
+    """Normalised action in [-1, 1] (clipped) to the engine torque request in [0, 115] Nm, eq. (8).
+
+    ``config.action_map`` (default ``"linear"``, the paper): ``(a + 1) / 2 * 115``; ``"on-off"``: 0 for
+    ``a <= 0``, else ``T_on + a (115 - T_on)`` with ``T_on = config.engine_on_min_torque_nm``.
+    """
     a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-    return np.asarray((a + 1.0) * (0.5 * ENGINE_TORQUE_MAX_NM))
+    if config is None or config.action_map == "linear":
+        return np.asarray((a + 1.0) * (0.5 * ENGINE_TORQUE_MAX_NM))
+    low = config.engine_on_min_torque_nm
+    return np.asarray(np.where(a <= 0.0, 0.0, low + a * (ENGINE_TORQUE_MAX_NM - low)))
 
 
-def engine_torque_to_action(torque_nm: npt.ArrayLike) -> FloatArray:
-    """Inverse of :func:`action_to_engine_torque_nm` (torque clipped to [0, 115] Nm)."""
+def engine_torque_to_action(torque_nm: npt.ArrayLike, config: EnvConfig | None = None) -> FloatArray:
+    """Inverse of :func:`action_to_engine_torque_nm` (torque clipped to [0, 115] Nm).
+
+    Under ``"on-off"`` torque 0 gives -1 (engine off) and a torque in (0, T_on) has no action of its
+    own: it gives the smallest running request, T_on (the action just above 0).
+    """
     t = np.clip(np.asarray(torque_nm, dtype=np.float64), 0.0, ENGINE_TORQUE_MAX_NM)
-    return np.asarray(t / (0.5 * ENGINE_TORQUE_MAX_NM) - 1.0)
+    if config is None or config.action_map == "linear":
+        return np.asarray(t / (0.5 * ENGINE_TORQUE_MAX_NM) - 1.0)
+    low = config.engine_on_min_torque_nm
+    running = np.maximum((t - low) / (ENGINE_TORQUE_MAX_NM - low), np.nextafter(0.0, 1.0))
+    return np.asarray(np.where(t <= 0.0, -1.0, running))
+
+
+def engine_torque_from_action(action: float, config: EnvConfig) -> float:
+    """:func:`action_to_engine_torque_nm` of one float, without numpy's per-call overhead (same result)."""
+    a = min(max(action, -1.0), 1.0)
+    if config.action_map == "linear":
+        return (a + 1.0) * (0.5 * ENGINE_TORQUE_MAX_NM)
+    low = config.engine_on_min_torque_nm
+    return 0.0 if a <= 0.0 else low + a * (ENGINE_TORQUE_MAX_NM - low)
 
 
 _OBS_SCALE = np.array([2.0 / SPEED_MAX_M_PER_S, 1.0 / ACCEL_MAX_M_PER_S2, 2.0])

@@ -150,7 +150,7 @@ class BatchedHybridEnv(VecEnv):
 
     def step_async(self, actions: npt.NDArray[Any]) -> None:
         self._actions = action_to_engine_torque_nm(
-            np.asarray(actions, dtype=np.float64).reshape(self.num_envs)
+            np.asarray(actions, dtype=np.float64).reshape(self.num_envs), self.config
         )
 
     def step_wait(self) -> VecEnvStepReturn:

@@ -18,6 +18,7 @@ from workbench.envs._kernel import (
     ENGINE_TORQUE_MAX_NM,
     SPEED_MAX_M_PER_S,
     CyclePool,
+    engine_torque_from_action,
     observation_soc,
 )
 from workbench.powertrain import CONSTRAINT_NAMES, Powertrain, StepResult, load_powertrain
@@ -130,8 +131,10 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
 
     | index | quantity | unit | mapping |
     |---|---|---|---|
-    | 0 | requested engine torque | Nm | T = (action + 1) / 2 * 115, i.e. [-1, 1] -> [0, 115] (eq. (8)) |
+    | 0 | requested engine torque | Nm | see below; [-1, 1] -> [0, 115] |
 
+    ``action_map = "linear"`` (default, eq. (8)): T = (action + 1) / 2 * 115. ``"on-off"``: T = 0 for
+    action <= 0, else T_on + action (115 - T_on) with T_on = ``engine_on_min_torque_nm`` (40 Nm).
     Torque 0 is engine off. The request is projected onto the feasible set (MG1/MG2 limits, battery
     power/current limits, SOC bounds; see :func:`workbench.powertrain.project_engine_torque`); ``info``
     reports the requested and applied torque and the binding constraint.
@@ -261,10 +264,8 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
     ) -> tuple[npt.NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        # action_to_engine_torque_nm on one float (the same operations, without array overhead)
         a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
-        torque = (min(max(a, -1.0), 1.0) + 1.0) * (0.5 * ENGINE_TORQUE_MAX_NM)
-        return self.step_torque(torque)
+        return self.step_torque(engine_torque_from_action(a, self.config))
 
     def step_torque(
         self, engine_torque_nm: float
@@ -305,6 +306,11 @@ def _check_config(cfg: EnvConfig) -> None:
         raise ValueError(f"soc_penalty_weight must be >= 0, got {cfg.soc_penalty_weight}")
     if not 0.0 <= cfg.soc_ref <= 1.0:
         raise ValueError(f"soc_ref must be in [0, 1], got {cfg.soc_ref}")
+    if not 0.0 <= cfg.engine_on_min_torque_nm < ENGINE_TORQUE_MAX_NM:
+        raise ValueError(
+            f"engine_on_min_torque_nm must be in [0, {ENGINE_TORQUE_MAX_NM}), "
+            f"got {cfg.engine_on_min_torque_nm}"
+        )
 
 
 def _check_soc(pt: Powertrain, soc: float, name: str) -> None:
