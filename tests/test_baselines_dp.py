@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import subprocess
+import sys
+import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +176,54 @@ def test_dp_reference_is_cached_by_content(tmp_path: Path, monkeypatch: pytest.M
         dp_module.cache_key(cycle, env, grid, "fuel"),
     }
     assert len(keys) == 5
+    # How a policy's action becomes torque is no part of the DP problem: the same entry.
+    on_off = dataclasses.replace(env, action_map="on-off", engine_on_min_torque_nm=30.0)
+    assert dp_module.cache_key(cycle, on_off, grid, "reward") in keys
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_processes_missing_the_dp_cache_together_each_write_their_own_temporary_file(
+    tmp_path: Path,
+) -> None:
+    """Two processes solving the same missing entry at once both succeed and leave one entry.
+
+    They start solving together (a go file) and each sleeps 0.5 s between writing its trajectory and
+    renaming it, so their writes overlap: with one shared temporary name, one rename would fail.
+    """
+    cache, go = tmp_path / "cache", tmp_path / "go"
+    code = textwrap.dedent(
+        f"""
+        import time
+        from pathlib import Path
+        import numpy as np
+        import polars as pl
+        from workbench.baselines import dp as dp_module
+        from workbench.config import EnvConfig
+        from workbench.cycles import Cycle
+        dp_module.cache_dir = lambda: Path({str(cache)!r})
+        write = pl.DataFrame.write_parquet
+        def slow_write(self, *args, **kwargs):
+            write(self, *args, **kwargs)
+            time.sleep(0.5)
+        pl.DataFrame.write_parquet = slow_write
+        cycle = Cycle.from_speed("short", np.array({SHORT_SPEED_M_PER_S.tolist()!r}))
+        grid = dp_module.DpGrid(soc_step=0.002, torque_step_nm=5.0)
+        while not Path({str(go)!r}).exists():
+            time.sleep(0.01)
+        print(dp_module.dp_reference(cycle, EnvConfig(), "reward", grid)["total_reward"])
+        """
+    )
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        for _ in range(2)
+    ]
+    time.sleep(3.0)  # both have imported the workbench and wait
+    go.touch()
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [err.decode()[-2000:] for _, err in outs]
+    assert outs[0][0] == outs[1][0]
+    assert len(list(cache.glob("*.json"))) == 1 and len(list(cache.glob("*.parquet"))) == 1
+    assert not list(cache.glob("*.tmp"))
 
 
 def test_bad_arguments_are_named() -> None:

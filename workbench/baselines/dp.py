@@ -34,7 +34,9 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import time
+import uuid
 from pathlib import Path
 from typing import Literal
 
@@ -466,12 +468,22 @@ def cache_dir() -> Path:
     return data_dir() / "cache" / "dp"
 
 
+# EnvConfig fields that only say how a policy's normalised action becomes a torque request: DP searches
+# the torque grid itself and replays torques in Nm, so its result does not depend on them.
+_POLICY_ONLY_ENV_FIELDS = ("action_map", "engine_on_min_torque_nm")
+
+
+def _dp_env(env: EnvConfig) -> dict[str, object]:
+    """The env config as far as the DP result depends on it."""
+    return {k: v for k, v in dataclasses.asdict(env).items() if k not in _POLICY_ONLY_ENV_FIELDS}
+
+
 def cache_key(cycle: Cycle, env: EnvConfig, grid: DpGrid, objective: Objective) -> str:
     """Key of a DP result: cycle content, preset and env config, grid, objective, code version."""
     payload = {
         "cycle": cycle.content_hash(),
         "cycle_id": cycle.cycle_id,
-        "env": dataclasses.asdict(env),
+        "env": _dp_env(env),
         "grid": dataclasses.asdict(grid),
         "objective": objective,
         "code": code_version(),
@@ -504,19 +516,22 @@ def _cached(
     result = run_dp(cycle, env, grid, objective)
     folder.mkdir(parents=True, exist_ok=True)
     metrics = {k: float(v) for k, v in result.metrics.to_dict().items()}
-    tmp = traj_path.with_suffix(".parquet.tmp")
+    # Processes that miss the cache together each solve and write their own temporary file; the
+    # atomic renames leave one complete entry (the results are identical).
+    unique = f"{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp"
+    tmp = traj_path.with_name(f"{traj_path.name}.{unique}")
     result.trajectory.write_parquet(tmp)
     tmp.replace(traj_path)
     record = {
         "cycle_id": cycle.cycle_id,
         "objective": objective,
         "grid": dataclasses.asdict(grid),
-        "env": dataclasses.asdict(env),
+        "env": _dp_env(env),
         "dp_cost": result.dp_cost,
         "replayed_cost": result.replayed_cost,
         "metrics": metrics,
     }
-    tmp_meta = meta_path.with_suffix(".json.tmp")
+    tmp_meta = meta_path.with_name(f"{meta_path.name}.{unique}")
     tmp_meta.write_text(json.dumps(record, indent=2))
     tmp_meta.replace(meta_path)
     return metrics, traj_path
