@@ -205,8 +205,15 @@ def test_stable_config_changes_only_the_learning_rate() -> None:
 def test_tuned_config_changes_only_its_documented_fields() -> None:
     tuned = load_config(TUNED)
     changed = {k: v for k, v in dataclasses.asdict(tuned.ppo).items() if v != getattr(PPOConfig(), k)}
-    assert set(changed) == {"learning_rate", "gamma", "log_std_init", "reward_scale"}, changed
-    assert tuned.env == EnvConfig()
+    assert set(changed) == {
+        "learning_rate",
+        "gamma",
+        "log_std_init",
+        "reward_scale",
+        "ent_coef",
+        "charge_value_g_per_soc",
+    }, changed
+    assert tuned.env == EnvConfig(action_map="on-off")
 
 
 @pytest.mark.parametrize(

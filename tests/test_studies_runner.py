@@ -184,13 +184,21 @@ def test_unknown_keys_and_bad_claims_are_errors() -> None:
 
 def test_paper_studies_default_to_the_tuned_ppo_config_and_config_overrides_it(tmp_path: Path) -> None:
     """The profiles' ``config`` key names studies/configs/ppo_tuned.toml; --config replaces it."""
-    tuned = {"learning_rate": 1e-3, "gamma": 0.98, "log_std_init": -1.0, "reward_scale": 0.01}
+    tuned = {
+        "learning_rate": 1e-3,
+        "gamma": 0.98,
+        "log_std_init": -1.0,
+        "reward_scale": 0.01,
+        "ent_coef": 0.0,
+        "charge_value_g_per_soc": 150.0,
+    }
     for name in ("source_count", "target_inclusion", "transfer_vs_scratch"):
         for profile in ("quick", "paper"):
             spec = RunSpec(load_definition(name), profile)
             assert spec.config_file() is not None and spec.config_file().endswith("configs/ppo_tuned.toml")
             ppo = spec.config().ppo
             assert {k: getattr(ppo, k) for k in tuned} == tuned
+            assert spec.config().env.action_map == "on-off"
     tune = RunSpec(load_definition("tune_ppo"), "paper")
     assert tune.config_file() is None and tune.config().ppo.learning_rate == 0.01  # the paper's defaults
     paper = RunSpec(load_definition("source_count"), "paper", config_path="studies/configs/paper.toml")
