@@ -38,6 +38,7 @@ from workbench.studies import (
 )
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
+from workbench.studies.context import REFERENCE
 from workbench.studies.results import summarize_study
 
 FAKE = f"{__name__}:fake_trial"
@@ -399,7 +400,7 @@ def test_tpe_study_respects_its_budget_prunes_and_exports_the_best(tmp_path: Pat
     held = [t for t in study.get_trials() if st.counts(t)]
     assert len(held) == 12
     ref = held[0]
-    assert ref.user_attrs[runner.REFERENCE] == "paper-defaults"
+    assert ref.user_attrs[REFERENCE] == "paper-defaults"
     assert ref.params["learning_rate"] == 0.01 and ref.params["one_minus_gamma"] == pytest.approx(0.1)
     assert all(1e-5 <= t.params["learning_rate"] <= 3e-2 for t in held)
     assert {t.state for t in held} <= {TrialState.COMPLETE, TrialState.PRUNED}
@@ -484,3 +485,26 @@ def test_ctrl_c_mid_trial_closes_every_run_and_resumes(tmp_path: Path) -> None:
 def test_eta_uses_this_sessions_pace() -> None:
     assert runner.eta(100.0, 2, 3) == "0:02:30"
     assert runner.eta(5.0, 0, 3) == "-" and runner.eta(5.0, 1, 0) == "0:00:00"
+
+
+def test_the_paper_defaults_reference_trial_is_never_pruned(tmp_path: Path) -> None:
+    """Under a pruner that prunes everything, only the reference trial reports without being pruned."""
+    from workbench.studies.context import TrialContext
+
+    class PruneAll(optuna.pruners.BasePruner):
+        def prune(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> bool:
+            return True
+
+    spec = _spec(tmp_path, TUNE, trial_fn=TUNE_FAKE)
+    study = optuna.create_study(pruner=PruneAll(), direction="maximize")
+    contexts = []
+    for attrs in ({REFERENCE: "paper-defaults"}, {}):
+        trial = study.ask()
+        for key, value in attrs.items():
+            trial.set_user_attr(key, value)
+        contexts.append(TrialContext(spec, spec.config(), None, trial, "run", {}, study, "key"))
+    reference, other = contexts
+    for step in range(3):
+        reference.report(-1.0, step)
+    with pytest.raises(optuna.TrialPruned, match="pruned at step 0"):
+        other.report(-1.0, 0)

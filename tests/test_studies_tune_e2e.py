@@ -11,6 +11,7 @@ from test_studies_e2e import pytestmark  # noqa: F401  (same skips and markers)
 from workbench.config import load_config
 from workbench.data import load_pool
 from workbench.studies import RunSpec, load_definition, run, runner
+from workbench.studies.context import REFERENCE
 from workbench.studies.definition import Profile, Profiles
 from workbench.studies.export import write_best_config
 
@@ -34,7 +35,7 @@ def test_tune_ppo_quick_end_to_end(tmp_path: Path) -> None:
     report = run(spec, workers=1, progress=False)
     assert report.complete and report.progress.failed == 0
     trials = runner.load_study(spec).get_trials(states=(TrialState.COMPLETE,))
-    assert len(trials) == 2 and trials[0].user_attrs[runner.REFERENCE] == "paper-defaults"
+    assert len(trials) == 2 and trials[0].user_attrs[REFERENCE] == "paper-defaults"
     assert trials[0].params["learning_rate"] == 0.01
     info = trials[1].user_attrs[runner.INFO]
     pool = load_pool()

@@ -14,6 +14,9 @@ import optuna
 from workbench.config import WorkbenchConfig, flatten, load_config
 from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash
 
+# The user attr that marks a tune study's paper-defaults reference trial.
+REFERENCE = "workbench.reference"
+
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
@@ -100,7 +103,13 @@ class TrialContext:
             self.timings[what] = self.timings.get(what, 0.0) + time.perf_counter() - t0
 
     def report(self, value: float, step: int) -> None:
-        """Report an intermediate objective value; raises :class:`optuna.TrialPruned` when pruned."""
+        """Report an intermediate objective value; raises :class:`optuna.TrialPruned` when pruned.
+
+        The paper-defaults reference trial is never pruned: it is what the best trial is compared
+        with, and whether it gets pruned would depend on which trials other workers finished first.
+        """
         self.trial.report(value, step)
+        if REFERENCE in self.trial.user_attrs:
+            return
         if self.trial.should_prune():
             raise optuna.TrialPruned(f"pruned at step {step} (value {value:.4g})")

@@ -22,7 +22,7 @@ import polars as pl
 from workbench.paths import studies_dir
 from workbench.stats import greater, mean_ci95
 from workbench.studies import runner
-from workbench.studies.context import RunSpec
+from workbench.studies.context import REFERENCE, RunSpec
 from workbench.studies.definition import Claim, Design, level_str
 
 SUMMARY_METRICS = (
@@ -197,7 +197,7 @@ def best_vs_defaults(study: optuna.Study) -> dict[str, Any] | None:
     if not done:
         return None
     best = max(done, key=lambda t: float(t.value or -math.inf))
-    ref = next((t for t in done if t.user_attrs.get(runner.REFERENCE)), None)
+    ref = next((t for t in done if t.user_attrs.get(REFERENCE)), None)
     out: dict[str, Any] = {
         "best_trial": best.number,
         "best_value": best.value,

@@ -34,7 +34,7 @@ from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import storage as st
 from workbench.studies import students as sr
-from workbench.studies.context import RunSpec, TrialContext, TrialOutcome
+from workbench.studies.context import REFERENCE, RunSpec, TrialContext, TrialOutcome
 from workbench.studies.definition import Cell, cells, level_str
 from workbench.tracking import resolve_tracking_uri
 
@@ -43,7 +43,6 @@ TIMINGS = "workbench.timings"
 INFO = "workbench.info"
 CELL = "workbench.cell"
 RUN_ID = "workbench.mlflow_run_id"
-REFERENCE = "workbench.reference"
 DEF_HASH = "workbench.definition_hash"
 CFG_HASH = "workbench.config_hash"
 TOTAL = "workbench.total"
