@@ -183,6 +183,17 @@ def test_unknown_keys_and_bad_claims_are_errors() -> None:
         parse_definition({**GRID, "profiles": {"quick": {"seeds": 1}}}, "t")
 
 
+def test_a_tune_space_with_an_unknown_action_map_or_a_bad_charge_range_is_an_error() -> None:
+    with pytest.raises(
+        ConfigError, match=r"t: tune.space.action_map \['onoff'\] must name some of: linear, on-off"
+    ):
+        parse_definition({**TUNE, "tune": {"space": {"action_map": ["onoff"]}}}, "t")
+    with pytest.raises(ConfigError, match=r"tune.space.charge_value_g_per_soc \[-1.0, 10.0\]"):
+        parse_definition({**TUNE, "tune": {"space": {"charge_value_g_per_soc": [-1.0, 10.0]}}}, "t")
+    space = parse_definition({**TUNE, "tune": {"space": {"action_map": ["on-off"]}}}, "t").tune.space
+    assert space.action_map == ("on-off",) and space.charge_value_g_per_soc == (0.0, 300.0)
+
+
 def test_paper_studies_default_to_the_tuned_ppo_config_and_config_overrides_it(tmp_path: Path) -> None:
     """The profiles' ``config`` key names studies/configs/ppo_tuned.toml; --config replaces it."""
     tuned = {
@@ -402,15 +413,21 @@ def test_tpe_study_respects_its_budget_prunes_and_exports_the_best(tmp_path: Pat
     ref = held[0]
     assert ref.user_attrs[REFERENCE] == "paper-defaults"
     assert ref.params["learning_rate"] == 0.01 and ref.params["one_minus_gamma"] == pytest.approx(0.1)
+    assert ref.params["action_map"] == "linear" and ref.params["charge_value_g_per_soc"] == 0.0
+    assert {t.params["action_map"] for t in held} <= {"linear", "on-off"}
+    assert all(0.0 <= t.params["charge_value_g_per_soc"] <= 300.0 for t in held)
     assert all(1e-5 <= t.params["learning_rate"] <= 3e-2 for t in held)
     assert {t.state for t in held} <= {TrialState.COMPLETE, TrialState.PRUNED}
     best = best_vs_defaults(study)
     assert best is not None and best["defaults_trial"] == 0
     assert best["best_value"] >= best["defaults_value"]
     path = tmp_path / "best.toml"
-    ppo = write_best_config(spec.config(), best, path)
-    assert load_config(path).ppo == ppo
-    assert 0.8 <= load_config(path).ppo.gamma <= 0.999
+    written = write_best_config(spec.config(), best, path)
+    assert load_config(path) == written
+    best_params = next(t.params for t in held if t.number == best["best_trial"])
+    assert written.env.action_map == best["best_env"]["action_map"] == best_params["action_map"]
+    assert written.ppo.charge_value_g_per_soc == best_params["charge_value_g_per_soc"]
+    assert 0.8 <= written.ppo.gamma <= 0.999
     summary = summarize_study(spec)
     assert summary.best is not None and summary.best["n_complete"] >= 1
 

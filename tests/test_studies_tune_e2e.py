@@ -42,5 +42,5 @@ def test_tune_ppo_quick_end_to_end(tmp_path: Path) -> None:
     assert len(info["validation"]) == 1 and info["validation"][0] not in pool.targets  # never tuned on TDC
     assert report.summary is not None and report.summary.best is not None
     best = report.summary.best
-    ppo = write_best_config(spec.config(), best, tmp_path / "best.toml")
-    assert load_config(tmp_path / "best.toml").ppo == ppo
+    written = write_best_config(spec.config(), best, tmp_path / "best.toml")
+    assert load_config(tmp_path / "best.toml") == written

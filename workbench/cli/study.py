@@ -287,7 +287,9 @@ def best_cmd(
     if as_json:
         emit_json(best)
         return
-    emit_table([{"param": k, "value": v} for k, v in best["best_ppo"].items()], title="best PPO config")
+    rows = [{"param": f"ppo.{k}", "value": v} for k, v in best["best_ppo"].items()]
+    rows += [{"param": f"env.{k}", "value": v} for k, v in best.get("best_env", {}).items()]
+    emit_table(rows, title="best config")
     console.print(
         f"best trial {best['best_trial']}: {best['best_value']:.4g}; paper defaults "
         f"(trial {best['defaults_trial']}): {best['defaults_value']}; wrote {path}",

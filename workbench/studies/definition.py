@@ -16,9 +16,9 @@ import itertools
 import json
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_type_hints
 
-from workbench.config import ConfigError, from_mapping, read_file
+from workbench.config import ConfigError, EnvConfig, from_mapping, read_file
 from workbench.paths import studies_dir
 
 STUDY_NAMES = ("source_count", "target_inclusion", "transfer_vs_scratch", "tune_ppo")
@@ -95,6 +95,8 @@ class SearchSpace:
     clip_range: tuple[float, ...] = (0.1, 0.4)
     ent_coef: tuple[float, ...] = (1e-5, 0.05)  # log
     net_arch: tuple[str, ...] = ("32x32", "64x64", "128x128", "256x256")
+    charge_value_g_per_soc: tuple[float, ...] = (0.0, 300.0)  # linear; 0 is eq. (7) unshaped
+    action_map: tuple[str, ...] = ("linear", "on-off")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,6 +211,19 @@ def _check(defn: StudyDefinition, where: str) -> StudyDefinition:
                 f"{where}: profiles.{name}.config {prof.config!r} is not a file ({cfg_path}); "
                 "name a config file relative to studies/, e.g. configs/ppo_tuned.toml"
             )
+    space = defn.tune.space
+    maps = get_args(get_type_hints(EnvConfig)["action_map"])
+    bad_maps = [m for m in space.action_map if m not in maps]
+    if bad_maps or not space.action_map:
+        raise ConfigError(
+            f"{where}: tune.space.action_map {list(space.action_map)} must name some of: {', '.join(maps)}"
+        )
+    low_high = space.charge_value_g_per_soc
+    if len(low_high) != 2 or not 0.0 <= low_high[0] <= low_high[1]:
+        raise ConfigError(
+            f"{where}: tune.space.charge_value_g_per_soc {list(low_high)} must be [low, high] with "
+            "0 <= low <= high"
+        )
     for field in dataclasses.fields(Design):
         if not getattr(defn.design, field.name):
             raise ConfigError(f"{where}: design.{field.name} needs at least one level")

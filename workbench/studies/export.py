@@ -1,4 +1,8 @@
-"""Write a tuned PPO configuration as a TOML file that ``--config`` accepts (checked by re-loading it)."""
+"""Write a tuned configuration as a TOML file that ``--config`` accepts (checked by re-loading it).
+
+The file holds the full, resolved ``[ppo]`` section and, under ``[env]``, only the env fields the tuning
+searched (``action_map``): the vehicle itself is never tuned, so the file leaves it at the defaults.
+"""
 
 from __future__ import annotations
 
@@ -21,24 +25,32 @@ def _toml_value(value: Any) -> str:
     return str(value)
 
 
-def config_toml(ppo: PPOConfig, header: str) -> str:
-    """A ``[ppo]`` section with every PPO field (the full, resolved section)."""
+def config_toml(ppo: PPOConfig, env: dict[str, Any], header: str) -> str:
+    """A ``[ppo]`` section with every PPO field (the full, resolved section) and an ``[env]`` with ``env``."""
     lines = [f"# {line}" for line in header.splitlines()]
     lines.append("[ppo]")
     lines += [f"{k} = {_toml_value(v)}" for k, v in to_dict(ppo).items()]
+    if env:
+        lines += ["", "[env]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in env.items()]
     return "\n".join(lines) + "\n"
 
 
-def write_best_config(cfg: WorkbenchConfig, best: dict[str, Any], path: Path) -> PPOConfig:
-    """Write the best trial's PPO section on top of ``cfg.ppo``; returns the PPO config written."""
+def write_best_config(cfg: WorkbenchConfig, best: dict[str, Any], path: Path) -> WorkbenchConfig:
+    """Write the best trial's PPO section (and searched env fields) on top of ``cfg``; returns the file
+    loaded back, after checking that it holds what was written."""
     ppo = replace(cfg.ppo, **{k: tuple(v) if isinstance(v, list) else v for k, v in best["best_ppo"].items()})
+    env_fields: dict[str, Any] = dict(best.get("best_env", {}))
+    out = dataclasses.replace(cfg, ppo=ppo, env=replace(cfg.env, **env_fields))
     header = (
         f"Best PPO config of the tuning study: trial {best['best_trial']}, validation value "
         f"{best['best_value']}\n(paper defaults, trial {best['defaults_trial']}: {best['defaults_value']}).\n"
         "Use: workbench study run NAME --config THIS_FILE"
     )
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(config_toml(ppo, header))
+    path.write_text(config_toml(ppo, {k: getattr(out.env, k) for k in env_fields}, header))
     loaded = load_config(path)
-    assert dataclasses.asdict(loaded.ppo) == dataclasses.asdict(ppo), "exported config does not round-trip"
-    return ppo
+    same = dataclasses.asdict(loaded.ppo) == dataclasses.asdict(ppo)
+    if not same or any(getattr(loaded.env, k) != getattr(out.env, k) for k in env_fields):
+        raise RuntimeError(f"{path}: the exported config does not load back as written")
+    return loaded

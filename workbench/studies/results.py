@@ -191,7 +191,7 @@ def summarize_study(spec: RunSpec, study: optuna.Study | None = None) -> Summary
 
 def best_vs_defaults(study: optuna.Study) -> dict[str, Any] | None:
     """The best complete tune trial against the paper-defaults reference trial."""
-    from workbench.studies.tuning import to_ppo
+    from workbench.studies.tuning import to_env, to_ppo
 
     done = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
     if not done:
@@ -202,6 +202,7 @@ def best_vs_defaults(study: optuna.Study) -> dict[str, Any] | None:
         "best_trial": best.number,
         "best_value": best.value,
         "best_ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in to_ppo(dict(best.params)).items()},
+        "best_env": to_env(dict(best.params)),
         "defaults_trial": None if ref is None else ref.number,
         "defaults_value": None if ref is None else ref.value,
         "n_complete": len(done),

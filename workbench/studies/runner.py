@@ -251,13 +251,13 @@ def _enqueue_missing(spec: RunSpec, study: optuna.Study) -> int:
 
         if any(t.user_attrs.get(REFERENCE) and st.counts(t, below) for t in trials):
             return 0
-        ppo = spec.config().ppo
-        bad = check_defaults_in_space(spec.definition.tune.space, ppo)
+        cfg = spec.config()
+        bad = check_defaults_in_space(spec.definition.tune.space, cfg)
         if bad:
             raise ConfigError(
                 f"study {spec.name}: the reference PPO config is outside the search space: {bad}"
             )
-        study.enqueue_trial(search_params(ppo), user_attrs={REFERENCE: "paper-defaults"})
+        study.enqueue_trial(search_params(cfg), user_attrs={REFERENCE: "paper-defaults"})
         return 1
     held = {t.user_attrs.get(st.SLOT) for t in trials if st.counts(t, below)}
     n = 0

@@ -243,16 +243,22 @@ def tune_trial(ctx: TrialContext) -> TrialOutcome:
 
     from workbench.agents import evaluate, train
     from workbench.data import make_split
-    from workbench.studies.tuning import apply, suggest, to_ppo
+    from workbench.studies.tuning import apply, suggest, to_env, to_ppo
 
     defn, prof = ctx.spec.definition, ctx.spec.budget
     tune = defn.tune
     params = suggest(ctx.trial, tune.space)
     cfg = apply(ctx.cfg, params)
     real = to_ppo(params)
+    env = to_env(params)
     ctx.info["ppo"] = {k: list(v) if isinstance(v, tuple) else v for k, v in real.items()}
+    ctx.info["env"] = env
     client, _ = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
-    client.log_batch(ctx.run_id, params=[Param(f"ppo.{k}", str(v)) for k, v in real.items()])
+    logged = [
+        *(Param(f"ppo.{k}", str(v)) for k, v in real.items()),
+        *(Param(f"env.{k}", str(v)) for k, v in env.items()),
+    ]
+    client.log_batch(ctx.run_id, params=logged)
     pool = _pool(cfg)
     split = make_split(pool, tune.n_source, False, pool.targets, tune.split_seed)
     validation = validation_cycles(pool, split.source_ids, tune.n_validation, tune.split_seed)
