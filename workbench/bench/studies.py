@@ -9,7 +9,10 @@ trains, student training, waiting for (or reusing) a student another study share
 per-trial bookkeeping (MLflow and Optuna calls); and the remaining overhead (process start-up, idle
 workers at the end of a study). Per condition: total reward, gap to DP and the experts' zero-shot gap
 to DP (mean [95 % CI]). The experts' learning curves are summarised (mean episode reward per fifth of
-training) to show whether the budget plateaus.
+training) to show whether the budget plateaus, and each expert is evaluated (deterministically) on its
+own source cycles against the DP optimum of each, to show how close the experts get.
+``--report DIR`` prints the curves and the own-cycle table of the stores a ``--keep`` run left in DIR,
+without running anything.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--seeds", type=int, default=None, help="override the profile's seeds (a cheaper sample)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     ap.add_argument("--keep", action="store_true", help="keep the temporary stores and print where")
+    ap.add_argument("--report", type=Path, default=None, help="only report on the stores kept in DIR")
     return ap.parse_args(argv)
 
 
@@ -53,29 +57,96 @@ def _times(spec: Any) -> dict[str, float]:
     return totals
 
 
+def _expert_runs(spec: Any) -> list[str]:
+    """The MLflow run ids of the experts in the spec's storage, in the order they were claimed."""
+    from workbench.studies import experts as ex
+    from workbench.studies import storage as st
+
+    reg = ex.registry(st.open_storage(spec.storage_url))
+    return [str(t.user_attrs[ex.RUN_ID]) for t in reg.get_trials(deepcopy=False) if ex.RUN_ID in t.user_attrs]
+
+
 def _curves(spec: Any) -> list[str]:
     """One line per expert: mean episode reward in each fifth of its training."""
     import mlflow
 
-    from workbench.studies import experts as ex
-    from workbench.studies import storage as st
-
-    cfg = spec.config()
-    client = mlflow.MlflowClient(cfg.tracking.mlflow_uri)
-    reg = ex.registry(st.open_storage(spec.storage_url))
+    client = mlflow.MlflowClient(spec.config().tracking.mlflow_uri)
     lines = []
-    for t in reg.get_trials(deepcopy=False):
-        run_id = t.user_attrs.get(ex.RUN_ID)
-        if run_id is None:
-            continue
+    for run_id in _expert_runs(spec):
         hist = sorted(client.get_metric_history(run_id, "episode/total_reward"), key=lambda m: m.step)
         values = [m.value for m in hist]
-        if len(values) < 5:
+        if len(values) < 5:  # too short for fifths: every episode, so that no expert goes unreported
+            listed = " ".join(f"{v:9.2f}" for v in values)
+            lines.append(f"  expert {run_id[:8]} ({len(values)} episodes, fewer than 5): {listed}")
             continue
         fifths = [values[i * len(values) // 5 : (i + 1) * len(values) // 5] for i in range(5)]
         means = " ".join(f"{sum(f) / len(f):9.2f}" for f in fifths)
         lines.append(f"  expert {run_id[:8]} ({len(values)} episodes): {means}")
     return lines
+
+
+def _own_cycles(spec: Any) -> list[str]:
+    """One line per expert: its total reward over DP's on each of its own source cycles (mean, median,
+    worst) and the mean SOC-corrected fuel gap, plus one line over all experts."""
+    import statistics
+
+    from workbench.agents import evaluate
+    from workbench.agents.ppo import load_spec
+
+    cfg = spec.config()
+    lines: list[str] = []
+    all_ratios: list[float] = []
+    all_gaps: list[float] = []
+    for run_id in _expert_runs(spec):
+        ratios, gaps = [], []
+        for cycle_id in load_spec(run_id, cfg)["cycle_ids"]:
+            m = evaluate(run_id, cycle_id, cfg=cfg, log=False).metrics
+            ratios.append(m["total_reward"] / m["dp_total_reward"])
+            gaps.append(m["gap_to_dp_pct"])
+        all_ratios += ratios
+        all_gaps += gaps
+        lines.append(
+            f"  expert {run_id[:8]} ({len(ratios)} cycles): reward / DP mean {statistics.fmean(ratios):.3f}, "
+            f"median {statistics.median(ratios):.3f}, worst {max(ratios):.3f}; "
+            f"SOC-corrected fuel gap {statistics.fmean(gaps):.2f} %"
+        )
+    if all_ratios:
+        share = sum(r <= 1.25 for r in all_ratios) / len(all_ratios) * 100
+        lines.append(
+            f"  all {len(all_ratios)} expert-cycle pairs: "
+            f"reward / DP mean {statistics.fmean(all_ratios):.3f}, "
+            f"median {statistics.median(all_ratios):.3f}, {share:.0f} % within 1.25x; "
+            f"SOC-corrected fuel gap mean {statistics.fmean(all_gaps):.2f} %"
+        )
+    return lines
+
+
+def _print_expert_report(spec: Any) -> None:
+    """The learning curves and the own-cycle gaps to DP of every expert in the spec's storage."""
+    curves = _curves(spec)
+    if curves:
+        print("\nexpert learning curves: mean episode reward per fifth of training")
+        print("\n".join(curves))
+    own = _own_cycles(spec)
+    if own:
+        print("\nexperts on their own source cycles (deterministic policy) vs the DP optimum of eq. (7)")
+        print("\n".join(own))
+
+
+def _spec(name: str, args: argparse.Namespace, root: Path, overrides: tuple[str, ...]) -> Any:
+    from workbench.studies import RunSpec, load_definition
+
+    defn = load_definition(name)
+    if args.seeds is not None:
+        prof = dataclasses.replace(defn.profile(args.profile), seeds=args.seeds)
+        defn = dataclasses.replace(defn, profiles=dataclasses.replace(defn.profiles, **{args.profile: prof}))
+    return RunSpec(
+        definition=defn,
+        profile=args.profile,
+        storage_url=str(root / "studies.journal"),
+        overrides=overrides,
+        results_dir=str(root / "results" / name),
+    )
 
 
 GAP_COLUMNS = {
@@ -103,34 +174,28 @@ def _fmt(seconds: float) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     """Run the benchmark and print the numbers."""
-    from workbench.studies import RunSpec, load_definition, run
+    from workbench.studies import run
 
     args = _parse(list(argv or []))
-    root = Path(tempfile.mkdtemp(prefix="wb-bench-studies-"))
+    root = args.report or Path(tempfile.mkdtemp(prefix="wb-bench-studies-"))
     overrides = (
         f"tracking.mlflow_uri=sqlite:///{root / 'mlflow.db'}",
         "tracking.experiment=bench-studies",
         *args.overrides,
     )
     names = [n.strip() for n in args.studies.split(",") if n.strip()]
+    if args.report is not None:
+        if not (root / "studies.journal").is_file():
+            raise SystemExit(f"--report {root}: no studies.journal there (a --keep run's store folder)")
+        print(f"studies benchmark report on the stores in {root}")
+        _print_expert_report(_spec(names[0], args, root, overrides))
+        return
     seeds = "" if args.seeds is None else f", seeds overridden to {args.seeds}"
     print(f"studies benchmark: profile {args.profile}{seeds}, {args.workers} workers, stores in {root}")
     grand = dict.fromkeys((*PARTS, "trial_s", "wall"), 0.0)
     specs = []
     for name in names:
-        defn = load_definition(name)
-        if args.seeds is not None:
-            prof = dataclasses.replace(defn.profile(args.profile), seeds=args.seeds)
-            defn = dataclasses.replace(
-                defn, profiles=dataclasses.replace(defn.profiles, **{args.profile: prof})
-            )
-        spec = RunSpec(
-            definition=defn,
-            profile=args.profile,
-            storage_url=str(root / "studies.journal"),
-            overrides=overrides,
-            results_dir=str(root / "results" / name),
-        )
+        spec = _spec(name, args, root, overrides)
         specs.append(spec)
         t0 = time.perf_counter()
         report = run(spec, workers=args.workers, progress=False)
@@ -158,10 +223,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  {part:<14}{_fmt(grand[part])}  {share:5.1f} % of worker time")
     other = args.workers * grand["wall"] - busy_total
     print(f"  {'other':<14}{_fmt(other)}  (bookkeeping + start-up + idle)")
-    curves = _curves(specs[0]) if specs else []
-    if curves:
-        print("\nexpert learning curves: mean episode reward per fifth of training")
-        print("\n".join(curves))
+    if specs:
+        _print_expert_report(specs[0])
     if args.keep:
         print(f"\nstores kept in {root}")
     else:

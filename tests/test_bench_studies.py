@@ -1,0 +1,41 @@
+"""``python -m workbench.bench studies`` on the quick profile: it runs, reports where the time goes, and
+its ``--report`` mode re-derives the expert report (curves and own-cycle gaps to DP) from kept stores."""
+
+from __future__ import annotations
+
+import re
+import tempfile
+from pathlib import Path
+
+import pytest
+from test_studies_e2e import pytestmark  # noqa: F401  (same skips and markers)
+
+from workbench.bench import studies as bench
+
+
+def _expert_report(text: str) -> list[str]:
+    start = text.index("experts on their own source cycles")
+    return [line for line in text[start:].splitlines() if line.startswith("  ")]
+
+
+def test_quick_bench_reports_times_curves_and_own_cycle_gaps(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    bench.main(["--profile", "quick", "--studies", "transfer_vs_scratch", "--workers", "1", "--keep"])
+    out = capsys.readouterr().out
+    assert re.search(r"transfer_vs_scratch: \d+ trials, complete=True", out), out
+    curves = out[out.index("expert learning curves: mean episode reward per fifth of training") :]
+    assert re.search(r"\n  expert [0-9a-f]{8} \(\d+ episodes", curves)
+    report = _expert_report(out)
+    experts = [line for line in report if line.startswith("  expert ")]
+    assert len(experts) == 1 and "(20 cycles)" in experts[0]  # the 20-SDC expert on its own 20 cycles
+    ratios = [float(x) for x in re.findall(r"(?:mean|median|worst) (\d+\.\d+)", experts[0])]
+    assert len(ratios) == 3 and all(r > 0.0 for r in ratios)  # reward and DP are both negative
+    assert report[-1].startswith("  all 20 expert-cycle pairs")
+    root = Path(re.findall(r"stores kept in (\S+)", out)[-1])
+    bench.main(["--report", str(root), "--studies", "transfer_vs_scratch", "--profile", "quick"])
+    again = capsys.readouterr().out
+    assert _expert_report(again) == report  # deterministic evaluation: the same numbers from the stores
+    with pytest.raises(SystemExit, match=r"no studies\.journal"):
+        bench.main(["--report", str(tmp_path / "nowhere")])
