@@ -7,6 +7,7 @@ Public API (the CLI ``workbench train|transfer|evaluate`` and the study runner c
     transfer(cfg, from_run_id, cycle_id, *, episodes, seed, init="expert", tags=None,
              run_name=None, parent_run_id=None) -> TrainResult      # init: expert | hidden | scratch
     evaluate(run_id, cycle_id, *, cfg=None, log=True) -> EvalResult
+    evaluate_cycles(run_id, cycle_ids, *, cfg=None, log=True) -> list[EvalResult]   # model loaded once
     load_model(run_id, cfg) -> PPO          # the trained SB3 model of a run
     load_spec(run_id, cfg) -> dict          # its model/model.json
     run_config(run_id, cfg) -> WorkbenchConfig   # cfg with the run's ppo and env sections
@@ -76,6 +77,7 @@ from workbench.agents.ppo import (
     TrainResult,
     build_model,
     evaluate,
+    evaluate_cycles,
     init_from_expert,
     load_model,
     load_spec,
@@ -92,6 +94,7 @@ __all__ = [
     "TrainingDivergedError",
     "build_model",
     "evaluate",
+    "evaluate_cycles",
     "init_from_expert",
     "load_model",
     "load_spec",

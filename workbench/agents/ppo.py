@@ -707,27 +707,46 @@ def evaluate(
     run as ``trajectories/<cycle_id>.parquet`` and the metrics as ``eval/<cycle_id>/<name>``; the run's
     status is not changed.
     """
+    return evaluate_cycles(run_id, [cycle_id], cfg=cfg, log=log)[0]
+
+
+def evaluate_cycles(
+    run_id: str, cycle_ids: Sequence[CycleRef], *, cfg: WorkbenchConfig | None = None, log: bool = True
+) -> list[EvalResult]:
+    """:func:`evaluate` on each of ``cycle_ids``, loading the run's model and config once."""
     cfg = cfg or load_config()
     model = load_model(run_id, cfg)
     trained = run_config(run_id, cfg)
-    cycle = _resolve_cycle(cycle_id, cfg)
 
     def policy(obs: np.ndarray[Any, Any], t_s: int) -> np.ndarray[Any, Any]:
         del t_s
         action, _ = model.predict(obs, deterministic=True)
         return np.asarray(action)
 
-    trajectory = rollout(cycle, policy, config=trained.env)
-    metrics = {k: float(v) for k, v in summarize(trajectory).to_dict().items()}
-    metrics.update(dp_gaps(metrics, cycle, trained.env))
-    if log:
-        client = _tracking_client(cfg)
-        with tempfile.TemporaryDirectory(prefix="workbench-eval-") as tmp:
-            path = Path(tmp) / f"{cycle.cycle_id}.parquet"
-            trajectory.write_parquet(path)
-            client.log_artifact(run_id, str(path), "trajectories")
-        buffer = MetricBuffer(client, run_id)
-        buffer.add_many({f"eval/{cycle.cycle_id}/{k}": v for k, v in metrics.items()}, 0)
-        buffer.flush()
-        client.log_batch(run_id, tags=[RunTag(f"workbench.evaluated.{cycle.cycle_id}", "true")])
-    return EvalResult(run_id=run_id, cycle_id=cycle.cycle_id, trajectory=trajectory, metrics=metrics)
+    results = []
+    for cycle_id in cycle_ids:
+        cycle = _resolve_cycle(cycle_id, cfg)
+        trajectory = rollout(cycle, policy, config=trained.env)
+        metrics = {k: float(v) for k, v in summarize(trajectory).to_dict().items()}
+        metrics.update(dp_gaps(metrics, cycle, trained.env))
+        if log:
+            _log_evaluation(cfg, run_id, cycle.cycle_id, trajectory, metrics)
+        results.append(
+            EvalResult(run_id=run_id, cycle_id=cycle.cycle_id, trajectory=trajectory, metrics=metrics)
+        )
+    return results
+
+
+def _log_evaluation(
+    cfg: WorkbenchConfig, run_id: str, cycle_id: str, trajectory: pl.DataFrame, metrics: dict[str, float]
+) -> None:
+    """The trajectory artifact, the ``eval/<cycle_id>/*`` metrics and the evaluated tag of one cycle."""
+    client = _tracking_client(cfg)
+    with tempfile.TemporaryDirectory(prefix="workbench-eval-") as tmp:
+        path = Path(tmp) / f"{cycle_id}.parquet"
+        trajectory.write_parquet(path)
+        client.log_artifact(run_id, str(path), "trajectories")
+    buffer = MetricBuffer(client, run_id)
+    buffer.add_many({f"eval/{cycle_id}/{k}": v for k, v in metrics.items()}, 0)
+    buffer.flush()
+    client.log_batch(run_id, tags=[RunTag(f"workbench.evaluated.{cycle_id}", "true")])

@@ -90,19 +90,16 @@ def _own_cycles(spec: Any) -> list[str]:
     worst) and the mean SOC-corrected fuel gap, plus one line over all experts."""
     import statistics
 
-    from workbench.agents import evaluate
-    from workbench.agents.ppo import load_spec
+    from workbench.agents import evaluate_cycles, load_spec
 
     cfg = spec.config()
     lines: list[str] = []
     all_ratios: list[float] = []
     all_gaps: list[float] = []
     for run_id in _expert_runs(spec):
-        ratios, gaps = [], []
-        for cycle_id in load_spec(run_id, cfg)["cycle_ids"]:
-            m = evaluate(run_id, cycle_id, cfg=cfg, log=False).metrics
-            ratios.append(m["total_reward"] / m["dp_total_reward"])
-            gaps.append(m["gap_to_dp_pct"])
+        evals = evaluate_cycles(run_id, load_spec(run_id, cfg)["cycle_ids"], cfg=cfg, log=False)
+        ratios = [ev.metrics["total_reward"] / ev.metrics["dp_total_reward"] for ev in evals]
+        gaps = [ev.metrics["gap_to_dp_pct"] for ev in evals]
         all_ratios += ratios
         all_gaps += gaps
         lines.append(

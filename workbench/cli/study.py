@@ -288,7 +288,7 @@ def best_cmd(
         emit_json(best)
         return
     rows = [{"param": f"ppo.{k}", "value": v} for k, v in best["best_ppo"].items()]
-    rows += [{"param": f"env.{k}", "value": v} for k, v in best.get("best_env", {}).items()]
+    rows += [{"param": f"env.{k}", "value": v} for k, v in best["best_env"].items()]
     emit_table(rows, title="best config")
     console.print(
         f"best trial {best['best_trial']}: {best['best_value']:.4g}; paper defaults "

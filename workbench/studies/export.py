@@ -40,17 +40,17 @@ def write_best_config(cfg: WorkbenchConfig, best: dict[str, Any], path: Path) ->
     """Write the best trial's PPO section (and searched env fields) on top of ``cfg``; returns the file
     loaded back, after checking that it holds what was written."""
     ppo = replace(cfg.ppo, **{k: tuple(v) if isinstance(v, list) else v for k, v in best["best_ppo"].items()})
-    env_fields: dict[str, Any] = dict(best.get("best_env", {}))
-    out = dataclasses.replace(cfg, ppo=ppo, env=replace(cfg.env, **env_fields))
+    env = replace(cfg.env, **best["best_env"])
+    env_fields = {k: getattr(env, k) for k in best["best_env"]}
     header = (
         f"Best PPO config of the tuning study: trial {best['best_trial']}, validation value "
         f"{best['best_value']}\n(paper defaults, trial {best['defaults_trial']}: {best['defaults_value']}).\n"
         "Use: workbench study run NAME --config THIS_FILE"
     )
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(config_toml(ppo, {k: getattr(out.env, k) for k in env_fields}, header))
+    path.write_text(config_toml(ppo, env_fields, header))
     loaded = load_config(path)
     same = dataclasses.asdict(loaded.ppo) == dataclasses.asdict(ppo)
-    if not same or any(getattr(loaded.env, k) != getattr(out.env, k) for k in env_fields):
+    if not same or any(getattr(loaded.env, k) != v for k, v in env_fields.items()):
         raise RuntimeError(f"{path}: the exported config does not load back as written")
     return loaded

@@ -241,7 +241,7 @@ def tune_trial(ctx: TrialContext) -> TrialOutcome:
     """One TPE trial (see the module docstring); the value is the mean validation ``tune.metric``."""
     from mlflow.entities import Param
 
-    from workbench.agents import evaluate, train
+    from workbench.agents import evaluate_cycles, train
     from workbench.data import make_split
     from workbench.studies.tuning import apply, suggest, to_env, to_ppo
 
@@ -284,7 +284,7 @@ def tune_trial(ctx: TrialContext) -> TrialOutcome:
                 math.nan, metrics, f"run {res.run_id} (seed {seed}) failed: {res.failure_reason}"
             )
         with ctx.timed("eval_s"):
-            values = [evaluate(res.run_id, c, cfg=cfg, log=True).metrics[tune.metric] for c in validation]
+            values = [ev.metrics[tune.metric] for ev in evaluate_cycles(res.run_id, validation, cfg=cfg)]
         score = sum(values) / len(values)
         scores.append(score)
         metrics[f"validation_{tune.metric}_seed{seed}"] = score
