@@ -70,11 +70,29 @@ def test_mg_peak_efficiency_about_095() -> None:
         assert eta.max() == pytest.approx(0.95, abs=0.01), mg.name
 
 
+# The committed maps are generated floats written with repr; a different numpy/BLAS/CPU changes the last
+# one or two of 17 significant digits (seen: ...633994 vs ...633998 on a fresh machine). 1e-12 relative is
+# far below anything physical (the maps' own calibration is good to about 1e-3) and far above that noise,
+# so a real change of the generator still fails.
+MAP_RTOL = 1e-12
+
+
+def _csv_cells(path: Path) -> tuple[list[str], list[list[str]]]:
+    rows = [line.split(",") for line in path.read_text().splitlines()]
+    return rows[0], rows[1:]
+
+
 def test_committed_maps_match_the_generator(tmp_path: Path) -> None:
-    """data/maps is what the generator writes: regenerating gives byte-identical CSVs."""
+    """data/maps is what the generator writes: same header, shape and text cells, numbers within MAP_RTOL."""
     write_maps(tmp_path)
     for name in (ENGINE_FUEL_MAP_FILE, "engine_full_load.csv", MG1_LOSS_FILE, MG2_LOSS_FILE):
-        assert (tmp_path / name).read_bytes() == (maps_dir() / name).read_bytes(), name
+        header_new, rows_new = _csv_cells(tmp_path / name)
+        header_old, rows_old = _csv_cells(maps_dir() / name)
+        assert header_new == header_old, name
+        assert [len(r) for r in rows_new] == [len(r) for r in rows_old], name
+        new = np.array(rows_new, dtype=float)
+        old = np.array(rows_old, dtype=float)
+        np.testing.assert_allclose(new, old, rtol=MAP_RTOL, atol=1e-15, err_msg=name)
     assert (maps_dir() / "PROVENANCE.md").exists()
 
 
