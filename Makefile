@@ -11,16 +11,27 @@ STAMP := $(VENV)/.setup-stamp
 STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-train bench-studies \
-	study-source-count study-target-inclusion study-transfer tune studies figures dashboard ui baselines
+.PHONY: help setup lock test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-train bench-studies \
+	study-source-count study-target-inclusion study-transfer tune studies figures dashboard ui optuna-dashboard baselines
 
 help: ## List the targets
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z_-]+:.*## / {printf "  \033[36m%-24s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
 
-$(STAMP): pyproject.toml
+# Installs come from requirements.lock (every dependency pinned with its hashes, resolved by uv);
+# `make lock` re-resolves it. torch's CPU build lies in /opt/wheels on the project machines.
+UV_VERSION := 0.13.15
+UV := $(BIN)/uv
+FIND_LINKS := $(if $(wildcard /opt/wheels),--find-links /opt/wheels,)
+export UV_LINK_MODE := copy
+
+$(UV):
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet "uv==$(UV_VERSION)"
+
+$(STAMP): pyproject.toml requirements.lock | $(UV)
+	@$(PY) workbench/lockcheck.py check
+	$(UV) pip install --quiet --python $(BIN)/python --require-hashes $(FIND_LINKS) -r requirements.lock
+	$(UV) pip install --quiet --python $(BIN)/python --no-deps -e .
 	@# Debian's chromium serves kaleido (PNG export) and the page tests; installed where root apt can.
 	@if ! command -v chromium >/dev/null 2>&1; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
@@ -32,6 +43,11 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 setup: $(STAMP) ## Create .venv and install the project with the dev extra (quick when already done)
+
+lock: $(UV) ## Re-resolve every dependency (newest allowed by pyproject.toml) into requirements.lock, hashed
+	$(UV) pip compile pyproject.toml --extra dev --generate-hashes --python-version 3.11 $(FIND_LINKS) \
+	  --quiet -o requirements.lock
+	$(PY) workbench/lockcheck.py stamp
 
 lint: setup ## ruff check and format check
 	$(BIN)/ruff check .
@@ -96,6 +112,9 @@ dashboard: setup ## Serve dashboards/ on 127.0.0.1
 
 ui: setup ## Start the MLflow UI on 127.0.0.1 and print the URL
 	$(WB) ui
+
+optuna-dashboard: setup ## Start Optuna's dashboard on 127.0.0.1 for a study storage (STORAGE=url or journal file)
+	$(WB) optuna-dashboard $(if $(STORAGE),--storage $(STORAGE),)
 
 clean: ## Remove caches, the venv and generated files (keeps data/raw)
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis build dist *.egg-info

@@ -1,9 +1,10 @@
-"""``workbench ui``: the MLflow UI on the local tracking store."""
+"""``workbench ui`` and ``workbench optuna-dashboard``: the MLflow UI and Optuna's dashboard, on 127.0.0.1."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -26,5 +27,26 @@ def ui(
     raise typer.Exit(subprocess.call(cmd, cwd=project_root()))
 
 
+def optuna_dashboard(
+    storage: Annotated[
+        str | None,
+        typer.Option(help="Optuna storage URL or journal file (default: the studies' journal file)."),
+    ] = None,
+    port: Annotated[int, typer.Option(help="Port on 127.0.0.1.")] = 8080,
+) -> None:
+    """Serve Optuna's dashboard for the study storage on 127.0.0.1 and print its URL."""
+    import optuna_dashboard as dashboard  # start-up weight: only this command needs it
+
+    from workbench.studies.storage import default_storage_url, open_storage
+
+    url = storage or default_storage_url()
+    if storage is None and not Path(url).exists():
+        raise typer.BadParameter(f"no study storage at {url}: run a study first, or pass --storage")
+    backend = open_storage(url)
+    typer.echo(f"Optuna dashboard for {url} at http://127.0.0.1:{port}  (Ctrl-C to stop)")
+    dashboard.run_server(backend, host="127.0.0.1", port=port)
+
+
 def register(root: typer.Typer) -> None:
     root.command("ui")(ui)
+    root.command("optuna-dashboard")(optuna_dashboard)
