@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 
-from workbench.config import ConfigError, PPOConfig, flatten, load_config, replace
+from workbench.config import ConfigError, PPOConfig, TrackingConfig, flatten, load_config, replace, resolve
 
 
 def test_defaults_are_the_papers() -> None:
@@ -102,3 +103,84 @@ def test_unknown_file_format(tmp_path: Path) -> None:
     path.write_text("{}")
     with pytest.raises(ConfigError, match="unknown config format"):
         load_config(path)
+
+
+ENV = {"MLFLOW_TRACKING_URI": "sqlite:////tmp/env.db", "MLFLOW_EXPERIMENT_NAME": "env-exp"}
+
+
+def test_environment_beats_defaults_and_loses_to_file_and_set(tmp_path: Path) -> None:
+    assert load_config(environ={}).tracking == TrackingConfig()
+    env_only = load_config(environ=ENV)
+    assert (env_only.tracking.mlflow_uri, env_only.tracking.experiment) == (
+        "sqlite:////tmp/env.db",
+        "env-exp",
+    )
+    path = tmp_path / "c.toml"
+    path.write_text('[tracking]\nmlflow_uri = "sqlite:////tmp/file.db"\n')
+    with_file = load_config(path, environ=ENV)
+    assert with_file.tracking.mlflow_uri == "sqlite:////tmp/file.db"  # file beats environment
+    assert with_file.tracking.experiment == "env-exp"  # the file does not set it
+    with_set = load_config(path, ["tracking.mlflow_uri=sqlite:////tmp/set.db"], environ=ENV)
+    assert with_set.tracking.mlflow_uri == "sqlite:////tmp/set.db"  # --set beats file
+
+
+def test_an_empty_variable_counts_as_unset() -> None:
+    cfg = load_config(environ={"MLFLOW_TRACKING_URI": "", "MLFLOW_EXPERIMENT_NAME": ""})
+    assert cfg.tracking == TrackingConfig()
+
+
+def test_os_environ_is_the_default_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MLFLOW_EXPERIMENT_NAME", "from-shell")
+    assert load_config().tracking.experiment == "from-shell"
+
+
+def test_resolve_names_the_source_of_every_value(tmp_path: Path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("tracking:\n  experiment: file-exp\nppo:\n  net_arch: [8, 8]\n")
+    resolved = resolve(path, ["ppo.gamma=0.5", "tracking.experiment=set-exp"], environ=ENV)
+    assert set(resolved.sources) == set(flatten(resolved.config))
+    assert resolved.sources["ppo.gamma"] == "--set"
+    assert resolved.sources["tracking.experiment"] == "--set"  # --set over file over environment
+    assert resolved.sources["ppo.net_arch"] == str(path)  # a list is one value
+    assert resolved.sources["tracking.mlflow_uri"] == "env MLFLOW_TRACKING_URI"
+    assert resolved.sources["ppo.learning_rate"] == "default"
+    assert resolved.config.tracking.experiment == "set-exp" and resolved.config.ppo.net_arch == (8, 8)
+
+
+def test_config_show_prints_sources_and_masks_credentials(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+
+    path = tmp_path / "c.toml"
+    path.write_text('[tracking]\nexperiment = "file-exp"\n')
+    env = {"MLFLOW_TRACKING_URI": "postgresql://user:s3cret@127.0.0.1/x", "MLFLOW_EXPERIMENT_NAME": "env-exp"}
+    args = ["config", "show", "--config", str(path), "--set", "ppo.gamma=0.5"]
+    result = CliRunner().invoke(app, args, env=env)
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert "tracking.mlflow_uri = 'postgresql://user:***@127.0.0.1/x'  # env MLFLOW_TRACKING_URI" in lines
+    assert f"tracking.experiment = 'file-exp'  # {path}" in lines
+    assert "ppo.gamma = 0.5  # --set" in lines
+    assert "ppo.n_steps = 512  # default" in lines
+    result = CliRunner().invoke(app, [*args, "--json"], env=env)
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.output)
+    assert payload["tracking"] == {
+        "mlflow_uri": "postgresql://user:***@127.0.0.1/x",
+        "experiment": "file-exp",
+    }
+    assert payload["sources"]["tracking.mlflow_uri"] == "env MLFLOW_TRACKING_URI"
+    assert payload["sources"]["tracking.experiment"] == str(path)
+    assert "s3cret" not in result.output
+
+
+def test_an_error_naming_a_credentialed_value_masks_it() -> None:
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+
+    result = CliRunner().invoke(app, ["config", "show", "--set", "env.preset=postgresql://u:s3cret@db/x"])
+    assert result.exit_code == 2
+    assert "env.preset: 'postgresql://u:***@db/x' is not one of" in result.output
+    assert "s3cret" not in result.output

@@ -1,14 +1,16 @@
 """One typed configuration schema for the workbench.
 
-Every tunable value lives in a frozen dataclass below. A configuration is built from three layers with a
-fixed precedence: the dataclass defaults < a TOML or YAML file < CLI overrides (``section.key=value``).
-Unknown keys are errors naming the valid ones; a wrong type names the field and the value. Values are
-parsed by type, never evaluated.
+Every tunable value lives in a frozen dataclass below. A configuration is built from four layers with a
+fixed precedence: the dataclass defaults < the environment (MLflow's own variables, :data:`ENV_VARS`) < a
+TOML or YAML file < CLI overrides (``section.key=value``). :func:`resolve` also says which layer each
+value came from. Unknown keys are errors naming the valid ones; a wrong type names the field and the
+value. Values are parsed by type, never evaluated.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import tomllib
 import types
 import typing
@@ -77,7 +79,17 @@ class PPOConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrackingConfig:
-    """Where runs are recorded (MLflow) and under which experiment."""
+    """Where runs are recorded (MLflow) and under which experiment.
+
+    ``mlflow_uri``: the tracking store; ``$MLFLOW_TRACKING_URI`` replaces the default, a config file or
+    ``--set`` replaces that. A relative ``sqlite:///file.db`` is under the project root. Credentials in it
+    (``http://user:password@host``) are masked in the params, provenance and CLI output that show it
+    (:mod:`workbench.redact`).
+
+    ``experiment``: the one MLflow experiment every run goes to (experts, students, baselines, studies:
+    the role and study are tags, not experiments); ``$MLFLOW_EXPERIMENT_NAME`` replaces the default, a
+    config file or ``--set`` replaces that.
+    """
 
     mlflow_uri: str = "sqlite:///mlflow.db"
     experiment: str = "workbench"
@@ -99,6 +111,26 @@ class WorkbenchConfig:
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
+
+
+# The environment layer: dotted key -> the variable that sets it (MLflow's names, so that a shell set up
+# for MLflow points the workbench at the same store). An empty variable counts as unset.
+ENV_VARS: Mapping[str, str] = {
+    "tracking.mlflow_uri": "MLFLOW_TRACKING_URI",
+    "tracking.experiment": "MLFLOW_EXPERIMENT_NAME",
+}
+
+SOURCE_DEFAULT = "default"
+SOURCE_SET = "--set"
+
+
+@dataclasses.dataclass(frozen=True)
+class ResolvedConfig:
+    """A resolved configuration and, per dotted key, the layer its value came from: ``default``,
+    ``env VARIABLE``, the config file's path or ``--set``."""
+
+    config: WorkbenchConfig
+    sources: Mapping[str, str]
 
 
 T = TypeVar("T")
@@ -262,11 +294,65 @@ def merge(base: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
     return merged
 
 
-def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> WorkbenchConfig:
-    """Resolve the configuration: defaults < file at ``path`` < ``overrides`` (``section.key=value``)."""
+def _env_layer(environ: Mapping[str, str]) -> dict[str, dict[str, Any]]:
+    """The nested mapping the set variables of :data:`ENV_VARS` give."""
+    layer: dict[str, dict[str, Any]] = {}
+    for key, var in ENV_VARS.items():
+        value = environ.get(var, "")
+        if value:
+            section, field = key.split(".")
+            layer.setdefault(section, {})[field] = value
+    return layer
+
+
+def _deep_merge(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    """``top`` over ``base``, section by section (``top``'s values win)."""
+    out: dict[str, Any] = dict(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _dotted_keys(data: Mapping[str, Any]) -> list[str]:
+    """The ``section.key`` names of a nested mapping's values (lists are values: tuple fields)."""
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        _flatten_into(flat, key, value)
+    return list(flat)
+
+
+def resolve(
+    path: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    environ: Mapping[str, str] | None = None,
+) -> ResolvedConfig:
+    """Resolve the configuration, defaults < environment < file at ``path`` < ``overrides``
+    (``section.key=value``), and record which layer each value came from.
+
+    ``environ`` defaults to ``os.environ``; only the variables of :data:`ENV_VARS` are read.
+    """
+    overrides = list(overrides)
+    env = _env_layer(os.environ if environ is None else environ)
     data = read_file(path) if path is not None else {}
     where = str(path) if path is not None else "config"
-    return from_mapping(WorkbenchConfig, merge(data, overrides), where)
+    cfg = from_mapping(WorkbenchConfig, merge(_deep_merge(env, data), overrides), where)
+    sources = dict.fromkeys(flatten(cfg), SOURCE_DEFAULT)
+    sources.update({key: f"env {ENV_VARS[key]}" for key in _dotted_keys(env)})
+    sources.update(dict.fromkeys(_dotted_keys(data), str(path)))
+    sources.update({".".join(_parse_override(text)[0]): SOURCE_SET for text in overrides})
+    return ResolvedConfig(cfg, sources)
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    environ: Mapping[str, str] | None = None,
+) -> WorkbenchConfig:
+    """The configuration of :func:`resolve` (defaults < environment < file < ``overrides``)."""
+    return resolve(path, overrides, environ).config
 
 
 def replace(cfg: T, **changes: Any) -> T:

@@ -9,6 +9,10 @@ the project root, no server needed) with artifacts under ``mlartifacts/``. Tags:
 (see :mod:`workbench.agents` and :mod:`workbench.studies.mlruns` for the full convention). Params
 hold the flattened config, the split's cycle ids and hash, the data hash, the git sha, package versions
 and the seed (see :func:`provenance`).
+
+The store is ``$MLFLOW_TRACKING_URI`` when set, unless a config file or ``--set tracking.mlflow_uri=...``
+names another (:mod:`workbench.config`). Credentials never reach it: every string of a provenance record
+and every param made from one is masked (``user:***@host``, :mod:`workbench.redact`).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from workbench.paths import project_root
+from workbench.redact import mask_text, mask_values
 
 TRACKED_PACKAGES = (
     "workbench",
@@ -77,7 +82,11 @@ def provenance(
     split: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The provenance record of one run: config, split, data hash, git sha, versions, seed, command."""
+    """The provenance record of one run: config, split, data hash, git sha, versions, seed, command.
+
+    Every string in it is masked (:func:`workbench.redact.mask_values`): the config's tracking URI and
+    the command line (``--storage postgresql://user:pw@...``) are logged as ``user:***@...``.
+    """
     record: dict[str, Any] = {
         "git_sha": git_sha(),
         "versions": package_versions(),
@@ -90,11 +99,12 @@ def provenance(
     }
     if extra:
         record.update(extra)
-    return record
+    masked: dict[str, Any] = mask_values(record)
+    return masked
 
 
 def provenance_params(record: Mapping[str, Any]) -> dict[str, str]:
-    """Flatten a provenance record into MLflow params (strings, at most 6000 characters each)."""
+    """Flatten a provenance record into MLflow params (strings, masked, at most 6000 characters each)."""
     params: dict[str, str] = {"git_sha": str(record.get("git_sha")), "seed": str(record.get("seed"))}
     params["data_hash"] = str(record.get("data_hash"))
     for name, ver in (record.get("versions") or {}).items():
@@ -106,7 +116,7 @@ def provenance_params(record: Mapping[str, Any]) -> dict[str, str]:
     config = record.get("config") or {}
     for key, value in _flat(config).items():
         params[f"cfg.{key}"] = str(value)
-    return {k: v[:6000] for k, v in params.items()}
+    return {k: mask_text(v)[:6000] for k, v in params.items()}
 
 
 def _flat(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -150,7 +160,16 @@ def setup_mlflow(uri: str, experiment: str) -> str:
 
     quiet_mlflow()
     resolved = resolve_tracking_uri(uri)
+    # mlflow.set_tracking_uri also exports MLFLOW_TRACKING_URI into os.environ (for subprocesses); the
+    # workbench reads that variable as a config layer (workbench.config.ENV_VARS), so a store chosen by
+    # a config file or --set would turn into an "environment" value for every later config load of the
+    # process and its workers. Keep the environment as the user set it.
+    before = os.environ.get("MLFLOW_TRACKING_URI")
     mlflow.set_tracking_uri(resolved)
+    if before is None:
+        os.environ.pop("MLFLOW_TRACKING_URI", None)
+    else:
+        os.environ["MLFLOW_TRACKING_URI"] = before
     client = mlflow.MlflowClient(resolved)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
@@ -162,8 +181,8 @@ def setup_mlflow(uri: str, experiment: str) -> str:
 
 
 def log_provenance(record: Mapping[str, Any]) -> None:
-    """Log a provenance record to the active MLflow run: params plus ``provenance.json``."""
+    """Log a provenance record to the active MLflow run: params plus ``provenance.json`` (masked)."""
     import mlflow
 
     mlflow.log_params(provenance_params(record))
-    mlflow.log_text(json.dumps(record, indent=2, default=str), "provenance.json")
+    mlflow.log_text(json.dumps(mask_values(record), indent=2, default=str), "provenance.json")

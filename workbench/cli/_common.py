@@ -1,4 +1,8 @@
-"""Shared CLI plumbing: configuration options and ``--json`` output."""
+"""Shared CLI plumbing: configuration options, ``--json`` output, tables and errors.
+
+What these helpers print is masked (:func:`workbench.redact.mask_text`): a URI with credentials in an
+error message, a table or a JSON payload shows as ``user:***@host``.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +16,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from workbench.config import ConfigError, WorkbenchConfig, load_config
+from workbench.config import ConfigError, ResolvedConfig, WorkbenchConfig, resolve
+from workbench.redact import mask_text
 
 # Tables are wide: when output goes to a file or a pipe (no terminal to size them by), use 200 columns
 # instead of rich's default 80 so that logs and CI output stay readable.
@@ -22,7 +27,12 @@ err_console = Console(stderr=True, width=_WIDTH)
 
 ConfigOption = Annotated[
     Path | None,
-    typer.Option("--config", "-c", help="TOML or YAML config file (defaults < file < --set).", exists=False),
+    typer.Option(
+        "--config",
+        "-c",
+        help="TOML or YAML config file (defaults < MLFLOW_* environment < file < --set).",
+        exists=False,
+    ),
 ]
 SetOption = Annotated[
     list[str] | None,
@@ -33,20 +43,27 @@ JsonOption = Annotated[bool, typer.Option("--json", help="Print machine-readable
 
 def resolve_config(path: Path | None, overrides: list[str] | None) -> WorkbenchConfig:
     """Load the config or exit with the error message (exit code 2)."""
+    return resolve_config_sources(path, overrides).config
+
+
+def resolve_config_sources(path: Path | None, overrides: list[str] | None) -> ResolvedConfig:
+    """The config and where each value came from (:func:`workbench.config.resolve`), or exit 2."""
     try:
-        return load_config(path, overrides or [])
+        return resolve(path, overrides or [])
     except ConfigError as exc:
         fail(str(exc), code=2)
         raise  # unreachable; keeps type checkers happy
 
 
 def fail(message: str, code: int = 1) -> None:
-    """Print an error to stderr and exit with ``code``."""
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    """Print an error (credentials masked) to stderr and exit with ``code``."""
+    err_console.print(f"[bold red]error:[/] {mask_text(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
 def _jsonable(value: Any) -> Any:
+    if isinstance(value, str):
+        return mask_text(value)
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
@@ -56,17 +73,20 @@ def _jsonable(value: Any) -> Any:
     if hasattr(value, "item") and callable(value.item):  # numpy scalars
         return _jsonable(value.item())
     if isinstance(value, Path):
-        return str(value)
+        return mask_text(str(value))
     return value
 
 
 def emit_json(payload: Any) -> None:
-    """Print ``payload`` as JSON on stdout (numpy scalars and paths converted, NaN as null)."""
+    """Print ``payload`` as JSON on stdout (numpy scalars and paths converted, NaN as null, strings
+    masked)."""
     typer.echo(json.dumps(_jsonable(payload), indent=2, sort_keys=False))
 
 
 def emit_table(rows: list[dict[str, Any]], title: str | None = None) -> None:
-    """Print rows (dicts with the same keys) as a rich table; floats with 4 significant digits."""
+    """Print rows (dicts with the same keys) as a rich table; floats with 4 significant digits, text
+    masked."""
+    title = mask_text(title) if title is not None else None
     table = Table(title=title)
     if not rows:
         console.print(f"{title or ''}: no rows")
@@ -81,4 +101,4 @@ def emit_table(rows: list[dict[str, Any]], title: str | None = None) -> None:
 def _fmt(value: Any) -> str:
     if isinstance(value, float):
         return f"{value:.4g}"
-    return str(value)
+    return mask_text(str(value))

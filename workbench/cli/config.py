@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import typer
 
-from workbench.cli._common import ConfigOption, JsonOption, SetOption, emit_json, resolve_config
+from workbench.cli._common import ConfigOption, JsonOption, SetOption, emit_json, resolve_config_sources
 from workbench.config import flatten, to_dict
+from workbench.redact import mask_values
 
 app = typer.Typer(
-    help="Show or check the resolved configuration (defaults < file < --set).", no_args_is_help=True
+    help="Show or check the resolved configuration (defaults < environment < file < --set).",
+    no_args_is_help=True,
 )
 
 
@@ -18,13 +20,17 @@ def show(
     set_: SetOption = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Print the resolved configuration; fails naming any unknown key or mistyped value."""
-    cfg = resolve_config(config, set_)
+    """Print the resolved configuration and where each value came from (default, env VARIABLE, the
+    config file, --set); fails naming any unknown key or mistyped value. Credentials are masked.
+
+    ``--json`` prints the sections as nested objects plus ``sources``: dotted key -> where from.
+    """
+    resolved = resolve_config_sources(config, set_)
     if as_json:
-        emit_json(to_dict(cfg))
+        emit_json({**to_dict(resolved.config), "sources": dict(resolved.sources)})
         return
-    for key, value in flatten(cfg).items():
-        typer.echo(f"{key} = {value!r}")
+    for key, value in flatten(resolved.config).items():
+        typer.echo(f"{key} = {mask_values(value)!r}  # {resolved.sources[key]}")
 
 
 def register(root: typer.Typer) -> None:

@@ -12,6 +12,7 @@ import typer
 
 from workbench.cli._common import ConfigOption, JsonOption, SetOption, emit_json, fail, resolve_config
 from workbench.paths import dashboards_dir
+from workbench.redact import mask_uri
 from workbench.tracking import resolve_tracking_uri
 
 app = typer.Typer(
@@ -54,7 +55,7 @@ def build(
         typer.echo(f"skipped: {reason}")
     if not any(folder != "dataset" for folder, _, _ in report.sections):
         typer.echo(
-            f"no finished study in {cfg.tracking.mlflow_uri}: "
+            f"no finished study in {mask_uri(cfg.tracking.mlflow_uri)}: "
             "run e.g. `make study-source-count PROFILE=quick`"
         )
     typer.echo(f"open {root / 'index.html'}")

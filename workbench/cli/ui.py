@@ -10,6 +10,7 @@ import typer
 
 from workbench.cli._common import ConfigOption, SetOption, resolve_config
 from workbench.paths import project_root
+from workbench.redact import mask_uri
 
 
 def ui(
@@ -20,7 +21,7 @@ def ui(
     """Serve the MLflow UI for the configured tracking store on 127.0.0.1 and print its URL."""
     cfg = resolve_config(config, set_)
     uri = cfg.tracking.mlflow_uri
-    typer.echo(f"MLflow UI for {uri} at http://127.0.0.1:{port}  (Ctrl-C to stop)")
+    typer.echo(f"MLflow UI for {mask_uri(uri)} at http://127.0.0.1:{port}  (Ctrl-C to stop)")
     cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", "127.0.0.1"]
     cmd += ["--port", str(port)]
     raise typer.Exit(subprocess.call(cmd, cwd=project_root()))
