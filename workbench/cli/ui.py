@@ -44,7 +44,7 @@ def optuna_dashboard(
     if storage is None and not Path(url).exists():
         raise typer.BadParameter(f"no study storage at {url}: run a study first, or pass --storage")
     backend = open_storage(url)
-    typer.echo(f"Optuna dashboard for {url} at http://127.0.0.1:{port}  (Ctrl-C to stop)")
+    typer.echo(f"Optuna dashboard for {mask_uri(url)} at http://127.0.0.1:{port}  (Ctrl-C to stop)")
     dashboard.run_server(backend, host="127.0.0.1", port=port)
 
 
