@@ -56,7 +56,7 @@ from workbench.baselines._actions import (
 from workbench.config import EnvConfig, WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.metrics import EmsMetrics, summarize
-from workbench.powertrain import Powertrain, feasible_engine_torque, load_powertrain, step
+from workbench.powertrain import Powertrain, feasible_engine_torque, load_powertrain, soc_penalty, step
 
 FloatArray = npt.NDArray[np.float64]
 Objective = Literal["reward", "fuel"]
@@ -144,11 +144,9 @@ class DpResult:
 
 def _penalty(objective: Objective, env: EnvConfig, soc_next: npt.ArrayLike) -> FloatArray:
     """Eq. (7)'s SOC term ``lambda min(soc_next - soc_ref, 0)^2`` (zero for the fuel objective)."""
-    s = np.asarray(soc_next, dtype=np.float64)
     if objective == "fuel":
-        return np.zeros_like(s)
-    delta = np.minimum(s - env.soc_ref, 0.0)  # eq. (7)
-    return np.asarray(env.soc_penalty_weight * delta * delta)
+        return np.zeros_like(np.asarray(soc_next, dtype=np.float64))
+    return soc_penalty(soc_next, env.soc_ref, env.soc_penalty_weight)
 
 
 def soc_nodes(pt: Powertrain, soc_step: float) -> FloatArray:

@@ -15,10 +15,9 @@ See :mod:`workbench.powertrain.model` for the conventions, the OOL rule, braking
 
 from __future__ import annotations
 
-from workbench.powertrain.kernel import BATTERY_TOLERANCE_KW, DT_S
+from workbench.powertrain.kernel import BATTERY_TOLERANCE_KW, CONSTRAINT_NAMES, DT_S
 from workbench.powertrain.maps import MapError, write_maps
 from workbench.powertrain.model import (
-    CONSTRAINT_NAMES,
     Demand,
     Feasible,
     Projection,
@@ -35,6 +34,7 @@ from workbench.powertrain.model import (
     project_engine_torque,
     reward_terms,
     road_load_force_n,
+    soc_penalty,
     soc_rate_per_s,
     step,
     willis_mg1_speed_rad_per_s,
@@ -67,6 +67,7 @@ __all__ = [
     "project_engine_torque",
     "reward_terms",
     "road_load_force_n",
+    "soc_penalty",
     "soc_rate_per_s",
     "step",
     "willis_mg1_speed_rad_per_s",

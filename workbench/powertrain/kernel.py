@@ -105,9 +105,37 @@ STEP_FLOAT_FIELDS = (
 )
 REWARD_FIELDS = ("reward", "reward_fuel", "reward_soc")
 N_STEP_FLOATS = len(STEP_FLOAT_FIELDS)
-O_FUEL = STEP_FLOAT_FIELDS.index("fuel_rate_g_per_s")
-O_SOC_NEXT = STEP_FLOAT_FIELDS.index("soc_next")
-O_REWARD = N_STEP_FLOATS
+# The column of each field, named after it (the kernel writes through these; a test checks that they
+# cover STEP_FLOAT_FIELDS once each).
+_O = {name: i for i, name in enumerate(STEP_FLOAT_FIELDS)}
+O_ENGINE_TORQUE_REQUESTED = _O["engine_torque_requested_nm"]
+O_ENGINE_TORQUE = _O["engine_torque_nm"]
+O_ENGINE_SPEED = _O["engine_speed_rad_per_s"]
+O_ENGINE_SPEED_RPM = _O["engine_speed_rpm"]
+O_ENGINE_POWER = _O["engine_power_kw"]
+O_ENGINE_LOSS = _O["engine_loss_kw"]
+O_FUEL = _O["fuel_rate_g_per_s"]
+O_FUEL_POWER = _O["fuel_power_kw"]
+O_MG1_TORQUE = _O["mg1_torque_nm"]
+O_MG1_SPEED = _O["mg1_speed_rad_per_s"]
+O_MG1_SPEED_RPM = _O["mg1_speed_rpm"]
+O_MG1_POWER = _O["mg1_power_kw"]
+O_MG1_LOSS = _O["mg1_loss_kw"]
+O_MG2_TORQUE = _O["mg2_torque_nm"]
+O_MG2_SPEED = _O["mg2_speed_rad_per_s"]
+O_MG2_SPEED_RPM = _O["mg2_speed_rpm"]
+O_MG2_POWER = _O["mg2_power_kw"]
+O_MG2_LOSS = _O["mg2_loss_kw"]
+O_BATTERY_POWER = _O["battery_power_kw"]
+O_BATTERY_CURRENT = _O["battery_current_a"]
+O_BATTERY_CHEMICAL_POWER = _O["battery_chemical_power_kw"]
+O_BATTERY_LOSS = _O["battery_loss_kw"]
+O_WHEEL_POWER = _O["wheel_power_kw"]
+O_FRICTION_BRAKE_POWER = _O["friction_brake_power_kw"]
+O_UNMET_POWER = _O["unmet_power_kw"]
+O_SOC = _O["soc"]
+O_SOC_NEXT = _O["soc_next"]
+O_REWARD = N_STEP_FLOATS  # then REWARD_FIELDS in order
 N_ADVANCE_FLOATS = N_STEP_FLOATS + len(REWARD_FIELDS)
 
 # The model's constants, compile-time literals for the compiled code (model.py re-exports them).
@@ -120,17 +148,32 @@ SECANT_TOLERANCE_KW = 1e-9
 SOC_SNAP = 1e-12
 LHV = LHV_J_PER_G
 # Binding-constraint codes (int8): the constraint on which the applied torque sits after projection.
-NONE = 0  # the request was feasible and applied as is
-ENGINE_TORQUE = 1  # top of the engine's OOL / action range
-MG1_SPEED = 2  # MG1 speed limit (Willis), incl. engine-off at high vehicle speed
-MG1_TORQUE = 3  # MG1 torque envelope (reaction torque k_s T_e)
-MG2_TORQUE = 4  # MG2 torque/power envelope
-MG2_SPEED = 5  # MG2 (ring) overspeed: the cycle is too fast for the powertrain
-BATTERY_POWER = 6  # battery terminal power limit
-BATTERY_CURRENT = 7  # battery current limit
-SOC_BOUND = 8  # SOC would leave [soc_min, soc_max] within the step
-ENGINE_ON_INFEASIBLE = 9  # engine-on interval empty, engine switched off
-INFEASIBLE = 10  # nothing feasible; see workbench.powertrain.model
+# A code is the index of its name in CONSTRAINT_NAMES (the name of the constant, lower case).
+CONSTRAINT_NAMES = (
+    "none",
+    "engine_torque",
+    "mg1_speed",
+    "mg1_torque",
+    "mg2_torque",
+    "mg2_speed",
+    "battery_power",
+    "battery_current",
+    "soc_bound",
+    "engine_on_infeasible",
+    "infeasible",
+)
+_CODE = {name: code for code, name in enumerate(CONSTRAINT_NAMES)}
+NONE = _CODE["none"]  # the request was feasible and applied as is
+ENGINE_TORQUE = _CODE["engine_torque"]  # top of the engine's OOL / action range
+MG1_SPEED = _CODE["mg1_speed"]  # MG1 speed limit (Willis), incl. engine-off at high vehicle speed
+MG1_TORQUE = _CODE["mg1_torque"]  # MG1 torque envelope (reaction torque k_s T_e)
+MG2_TORQUE = _CODE["mg2_torque"]  # MG2 torque/power envelope
+MG2_SPEED = _CODE["mg2_speed"]  # MG2 (ring) overspeed: the cycle is too fast for the powertrain
+BATTERY_POWER = _CODE["battery_power"]  # battery terminal power limit
+BATTERY_CURRENT = _CODE["battery_current"]  # battery current limit
+SOC_BOUND = _CODE["soc_bound"]  # SOC would leave [soc_min, soc_max] within the step
+ENGINE_ON_INFEASIBLE = _CODE["engine_on_infeasible"]  # engine-on interval empty, engine switched off
+INFEASIBLE = _CODE["infeasible"]  # nothing feasible; see workbench.powertrain.model
 
 _F = TypeVar("_F", bound=Callable[..., Any])
 
@@ -325,15 +368,30 @@ def mg_torque_for_power(target_kw: float, speed: float, c0: float, c1: float, c2
 
 
 @_jit
-def battery_bounds(sc: FloatArray, soc: float) -> tuple[float, float, int, int]:
-    """(P_lo, P_hi, lo_code, hi_code): terminal power bounds from power, current and SOC limits, eq. (9)."""
+def battery_current_from_power_a(v_oc: float, r0: float, power_kw: float) -> float:
+    """Battery current at terminal power ``power_kw``, eqs. (4)-(5): ``(V - sqrt(V^2 - 4 r P)) / (2 r)``,
+    in the cancellation-free form ``2 P / (V + sqrt(V^2 - 4 r P))``."""
+    p_w = power_kw * 1e3
+    return 2.0 * p_w / (v_oc + math.sqrt(fmax(v_oc * v_oc - 4.0 * r0 * p_w, 0.0)))
+
+
+@_jit
+def battery_power_from_current_kw(v_oc: float, r0: float, current_a: float) -> float:
+    """Terminal power at ``current_a``, eq. (4): ``V I - r I^2`` in kW (the inverse of eq. (5))."""
+    return 1e-3 * (v_oc * current_a - r0 * current_a * current_a)
+
+
+@_jit
+def battery_bounds_for_currents(
+    sc: FloatArray, i_soc_lo: float, i_soc_hi: float
+) -> tuple[float, float, int, int]:
+    """(P_lo, P_hi, lo_code, hi_code) from the power and current limits and the currents (A) at which the
+    step ends on ``soc_max`` (``i_soc_lo`` <= 0) and ``soc_min`` (``i_soc_hi``), eq. (9)."""
     v, r = sc[S_V_OC], sc[S_R0]
-    i_soc_hi = (soc - sc[S_SOC_MIN]) * sc[S_CAP_AS] / DT_S  # discharge current that lands on soc_min
-    i_soc_lo = (soc - sc[S_SOC_MAX]) * sc[S_CAP_AS] / DT_S  # charge current (<= 0) that lands on soc_max
     i_hi = fmin(sc[S_I_MAX], i_soc_hi)
     i_lo = fmax(sc[S_I_MIN], i_soc_lo)
-    p_hi_i = 1e-3 * (v * i_hi - r * i_hi * i_hi)
-    p_lo_i = 1e-3 * (v * i_lo - r * i_lo * i_lo)
+    p_hi_i = battery_power_from_current_kw(v, r, i_hi)
+    p_lo_i = battery_power_from_current_kw(v, r, i_lo)
     p_hi = fmin(sc[S_P_MAX], p_hi_i)
     p_lo = fmax(sc[S_P_MIN], p_lo_i)
     if sc[S_P_MAX] <= p_hi_i:
@@ -349,6 +407,49 @@ def battery_bounds(sc: FloatArray, soc: float) -> tuple[float, float, int, int]:
     else:
         lo_code = BATTERY_CURRENT
     return p_lo, p_hi, lo_code, hi_code
+
+
+@_jit
+def battery_bounds(sc: FloatArray, soc: float) -> tuple[float, float, int, int]:
+    """(P_lo, P_hi, lo_code, hi_code): terminal power bounds from power, current and SOC limits, eq. (9)."""
+    i_soc_hi = (soc - sc[S_SOC_MIN]) * sc[S_CAP_AS] / DT_S  # discharge current that lands on soc_min
+    i_soc_lo = (soc - sc[S_SOC_MAX]) * sc[S_CAP_AS] / DT_S  # charge current (<= 0) that lands on soc_max
+    return battery_bounds_for_currents(sc, i_soc_lo, i_soc_hi)
+
+
+@_jit
+def nominal_battery_bounds(sc: FloatArray) -> tuple[float, float, int, int]:
+    """:func:`battery_bounds` away from the SOC limits: the power and current limits only."""
+    return battery_bounds_for_currents(sc, -math.inf, math.inf)
+
+
+@_jit
+def soc_penalty(soc: float, soc_ref: float, weight: float) -> float:
+    """Eq. (7)'s SOC term ``weight * min(soc - soc_ref, 0)^2`` (0 when SOC >= ref)."""
+    delta = fmin(soc - soc_ref, 0.0)
+    return weight * delta * delta
+
+
+@_jit
+def reward(
+    fuel_rate_g_per_s: float, soc_next: float, soc_ref: float, weight: float
+) -> tuple[float, float, float]:
+    """Eq. (7) as a reward, (reward, reward_fuel, reward_soc): ``-(fuel rate * dt + soc_penalty * dt)``."""
+    reward_fuel = -fuel_rate_g_per_s * DT_S
+    reward_soc = -soc_penalty(soc_next, soc_ref, weight) * DT_S
+    return reward_fuel + reward_soc, reward_fuel, reward_soc
+
+
+@_jit
+def cache_hit(p_lo: float, p_hi: float, cache_p_lo: FloatArray, cache_p_hi: FloatArray) -> int:
+    """The first cache ``c`` whose battery bounds ``(cache_p_lo[c], cache_p_hi[c])`` equal the state's, or -1.
+
+    The SOC enters the feasibility only through these bounds, so such a state takes cache ``c``'s entry.
+    """
+    for c in range(cache_p_lo.size):
+        if p_lo == cache_p_lo[c] and p_hi == cache_p_hi[c]:
+            return c
+    return -1
 
 
 @_jit
@@ -614,8 +715,7 @@ def step_one(
     p2 = mg_electric_kw(t2, w_r, c0, c1, c2)
     p_bat = p1 + p2
     v, r0 = sc[S_V_OC], sc[S_R0]
-    p_w = p_bat * 1e3
-    current = 2.0 * p_w / (v + math.sqrt(fmax(v * v - 4.0 * r0 * p_w, 0.0)))  # eqs. (4)-(5), stable form
+    current = battery_current_from_power_a(v, r0, p_bat)
     soc_next = soc - current * DT_S / sc[S_CAP_AS]  # eq. (3) with eq. (5)'s current
     # A step that ends on a SOC bound lands on it up to rounding; snap it there exactly.
     if abs(soc_next - sc[S_SOC_MAX]) <= SOC_SNAP:
@@ -623,33 +723,33 @@ def step_one(
     if abs(soc_next - sc[S_SOC_MIN]) <= SOC_SNAP:
         soc_next = sc[S_SOC_MIN]
     fuel_kw = fuel * LHV * 1e-3
-    out[0] = requested
-    out[1] = t_e
-    out[2] = w_e
-    out[3] = w_e * RAD_PER_S_TO_RPM
-    out[4] = p_e
-    out[5] = fuel_kw - p_e
-    out[6] = fuel
-    out[7] = fuel_kw
-    out[8] = t1
-    out[9] = w1
-    out[10] = w1 * RAD_PER_S_TO_RPM
-    out[11] = p1
-    out[12] = p1 - 1e-3 * t1 * w1
-    out[13] = t2
-    out[14] = w_r
-    out[15] = w_r * RAD_PER_S_TO_RPM
-    out[16] = p2
-    out[17] = p2 - 1e-3 * t2 * w_r
-    out[18] = p_bat
-    out[19] = current
-    out[20] = 1e-3 * v * current
-    out[21] = 1e-3 * r0 * current * current
-    out[22] = d[D_WHEEL_POWER]
-    out[23] = 0.0 - 1e-3 * (f[F_FRICTION] + fmin(residual, 0.0)) * w_r  # 0.0 - : no -0.0
-    out[24] = 1e-3 * fmax(residual, 0.0) * w_r
-    out[25] = soc
-    out[26] = soc_next
+    out[O_ENGINE_TORQUE_REQUESTED] = requested
+    out[O_ENGINE_TORQUE] = t_e
+    out[O_ENGINE_SPEED] = w_e
+    out[O_ENGINE_SPEED_RPM] = w_e * RAD_PER_S_TO_RPM
+    out[O_ENGINE_POWER] = p_e
+    out[O_ENGINE_LOSS] = fuel_kw - p_e
+    out[O_FUEL] = fuel
+    out[O_FUEL_POWER] = fuel_kw
+    out[O_MG1_TORQUE] = t1
+    out[O_MG1_SPEED] = w1
+    out[O_MG1_SPEED_RPM] = w1 * RAD_PER_S_TO_RPM
+    out[O_MG1_POWER] = p1
+    out[O_MG1_LOSS] = p1 - 1e-3 * t1 * w1
+    out[O_MG2_TORQUE] = t2
+    out[O_MG2_SPEED] = w_r
+    out[O_MG2_SPEED_RPM] = w_r * RAD_PER_S_TO_RPM
+    out[O_MG2_POWER] = p2
+    out[O_MG2_LOSS] = p2 - 1e-3 * t2 * w_r
+    out[O_BATTERY_POWER] = p_bat
+    out[O_BATTERY_CURRENT] = current
+    out[O_BATTERY_CHEMICAL_POWER] = 1e-3 * v * current
+    out[O_BATTERY_LOSS] = 1e-3 * r0 * current * current
+    out[O_WHEEL_POWER] = d[D_WHEEL_POWER]
+    out[O_FRICTION_BRAKE_POWER] = 0.0 - 1e-3 * (f[F_FRICTION] + fmin(residual, 0.0)) * w_r  # 0.0 - : no -0.0
+    out[O_UNMET_POWER] = 1e-3 * fmax(residual, 0.0) * w_r
+    out[O_SOC] = soc
+    out[O_SOC_NEXT] = soc_next
     return engine_on, code
 
 
@@ -704,6 +804,38 @@ def battery_bounds_array(
         out_f[k, 1] = p_hi
         out_i[k, 0] = lo_code
         out_i[k, 1] = hi_code
+
+
+@_jit
+def battery_current_array(v_oc: float, r0: float, power_kw: FloatArray, out: FloatArray) -> None:
+    """:func:`battery_current_from_power_a` of every power."""
+    for k in range(power_kw.size):
+        out[k] = battery_current_from_power_a(v_oc, r0, power_kw[k])
+
+
+@_jit
+def soc_penalty_array(soc: FloatArray, soc_ref: float, weight: float, out: FloatArray) -> None:
+    """:func:`soc_penalty` of every SOC."""
+    for k in range(soc.size):
+        out[k] = soc_penalty(soc[k], soc_ref, weight)
+
+
+@_jit
+def reward_array(
+    fuel_rate_g_per_s: FloatArray, soc_next: FloatArray, soc_ref: float, weight: float, out: FloatArray
+) -> None:
+    """:func:`reward` of every state: columns REWARD_FIELDS of ``out``."""
+    for k in range(soc_next.size):
+        out[k, 0], out[k, 1], out[k, 2] = reward(fuel_rate_g_per_s[k], soc_next[k], soc_ref, weight)
+
+
+@_jit
+def cache_hit_array(
+    p_lo: FloatArray, p_hi: FloatArray, cache_p_lo: FloatArray, cache_p_hi: FloatArray, out: IndexArray
+) -> None:
+    """:func:`cache_hit` of every state ``k`` against column ``k`` of the caches' bounds ``(n_cache, n)``."""
+    for k in range(p_lo.size):
+        out[k] = cache_hit(p_lo[k], p_hi[k], cache_p_lo[:, k], cache_p_hi[:, k])
 
 
 @_jit
@@ -781,31 +913,22 @@ def advance_array(
     """
     f = np.empty(N_FEASIBLE_FLOATS)
     fi = np.empty(N_FEASIBLE_INTS, dtype=np.int8)
-    n_cache = cache_f.shape[0]
+    cache_p_lo = cache_f[:, 0, F_P_LO]
+    cache_p_hi = cache_f[:, 0, F_P_HI]
     for k in range(soc.size):
         g = index[k]
         d = demand[g]
         s = soc[k]
         o = out[k]
         p_lo, p_hi, b_lo, b_hi = battery_bounds(sc, s)
-        hit = -1
-        for c in range(n_cache):
-            if p_lo == cache_f[c, 0, F_P_LO] and p_hi == cache_f[c, 0, F_P_HI]:
-                hit = c
-                break
+        hit = cache_hit(p_lo, p_hi, cache_p_lo, cache_p_hi)
         if hit >= 0:
             f[:] = cache_f[hit, g]
             fi[:] = cache_i[hit, g]
         else:
             feasible(sc, ool, oti, opi, m1, m1i, d, p_lo, p_hi, b_lo, b_hi, f, fi)
         on, code = step_one(sc, ool, oti, m1, m1i, d, f, fi, s, requested[k], o)
-        # eq. (7) as a reward: -(fuel rate * dt + weight * min(SOC_next - ref, 0)^2 * dt)
-        delta = fmin(o[O_SOC_NEXT] - soc_ref, 0.0)
-        reward_fuel = -o[O_FUEL] * DT_S
-        reward_soc = -weight * delta * delta * DT_S
-        o[O_REWARD] = reward_fuel + reward_soc
-        o[O_REWARD + 1] = reward_fuel
-        o[O_REWARD + 2] = reward_soc
+        o[O_REWARD], o[O_REWARD + 1], o[O_REWARD + 2] = reward(o[O_FUEL], o[O_SOC_NEXT], soc_ref, weight)
         out_on[k] = on
         out_code[k] = code
 

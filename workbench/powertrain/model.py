@@ -62,6 +62,7 @@ from workbench.powertrain.kernel import (  # noqa: F401 (the constants of the mo
     BATTERY_CURRENT,
     BATTERY_POWER,
     BATTERY_TOLERANCE_KW,
+    CONSTRAINT_NAMES,
     DT_S,
     ENGINE_ON_INFEASIBLE,
     ENGINE_TORQUE,
@@ -88,20 +89,7 @@ BoolArray = npt.NDArray[np.bool_]
 _S = TypeVar("_S", bound=np.generic)
 IntArray = npt.NDArray[np.int8]
 
-# The step, the tolerances and the binding-constraint codes are defined in the kernel (see there).
-CONSTRAINT_NAMES = (
-    "none",
-    "engine_torque",
-    "mg1_speed",
-    "mg1_torque",
-    "mg2_torque",
-    "mg2_speed",
-    "battery_power",
-    "battery_current",
-    "soc_bound",
-    "engine_on_infeasible",
-    "infeasible",
-)
+# The step, the tolerances and the binding-constraint codes (and names) are defined in the kernel.
 
 
 class Demand(NamedTuple):
@@ -277,20 +265,17 @@ def mg_max_torque_nm(tables: MotorTables, speed_rad_per_s: npt.ArrayLike) -> Flo
 def battery_current_a(pt: Powertrain, power_kw: npt.ArrayLike) -> FloatArray:
     """Current from terminal power, eqs. (4)-(5): ``I = (V - sqrt(V^2 - 4 r P)) / (2 r)`` (stable form)."""
     b = pt.params.battery
-    p_w = np.asarray(power_kw, dtype=np.float64) * 1e3
-    v, r = b.open_circuit_voltage_v, b.internal_resistance_ohm
-    root = np.sqrt(np.maximum(v * v - 4.0 * r * p_w, 0.0))
-    return np.asarray(2.0 * p_w / (v + root))
+    p = np.asarray(power_kw, dtype=np.float64)
+    out = np.empty(p.size)
+    kn.battery_current_array(
+        b.open_circuit_voltage_v, b.internal_resistance_ohm, np.ascontiguousarray(p.reshape(-1)), out
+    )
+    return out.reshape(p.shape)
 
 
 def soc_rate_per_s(pt: Powertrain, power_kw: npt.ArrayLike) -> FloatArray:
     """dSOC/dt in 1/s, eq. (5): ``-(V_oc - sqrt(V_oc^2 - 4 r0 P_bat)) / (2 Q_cap r0)``."""
     return -battery_current_a(pt, power_kw) / pt.params.battery.capacity_as
-
-
-def _battery_power_from_current_kw(pt: Powertrain, current_a: FloatArray) -> FloatArray:
-    b = pt.params.battery
-    return 1e-3 * (b.open_circuit_voltage_v * current_a - b.internal_resistance_ohm * current_a * current_a)
 
 
 def battery_power_bounds(
@@ -479,10 +464,8 @@ def _pack_feasible(f: Feasible, n: int, shape: tuple[int, ...]) -> tuple[FloatAr
 
 def nominal_battery_power_bounds(pt: Powertrain) -> tuple[float, float]:
     """(P_lo, P_hi) in kW away from the SOC bounds: the power and current limits only."""
-    b = pt.params.battery
-    i = np.array([b.current_min_a, b.current_max_a])
-    p = _battery_power_from_current_kw(pt, i)
-    return max(b.power_min_kw, float(p[0])), min(b.power_max_kw, float(p[1]))
+    p_lo, p_hi, _, _ = kn.nominal_battery_bounds(kernel_tables(pt).scalars)
+    return p_lo, p_hi
 
 
 def nominal_feasible(pt: Powertrain, demand: Demand) -> Feasible:
@@ -491,11 +474,7 @@ def nominal_feasible(pt: Powertrain, demand: Demand) -> Feasible:
     Cycle-only, so it can be precomputed per cycle and passed as ``nominal=`` to
     :func:`feasible_engine_torque`, which then solves only for states whose bounds differ.
     """
-    p_lo, p_hi = nominal_battery_power_bounds(pt)
-    b = pt.params.battery
-    p_lo_i, p_hi_i = _battery_power_from_current_kw(pt, np.array([b.current_min_a, b.current_max_a]))
-    lo_code = np.int8(BATTERY_POWER if b.power_min_kw >= p_lo_i else BATTERY_CURRENT)
-    hi_code = np.int8(BATTERY_POWER if b.power_max_kw <= p_hi_i else BATTERY_CURRENT)
+    p_lo, p_hi, lo_code, hi_code = kn.nominal_battery_bounds(kernel_tables(pt).scalars)
     shape = np.shape(demand.ring_speed_rad_per_s)
     return _feasible_for_bounds(
         pt,
@@ -542,26 +521,23 @@ def feasible_engine_torque(
     if nominal is None:
         return _feasible_for_bounds(pt, demand, p_lo, p_hi, b_lo_code, b_hi_code)
     caches = [nominal] if isinstance(nominal, Feasible) else list(nominal)
-    hits: list[BoolArray] = []
-    has_hit: list[bool] = []
-    for cache in caches:
-        hit = (p_lo == cache.battery_power_lo_kw) & (p_hi == cache.battery_power_hi_kw)
-        if not any(has_hit) and bool(np.all(hit)):
-            return cache  # every state takes this entry (the first that hits wins)
-        hits.append(hit)
-        has_hit.append(bool(np.any(hit)))
-    shape = np.broadcast_shapes(np.shape(hits[0]), np.shape(caches[0].engine_on_ok))
-    covered = np.logical_or.reduce(hits) if len(hits) > 1 else hits[0]
+    which = _cache_hits(p_lo, p_hi, caches)  # the cache each state takes (-1: none)
+    first = int(which.flat[0]) if which.size else 0
+    if first >= 0 and bool(np.all(which == first)):
+        return caches[first]  # every state takes this entry
+    shape = np.broadcast_shapes(which.shape, np.shape(caches[0].engine_on_ok))
+    covered = which >= 0
     if shape == () and not bool(covered):
         return _feasible_for_bounds(pt, demand, p_lo, p_hi, b_lo_code, b_hi_code)
-    # Merge the cache entries that have hits (later entries first, so the first hit wins).
-    used = [(c, h) for c, h, has in zip(caches, hits, has_hit, strict=True) if has]
+    # Merge the cache entries that have hits.
+    used = [c for c in range(len(caches)) if bool(np.any(which == c))]
     fields: list[npt.NDArray[np.generic]] = []
     fresh = False  # whether the merged fields are new arrays (np.where) that may be written to
     if used:
-        fields = [np.asarray(x) for x in used[-1][0]]
-        for cache, hit in used[-2::-1]:
-            fields = [np.where(hit, np.asarray(x), y) for x, y in zip(cache, fields, strict=True)]
+        fields = [np.asarray(x) for x in caches[used[-1]]]
+        for c in used[-2::-1]:
+            hit = which == c
+            fields = [np.where(hit, np.asarray(x), y) for x, y in zip(caches[c], fields, strict=True)]
             fresh = True
     if bool(covered.all()):
         return Feasible._make(fields)
@@ -590,6 +566,23 @@ def feasible_engine_torque(
         full[idx] = part
         out.append(full)
     return Feasible._make(out)
+
+
+def _cache_hits(p_lo: FloatArray, p_hi: FloatArray, caches: Sequence[Feasible]) -> npt.NDArray[np.int64]:
+    """:func:`workbench.powertrain.kernel.cache_hit` of every state (broadcast with the caches' bounds)."""
+    shape = np.broadcast_shapes(
+        np.shape(p_lo),
+        np.shape(p_hi),
+        *(np.shape(c.battery_power_lo_kw) for c in caches),
+        *(np.shape(c.battery_power_hi_kw) for c in caches),
+    )
+    cache_p_lo = np.stack([_flat(c.battery_power_lo_kw, shape, np.float64) for c in caches])
+    cache_p_hi = np.stack([_flat(c.battery_power_hi_kw, shape, np.float64) for c in caches])
+    out = np.empty(math.prod(shape), dtype=np.int64)
+    kn.cache_hit_array(
+        _flat(p_lo, shape, np.float64), _flat(p_hi, shape, np.float64), cache_p_lo, cache_p_hi, out
+    )
+    return out.reshape(shape)
 
 
 class Projection(NamedTuple):
@@ -682,10 +675,22 @@ def reward_terms(
     """Eq. (7) as a reward: ``-(fuel_rate * dt + weight * delta_SOC^2)``, delta_SOC = min(SOC - ref, 0).
 
     ``soc`` is the SOC the step ends with (``soc_next``): the penalty then scores the state the action
-    produced, and the sum over an episode charges every visited SOC after the initial one.
+    produced, and the sum over an episode charges every visited SOC after the initial one. Computed by
+    :func:`workbench.powertrain.kernel.reward`, as the env's reward.
     """
     fuel = np.asarray(fuel_rate_g_per_s, dtype=np.float64)
-    delta = np.minimum(np.asarray(soc, dtype=np.float64) - soc_ref, 0.0)  # eq. (7): 0 when SOC >= ref
-    reward_fuel = -fuel * DT_S
-    reward_soc = -weight * delta * delta * DT_S
-    return RewardTerms(reward_fuel + reward_soc, reward_fuel, reward_soc)
+    s = np.asarray(soc, dtype=np.float64)
+    shape = np.broadcast_shapes(fuel.shape, s.shape)
+    out = np.empty((math.prod(shape), len(kn.REWARD_FIELDS)))
+    kn.reward_array(
+        _flat(fuel, shape, np.float64), _flat(s, shape, np.float64), float(soc_ref), float(weight), out
+    )
+    return RewardTerms._make(out[:, j].reshape(shape) for j in range(len(kn.REWARD_FIELDS)))
+
+
+def soc_penalty(soc: npt.ArrayLike, soc_ref: float, weight: float) -> FloatArray:
+    """Eq. (7)'s SOC term ``weight * min(soc - soc_ref, 0)^2`` (a cost, >= 0), as in :func:`reward_terms`."""
+    s = np.asarray(soc, dtype=np.float64)
+    out = np.empty(s.size)
+    kn.soc_penalty_array(np.ascontiguousarray(s.reshape(-1)), float(soc_ref), float(weight), out)
+    return out.reshape(s.shape)
