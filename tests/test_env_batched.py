@@ -85,6 +85,26 @@ def test_lightweight_infos_and_episode_stats() -> None:
     np.testing.assert_allclose(env.soc, 0.65)
 
 
+def test_get_attr_and_set_attr_honour_indices() -> None:
+    env = BatchedHybridEnv([POOL[0], POOL[1], POOL[2]])
+    env.reset()
+    env.step_torque(np.array([0.0, 115.0, 60.0]))
+    soc = env.soc
+    assert len(set(soc.tolist())) == 3  # the envs' SOCs differ
+    assert env.get_attr("soc", [2, 0]) == [soc[2], soc[0]]
+    assert env.get_attr("cycle_ids", 1) == ["b"]
+    assert env.get_attr("config", [0, 2]) == [env.config, env.config]  # shared by all envs
+    with pytest.raises(IndexError, match="out of range"):
+        env.get_attr("soc", [3])
+    with pytest.raises(ValueError, match="for envs \\[1\\] only"):
+        env.set_attr("full_info", True, indices=[1])
+    assert env.full_info is False
+    env.set_attr("full_info", True, indices=[2, 0, 1])  # all envs
+    assert env.get_attr("full_info") == [True, True, True]
+    with pytest.raises(AttributeError, match="per-env state"):
+        env.set_attr("last_soc_change", np.zeros(3))
+
+
 def test_step_torque_and_bad_options() -> None:
     env = BatchedHybridEnv([POOL[0], POOL[1]])
     env.reset()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from workbench.cli import app
+from workbench.powertrain import params
 
 runner = CliRunner()
 
@@ -48,3 +50,12 @@ def test_bad_policy(policy: str, message: str) -> None:
     result = runner.invoke(app, ["env", "rollout", "--cycle", "udds", "--policy", policy])
     assert result.exit_code == 2
     assert message in result.output
+
+
+def test_constant_torque_range_is_the_presets_action_range(monkeypatch: pytest.MonkeyPatch) -> None:
+    paper = params.preset("paper")
+    low = dataclasses.replace(paper, engine=dataclasses.replace(paper.engine, action_max_torque_nm=100.0))
+    monkeypatch.setitem(params._PRESETS, "paper", low)
+    result = runner.invoke(app, ["env", "rollout", "--cycle", "udds", "--policy", "constant:110"])
+    assert result.exit_code == 2
+    assert "must lie in [0, 100] Nm" in result.output

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import gymnasium as gym
@@ -21,6 +22,8 @@ from workbench.envs import (
     engine_torque_to_action,
     rollout,
 )
+from workbench.envs.hev import action_max_torque_nm
+from workbench.powertrain import load_powertrain, params
 
 REQUIRED_INFO_KEYS = (
     "t_s",
@@ -137,6 +140,26 @@ def test_on_off_action_map_stops_the_engine_below_zero_and_runs_it_above_its_min
     assert float(engine_torque_to_action(0.0, cfg)) == -1.0
     with pytest.raises(ValueError, match="engine_on_min_torque_nm"):
         HybridEnergyEnv(CYCLES[0], config=EnvConfig(action_map="on-off", engine_on_min_torque_nm=115.0))
+
+
+def test_action_range_is_the_presets_action_max_torque(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Eq. (8)'s T_max is the preset's ``engine.action_max_torque_nm``: at 100 Nm, a = 1 requests 100 Nm."""
+    pt = load_powertrain("paper")  # loaded (and cached) with the real preset
+    paper = params.preset("paper")
+    low = dataclasses.replace(paper, engine=dataclasses.replace(paper.engine, action_max_torque_nm=100.0))
+    monkeypatch.setitem(params._PRESETS, "paper", low)
+    cfg = EnvConfig()
+    assert action_max_torque_nm(cfg) == action_max_torque_nm() == 100.0
+    assert float(action_to_engine_torque_nm(1.0)) == 100.0
+    assert float(engine_torque_to_action(50.0, cfg)) == 0.0
+    on_off = EnvConfig(action_map="on-off", engine_on_min_torque_nm=40.0)
+    assert float(action_to_engine_torque_nm(0.5, on_off)) == 70.0
+    env = HybridEnergyEnv(CYCLES[0], config=cfg, powertrain=pt)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([1.0], dtype=np.float32))
+    assert info["engine_torque_requested_nm"] == 100.0
+    with pytest.raises(ValueError, match=r"engine_on_min_torque_nm must be in \[0, 100.0\)"):
+        HybridEnergyEnv(CYCLES[0], config=EnvConfig(action_map="on-off", engine_on_min_torque_nm=100.0))
 
 
 def test_soc_penalty_uses_soc_after_the_step() -> None:

@@ -23,8 +23,8 @@ app = typer.Typer(
 )
 
 
-def _parse_policy(text: str) -> tuple[str, float | None]:
-    """``constant:T`` (engine torque request T in Nm, 0 = engine off) or ``random``."""
+def _parse_policy(text: str, max_torque_nm: float) -> tuple[str, float | None]:
+    """``constant:T`` (engine torque request T in [0, max_torque_nm] Nm, 0 = engine off) or ``random``."""
     if text == "random":
         return "random", None
     if text.startswith("constant:"):
@@ -33,8 +33,11 @@ def _parse_policy(text: str) -> tuple[str, float | None]:
             torque = float(value)
         except ValueError:
             raise typer.BadParameter(f"constant:T needs a torque in Nm, got {value!r}") from None
-        if not 0.0 <= torque <= 115.0:
-            raise typer.BadParameter(f"constant:T: the torque must lie in [0, 115] Nm, got {torque}")
+        if not 0.0 <= torque <= max_torque_nm:
+            raise typer.BadParameter(
+                f"constant:T: the torque must lie in [0, {max_torque_nm:g}] Nm (the preset's action range), "
+                f"got {torque}"
+            )
         return "constant", torque
     raise typer.BadParameter(f"unknown policy {text!r}; use constant:T (T in Nm, e.g. constant:60) or random")
 
@@ -55,14 +58,16 @@ def rollout_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """Roll out a policy over one cycle; print total reward, fuel, final SOC, distance and more."""
-    kind, torque = _parse_policy(policy)
-    if out is not None and out.suffix.lower() not in {".parquet", ".csv"}:
-        fail(f"--out {out}: use a .parquet or .csv file name", code=2)
     cfg = resolve_config(config, set_)
     from workbench.data import load_cycle
     from workbench.data.errors import DataError
     from workbench.envs import HybridEnergyEnv, rollout
+    from workbench.envs.hev import action_max_torque_nm
     from workbench.metrics import summarize
+
+    kind, torque = _parse_policy(policy, action_max_torque_nm(cfg.env))
+    if out is not None and out.suffix.lower() not in {".parquet", ".csv"}:
+        fail(f"--out {out}: use a .parquet or .csv file name", code=2)
 
     try:
         cyc = load_cycle(cycle)

@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
-from workbench.powertrain import Powertrain, cycle_demand, feasible_cache
+from workbench.powertrain import Powertrain, cycle_demand, feasible_cache, preset
 from workbench.powertrain import kernel as kn
 from workbench.powertrain.maps import FloatArray
 from workbench.powertrain.model import pack_feasible
@@ -25,43 +25,52 @@ from workbench.powertrain.model import pack_feasible
 # Fixed observation bounds of eq. (8).
 SPEED_MAX_M_PER_S = 45.0
 ACCEL_MAX_M_PER_S2 = 5.0
-ENGINE_TORQUE_MAX_NM = 115.0  # eq. (8): T_ICE in [0, 115] Nm
+
+
+def action_max_torque_nm(config: EnvConfig | None = None) -> float:
+    """The top of the action's torque range in Nm, eq. (8): ``engine.action_max_torque_nm`` of the
+    config's preset (115 Nm for both presets); ``None`` is the default :class:`EnvConfig`."""
+    return preset((config if config is not None else EnvConfig()).preset).engine.action_max_torque_nm
 
 
 def action_to_engine_torque_nm(action: npt.ArrayLike, config: EnvConfig | None = None) -> FloatArray:
-    """Normalised action in [-1, 1] (clipped) to the engine torque request in [0, 115] Nm, eq. (8).
+    """Normalised action in [-1, 1] (clipped) to the engine torque request in [0, T_max] Nm, eq. (8).
 
-    ``config.action_map`` (default ``"linear"``, the paper): ``(a + 1) / 2 * 115``; ``"on-off"``: 0 for
-    ``a <= 0``, else ``T_on + a (115 - T_on)`` with ``T_on = config.engine_on_min_torque_nm``.
+    ``T_max`` = :func:`action_max_torque_nm`. ``config.action_map`` (default ``"linear"``, the paper):
+    ``(a + 1) / 2 * T_max``; ``"on-off"``: 0 for ``a <= 0``, else ``T_on + a (T_max - T_on)`` with
+    ``T_on = config.engine_on_min_torque_nm``.
     """
     a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    top = action_max_torque_nm(config)
     if config is None or config.action_map == "linear":
-        return np.asarray((a + 1.0) * (0.5 * ENGINE_TORQUE_MAX_NM))
+        return np.asarray((a + 1.0) * (0.5 * top))
     low = config.engine_on_min_torque_nm
-    return np.asarray(np.where(a <= 0.0, 0.0, low + a * (ENGINE_TORQUE_MAX_NM - low)))
+    return np.asarray(np.where(a <= 0.0, 0.0, low + a * (top - low)))
 
 
 def engine_torque_to_action(torque_nm: npt.ArrayLike, config: EnvConfig | None = None) -> FloatArray:
-    """Inverse of :func:`action_to_engine_torque_nm` (torque clipped to [0, 115] Nm).
+    """Inverse of :func:`action_to_engine_torque_nm` (torque clipped to [0, T_max] Nm).
 
     Under ``"on-off"`` torque 0 gives -1 (engine off) and a torque in (0, T_on) has no action of its
     own: it gives the smallest running request, T_on (the action just above 0).
     """
-    t = np.clip(np.asarray(torque_nm, dtype=np.float64), 0.0, ENGINE_TORQUE_MAX_NM)
+    top = action_max_torque_nm(config)
+    t = np.clip(np.asarray(torque_nm, dtype=np.float64), 0.0, top)
     if config is None or config.action_map == "linear":
-        return np.asarray(t / (0.5 * ENGINE_TORQUE_MAX_NM) - 1.0)
+        return np.asarray(t / (0.5 * top) - 1.0)
     low = config.engine_on_min_torque_nm
-    running = np.maximum((t - low) / (ENGINE_TORQUE_MAX_NM - low), np.nextafter(0.0, 1.0))
+    running = np.maximum((t - low) / (top - low), np.nextafter(0.0, 1.0))
     return np.asarray(np.where(t <= 0.0, -1.0, running))
 
 
-def engine_torque_from_action(action: float, config: EnvConfig) -> float:
-    """:func:`action_to_engine_torque_nm` of one float, without numpy's per-call overhead (same result)."""
+def engine_torque_from_action(action: float, config: EnvConfig, max_torque_nm: float) -> float:
+    """:func:`action_to_engine_torque_nm` of one float, without numpy's per-call overhead (same result);
+    ``max_torque_nm`` is :func:`action_max_torque_nm` of ``config`` (looked up once by the caller)."""
     a = min(max(action, -1.0), 1.0)
     if config.action_map == "linear":
-        return (a + 1.0) * (0.5 * ENGINE_TORQUE_MAX_NM)
+        return (a + 1.0) * (0.5 * max_torque_nm)
     low = config.engine_on_min_torque_nm
-    return 0.0 if a <= 0.0 else low + a * (ENGINE_TORQUE_MAX_NM - low)
+    return 0.0 if a <= 0.0 else low + a * (max_torque_nm - low)
 
 
 _OBS_SCALE = np.array([2.0 / SPEED_MAX_M_PER_S, 1.0 / ACCEL_MAX_M_PER_S2, 2.0])
@@ -160,3 +169,44 @@ def observation_soc_array(soc: FloatArray) -> FloatArray:
 
 _OBS_SCALE_SOC = float(_OBS_SCALE[2])
 _OBS_OFFSET_SOC = float(_OBS_OFFSET[2])
+
+
+# --------------------------------------------------------------------------------------------------
+# Shared by the single and the batched env
+# --------------------------------------------------------------------------------------------------
+
+DEFAULT_CYCLE_ID = "udds"
+
+
+def as_cycles(cycles: Cycle | Sequence[Cycle] | None) -> list[Cycle]:
+    """The env's cycle set: a cycle, a sequence of cycles, or ``None`` for the default (UDDS)."""
+    if cycles is None:
+        from workbench.data import load_cycle  # the default cycle; the data layer must provide it
+
+        return [load_cycle(DEFAULT_CYCLE_ID)]
+    if isinstance(cycles, Cycle):
+        return [cycles]
+    return list(cycles)
+
+
+def check_config(cfg: EnvConfig) -> None:
+    """Reject an env config the envs cannot run (``ValueError`` naming the field and value)."""
+    if cfg.soc_penalty_weight < 0:
+        raise ValueError(f"soc_penalty_weight must be >= 0, got {cfg.soc_penalty_weight}")
+    if not 0.0 <= cfg.soc_ref <= 1.0:
+        raise ValueError(f"soc_ref must be in [0, 1], got {cfg.soc_ref}")
+    top = action_max_torque_nm(cfg)
+    if not 0.0 <= cfg.engine_on_min_torque_nm < top:
+        raise ValueError(
+            f"engine_on_min_torque_nm must be in [0, {top}) (the {cfg.preset!r} preset's action range), "
+            f"got {cfg.engine_on_min_torque_nm}"
+        )
+
+
+def check_soc(pt: Powertrain, soc: float, name: str) -> None:
+    """Reject a SOC outside the preset's bounds (``ValueError`` naming ``name`` and the bounds)."""
+    b = pt.params.battery
+    if not b.soc_min <= soc <= b.soc_max:
+        raise ValueError(
+            f"{name} = {soc} lies outside the {pt.name!r} preset's SOC bounds [{b.soc_min}, {b.soc_max}]"
+        )

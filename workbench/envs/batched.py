@@ -29,14 +29,24 @@ import numpy as np
 import numpy.typing as npt
 from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env import VecEnv
-from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
-from workbench.envs._kernel import CyclePool, action_to_engine_torque_nm, observation_soc_array
-from workbench.envs.hev import _as_cycles, _check_config, _check_soc, step_info
+from workbench.envs._kernel import (
+    CyclePool,
+    action_to_engine_torque_nm,
+    as_cycles,
+    check_config,
+    check_soc,
+    observation_soc_array,
+)
+from workbench.envs.hev import step_info
 from workbench.powertrain import Powertrain, load_powertrain
 from workbench.powertrain import kernel as kn
+
+# Attributes that hold one element per env (element i is env i's); the others are shared by all envs.
+PER_ENV_ATTRS = frozenset({"soc", "cycle_ids", "last_soc_change"})
 
 
 class BatchedHybridEnv(VecEnv):
@@ -54,11 +64,11 @@ class BatchedHybridEnv(VecEnv):
         if len(cycle_sets) == 0:
             raise ValueError("BatchedHybridEnv needs at least one env (one cycle set per env)")
         self.config = config if config is not None else EnvConfig()
-        _check_config(self.config)
+        check_config(self.config)
         self.powertrain = (
             powertrain if powertrain is not None else load_powertrain(self.config.preset, maps_dir)
         )
-        sets = [_as_cycles(s) for s in cycle_sets]
+        sets = [as_cycles(s) for s in cycle_sets]
         unique: dict[int, int] = {}
         pool_cycles: list[Cycle] = []
         self._sets: list[npt.NDArray[np.int64]] = []
@@ -144,7 +154,7 @@ class BatchedHybridEnv(VecEnv):
                 raise ValueError(f"BatchedHybridEnv does not take reset options, env {i} got {opts}")
         self._reset_options()
         self._pick_cycles(np.arange(self.num_envs, dtype=np.int64))
-        _check_soc(self.powertrain, self.config.initial_soc, "initial_soc")
+        check_soc(self.powertrain, self.config.initial_soc, "initial_soc")
         self.reset_infos = [{} for _ in range(self.num_envs)]
         return self._observations()
 
@@ -206,10 +216,25 @@ class BatchedHybridEnv(VecEnv):
     def close(self) -> None:
         """Nothing to release (no subprocesses)."""
 
-    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-        return [getattr(self, attr_name) for _ in self._get_indices(indices)]
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """The attribute of each env in ``indices``: its own element for the per-env attributes
+        (:data:`PER_ENV_ATTRS`), else the value all envs share."""
+        envs = self._checked_indices(indices)
+        value = getattr(self, attr_name)
+        if attr_name in PER_ENV_ATTRS:
+            return [value[i] for i in envs]
+        return [value for _ in envs]
 
-    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set a shared attribute; the envs hold one value, so ``indices`` must name all of them."""
+        envs = self._checked_indices(indices)
+        if attr_name in PER_ENV_ATTRS:
+            raise AttributeError(f"BatchedHybridEnv.{attr_name} is per-env state and cannot be set")
+        if sorted(set(envs)) != list(range(self.num_envs)):
+            raise ValueError(
+                f"BatchedHybridEnv holds one {attr_name!r} for all {self.num_envs} envs, so set_attr cannot "
+                f"set it for envs {envs} only; pass indices=None (all envs)"
+            )
         setattr(self, attr_name, value)
 
     def env_method(
@@ -223,12 +248,20 @@ class BatchedHybridEnv(VecEnv):
     ) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
 
-    def _get_indices(self, indices: int | Iterable[int] | None) -> Iterable[int]:
+    def _get_indices(self, indices: VecEnvIndices) -> Iterable[int]:
         if indices is None:
             return range(self.num_envs)
         if isinstance(indices, int):
             return [indices]
         return indices
+
+    def _checked_indices(self, indices: VecEnvIndices) -> list[int]:
+        """``indices`` as a list of env indices, each in ``[0, num_envs)`` (``IndexError`` otherwise)."""
+        envs = [int(i) for i in self._get_indices(indices)]
+        bad = [i for i in envs if not 0 <= i < self.num_envs]
+        if bad:
+            raise IndexError(f"env indices {bad} out of range: BatchedHybridEnv has {self.num_envs} envs")
+        return envs
 
     @property
     def soc(self) -> npt.NDArray[np.float64]:

@@ -15,16 +15,18 @@ from workbench.config import EnvConfig
 from workbench.cycles import Cycle
 from workbench.envs._kernel import (
     ACCEL_MAX_M_PER_S2,
-    ENGINE_TORQUE_MAX_NM,
+    DEFAULT_CYCLE_ID,
     SPEED_MAX_M_PER_S,
     CyclePool,
+    action_max_torque_nm,
+    as_cycles,
+    check_config,
+    check_soc,
     engine_torque_from_action,
     observation_soc,
 )
 from workbench.powertrain import CONSTRAINT_NAMES, Powertrain, StepResult, load_powertrain
 from workbench.powertrain import kernel as kn
-
-DEFAULT_CYCLE_ID = "udds"
 
 INFO_KEYS = (
     "cycle_id",
@@ -102,16 +104,6 @@ def step_info(
     return info
 
 
-def _as_cycles(cycles: Cycle | Sequence[Cycle] | None) -> list[Cycle]:
-    if cycles is None:
-        from workbench.data import load_cycle  # the default cycle; the data layer must provide it
-
-        return [load_cycle(DEFAULT_CYCLE_ID)]
-    if isinstance(cycles, Cycle):
-        return [cycles]
-    return list(cycles)
-
-
 class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
     """Energy management of the paper's power-split HEV (Chen et al., section 2), one cycle per episode.
 
@@ -131,10 +123,11 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
 
     | index | quantity | unit | mapping |
     |---|---|---|---|
-    | 0 | requested engine torque | Nm | see below; [-1, 1] -> [0, 115] |
+    | 0 | requested engine torque | Nm | see below; [-1, 1] -> [0, T_max] |
 
-    ``action_map = "linear"`` (default, eq. (8)): T = (action + 1) / 2 * 115. ``"on-off"``: T = 0 for
-    action <= 0, else T_on + action (115 - T_on) with T_on = ``engine_on_min_torque_nm`` (40 Nm).
+    T_max is the preset's ``engine.action_max_torque_nm`` (115 Nm for both presets).
+    ``action_map = "linear"`` (default, eq. (8)): T = (action + 1) / 2 * T_max. ``"on-off"``: T = 0 for
+    action <= 0, else T_on + action (T_max - T_on) with T_on = ``engine_on_min_torque_nm`` (40 Nm).
     Torque 0 is engine off. The request is projected onto the feasible set (MG1/MG2 limits, battery
     power/current limits, SOC bounds; see :func:`workbench.powertrain.project_engine_torque`); ``info``
     reports the requested and applied torque and the binding constraint.
@@ -186,11 +179,11 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
     ) -> None:
         super().__init__()
         self.config = config if config is not None else EnvConfig()
-        _check_config(self.config)
+        check_config(self.config)
         self.powertrain = (
             powertrain if powertrain is not None else load_powertrain(self.config.preset, maps_dir)
         )
-        self.pool = CyclePool(self.powertrain, _as_cycles(cycles), self.config)
+        self.pool = CyclePool(self.powertrain, as_cycles(cycles), self.config)
         self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._cycle = 0
@@ -203,6 +196,7 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
         self._index = np.zeros(1, dtype=np.int64)  # one-element buffers of the kernel call
         self._soc_buf = np.zeros(1)
         self._torque_buf = np.zeros(1)
+        self._action_max_torque_nm = action_max_torque_nm(self.config)
 
     @property
     def cycle(self) -> Cycle:
@@ -250,7 +244,7 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
             raise ValueError(
                 f"unknown reset option(s) {sorted(options)}; valid: cycle_index, cycle_id, initial_soc"
             )
-        _check_soc(self.powertrain, soc, "initial_soc")
+        check_soc(self.powertrain, soc, "initial_soc")
         self._cycle = index
         self._t = 0
         self._soc = soc
@@ -265,7 +259,7 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
-        return self.step_torque(engine_torque_from_action(a, self.config))
+        return self.step_torque(engine_torque_from_action(a, self.config, self._action_max_torque_nm))
 
     def step_torque(
         self, engine_torque_nm: float
@@ -301,32 +295,12 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
         return self._observation(), row[kn.O_REWARD], terminated, False, info
 
 
-def _check_config(cfg: EnvConfig) -> None:
-    if cfg.soc_penalty_weight < 0:
-        raise ValueError(f"soc_penalty_weight must be >= 0, got {cfg.soc_penalty_weight}")
-    if not 0.0 <= cfg.soc_ref <= 1.0:
-        raise ValueError(f"soc_ref must be in [0, 1], got {cfg.soc_ref}")
-    if not 0.0 <= cfg.engine_on_min_torque_nm < ENGINE_TORQUE_MAX_NM:
-        raise ValueError(
-            f"engine_on_min_torque_nm must be in [0, {ENGINE_TORQUE_MAX_NM}), "
-            f"got {cfg.engine_on_min_torque_nm}"
-        )
-
-
-def _check_soc(pt: Powertrain, soc: float, name: str) -> None:
-    b = pt.params.battery
-    if not b.soc_min <= soc <= b.soc_max:
-        raise ValueError(
-            f"{name} = {soc} lies outside the {pt.name!r} preset's SOC bounds [{b.soc_min}, {b.soc_max}]"
-        )
-
-
 __all__ = [
     "ACCEL_MAX_M_PER_S2",
     "DEFAULT_CYCLE_ID",
-    "ENGINE_TORQUE_MAX_NM",
     "INFO_KEYS",
     "SPEED_MAX_M_PER_S",
     "HybridEnergyEnv",
+    "action_max_torque_nm",
     "step_info",
 ]
