@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple, TypeVar, cast
 
 import numba
@@ -933,7 +933,7 @@ def advance_array(
         out_code[k] = code
 
 
-def pack_demand(fields: dict[str, Any], n: int) -> FloatArray:
+def pack_demand(fields: Mapping[str, npt.ArrayLike], n: int) -> FloatArray:
     """A demand matrix (``n`` rows, columns DEMAND_ROWS) from fields that broadcast to ``(n,)``."""
     mat = np.empty((n, len(DEMAND_ROWS)))
     for col, name in enumerate(DEMAND_ROWS):

@@ -83,7 +83,7 @@ try:  # numpy's compiled interp: np.interp for real fp minus its Python-level ch
     from numpy._core.multiarray import interp as _compiled_interp
 except ImportError:  # pragma: no cover - other numpy layouts
     _compiled_interp = np.interp
-_interp = cast(Callable[[Any, Any, Any], FloatArray], _compiled_interp)
+_interp = cast(Callable[[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike], FloatArray], _compiled_interp)
 
 BoolArray = npt.NDArray[np.bool_]
 _S = TypeVar("_S", bound=np.generic)
