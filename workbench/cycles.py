@@ -4,6 +4,10 @@ A cycle is a 1 Hz speed trace. Acceleration follows one rule everywhere (:func:`
 the forward difference ``a[k] = v[k+1] - v[k]`` over the 1 s step, and 0 at the last sample, so that
 ``v[k] + a[k]`` is the next speed and the kinetic-energy change of step ``k`` is exact when the model
 uses the step's mean speed.
+
+The fixed state bounds of eq. (8) live here too, in one place: the ingest counts and clips cycles to
+them (:mod:`workbench.data.cleaning`) and the env normalises its observation by them
+(:mod:`workbench.envs._kernel`).
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ import numpy.typing as npt
 FloatArray = npt.NDArray[np.float64]
 
 DT_S = 1.0  # the paper's 1 s time step
+SPEED_MAX_M_PER_S = 45.0  # eq. (8): v in [0, 45] m/s
+ACCEL_MAX_M_PER_S2 = 5.0  # eq. (8): a in [-5, 5] m/s2
 
 
 def accel_from_speed(speed_m_per_s: npt.ArrayLike) -> FloatArray:

@@ -16,15 +16,16 @@ import numpy as np
 import numpy.typing as npt
 
 from workbench.config import EnvConfig
+from workbench.cycles import ACCEL_MAX_M_PER_S2 as ACCEL_MAX_M_PER_S2
+from workbench.cycles import SPEED_MAX_M_PER_S as SPEED_MAX_M_PER_S
 from workbench.cycles import Cycle
 from workbench.powertrain import Powertrain, cycle_demand, feasible_cache
 from workbench.powertrain import kernel as kn
 from workbench.powertrain.maps import FloatArray
 from workbench.powertrain.model import pack_feasible
 
-# Fixed observation bounds of eq. (8).
-SPEED_MAX_M_PER_S = 45.0
-ACCEL_MAX_M_PER_S2 = 5.0
+# Fixed observation bounds of eq. (8): speed and acceleration are the ones of workbench.cycles (imported
+# above, re-exported), which the ingest clips cycles to.
 ENGINE_TORQUE_MAX_NM = 115.0  # eq. (8): T_ICE in [0, 115] Nm
 
 
