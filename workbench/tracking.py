@@ -13,18 +13,16 @@ and the seed (see :func:`provenance`).
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import platform
-import subprocess
 import sys
 from collections.abc import Mapping
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-from workbench.paths import project_root
+from workbench.paths import git_sha, project_root
 
 TRACKED_PACKAGES = (
     "workbench",
@@ -37,26 +35,6 @@ TRACKED_PACKAGES = (
     "polars",
     "plotly",
 )
-
-
-@functools.cache
-def git_sha() -> str:
-    """The checkout's HEAD sha, with ``-dirty`` when tracked files have uncommitted changes."""
-    root = project_root()
-    try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return f"{sha}-dirty" if dirty else sha
 
 
 def package_versions() -> dict[str, str]:
@@ -79,7 +57,7 @@ def provenance(
 ) -> dict[str, Any]:
     """The provenance record of one run: config, split, data hash, git sha, versions, seed, command."""
     record: dict[str, Any] = {
-        "git_sha": git_sha(),
+        "git_sha": git_sha() or "unknown",
         "versions": package_versions(),
         "command": " ".join(sys.argv),
         "platform": platform.platform(),
