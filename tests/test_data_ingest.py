@@ -11,18 +11,11 @@ import polars as pl
 import pytest
 
 from workbench.cycles import accel_from_speed
+from workbench.data.cleaning import QUALITY_COLUMNS, QualityLog, clean_trip
 from workbench.data.errors import DataError
-from workbench.data.ingest import (
-    CATALOG_COLUMNS,
-    MPH_TO_M_PER_S,
-    QUALITY_COLUMNS,
-    Ingested,
-    QualityLog,
-    clean_trip,
-    ingest_path,
-    ingest_tsdc,
-    write_dataset,
-)
+from workbench.data.ingest import Ingested, ingest_path, ingest_tsdc, write_dataset
+from workbench.data.readers import MPH_TO_M_PER_S
+from workbench.data.writer import CATALOG_COLUMNS
 
 DAY = "2007-01-01"
 DAY_HEADER = "timestamp,cycle_sec,timestep,speed_mph,accel_meters_ps"

@@ -20,8 +20,9 @@ from workbench.data import (
     load_pool,
     make_split,
 )
+from workbench.data.cleaning import CleanCycle
 from workbench.data.figures import pool_profiles_figure
-from workbench.data.ingest import CleanCycle, Ingested, write_dataset
+from workbench.data.ingest import Ingested, write_dataset
 from workbench.data.pool import (
     build_manifest,
     check_pool,

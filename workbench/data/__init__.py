@@ -13,7 +13,8 @@ Public API (imported by the env, the baselines and the agents)::
 * :func:`dataset_hash` is the content hash of a store, to log with every run.
 
 The data come from ``workbench data fetch`` (NREL fastsim wheel: the TSDC CMAP subset and certification
-cycles) and ``workbench data ingest`` (cleaning rules in :mod:`workbench.data.ingest`).
+cycles) and ``workbench data ingest`` (readers, cleaning rules and writer in
+:mod:`workbench.data.readers`, :mod:`workbench.data.cleaning` and :mod:`workbench.data.writer`).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Read side of the processed datasets: cycles, catalogs, quality reports and the content hash.
 
-A dataset is a folder ``data/processed/<name>/`` written by :mod:`workbench.data.ingest`. Loaded stores
+A dataset is a folder ``data/processed/<name>/`` written by :mod:`workbench.data.writer`. Loaded stores
 are cached per (path, modification time), so repeated :func:`load_cycle` calls are dictionary look-ups and
 a re-ingest is picked up without restarting.
 """
@@ -21,7 +21,7 @@ import polars as pl
 from workbench.cycles import Cycle
 from workbench.data.cert import CERT_DATASET, CERT_IDS
 from workbench.data.errors import DataError
-from workbench.data.ingest import (
+from workbench.data.writer import (
     CATALOG_FILE,
     PROVENANCE_FILE,
     QUALITY_FILE,
@@ -130,7 +130,7 @@ def dataset_hash(name: str = "cmap") -> str:
 
 
 def load_catalog(dataset: str = "cmap") -> pl.DataFrame:
-    """The catalog: one row per cycle (see :data:`workbench.data.ingest.CATALOG_COLUMNS`)."""
+    """The catalog: one row per cycle (see :data:`workbench.data.writer.CATALOG_COLUMNS`)."""
     return pl.read_parquet(_file(dataset, CATALOG_FILE))
 
 
