@@ -8,11 +8,18 @@ from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
 
+import gymnasium as gym
+
 try:
     __version__ = version("workbench")
 except PackageNotFoundError:  # pragma: no cover - running from a source tree without install
     __version__ = "0.0.0"
 
-# Registers the Gymnasium env id ``workbench/HEV-v0`` (see workbench.envs), so that
-# ``gymnasium.make("workbench/HEV-v0")`` works after ``import workbench``.
-import workbench.envs  # noqa: F401
+
+# The Gymnasium env id of :class:`workbench.envs.hev.HybridEnergyEnv`. It is registered here by its
+# import path, so ``gymnasium.make(ENV_ID)`` works after ``import workbench`` while the env and its
+# compiled powertrain (numba) load only when an env is made: the dataset layer and the CLI stay light.
+ENV_ID = "workbench/HEV-v0"
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="workbench.envs.hev:HybridEnergyEnv")
