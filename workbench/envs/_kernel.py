@@ -24,21 +24,14 @@ from workbench.powertrain import kernel as kn
 from workbench.powertrain.maps import FloatArray
 from workbench.powertrain.model import pack_feasible
 
-<<<<<<< HEAD
-# Fixed observation bounds of eq. (8).
-SPEED_MAX_M_PER_S = 45.0
-ACCEL_MAX_M_PER_S2 = 5.0
+# Fixed observation bounds of eq. (8): speed and acceleration are the ones of workbench.cycles (imported
+# above, re-exported), which the ingest clips cycles to.
 
 
 def action_max_torque_nm(config: EnvConfig | None = None) -> float:
     """The top of the action's torque range in Nm, eq. (8): ``engine.action_max_torque_nm`` of the
     config's preset (115 Nm for both presets); ``None`` is the default :class:`EnvConfig`."""
     return preset((config if config is not None else EnvConfig()).preset).engine.action_max_torque_nm
-=======
-# Fixed observation bounds of eq. (8): speed and acceleration are the ones of workbench.cycles (imported
-# above, re-exported), which the ingest clips cycles to.
-ENGINE_TORQUE_MAX_NM = 115.0  # eq. (8): T_ICE in [0, 115] Nm
->>>>>>> data
 
 
 def action_to_engine_torque_nm(action: npt.ArrayLike, config: EnvConfig | None = None) -> FloatArray:
