@@ -10,6 +10,8 @@ Objectives
     no terminal cost, so ``-cost`` is directly comparable with a PPO episode's total reward.
     ``fuel``: fuel only, charge-sustaining: the terminal cost is 0 for ``soc_N >= soc_0`` and infinite
     below (with surplus charge never free, the optimum ends within about a grid step of ``soc_0``).
+    ``min_final_soc`` replaces ``soc_0`` in that bound (``soc_N >= min_final_soc``, for either
+    objective): the minimum fuel at a given final SOC, :mod:`workbench.baselines.yardstick`.
 
 Fast path. With V_oc and r0 constant (eq. (5)), ``delta_soc`` of a torque does not depend on the SOC at
 nominal states (see :mod:`workbench.baselines._actions`), so on the uniform grid ``soc_i + delta_soc``
@@ -37,6 +39,7 @@ import math
 import os
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
@@ -69,6 +72,7 @@ INFEASIBLE_COST = 1e20  # costs above this are infeasible
 # most 0.17 %. The tolerances below state these with margin.
 REPLAY_TOLERANCE_PCT = 0.5  # DP's own cost vs the env replay of its policy
 GRID_TOLERANCE_PCT = 0.5  # how far a policy through the env may beat the DP (the grid's error)
+CHARGE_VALUE_SPAN_NODES = 5  # half-width of the difference in DpSolution.initial_charge_value_g_per_soc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,6 +130,27 @@ class DpSolution:
 
         return act
 
+    def initial_charge_value_g_per_soc(self, span_nodes: int = CHARGE_VALUE_SPAN_NODES) -> float:
+        """``-dV_0/dsoc`` at the initial SOC: the cost one more unit of initial charge saves (g per SOC).
+
+        A central difference of the interpolated cost-to-go over ``span_nodes`` grid steps either side
+        (one-sided where a side leaves the grid or is infeasible); the slope of the piecewise linear
+        ``V_0`` is the same over 1, 5 or 10 steps within 0.1 g on UDDS and HWFET, and the span keeps
+        float32 rounding of ``V_0`` (about 1e-4 g) out of it. NaN if neither side is feasible.
+        """
+        nodes = self.soc_nodes
+        v0 = self.cost_to_go[0].astype(np.float64)
+        d = span_nodes * self.grid.soc_step
+        s0 = self.env.initial_soc
+        lo, hi = max(s0 - d, float(nodes[0])), min(s0 + d, float(nodes[-1]))
+        socs = [lo, s0, hi]
+        values = [float(v) for v in np.interp(socs, nodes, v0)]
+        feasible = [(s, v) for s, v in zip(socs, values, strict=True) if v < INFEASIBLE_COST]
+        if len(feasible) < 2 or feasible[-1][0] == feasible[0][0]:
+            return math.nan
+        (s_a, v_a), (s_b, v_b) = feasible[0], feasible[-1]
+        return -(v_b - v_a) / (s_b - s_a)
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class DpResult:
@@ -177,8 +202,13 @@ def solve(
     objective: Objective = "reward",
     pt: Powertrain | None = None,
     force_general: bool = False,
+    min_final_soc: float | None = None,
 ) -> DpSolution:
-    """Backward DP over ``cycle`` (see the module docstring); ``force_general`` skips the fast path."""
+    """Backward DP over ``cycle`` (see the module docstring); ``force_general`` skips the fast path.
+
+    ``min_final_soc``: the terminal bound ``soc_N >= min_final_soc`` (default: ``soc_0`` for ``fuel``,
+    none for ``reward``); nodes below it are infeasible, so a bound between nodes acts as the next node up.
+    """
     env = env or EnvConfig()
     grid = grid or DpGrid()
     objective = _check_objective(objective)
@@ -192,8 +222,14 @@ def solve(
             f"initial_soc {env.initial_soc} is outside the preset's bounds [{b.soc_min}, {b.soc_max}]"
         )
     terminal = np.zeros(nodes.size, dtype=np.float32)
-    if objective == "fuel":  # charge-sustaining: soc_N >= soc_0
-        terminal[nodes < env.initial_soc - 1e-9] = BIG
+    if min_final_soc is None and objective == "fuel":  # charge-sustaining: soc_N >= soc_0
+        min_final_soc = env.initial_soc
+    if min_final_soc is not None:
+        if not b.soc_min <= min_final_soc <= b.soc_max:
+            raise ValueError(
+                f"min_final_soc {min_final_soc} is outside the preset's bounds [{b.soc_min}, {b.soc_max}]"
+            )
+        terminal[nodes < min_final_soc - 1e-9] = BIG
     probe = table.soc_nominal_lo + 0.25 * (table.soc_nominal_hi - table.soc_nominal_lo)
     fast = not force_general and soc_independent(table, probe)
     if fast:
@@ -421,11 +457,12 @@ def run_dp(
     grid: DpGrid | None = None,
     objective: Objective = "reward",
     pt: Powertrain | None = None,
+    min_final_soc: float | None = None,
 ) -> DpResult:
-    """Solve the DP and replay its policy closed-loop through the env (the reported trajectory)."""
+    """Solve the DP (``min_final_soc`` as in :func:`solve`), replay its policy closed-loop in the env."""
     env = env or EnvConfig()
     pt = pt or load_powertrain(env.preset)
-    sol = solve(cycle, env, grid, objective, pt)
+    sol = solve(cycle, env, grid, objective, pt, min_final_soc=min_final_soc)
     trajectory = run_controller(cycle, sol.controller(), env, pt)
     b = pt.params.battery
     metrics = summarize(trajectory, b.capacity_ah, b.open_circuit_voltage_v)
@@ -478,9 +515,11 @@ def _dp_env(env: EnvConfig) -> dict[str, object]:
     return {k: v for k, v in dataclasses.asdict(env).items() if k not in _POLICY_ONLY_ENV_FIELDS}
 
 
-def cache_key(cycle: Cycle, env: EnvConfig, grid: DpGrid, objective: Objective) -> str:
-    """Key of a DP result: cycle content, preset and env config, grid, objective, code version."""
-    payload = {
+def cache_key(
+    cycle: Cycle, env: EnvConfig, grid: DpGrid, objective: Objective, min_final_soc: float | None = None
+) -> str:
+    """Key of a DP result: cycle content, preset and env config, grid, objective, terminal bound, code."""
+    payload: dict[str, object] = {
         "cycle": cycle.content_hash(),
         "cycle_id": cycle.cycle_id,
         "env": _dp_env(env),
@@ -488,6 +527,8 @@ def cache_key(cycle: Cycle, env: EnvConfig, grid: DpGrid, objective: Objective) 
         "objective": objective,
         "code": code_version(),
     }
+    if min_final_soc is not None:  # absent for the default bound: the keys of earlier entries stand
+        payload["min_final_soc"] = round(min_final_soc, 10)
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:24]
 
 
@@ -501,40 +542,84 @@ def _resolve(cycle_or_id: Cycle | str, cfg: WorkbenchConfig | EnvConfig) -> tupl
     return load_cycle(cycle_or_id, dataset), env
 
 
-def _cached(
-    cycle_or_id: Cycle | str, cfg: WorkbenchConfig | EnvConfig, objective: str, grid: DpGrid | None
-) -> tuple[dict[str, float], Path]:
+@dataclasses.dataclass(frozen=True)
+class DpRecord:
+    """One cached DP result: the replay's metrics and trajectory file, the DP's numbers.
+
+    ``metrics``: :class:`~workbench.metrics.EmsMetrics` of the env replay (as a dict); ``dp_cost`` and
+    ``replayed_cost`` as in :class:`DpResult`; ``initial_charge_value_g_per_soc``:
+    :meth:`DpSolution.initial_charge_value_g_per_soc`; ``min_final_soc``: the terminal bound solved
+    with (``None``: the objective's default).
+    """
+
+    metrics: dict[str, float]
+    dp_cost: float
+    replayed_cost: float
+    initial_charge_value_g_per_soc: float
+    min_final_soc: float | None
+    trajectory_path: Path
+
+
+def _write_atomic(path: Path, write: Callable[[Path], object]) -> None:
+    """``write`` to a temporary file of this process, then rename it onto ``path``.
+
+    Processes that miss the cache together each solve and write their own temporary file; the atomic
+    renames leave one complete entry (the results are identical).
+    """
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
+    write(tmp)
+    tmp.replace(path)
+
+
+def dp_record(
+    cycle_or_id: Cycle | str,
+    cfg: WorkbenchConfig | EnvConfig,
+    objective: str = "reward",
+    grid: DpGrid | None = None,
+    min_final_soc: float | None = None,
+) -> DpRecord:
+    """The DP result of ``objective`` (terminal bound ``min_final_soc``, see :func:`solve`), cached on disk.
+
+    Cached under ``data/cache/dp/`` keyed by :func:`cache_key` (the cycle's content hash, the env config
+    with its preset, the grid, the objective, the bound and :func:`code_version`); the first call solves
+    and replays (about 1-3 s per cycle), later ones read a file. ``cfg`` may be a whole
+    :class:`WorkbenchConfig` (its ``data.dataset`` resolves cycle ids) or just the :class:`EnvConfig` a
+    model was trained with.
+    """
     objective = _check_objective(objective)
     grid = grid or DpGrid()
     cycle, env = _resolve(cycle_or_id, cfg)
-    key = cache_key(cycle, env, grid, objective)
+    if objective == "fuel" and min_final_soc is not None and abs(min_final_soc - env.initial_soc) < 1e-12:
+        min_final_soc = None  # the default bound: one entry for the charge-sustaining DP
+    key = cache_key(cycle, env, grid, objective, min_final_soc)
     folder = cache_dir()
     meta_path, traj_path = folder / f"{key}.json", folder / f"{key}.parquet"
     if meta_path.is_file() and traj_path.is_file():
         record = json.loads(meta_path.read_text())
-        return {k: float(v) for k, v in record["metrics"].items()}, traj_path
-    result = run_dp(cycle, env, grid, objective)
-    folder.mkdir(parents=True, exist_ok=True)
-    metrics = {k: float(v) for k, v in result.metrics.to_dict().items()}
-    # Processes that miss the cache together each solve and write their own temporary file; the
-    # atomic renames leave one complete entry (the results are identical).
-    unique = f"{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp"
-    tmp = traj_path.with_name(f"{traj_path.name}.{unique}")
-    result.trajectory.write_parquet(tmp)
-    tmp.replace(traj_path)
-    record = {
-        "cycle_id": cycle.cycle_id,
-        "objective": objective,
-        "grid": dataclasses.asdict(grid),
-        "env": _dp_env(env),
-        "dp_cost": result.dp_cost,
-        "replayed_cost": result.replayed_cost,
-        "metrics": metrics,
-    }
-    tmp_meta = meta_path.with_name(f"{meta_path.name}.{unique}")
-    tmp_meta.write_text(json.dumps(record, indent=2))
-    tmp_meta.replace(meta_path)
-    return metrics, traj_path
+    else:
+        result = run_dp(cycle, env, grid, objective, min_final_soc=min_final_soc)
+        folder.mkdir(parents=True, exist_ok=True)
+        record = {
+            "cycle_id": cycle.cycle_id,
+            "objective": objective,
+            "min_final_soc": min_final_soc,
+            "grid": dataclasses.asdict(grid),
+            "env": _dp_env(env),
+            "dp_cost": result.dp_cost,
+            "replayed_cost": result.replayed_cost,
+            "initial_charge_value_g_per_soc": result.solution.initial_charge_value_g_per_soc(),
+            "metrics": {k: float(v) for k, v in result.metrics.to_dict().items()},
+        }
+        _write_atomic(traj_path, result.trajectory.write_parquet)
+        _write_atomic(meta_path, lambda p: p.write_text(json.dumps(record, indent=2)))
+    return DpRecord(
+        metrics={k: float(v) for k, v in record["metrics"].items()},
+        dp_cost=float(record["dp_cost"]),
+        replayed_cost=float(record["replayed_cost"]),
+        initial_charge_value_g_per_soc=float(record["initial_charge_value_g_per_soc"]),
+        min_final_soc=record["min_final_soc"],
+        trajectory_path=traj_path,
+    )
 
 
 def dp_reference(
@@ -545,12 +630,9 @@ def dp_reference(
 ) -> dict[str, float]:
     """The DP optimum's :class:`~workbench.metrics.EmsMetrics` (as a dict) on a cycle, cached on disk.
 
-    Cached under ``data/cache/dp/`` keyed by the cycle's content hash, the env config (preset
-    included), the grid, the objective and :func:`code_version`; the first call solves and replays
-    (about 1-3 s per cycle), later ones read a file. ``cfg`` may be a whole :class:`WorkbenchConfig` (its
-    ``data.dataset`` resolves cycle ids) or just the :class:`EnvConfig` a model was trained with.
+    The metrics of :func:`dp_record` with the objective's default terminal bound.
     """
-    return _cached(cycle_or_id, cfg, objective, grid)[0]
+    return dp_record(cycle_or_id, cfg, objective, grid).metrics
 
 
 def dp_trajectory(
@@ -560,4 +642,4 @@ def dp_trajectory(
     grid: DpGrid | None = None,
 ) -> pl.DataFrame:
     """The DP optimum's per-second env trajectory on a cycle (cached like :func:`dp_reference`)."""
-    return pl.read_parquet(_cached(cycle_or_id, cfg, objective, grid)[1])
+    return pl.read_parquet(dp_record(cycle_or_id, cfg, objective, grid).trajectory_path)
