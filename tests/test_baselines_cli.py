@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from workbench.baselines import dp as dp_module
+from workbench.baselines.yardstick import yardstick
 from workbench.cli import app
 from workbench.config import load_config
 
@@ -32,7 +33,11 @@ def test_dp_json_reports_the_shared_metrics() -> None:
     m = payload["metrics"]
     for key in ("total_reward", "fuel_g", "fuel_l_per_100km", "soc_corrected_fuel_l_per_100km", "final_soc"):
         assert isinstance(m[key], float)
-    assert m["gap_to_dp_pct"] == 0.0 and m["reward_gap_to_dp_pct"] == 0.0
+    assert m["reward_gap_to_dp_pct"] == 0.0  # the eq. (7) DP is its own reward reference
+    # Its fuel gap is to the yardstick at its own final SOC (on this coarse grid not within the default
+    # grid's tolerance: tests/test_baselines_yardstick.py checks that at SOC step 0.001).
+    assert m["yardstick_final_soc"] <= m["final_soc"] < m["yardstick_final_soc"] + 0.005
+    assert m["gap_to_dp_pct"] == pytest.approx((m["fuel_g"] / m["yardstick_fuel_g"] - 1.0) * 100)
     assert payload["details"]["replayed_cost"] == pytest.approx(-m["total_reward"])
     assert payload["grid"] == {"soc_step": 0.005, "torque_step_nm": 5.0}
 
@@ -48,14 +53,19 @@ def test_aecms_writes_its_trajectory_and_its_gap_to_dp(tmp_path: Path) -> None:
     traj = pl.read_parquet(out)
     assert traj.height == 601 and {"soc", "engine_torque_nm", "reward", "fuel_g"} <= set(traj.columns)
     assert payload["metrics"]["fuel_g"] == pytest.approx(float(traj["fuel_g"].sum()))
-    # The gap refers to the DP of the same objective and grid, solved once and cached.
-    assert len(list((tmp_path / "dp-cache").glob("*.json"))) == 1
-    ref = dp_module.dp_reference("us06", load_config(), "fuel", dp_module.DpGrid(0.005, 5.0))
-    expected = (payload["metrics"]["soc_corrected_fuel_g"] / ref["soc_corrected_fuel_g"] - 1.0) * 100
-    assert payload["metrics"]["gap_to_dp_pct"] == pytest.approx(expected)
-    expected_raw = (payload["metrics"]["fuel_g"] / ref["fuel_g"] - 1.0) * 100
-    assert payload["metrics"]["fuel_gap_to_dp_pct"] == pytest.approx(expected_raw)
-    assert ref["final_soc"] >= 0.65 - 1e-9  # the fuel DP is charge-sustaining
+    # The fuel gap refers to the yardstick at A-ECMS's own final SOC on the same grid, the reward gap to
+    # the eq. (7) DP: two DP entries, solved once and cached.
+    assert len(list((tmp_path / "dp-cache").glob("*.json"))) == 2
+    m, grid = payload["metrics"], dp_module.DpGrid(0.005, 5.0)
+    ys = yardstick("us06", load_config(), 0.65, m["final_soc"], grid)
+    assert ys.final_soc_bin <= m["final_soc"] < ys.final_soc_bin + grid.soc_step
+    assert m["yardstick_fuel_g"] == ys.fuel_g
+    assert m["gap_to_dp_pct"] == pytest.approx((m["fuel_g"] / ys.fuel_g - 1.0) * 100)
+    assert m["soc_corrected_fuel_g"] == pytest.approx(
+        m["fuel_g"] + ys.charge_value_g_per_soc * (0.65 - m["final_soc"])
+    )
+    eq7 = dp_module.dp_reference("us06", load_config(), "reward", grid)
+    assert m["dp_total_reward"] == eq7["total_reward"]
 
 
 @pytest.mark.parametrize(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import subprocess
 import sys
 import textwrap
@@ -34,23 +35,44 @@ pytestmark = pytest.mark.realdata
 SHORT_SPEED_M_PER_S = np.array([0.0, 5.0, 11.0, 16.0, 17.0, 12.0, 6.0, 1.0])
 
 
-def _exhaustive(cycle: Cycle, env: EnvConfig, torques: np.ndarray, objective: str) -> float:
-    """Minimum cost over every request sequence, each evaluated with the model (the oracle)."""
-    pt = load_powertrain(env.preset)
-    from workbench.powertrain import cycle_demand
+_ENUMERATED: dict[tuple[str, EnvConfig, tuple[float, ...]], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    demand = cycle_demand(pt, cycle.speed_m_per_s, cycle.accel_m_per_s2)
-    n = cycle.duration_s
-    seqs = np.array(list(itertools.product(range(torques.size), repeat=n)))
-    soc = np.full(seqs.shape[0], env.initial_soc)
-    cost = np.zeros(seqs.shape[0])
-    for k in range(n):
-        r = step(pt, demand.take(np.full(seqs.shape[0], k)), soc, torques[seqs[:, k]])
-        terms = reward_terms(r.fuel_rate_g_per_s, r.soc_next, env.soc_ref, env.soc_penalty_weight)
-        cost += -terms.reward if objective == "reward" else r.fuel_rate_g_per_s
-        soc = r.soc_next
-    if objective == "fuel":
-        cost = np.where(soc >= env.initial_soc - 1e-12, cost, np.inf)
+
+def _enumerate(
+    cycle: Cycle, env: EnvConfig, torques: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(fuel, eq. (7) cost, final SOC) of every request sequence, each evaluated with the model."""
+    key = (cycle.content_hash(), env, tuple(torques.tolist()))
+    if key not in _ENUMERATED:
+        pt = load_powertrain(env.preset)
+        from workbench.powertrain import cycle_demand
+
+        demand = cycle_demand(pt, cycle.speed_m_per_s, cycle.accel_m_per_s2)
+        n = cycle.duration_s
+        seqs = np.array(list(itertools.product(range(torques.size), repeat=n)))
+        soc = np.full(seqs.shape[0], env.initial_soc)
+        fuel = np.zeros(seqs.shape[0])
+        reward_cost = np.zeros(seqs.shape[0])
+        for k in range(n):
+            r = step(pt, demand.take(np.full(seqs.shape[0], k)), soc, torques[seqs[:, k]])
+            terms = reward_terms(r.fuel_rate_g_per_s, r.soc_next, env.soc_ref, env.soc_penalty_weight)
+            reward_cost += -terms.reward
+            fuel += r.fuel_rate_g_per_s
+            soc = r.soc_next
+        _ENUMERATED[key] = (fuel, reward_cost, soc)
+    return _ENUMERATED[key]
+
+
+def _exhaustive(
+    cycle: Cycle, env: EnvConfig, torques: np.ndarray, objective: str, min_final_soc: float | None = None
+) -> float:
+    """Minimum cost over every request sequence (the oracle); ``min_final_soc`` as in ``solve``."""
+    fuel, reward_cost, soc = _enumerate(cycle, env, torques)
+    cost = reward_cost if objective == "reward" else fuel
+    if objective == "fuel" and min_final_soc is None:
+        min_final_soc = env.initial_soc
+    if min_final_soc is not None:
+        cost = np.where(soc >= min_final_soc - 1e-12, cost, np.inf)
     return float(cost.min())
 
 
@@ -69,6 +91,25 @@ def test_dp_equals_exhaustive_search_on_a_short_cycle(objective: str) -> None:
     # ... and it finds the optimum; the DP's own (interpolated) cost agrees to the SOC-grid error.
     assert result.replayed_cost == pytest.approx(best, rel=1e-9, abs=1e-9)
     assert result.dp_cost == pytest.approx(best, rel=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("objective", "min_final_soc"), [("fuel", 0.643), ("fuel", 0.64285), ("reward", 0.645)]
+)
+def test_a_terminal_bound_equals_exhaustive_search_on_a_short_cycle(
+    objective: str, min_final_soc: float
+) -> None:
+    """``min_final_soc`` on a node, between nodes (acts as the node above) and with the eq. (7) cost."""
+    cycle = Cycle.from_speed("short", SHORT_SPEED_M_PER_S)
+    env = EnvConfig(initial_soc=0.64)
+    grid = DpGrid(soc_step=0.0001, torque_step_nm=40.0)
+    torques = torque_grid_nm(load_powertrain(env.preset), grid.torque_step_nm)
+    node_above = math.ceil(round(min_final_soc / grid.soc_step, 6)) * grid.soc_step
+    best = _exhaustive(cycle, env, torques, objective, node_above)
+    assert best > _exhaustive(cycle, env, torques, objective)  # the bound binds
+    result = run_dp(cycle, env, grid, objective, min_final_soc=min_final_soc)
+    assert result.metrics.final_soc >= node_above - 1e-9
+    assert result.replayed_cost == pytest.approx(best, rel=1e-9, abs=1e-9)
 
 
 @pytest.mark.parametrize("soc_ref", [0.65, 0.6513])  # on a node (exact correction) and off the grid
@@ -135,21 +176,26 @@ def test_grid_convergence_halving_the_soc_step(udds: Cycle) -> None:
     assert abs(coarse.cost / fine.cost - 1.0) * 100 < GRID_TOLERANCE_PCT
 
 
-def test_fuel_dp_equals_tuned_ecms_as_pontryagin_predicts(udds: Cycle) -> None:
+def test_fuel_dp_equals_tuned_ecms_as_pontryagin_predicts(
+    udds: Cycle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """With SOC-independent dynamics (eq. (5) with constant V_oc, r0) and fuel-only cost, the costate is
-    constant, so ECMS with the right constant factor is optimal: DP and tuned ECMS must agree to the grid."""
+    constant, so ECMS with the right constant factor is optimal: DP and tuned ECMS must agree to the grid,
+    each at its own final SOC (the yardstick), and the factor prices charge as the DP's cost-to-go does."""
     from workbench.baselines._actions import run_controller
-    from workbench.baselines.ecms import ecms_controller, tune_ecms
-    from workbench.metrics import summarize
+    from workbench.baselines.ecms import battery_fuel_equivalent_g_per_soc, ecms_controller, tune_ecms
+    from workbench.baselines.yardstick import evaluation_metrics
 
+    monkeypatch.setattr(dp_module, "cache_dir", lambda: tmp_path)
     env = EnvConfig()
     pt = load_powertrain(env.preset)
-    dp = run_dp(udds, env, DpGrid(), "fuel", pt)
     table = build_action_table(pt, udds, DpGrid().torque_step_nm)
     tuning = tune_ecms(table, "fuel", env)
-    ecms = summarize(run_controller(udds, ecms_controller(table, tuning.factor, "fuel", env), env, pt))
-    gap_pct = (ecms.soc_corrected_fuel_g / dp.metrics.soc_corrected_fuel_g - 1.0) * 100
-    assert abs(gap_pct) < GRID_TOLERANCE_PCT
+    ecms = run_controller(udds, ecms_controller(table, tuning.factor, "fuel", env), env, pt)
+    metrics = evaluation_metrics(ecms, udds, env)
+    assert abs(metrics["gap_to_dp_pct"]) < GRID_TOLERANCE_PCT
+    ecms_value_g_per_soc = tuning.factor * battery_fuel_equivalent_g_per_soc(table)
+    assert ecms_value_g_per_soc == pytest.approx(metrics["charge_value_g_per_soc"], rel=0.02)
 
 
 def test_dp_reference_is_cached_by_content(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -158,7 +204,7 @@ def test_dp_reference_is_cached_by_content(tmp_path: Path, monkeypatch: pytest.M
     env = EnvConfig()
     grid = DpGrid(soc_step=0.002, torque_step_nm=5.0)
     first = dp_reference(cycle, env, "reward", grid)
-    assert {"total_reward", "fuel_g", "soc_corrected_fuel_g", "final_soc"} <= set(first)
+    assert {"total_reward", "fuel_g", "battery_energy_change_kwh", "final_soc"} <= set(first)
     assert len(list(tmp_path.glob("*.json"))) == 1
 
     def no_solve(*args: object, **kwargs: object) -> None:
@@ -174,8 +220,9 @@ def test_dp_reference_is_cached_by_content(tmp_path: Path, monkeypatch: pytest.M
         dp_module.cache_key(cycle, dataclasses.replace(env, soc_penalty_weight=10.0), grid, "reward"),
         dp_module.cache_key(cycle, env, DpGrid(soc_step=0.001, torque_step_nm=5.0), "reward"),
         dp_module.cache_key(cycle, env, grid, "fuel"),
+        dp_module.cache_key(cycle, env, grid, "fuel", min_final_soc=0.66),
     }
-    assert len(keys) == 5
+    assert len(keys) == 6
     # How a policy's action becomes torque is no part of the DP problem: the same entry.
     on_off = dataclasses.replace(env, action_map="on-off", engine_on_min_torque_nm=30.0)
     assert dp_module.cache_key(cycle, on_off, grid, "reward") in keys
@@ -232,3 +279,5 @@ def test_bad_arguments_are_named() -> None:
     cycle = Cycle.from_speed("short", SHORT_SPEED_M_PER_S)
     with pytest.raises(ValueError, match="objective 'cost'"):
         solve(cycle, objective="cost")
+    with pytest.raises(ValueError, match=r"min_final_soc 1\.2"):
+        solve(cycle, objective="fuel", min_final_soc=1.2)

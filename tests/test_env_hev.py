@@ -217,7 +217,9 @@ def test_rollout_with_torque_policy_and_metrics() -> None:
     assert (df["engine_torque_requested_nm"] == 0.0).all()
     assert df["fuel_g"].sum() == 0.0 or (df["binding_constraint"] != "none").any()
     from workbench.metrics import summarize
+    from workbench.powertrain import load_powertrain
 
-    m = summarize(df)
+    b = load_powertrain("paper").params.battery
+    m = summarize(df, b.capacity_ah, b.open_circuit_voltage_v)
     assert m.duration_s == CYCLES[2].duration_s
     assert m.final_soc == float(df["soc_next"][-1])

@@ -10,15 +10,13 @@ import pytest
 
 from workbench.metrics import (
     GASOLINE_DENSITY_G_PER_L,
-    GASOLINE_LHV_J_PER_G,
-    SOC_TO_FUEL_EFFICIENCY,
     dp_gaps,
-    fuel_equivalent_of_soc_change_g,
     gap_to_dp_pct,
     learning_efficiency,
     reward_gap_to_dp_pct,
     summarize,
 )
+from workbench.powertrain import load_powertrain
 from workbench.stats import greater, mean_ci95
 
 
@@ -35,33 +33,47 @@ def _trajectory(n: int, speed: float, fuel_g_per_s: float, soc0: float, soc1: fl
     )
 
 
+PAPER_BATTERY = (8.1, 150.0)  # Ah, V: paper section 2.1 and Table 1
+
+
 def test_summary_closed_form() -> None:
     # 1000 s at 10 m/s (999 trapezoids = 9.99 km), 0.5 g/s, charge-neutral.
-    m = summarize(_trajectory(1000, 10.0, 0.5, 0.6, 0.6))
+    m = summarize(_trajectory(1000, 10.0, 0.5, 0.6, 0.6), *PAPER_BATTERY)
     assert m.distance_km == pytest.approx(9.99)
     assert m.fuel_g == pytest.approx(500.0)
     assert m.total_reward == pytest.approx(-500.0)
     assert m.fuel_l_per_100km == pytest.approx(500.0 / GASOLINE_DENSITY_G_PER_L / 9.99 * 100)
-    assert m.soc_corrected_fuel_g == pytest.approx(m.fuel_g)
+    assert m.battery_energy_change_kwh == pytest.approx(0.0, abs=1e-12)
     assert (m.initial_soc, m.final_soc) == (pytest.approx(0.6), pytest.approx(0.6))
 
 
-def test_soc_correction_charges_the_used_energy() -> None:
-    m = summarize(_trajectory(100, 10.0, 0.5, 0.65, 0.55))
-    energy_j = 0.10 * 8.1 * 3600 * 150.0
-    expected = 50.0 + energy_j / (GASOLINE_LHV_J_PER_G * SOC_TO_FUEL_EFFICIENCY)
-    assert m.soc_corrected_fuel_g == pytest.approx(expected)
-    assert m.soc_corrected_fuel_g > m.fuel_g
-    assert fuel_equivalent_of_soc_change_g(+0.1) == pytest.approx(-fuel_equivalent_of_soc_change_g(-0.1))
+@pytest.mark.parametrize("preset", ["paper", "prius-nhw20"])
+def test_summary_reports_the_stored_energy_of_the_given_battery(preset: str) -> None:
+    b = load_powertrain(preset).params.battery
+    m = summarize(_trajectory(100, 10.0, 0.5, 0.65, 0.55), b.capacity_ah, b.open_circuit_voltage_v)
+    assert m.battery_energy_change_kwh == pytest.approx(
+        -0.10 * b.capacity_ah * b.open_circuit_voltage_v / 1000
+    )
+    if preset == "prius-nhw20":  # 6.5 Ah at 201.6 V: 7.9 % more energy per unit SOC than the paper's
+        assert (b.capacity_ah, b.open_circuit_voltage_v) == (6.5, 201.6)
+        paper = summarize(_trajectory(100, 10.0, 0.5, 0.65, 0.55), *PAPER_BATTERY)
+        assert m.battery_energy_change_kwh / paper.battery_energy_change_kwh == pytest.approx(
+            1.0785, rel=1e-3
+        )
+
+
+def test_summary_needs_a_battery() -> None:
+    with pytest.raises(ValueError, match=r"pt\.params\.battery"):
+        summarize(_trajectory(3, 1.0, 0.1, 0.6, 0.6), 0.0, 150.0)
 
 
 def test_summary_rejects_missing_columns() -> None:
     with pytest.raises(ValueError, match=r"lacks column\(s\) \['fuel_g'\]"):
-        summarize(_trajectory(3, 1.0, 0.1, 0.6, 0.6).drop("fuel_g"))
+        summarize(_trajectory(3, 1.0, 0.1, 0.6, 0.6).drop("fuel_g"), *PAPER_BATTERY)
 
 
 def test_standstill_has_nan_consumption() -> None:
-    assert math.isnan(summarize(_trajectory(10, 0.0, 0.1, 0.6, 0.6)).fuel_l_per_100km)
+    assert math.isnan(summarize(_trajectory(10, 0.0, 0.1, 0.6, 0.6), *PAPER_BATTERY).fuel_l_per_100km)
 
 
 def test_gap_to_dp() -> None:
@@ -70,14 +82,40 @@ def test_gap_to_dp() -> None:
     assert math.isnan(gap_to_dp_pct(1.0, 0.0))
 
 
-def test_dp_gaps_use_soc_corrected_fuel() -> None:
-    dp = {"fuel_g": 100.0, "soc_corrected_fuel_g": 100.0, "total_reward": -100.0}
-    drained = {"fuel_g": 50.0, "soc_corrected_fuel_g": 120.0, "total_reward": -400.0}
-    gaps = dp_gaps(drained, dp)
-    assert gaps["gap_to_dp_pct"] == pytest.approx(20.0)  # not -50 %: the drained battery is charged
-    assert gaps["fuel_gap_to_dp_pct"] == pytest.approx(-50.0)
-    assert gaps["reward_gap_to_dp_pct"] == pytest.approx(300.0)
-    assert gaps["dp_total_reward"] == -100.0
+def test_dp_gaps_compare_fuel_at_equal_final_soc() -> None:
+    # A rollout that drained 0.10 SOC: 50 g against a yardstick of 40 g at its own final SOC (bin 0.549).
+    drained = summarize(_trajectory(100, 10.0, 0.5, 0.65, 0.55), *PAPER_BATTERY).to_dict()
+    gaps = dp_gaps(
+        drained,
+        yardstick_fuel_g=40.0,
+        yardstick_final_soc=0.549,
+        charge_value_g_per_soc=250.0,
+        dp_total_reward=-100.0,
+    )
+    assert gaps["gap_to_dp_pct"] == pytest.approx(25.0)
+    assert gaps["reward_gap_to_dp_pct"] == pytest.approx(-50.0)  # the eq. (7) total reward -50 vs -100
+    # SOC-corrected at the model's own value of charge: 50 g + 250 g/SOC x 0.10.
+    assert gaps["soc_corrected_fuel_g"] == pytest.approx(75.0)
+    assert gaps["soc_corrected_fuel_l_per_100km"] == pytest.approx(
+        75.0 / GASOLINE_DENSITY_G_PER_L / 0.99 * 100
+    )
+    assert (gaps["yardstick_fuel_g"], gaps["charge_value_g_per_soc"], gaps["dp_total_reward"]) == (
+        40.0,
+        250.0,
+        -100.0,
+    )
+
+
+def test_dp_gaps_refuse_a_yardstick_above_the_final_soc() -> None:
+    drained = summarize(_trajectory(100, 10.0, 0.5, 0.65, 0.55), *PAPER_BATTERY).to_dict()
+    with pytest.raises(ValueError, match="round it down"):
+        dp_gaps(
+            drained,
+            yardstick_fuel_g=40.0,
+            yardstick_final_soc=0.551,
+            charge_value_g_per_soc=250.0,
+            dp_total_reward=-100.0,
+        )
 
 
 def test_learning_efficiency_on_a_known_curve() -> None:

@@ -1,15 +1,29 @@
 """EMS metrics shared by the baselines, the PPO agents and the studies.
 
-The same names are used everywhere (tables, ``--json``, MLflow): ``total_reward`` (eq. 7, summed over
-the cycle), ``fuel_g``, ``fuel_l_per_100km``, ``soc_corrected_fuel_l_per_100km``, ``final_soc`` and
-``gap_to_dp_pct`` (SOC-corrected fuel above the DP optimum, see :func:`dp_gaps`).
+The same names are used everywhere (tables, ``--json``, MLflow). From a trajectory alone
+(:func:`summarize`): ``total_reward`` (eq. (7) summed over the cycle), ``fuel_g``, ``fuel_l_per_100km``,
+``distance_km``, ``duration_s``, ``initial_soc``, ``final_soc`` and ``battery_energy_change_kwh`` (the
+stored energy ``(soc_N - soc_0) Q_cap V_oc`` of the preset's battery). Against the model's optimum on the
+same cycle (:func:`dp_gaps`, with the numbers of :mod:`workbench.baselines.yardstick`):
 
-SOC correction: a cycle that ends with less charge than it started with has borrowed energy from the
-battery, which the engine must later put back. The SOC change is converted to fuel with
-``delta_E = delta_SOC * Q_cap * V_oc`` (the battery's stored-energy change at the open-circuit voltage)
-and ``fuel = -delta_E / (LHV * eta)``, where ``eta`` = :data:`SOC_TO_FUEL_EFFICIENCY` is the efficiency
-of turning fuel into stored battery energy: engine near its best point (~0.36) times the
-generator-inverter-battery charging path (~0.85), i.e. 0.30. A charge gain is credited the same way.
+``gap_to_dp_pct``
+    Fuel above the yardstick, in % of it. The yardstick ``Y(soc_f)`` is the minimum fuel the same model
+    can reach on the same cycle from the same initial SOC while ending at ``soc_N >= soc_f``, where
+    ``soc_f`` is the rollout's own final SOC rounded down to the DP SOC grid (the DP with that terminal
+    bound, replayed through the env). Both sides end at (at least) the same charge, so raw fuel is
+    compared and no conversion of charge into fuel enters. It is >= 0 up to the DP grid's error: a
+    feasible rollout lies at most :data:`~workbench.baselines.dp.GRID_TOLERANCE_PCT` below it.
+``reward_gap_to_dp_pct``
+    The eq. (7) total reward short of the eq. (7) DP optimum's (objective ``reward``, no terminal
+    condition), in % of the DP's cost: the paper's objective, not a fuel comparison (the penalty is
+    one-sided, so that optimum ends wherever charge above ``soc_ref`` is cheapest, e.g. SOC 0.68 on
+    HWFET).
+
+SOC-corrected fuel (``soc_corrected_fuel_g``, ``soc_corrected_fuel_l_per_100km``): the fuel the rollout
+would have needed to end at its initial SOC, ``fuel_g + v (soc_0 - soc_N)``, where the fuel value of
+charge ``v = charge_value_g_per_soc`` is the slope ``dY/dsoc_f`` of the yardstick at the final SOC: what
+this model needs on this cycle per unit of final SOC (about 250-258 g on UDDS and HWFET for the paper
+preset), not a fixed conversion efficiency.
 """
 
 from __future__ import annotations
@@ -23,17 +37,13 @@ import numpy as np
 import polars as pl
 
 GASOLINE_DENSITY_G_PER_L = 745.0  # typical E0 gasoline, 0.745 kg/L
-GASOLINE_LHV_J_PER_G = 42_600.0  # lower heating value 42.6 MJ/kg (issue spec, 1NZ-FXE calibration)
-SOC_TO_FUEL_EFFICIENCY = 0.30  # fuel -> stored battery energy, see the module docstring
-PAPER_BATTERY_CAPACITY_AH = 8.1  # paper section 2.1
-PAPER_OPEN_CIRCUIT_VOLTAGE_V = 150.0  # Table 1
 
 REQUIRED_COLUMNS = ("speed_m_per_s", "soc", "soc_next", "fuel_g", "reward")
 
 
 @dataclasses.dataclass(frozen=True)
 class EmsMetrics:
-    """The physical and reward metrics of one rollout over one cycle."""
+    """The physical and reward metrics of one rollout over one cycle (no reference needed)."""
 
     total_reward: float
     fuel_g: float
@@ -42,22 +52,10 @@ class EmsMetrics:
     fuel_l_per_100km: float
     initial_soc: float
     final_soc: float
-    soc_corrected_fuel_g: float
-    soc_corrected_fuel_l_per_100km: float
+    battery_energy_change_kwh: float
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
-
-
-def fuel_equivalent_of_soc_change_g(
-    delta_soc: float,
-    capacity_ah: float = PAPER_BATTERY_CAPACITY_AH,
-    open_circuit_voltage_v: float = PAPER_OPEN_CIRCUIT_VOLTAGE_V,
-    efficiency: float = SOC_TO_FUEL_EFFICIENCY,
-) -> float:
-    """Fuel in g that a SOC change is worth: positive when charge was used (delta_soc < 0)."""
-    delta_energy_j = delta_soc * capacity_ah * 3600.0 * open_circuit_voltage_v
-    return -delta_energy_j / (GASOLINE_LHV_J_PER_G * efficiency)
 
 
 def litres_per_100km(fuel_g: float, distance_km: float) -> float:
@@ -67,26 +65,28 @@ def litres_per_100km(fuel_g: float, distance_km: float) -> float:
     return fuel_g / GASOLINE_DENSITY_G_PER_L / distance_km * 100.0
 
 
-def summarize(
-    trajectory: pl.DataFrame,
-    capacity_ah: float = PAPER_BATTERY_CAPACITY_AH,
-    open_circuit_voltage_v: float = PAPER_OPEN_CIRCUIT_VOLTAGE_V,
-) -> EmsMetrics:
-    """Metrics of a per-second trajectory (the env's ``info`` columns, one row per 1 s step)."""
+def summarize(trajectory: pl.DataFrame, capacity_ah: float, open_circuit_voltage_v: float) -> EmsMetrics:
+    """Metrics of a per-second trajectory (the env's ``info`` columns, one row per 1 s step).
+
+    ``capacity_ah`` and ``open_circuit_voltage_v`` are the battery of the preset that produced the
+    trajectory (``pt.params.battery``); there is no default, so no caller reports another battery's.
+    """
     missing = [c for c in REQUIRED_COLUMNS if c not in trajectory.columns]
     if missing:
         raise ValueError(f"trajectory lacks column(s) {missing}; it has {trajectory.columns}")
     if trajectory.height == 0:
         raise ValueError("trajectory is empty")
+    if not (capacity_ah > 0.0 and open_circuit_voltage_v > 0.0):
+        raise ValueError(
+            f"battery capacity_ah {capacity_ah} and open_circuit_voltage_v {open_circuit_voltage_v} must "
+            "be > 0: pass the preset's pt.params.battery.capacity_ah and .open_circuit_voltage_v"
+        )
     speed = trajectory["speed_m_per_s"].to_numpy()
     # Distance by the trapezoid rule on the speed trace, as workbench.cycles.Cycle.distance_m.
     distance_km = float(np.sum(0.5 * (speed[1:] + speed[:-1]))) / 1000.0
     fuel_g = float(trajectory["fuel_g"].sum())
     initial_soc = float(trajectory["soc"][0])
     final_soc = float(trajectory["soc_next"][-1])
-    corrected_g = fuel_g + fuel_equivalent_of_soc_change_g(
-        final_soc - initial_soc, capacity_ah, open_circuit_voltage_v
-    )
     return EmsMetrics(
         total_reward=float(trajectory["reward"].sum()),
         fuel_g=fuel_g,
@@ -95,13 +95,19 @@ def summarize(
         fuel_l_per_100km=litres_per_100km(fuel_g, distance_km),
         initial_soc=initial_soc,
         final_soc=final_soc,
-        soc_corrected_fuel_g=corrected_g,
-        soc_corrected_fuel_l_per_100km=litres_per_100km(corrected_g, distance_km),
+        battery_energy_change_kwh=(final_soc - initial_soc) * capacity_ah * open_circuit_voltage_v / 1000.0,
     )
 
 
+def soc_corrected_fuel_g(
+    fuel_g: float, initial_soc: float, final_soc: float, charge_value_g_per_soc: float
+) -> float:
+    """``fuel_g + charge_value_g_per_soc (initial_soc - final_soc)``: the fuel at the initial SOC."""
+    return fuel_g + charge_value_g_per_soc * (initial_soc - final_soc)
+
+
 def gap_to_dp_pct(value: float, dp_value: float) -> float:
-    """Percent by which a cost-like value (fuel, SOC-corrected fuel) exceeds the DP optimum's."""
+    """Percent by which a cost-like value (fuel) exceeds a reference's (the yardstick, a DP optimum)."""
     if dp_value == 0.0 or not math.isfinite(dp_value):
         return math.nan
     return (value - dp_value) / abs(dp_value) * 100.0
@@ -112,18 +118,39 @@ def reward_gap_to_dp_pct(total_reward: float, dp_total_reward: float) -> float:
     return gap_to_dp_pct(-total_reward, -dp_total_reward)
 
 
-def dp_gaps(metrics: Mapping[str, float], dp_metrics: Mapping[str, float]) -> dict[str, float]:
-    """The gaps of a rollout to the DP optimum on the same cycle, one definition for every caller.
+def dp_gaps(
+    metrics: Mapping[str, float],
+    *,
+    yardstick_fuel_g: float,
+    yardstick_final_soc: float,
+    charge_value_g_per_soc: float,
+    dp_total_reward: float,
+) -> dict[str, float]:
+    """The gaps and SOC-corrected fuel of a rollout (module docstring), one definition for every caller.
 
-    ``gap_to_dp_pct`` is on SOC-corrected fuel, the honest HEV comparison (a policy that drains the
-    battery does not look better than DP); ``fuel_gap_to_dp_pct`` is on raw fuel and
-    ``reward_gap_to_dp_pct`` on the eq. (7) total reward.
+    ``yardstick_fuel_g`` is the minimum fuel at ``soc_N >= yardstick_final_soc`` (the rollout's final
+    SOC rounded down to the DP grid), ``charge_value_g_per_soc`` the yardstick's slope there, and
+    ``dp_total_reward`` the eq. (7) DP optimum's total reward on the same cycle. The returned dict also
+    carries those numbers, so a logged evaluation states its reference.
     """
+    final_soc = metrics["final_soc"]
+    if yardstick_final_soc > final_soc + 1e-9:
+        raise ValueError(
+            f"yardstick_final_soc {yardstick_final_soc} is above the rollout's final SOC {final_soc}: the"
+            " yardstick must bound the rollout's own final SOC from below (round it down to the grid)"
+        )
+    corrected_g = soc_corrected_fuel_g(
+        metrics["fuel_g"], metrics["initial_soc"], final_soc, charge_value_g_per_soc
+    )
     return {
-        "gap_to_dp_pct": gap_to_dp_pct(metrics["soc_corrected_fuel_g"], dp_metrics["soc_corrected_fuel_g"]),
-        "fuel_gap_to_dp_pct": gap_to_dp_pct(metrics["fuel_g"], dp_metrics["fuel_g"]),
-        "reward_gap_to_dp_pct": reward_gap_to_dp_pct(metrics["total_reward"], dp_metrics["total_reward"]),
-        "dp_total_reward": float(dp_metrics["total_reward"]),
+        "gap_to_dp_pct": gap_to_dp_pct(metrics["fuel_g"], yardstick_fuel_g),
+        "reward_gap_to_dp_pct": reward_gap_to_dp_pct(metrics["total_reward"], dp_total_reward),
+        "soc_corrected_fuel_g": corrected_g,
+        "soc_corrected_fuel_l_per_100km": litres_per_100km(corrected_g, metrics["distance_km"]),
+        "yardstick_fuel_g": float(yardstick_fuel_g),
+        "yardstick_final_soc": float(yardstick_final_soc),
+        "charge_value_g_per_soc": float(charge_value_g_per_soc),
+        "dp_total_reward": float(dp_total_reward),
     }
 
 

@@ -2,9 +2,10 @@
 
 Every baseline's reported numbers come from the env replay of its decisions
 (:func:`workbench.baselines._actions.run_controller`). Metrics use the shared names of
-:mod:`workbench.metrics` plus the gaps to the DP optimum of the same objective on the same cycle, with
-the definitions the PPO evaluation uses (:func:`workbench.metrics.dp_gaps`): ``gap_to_dp_pct``
-(SOC-corrected fuel), ``fuel_gap_to_dp_pct`` (raw fuel) and ``reward_gap_to_dp_pct`` (total reward).
+:mod:`workbench.metrics` plus its gaps (defined there, :func:`workbench.metrics.dp_gaps`, as for any
+evaluation): ``gap_to_dp_pct`` (fuel above the yardstick at the baseline's own final SOC,
+:mod:`workbench.baselines.yardstick`) and ``reward_gap_to_dp_pct`` (eq. (7) total reward against the
+eq. (7) DP), with the SOC-corrected fuel at the model's own fuel value of charge.
 """
 
 from __future__ import annotations
@@ -20,17 +21,18 @@ from typing import Any
 import polars as pl
 
 from workbench.baselines._actions import build_action_table, run_controller
-from workbench.baselines.dp import DpGrid, Objective, run_dp
+from workbench.baselines.dp import DpGrid, Objective, dp_reference, run_dp
 from workbench.baselines.ecms import aecms_controller, ecms_controller, tune_ecms
 from workbench.baselines.rule import rule_controller
+from workbench.baselines.yardstick import reference_gaps
 from workbench.config import EnvConfig, WorkbenchConfig, to_dict
 from workbench.cycles import Cycle
-from workbench.metrics import dp_gaps, summarize
+from workbench.metrics import summarize
 from workbench.powertrain import Powertrain, load_powertrain
 
 BASELINES = ("dp", "ecms", "aecms", "rule")
 CERT_BASELINE_IDS = ("udds", "hwfet", "us06", "wltc3b")  # the whole certification cycles (no phases)
-GAP_METRICS = ("gap_to_dp_pct", "fuel_gap_to_dp_pct", "reward_gap_to_dp_pct")
+GAP_METRICS = ("gap_to_dp_pct", "reward_gap_to_dp_pct")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -93,10 +95,20 @@ def run_baseline(
     return BaselineRun(name, cycle.cycle_id, objective, trajectory, metrics, details)
 
 
-def add_gaps(run: BaselineRun, dp_metrics: dict[str, float]) -> BaselineRun:
-    """``run`` with the gap metrics to the DP metrics of the same cycle and objective."""
+def add_gaps(
+    run: BaselineRun,
+    cycle: Cycle,
+    env: EnvConfig,
+    grid: DpGrid | None = None,
+    dp_total_reward: float | None = None,
+) -> BaselineRun:
+    """``run`` with :func:`~workbench.baselines.yardstick.reference_gaps` added to its metrics.
+
+    ``dp_total_reward``: the eq. (7) DP optimum's total reward on ``cycle`` if the caller has it (else
+    it is read from the DP cache).
+    """
     m = dict(run.metrics)
-    m.update(dp_gaps(m, dp_metrics))
+    m.update(reference_gaps(m, cycle, env, grid, dp_total_reward))
     return dataclasses.replace(run, metrics=m)
 
 
@@ -108,14 +120,12 @@ def run_all_on_cycle(
     baselines: Sequence[str] = BASELINES,
     pt: Powertrain | None = None,
 ) -> list[BaselineRun]:
-    """Every requested baseline on ``cycle`` (DP always solved first, for the gaps)."""
+    """Every requested baseline on ``cycle``, each with its gaps (the eq. (7) DP reference solved once)."""
     pt = pt or load_powertrain(env.preset)
-    dp = run_baseline("dp", cycle, env, objective, grid, pt)
-    runs = [add_gaps(dp, dp.metrics)] if "dp" in baselines else []
-    for name in baselines:
-        if name != "dp":
-            runs.append(add_gaps(run_baseline(name, cycle, env, objective, grid, pt), dp.metrics))
-    return runs
+    runs = [run_baseline(name, cycle, env, objective, grid, pt) for name in baselines]
+    eq7 = next((r for r in runs if r.baseline == "dp" and r.objective == "reward"), None)
+    reward = eq7.metrics["total_reward"] if eq7 else dp_reference(cycle, env, "reward", grid)["total_reward"]
+    return [add_gaps(run, cycle, env, grid, reward) for run in runs]
 
 
 def default_cycle_ids(cfg: WorkbenchConfig) -> list[str]:

@@ -87,7 +87,6 @@ def _run_one(
     set_: list[str] | None,
     as_json: bool,
 ) -> None:
-    from workbench.baselines.dp import dp_reference
     from workbench.baselines.suite import add_gaps, run_baseline
     from workbench.data import DataError, load_cycle
 
@@ -100,8 +99,9 @@ def _run_one(
         fail(str(exc))
         raise
     run = run_baseline(name, cycle, cfg.env, obj, grid)
-    reference = run.metrics if name == "dp" else dp_reference(cycle, cfg, obj, grid)
-    run = add_gaps(run, reference)
+    # The eq. (7) DP reference: this run itself when it is that DP, else the cached one.
+    eq7_reward = run.metrics["total_reward"] if (name, obj) == ("dp", "reward") else None
+    run = add_gaps(run, cycle, cfg.env, grid, eq7_reward)
     if out is not None:
         _write(run.trajectory, out)
     if as_json:
@@ -183,9 +183,11 @@ def all_cmd(
 
         def progress(run: Any) -> None:
             if not as_json:
-                err = run.metrics["reward_gap_to_dp_pct"]
+                m = run.metrics
                 console.print(
-                    f"{run.cycle_id:>16s} {run.baseline:6s} reward gap to DP {err:7.2f} %", highlight=False
+                    f"{run.cycle_id:>16s} {run.baseline:6s} fuel gap to DP {m['gap_to_dp_pct']:6.2f} %, "
+                    f"reward gap {m['reward_gap_to_dp_pct']:7.2f} %",
+                    highlight=False,
                 )
 
         runs = run_suite(ids, cfg, obj, grid, names, log=log, progress=progress)
