@@ -11,7 +11,7 @@ STAMP := $(VENV)/.setup-stamp
 STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-train bench-studies \
+.PHONY: help setup test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-yardstick bench-train bench-studies \
 	study-source-count study-target-inclusion study-transfer tune studies figures dashboard ui baselines
 
 help: ## List the targets
@@ -57,7 +57,7 @@ data: setup ## Fetch the embedded TSDC data, ingest it and check the pool manife
 baselines: data ## DP, ECMS, A-ECMS and rule-based on the pool and certification cycles, logged to MLflow
 	$(WB) baseline all
 
-bench: bench-data bench-env bench-dp bench-train ## Run every benchmark
+bench: bench-data bench-env bench-dp bench-yardstick bench-train ## Run every benchmark
 
 bench-data: data ## Benchmark: ingest of the whole CMAP subset
 	$(BIN)/python -m workbench.bench data
@@ -67,6 +67,9 @@ bench-env: setup ## Benchmark: single and batched env steps per second
 
 bench-dp: setup ## Benchmark: DP on an 1800 s cycle (SOC step 0.001, 1 Nm torque step)
 	$(BIN)/python -m workbench.bench dp
+
+bench-yardstick: setup ## Benchmark: the yardstick per evaluated trajectory, cold and cached (1800 s cycle)
+	$(BIN)/python -m workbench.bench yardstick
 
 bench-train: data ## Benchmark: PPO training throughput, batched env vs DummyVecEnv
 	$(BIN)/python -m workbench.bench train

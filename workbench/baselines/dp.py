@@ -499,10 +499,11 @@ def code_version() -> str:
 
 
 def cache_dir() -> Path:
-    """``data/cache/dp/`` (git-ignored)."""
+    """``data/cache/dp/`` (git-ignored), or ``$WORKBENCH_DP_CACHE`` if set (e.g. a cold benchmark)."""
     from workbench.paths import data_dir
 
-    return data_dir() / "cache" / "dp"
+    override = os.environ.get("WORKBENCH_DP_CACHE")
+    return Path(override) if override else data_dir() / "cache" / "dp"
 
 
 # EnvConfig fields that only say how a policy's normalised action becomes a torque request: DP searches
