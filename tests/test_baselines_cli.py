@@ -34,8 +34,8 @@ def test_dp_json_reports_the_shared_metrics() -> None:
     for key in ("total_reward", "fuel_g", "fuel_l_per_100km", "soc_corrected_fuel_l_per_100km", "final_soc"):
         assert isinstance(m[key], float)
     assert m["reward_gap_to_dp_pct"] == 0.0  # the eq. (7) DP is its own reward reference
-    # Its fuel gap is to the yardstick at its own final SOC (on this coarse grid not within the default
-    # grid's tolerance: tests/test_baselines_yardstick.py checks that at SOC step 0.001).
+    # Its fuel gap is to the yardstick at its own final SOC (tests/test_baselines_yardstick.py checks the
+    # yardstick's properties at the default grid).
     assert m["yardstick_final_soc"] <= m["final_soc"] < m["yardstick_final_soc"] + 0.005
     assert m["gap_to_dp_pct"] == pytest.approx((m["fuel_g"] / m["yardstick_fuel_g"] - 1.0) * 100)
     assert payload["details"]["replayed_cost"] == pytest.approx(-m["total_reward"])

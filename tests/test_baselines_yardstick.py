@@ -99,6 +99,11 @@ def test_the_charge_value_is_the_slope_of_the_equal_soc_frontier(udds_300: Cycle
     assert at.charge_value_g_per_soc == pytest.approx(frontier_slope, rel=0.01)
     assert 150.0 < at.charge_value_g_per_soc < 400.0  # grams per unit SOC: about 250 on the paper preset
     assert lo.fuel_g < at.fuel_g < hi.fuel_g  # more final charge costs fuel
+    # Just below a node, the bin is the node below, and the slope carries it up to the final SOC: the
+    # carried value meets the node's own solve far closer than the bin's value does.
+    below = yardstick(udds_300, env, 0.65, 0.66 - 1e-6)
+    assert below.final_soc_bin == pytest.approx(0.659)
+    assert abs(below.fuel_g - at.fuel_g) < 0.2 * (at.fuel_g - below.bin_fuel_g)
 
 
 def test_hwfet_eq7_and_charge_sustaining_dp_both_lie_on_the_yardstick() -> None:
@@ -150,7 +155,8 @@ def test_the_yardstick_is_cached_per_bin(
 
     monkeypatch.setattr(dp_module, "run_dp", no_solve)
     again = yardstick(udds_300, env, 0.65, 0.6539, grid)  # another final SOC in the same bin
-    assert dataclasses.replace(again, final_soc=first.final_soc) == first
+    assert dataclasses.replace(again, final_soc=first.final_soc, fuel_g=first.fuel_g) == first
+    assert again.fuel_g - first.fuel_g == pytest.approx(first.charge_value_g_per_soc * 0.0008)
     with pytest.raises(AssertionError, match="solved again"):
         yardstick(udds_300, env, 0.65, 0.6541, grid)  # the next bin is another entry
     with pytest.raises(AssertionError, match="solved again"):

@@ -7,12 +7,13 @@ stored energy ``(soc_N - soc_0) Q_cap V_oc`` of the preset's battery). Against t
 same cycle (:func:`dp_gaps`, with the numbers of :mod:`workbench.baselines.yardstick`):
 
 ``gap_to_dp_pct``
-    Fuel above the yardstick, in % of it. The yardstick ``Y(soc_f)`` is the minimum fuel the same model
-    can reach on the same cycle from the same initial SOC while ending at ``soc_N >= soc_f``, where
-    ``soc_f`` is the rollout's own final SOC rounded down to the DP SOC grid (the DP with that terminal
-    bound, replayed through the env). Both sides end at (at least) the same charge, so raw fuel is
-    compared and no conversion of charge into fuel enters. It is >= 0 up to the DP grid's error: a
-    feasible rollout lies at most :data:`~workbench.baselines.dp.GRID_TOLERANCE_PCT` below it.
+    Fuel above the yardstick, in % of it. The yardstick ``Y(soc_N)`` is the minimum fuel the same model
+    can reach on the same cycle from the same initial SOC while ending at the rollout's own final SOC
+    ``soc_N``: the DP with the terminal bound ``soc_N`` rounded down to the DP SOC grid, replayed
+    through the env, carried to ``soc_N`` along the frontier's slope (at most one grid step,
+    :mod:`workbench.baselines.yardstick`). Both sides end with the same charge, so raw fuel is compared
+    and no conversion of charge into fuel enters. It is >= 0 up to the DP grid's error: a feasible
+    rollout lies at most :data:`~workbench.baselines.dp.GRID_TOLERANCE_PCT` below it.
 ``reward_gap_to_dp_pct``
     The eq. (7) total reward short of the eq. (7) DP optimum's (objective ``reward``, no terminal
     condition), in % of the DP's cost: the paper's objective, not a fuel comparison (the penalty is
@@ -128,9 +129,10 @@ def dp_gaps(
 ) -> dict[str, float]:
     """The gaps and SOC-corrected fuel of a rollout (module docstring), one definition for every caller.
 
-    ``yardstick_fuel_g`` is the minimum fuel at ``soc_N >= yardstick_final_soc`` (the rollout's final
-    SOC rounded down to the DP grid), ``charge_value_g_per_soc`` the yardstick's slope there, and
-    ``dp_total_reward`` the eq. (7) DP optimum's total reward on the same cycle. The returned dict also
+    ``yardstick_fuel_g`` is the minimum fuel at the rollout's final SOC, from the DP solved with the
+    bound ``yardstick_final_soc`` (that SOC rounded down to the DP grid), ``charge_value_g_per_soc`` the
+    yardstick's slope there, and ``dp_total_reward`` the eq. (7) DP optimum's total reward on the same
+    cycle. The returned dict also
     carries those numbers, so a logged evaluation states its reference.
     """
     final_soc = metrics["final_soc"]

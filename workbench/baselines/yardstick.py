@@ -3,19 +3,27 @@
 Every fuel gap of the workbench (``gap_to_dp_pct``, defined in :mod:`workbench.metrics`) is measured
 against it. For a rollout from ``soc_0`` ending at ``soc_N``:
 
-    Y = min fuel over the controls of the same model on the same cycle from soc_0 with soc_N' >= b,
-    b = soc_N rounded down to a node of the DP SOC grid.
+    Y(soc_N) = F + v (soc_N - soc_R)
+
+where ``F`` is the fuel of the DP optimum from ``soc_0`` with the terminal bound ``soc_N' >= b``,
+``b = soc_N`` rounded down to a node of the DP SOC grid, replayed closed-loop through the env (it ends at
+``soc_R >= b``, in practice within 1e-4 of ``b`` at the default grid), and ``v`` the slope of the
+equal-SOC frontier there (below). The term ``v (soc_N - soc_R)`` carries the solved point along the
+frontier to the rollout's own final SOC: without it, the bin would flatter every rollout by up to one SOC
+step of charge (0.001 x 275 g = 0.27 g, 0.15 % of TDC1's fuel, the size of the gaps compared).
 
 Invariants
-    * ``Y`` is the fuel of a real trajectory: the charge-sustaining DP of :mod:`workbench.baselines.dp`
-      with its terminal bound moved to ``b`` (objective ``fuel``, ``min_final_soc=b``), replayed
-      closed-loop through the env; that replay ends at ``soc_N' >= b``.
-    * Rounding *down* makes the bound no stricter than the rollout's own final SOC, so the rollout is
-      itself a candidate of the problem ``Y`` solves: it can lie below ``Y`` only by the DP grid's
-      error (:data:`~workbench.baselines.dp.GRID_TOLERANCE_PCT`), never by an advantage in charge.
-      The price is at most one SOC step of charge (0.001 x ~255 g = 0.26 g, 0.03-0.1 % of a cycle's
-      fuel) by which ``Y`` may flatter the rollout; rounding up would instead let a rollout beat the
-      yardstick by that step.
+    * ``F`` is the fuel of a real trajectory of the same model on the same cycle from ``soc_0``: the
+      charge-sustaining DP of :mod:`workbench.baselines.dp` with its terminal bound moved to ``b``
+      (objective ``fuel``, ``min_final_soc=b``).
+    * A feasible rollout lies at most the DP grid's error
+      (:data:`~workbench.baselines.dp.GRID_TOLERANCE_PCT`) below ``Y``, never by an advantage in charge.
+      Rounding *down* makes the solved bound no stricter than the rollout's final SOC, so the rollout is a
+      candidate of the problem solved; and the carried term is the frontier's tangent at ``soc_R``, which
+      lies below the frontier because the frontier is convex (its slope rises with the final SOC, e.g.
+      250.7 to 253.0 g per unit SOC from 0.64 to 0.70 on HWFET), so it never lifts ``Y`` above the true
+      minimum by more than the curvature over one step (about 1e-5 g). Rounding up instead would solve a
+      problem the rollout is no candidate of.
     * One solve per (cycle, initial SOC, bin, env config, grid, code version), cached on disk by
       :func:`workbench.baselines.dp.dp_record` (temporary file per process, atomic rename).
 
@@ -30,10 +38,11 @@ neighbouring bins would need two more solves per bin, and over one grid step the
 0.25 g, the size of the DP's own grid error; the value-function slope agrees with the difference of
 ``Y`` over bins 0.01 apart within 0.1 g per unit SOC on UDDS and HWFET.
 
-Grid. The tolerance holds at the default SOC step 0.001. On a coarse grid the infinite cost below the
-terminal bound, interpolated between nodes, tightens the bound: at SOC step 0.005 the replay on US06
-ends 0.04 above its bin and the yardstick overstates the minimum fuel by about 1.5 %
-(``reached_final_soc`` shows it).
+Grid. The tolerance is that of the default SOC step 0.001. On a coarse grid the infinite cost below the
+terminal bound, interpolated between nodes, tightens the bound and the replay overshoots it (at SOC step
+0.005 on US06 it ends 0.04 above its bin); the carried term takes that surplus back along the frontier,
+so there the eq. (7) DP's gap is 0.58 % against 0.57 % at step 0.001 (``reached_final_soc`` shows the
+overshoot).
 """
 
 from __future__ import annotations
@@ -57,16 +66,17 @@ BIN_TOLERANCE_SOC = 1e-9  # a final SOC this close below a node counts as on it 
 class Yardstick:
     """The minimum fuel at a final SOC (module docstring).
 
-    ``fuel_g``: the env replay's fuel, ending at ``reached_final_soc >= final_soc_bin``;
-    ``final_soc_bin``: the terminal bound solved (the requested final SOC rounded down to the grid, or a
-    lower node if the grid cannot reach it); ``charge_value_g_per_soc``: the frontier's slope there;
-    ``dp_cost_g``: the DP's own arithmetic for the same problem.
+    ``fuel_g``: ``Y`` at ``final_soc``; ``bin_fuel_g``: the env replay's fuel ``F`` for the bound
+    ``final_soc_bin`` (the requested final SOC rounded down to the grid, or a lower node if the grid
+    cannot reach it), ending at ``reached_final_soc``; ``charge_value_g_per_soc``: the frontier's slope
+    ``v`` there; ``dp_cost_g``: the DP's own arithmetic for the bound.
     """
 
     initial_soc: float
     final_soc: float
-    final_soc_bin: float
     fuel_g: float
+    final_soc_bin: float
+    bin_fuel_g: float
     reached_final_soc: float
     charge_value_g_per_soc: float
     dp_cost_g: float
@@ -116,14 +126,17 @@ def yardstick(
         bound = float(nodes[i])
         record = dp_record(cycle_or_id, at_soc, "fuel", grid, min_final_soc=bound)
         reached = record.metrics["final_soc"]
-        if record.dp_cost < INFEASIBLE_COST and reached >= bound - BIN_TOLERANCE_SOC:
+        value = record.initial_charge_value_g_per_soc
+        if record.dp_cost < INFEASIBLE_COST and reached >= bound - BIN_TOLERANCE_SOC and math.isfinite(value):
+            bin_fuel_g = record.metrics["fuel_g"]
             return Yardstick(
                 initial_soc=initial_soc,
                 final_soc=final_soc,
+                fuel_g=bin_fuel_g + value * (final_soc - reached),
                 final_soc_bin=bound,
-                fuel_g=record.metrics["fuel_g"],
+                bin_fuel_g=bin_fuel_g,
                 reached_final_soc=reached,
-                charge_value_g_per_soc=record.initial_charge_value_g_per_soc,
+                charge_value_g_per_soc=value,
                 dp_cost_g=record.dp_cost,
             )
     name = cycle_or_id.cycle_id if isinstance(cycle_or_id, Cycle) else cycle_or_id
