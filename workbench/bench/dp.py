@@ -17,7 +17,7 @@ import numpy as np
 from workbench.baselines.dp import DpGrid, run_dp, solve
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
-from workbench.powertrain import load_powertrain
+from workbench.powertrain import Powertrain, load_powertrain
 
 TARGET_S = 2.0
 
@@ -47,18 +47,28 @@ def _cycle(name: str) -> Cycle:
         return synthetic_cycle()
 
 
-def main(argv: list[str]) -> None:
-    """Run the benchmark; ``argv`` are the arguments after ``python -m workbench.bench dp``."""
-    parser = argparse.ArgumentParser(prog="python -m workbench.bench dp", description=__doc__)
+def problem_parser(name: str, doc: str | None) -> argparse.ArgumentParser:
+    """The options of a DP benchmark ``python -m workbench.bench NAME``: cycle and grid."""
+    parser = argparse.ArgumentParser(prog=f"python -m workbench.bench {name}", description=doc)
     parser.add_argument("--cycle", default="wltc3b", help="cycle id, or 'synthetic' (default wltc3b)")
     parser.add_argument("--soc-step", type=float, default=0.001, help="SOC grid step (default 0.001)")
     parser.add_argument("--torque-step", type=float, default=1.0, help="torque grid step in Nm (default 1)")
+    return parser
+
+
+def problem(args: argparse.Namespace) -> tuple[EnvConfig, Powertrain, Cycle, DpGrid]:
+    """The paper preset's env and powertrain, the cycle and the grid of :func:`problem_parser`'s options."""
+    env = EnvConfig()
+    grid = DpGrid(soc_step=args.soc_step, torque_step_nm=args.torque_step)
+    return env, load_powertrain(env.preset), _cycle(args.cycle), grid
+
+
+def main(argv: list[str]) -> None:
+    """Run the benchmark; ``argv`` are the arguments after ``python -m workbench.bench dp``."""
+    parser = problem_parser("dp", __doc__)
     parser.add_argument("--repeat", type=int, default=3, help="timed solves per objective (default 3)")
     args = parser.parse_args(argv)
-    env = EnvConfig()
-    pt = load_powertrain(env.preset)
-    cycle = _cycle(args.cycle)
-    grid = DpGrid(soc_step=args.soc_step, torque_step_nm=args.torque_step)
+    env, pt, cycle, grid = problem(args)
     sol = solve(cycle, env, grid, "reward", pt)  # warm-up (imports, first-touch allocations)
     n_soc, n_torque = sol.soc_nodes.size, sol.table.requested_nm.size
     cells = cycle.duration_s * n_soc * n_torque

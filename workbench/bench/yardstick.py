@@ -12,7 +12,6 @@ second discounts other load on a shared machine).
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import tempfile
@@ -20,14 +19,12 @@ import time
 from collections.abc import Callable
 
 from workbench.baselines._actions import build_action_table, run_controller
-from workbench.baselines.dp import DpGrid, solve
+from workbench.baselines.dp import solve
 from workbench.baselines.ecms import aecms_controller, ecms_controller, tune_ecms
 from workbench.baselines.rule import rule_controller
 from workbench.baselines.yardstick import Yardstick, yardstick
-from workbench.bench.dp import _cycle
-from workbench.config import EnvConfig
+from workbench.bench.dp import problem, problem_parser
 from workbench.envs import rollout
-from workbench.powertrain import load_powertrain
 
 TARGET_RATIO = 1.5  # cold yardstick / one DP solve: the solve plus its replay and two small files
 
@@ -41,16 +38,10 @@ def _timed(fn: Callable[[], object]) -> tuple[float, float]:
 
 def main(argv: list[str]) -> None:
     """Run the benchmark; ``argv`` are the arguments after ``python -m workbench.bench yardstick``."""
-    parser = argparse.ArgumentParser(prog="python -m workbench.bench yardstick", description=__doc__)
-    parser.add_argument("--cycle", default="wltc3b", help="cycle id, or 'synthetic' (default wltc3b)")
-    parser.add_argument("--soc-step", type=float, default=0.001, help="SOC grid step (default 0.001)")
-    parser.add_argument("--torque-step", type=float, default=1.0, help="torque grid step in Nm (default 1)")
+    parser = problem_parser("yardstick", __doc__)
     parser.add_argument("--repeat", type=int, default=5, help="cached reads per trajectory (default 5)")
     args = parser.parse_args(argv)
-    env = EnvConfig()
-    pt = load_powertrain(env.preset)
-    cycle = _cycle(args.cycle)
-    grid = DpGrid(soc_step=args.soc_step, torque_step_nm=args.torque_step)
+    env, pt, cycle, grid = problem(args)
     table = build_action_table(pt, cycle, grid.torque_step_nm)
     tuning = tune_ecms(table, "fuel", env)
     trajectories = {
