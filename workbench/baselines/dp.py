@@ -135,8 +135,9 @@ class DpSolution:
 
         A central difference of the interpolated cost-to-go over ``span_nodes`` grid steps either side
         (one-sided where a side leaves the grid or is infeasible); the slope of the piecewise linear
-        ``V_0`` is the same over 1, 5 or 10 steps within 0.1 g on UDDS and HWFET, and the span keeps
-        float32 rounding of ``V_0`` (about 1e-4 g) out of it. NaN if neither side is feasible.
+        ``V_0`` is the same over 1, 5 or 10 steps within 0.1 g per unit SOC on UDDS and HWFET, and the
+        span keeps float32 rounding of ``V_0`` (about 1e-4 g) out of it. NaN unless two of the three
+        points (``soc_0`` and either side) are feasible.
         """
         nodes = self.soc_nodes
         v0 = self.cost_to_go[0].astype(np.float64)
@@ -528,7 +529,7 @@ def cache_key(
         "objective": objective,
         "code": code_version(),
     }
-    if min_final_soc is not None:  # absent for the default bound: the keys of earlier entries stand
+    if min_final_soc is not None:  # absent for the objective's default bound (dp_reference's entries)
         payload["min_final_soc"] = round(min_final_soc, 10)
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:24]
 
