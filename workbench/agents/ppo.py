@@ -53,6 +53,17 @@ from workbench.data.store import resolve_dataset
 from workbench.envs import BatchedHybridEnv, rollout
 from workbench.metrics import dp_gaps as shared_dp_gaps
 from workbench.metrics import learning_efficiency, summarize
+from workbench.tags import (
+    CYCLE,
+    EXPERT_RUN_ID,
+    FAILURE_REASON,
+    INIT,
+    PARENT_RUN_ID,
+    ROLE,
+    SEED,
+    SPLIT_ID,
+    evaluated_tag,
+)
 from workbench.tracking import provenance, provenance_params, quiet_mlflow, resolve_tracking_uri, setup_mlflow
 
 Role = Literal["expert", "student", "scratch"]
@@ -61,14 +72,6 @@ Init = Literal["expert", "scratch", "hidden"]
 MODEL_ARTIFACT = "model/model.zip"
 SPEC_ARTIFACT = "model/model.json"
 SPEC_FORMAT = 1
-TAG_ROLE = "workbench.role"
-TAG_SEED = "workbench.seed"
-TAG_SPLIT = "workbench.split_id"
-TAG_CYCLE = "workbench.cycle"
-TAG_INIT = "workbench.init"
-TAG_EXPERT = "workbench.expert_run_id"
-TAG_FAILURE = "failure_reason"
-TAG_PARENT = "mlflow.parentRunId"
 _UPDATE_METRICS = (  # SB3's per-update train/* values that are also reported as final_<name>
     "policy_gradient_loss",
     "value_loss",
@@ -393,11 +396,11 @@ def _run_training(
     data = _data_provenance(refs, cycles, cfg)
     total_timesteps, max_episodes = _total_timesteps(cfg.ppo, cycles, episodes, steps)
     client, experiment_id = _client(cfg)
-    all_tags = {TAG_ROLE: role, TAG_SEED: str(seed), TAG_INIT: init, **dict(tags)}
+    all_tags = {ROLE: role, SEED: str(seed), INIT: init, **dict(tags)}
     if split is not None:
-        all_tags[TAG_SPLIT] = split.split_id
+        all_tags[SPLIT_ID] = split.split_id
     if parent_run_id is not None:
-        all_tags[TAG_PARENT] = parent_run_id
+        all_tags[PARENT_RUN_ID] = parent_run_id
     with _sigterm_raises():
         run_id = client.create_run(experiment_id, run_name=run_name, tags=all_tags).info.run_id
         return _train_in_run(
@@ -515,7 +518,7 @@ def _train_in_run(
         try:
             buffer.flush()
             if failure is not None:
-                client.set_tag(run_id, TAG_FAILURE, failure[:5000])
+                client.set_tag(run_id, FAILURE_REASON, failure[:5000])
         finally:
             client.set_terminated(run_id, status)
     return TrainResult(
@@ -616,14 +619,14 @@ def transfer(
         raise ValueError(f"init must be 'expert', 'scratch' or 'hidden', got {init!r}")
     expert: PPO | None = None
     target = cycle_id.cycle_id if isinstance(cycle_id, Cycle) else cycle_id
-    all_tags = {TAG_CYCLE: target, **dict(tags or {})}
+    all_tags = {CYCLE: target, **dict(tags or {})}
     extra: dict[str, str] = {"init": init}
     if init != "scratch":
         if from_run_id is None:
             raise ValueError(f"init={init!r} needs the expert's run id (from_run_id)")
         _check_same_setup(cfg, load_spec(from_run_id, cfg), from_run_id)
         expert = load_model(from_run_id, cfg)
-        all_tags[TAG_EXPERT] = from_run_id
+        all_tags[EXPERT_RUN_ID] = from_run_id
         extra["from_run_id"] = from_run_id
     role = "scratch" if init == "scratch" else "student"
     return _run_training(
@@ -749,4 +752,4 @@ def _log_evaluation(
     buffer = MetricBuffer(client, run_id)
     buffer.add_many({f"eval/{cycle_id}/{k}": v for k, v in metrics.items()}, 0)
     buffer.flush()
-    client.log_batch(run_id, tags=[RunTag(f"workbench.evaluated.{cycle_id}", "true")])
+    client.log_batch(run_id, tags=[RunTag(evaluated_tag(cycle_id), "true")])

@@ -27,6 +27,7 @@ from workbench.config import EnvConfig, WorkbenchConfig, to_dict
 from workbench.cycles import Cycle
 from workbench.metrics import dp_gaps, summarize
 from workbench.powertrain import Powertrain, load_powertrain
+from workbench.tags import BASELINE, CYCLE, OBJECTIVE, ROLE
 
 BASELINES = ("dp", "ecms", "aecms", "rule")
 CERT_BASELINE_IDS = ("udds", "hwfet", "us06", "wltc3b")  # the whole certification cycles (no phases)
@@ -137,10 +138,10 @@ def log_run(run: BaselineRun, cfg: WorkbenchConfig, grid: DpGrid, experiment_id:
 
     client = mlflow.MlflowClient()
     tags = {
-        "workbench.role": "baseline",
-        "workbench.baseline": run.baseline,
-        "workbench.cycle": run.cycle_id,
-        "workbench.objective": run.objective,
+        ROLE: "baseline",
+        BASELINE: run.baseline,
+        CYCLE: run.cycle_id,
+        OBJECTIVE: run.objective,
     }
     created = client.create_run(experiment_id, run_name=f"{run.baseline}-{run.cycle_id}", tags=tags)
     run_id = str(created.info.run_id)

@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from workbench.tags import REGISTRY_RUN_ID
+
 PAPER_STUDIES = ("source_count", "target_inclusion", "transfer_vs_scratch")
 PARTS = ("expert_s", "expert_wait_s", "student_s", "student_wait_s", "eval_s")
 
@@ -63,7 +65,11 @@ def _expert_runs(spec: Any) -> list[str]:
     from workbench.studies import storage as st
 
     reg = ex.registry(st.open_storage(spec.storage_url))
-    return [str(t.user_attrs[ex.RUN_ID]) for t in reg.get_trials(deepcopy=False) if ex.RUN_ID in t.user_attrs]
+    return [
+        str(t.user_attrs[REGISTRY_RUN_ID])
+        for t in reg.get_trials(deepcopy=False)
+        if REGISTRY_RUN_ID in t.user_attrs
+    ]
 
 
 def _curves(spec: Any) -> list[str]:

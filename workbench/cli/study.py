@@ -21,6 +21,7 @@ from workbench.cli._common import (
     fail,
 )
 from workbench.config import ConfigError
+from workbench.tags import PARENT_ATTR, SLOT
 
 app = typer.Typer(help="Optuna studies of the paper's experiments, tracked in MLflow.", no_args_is_help=True)
 
@@ -166,7 +167,7 @@ def status_cmd(
     missing: list[str] = []
     if spec.definition.kind == "transfer":
         held = {
-            t.user_attrs.get(st.SLOT)
+            t.user_attrs.get(SLOT)
             for t in study.get_trials(deepcopy=False)
             if st.counts(t, st.retry_below(study))
         }
@@ -186,7 +187,7 @@ def status_cmd(
         "running_trials": running,
         "failed_trials": failed,
         "missing_cells": missing,
-        "parent_run_id": study.user_attrs.get("workbench.mlflow_parent_run_id"),
+        "parent_run_id": study.user_attrs.get(PARENT_ATTR),
     }
     if as_json:
         emit_json(payload)

@@ -28,6 +28,18 @@ import polars as pl
 from mlflow.entities import Run
 
 from workbench.figures.builders import StudentRun, StudyData
+from workbench.tags import (
+    BASELINE,
+    CYCLE,
+    OBJECTIVE,
+    PROFILE,
+    ROLE,
+    RUN_CELL,
+    SEED,
+    STUDENT_RUN_ID,
+    STUDY,
+    factor_tag,
+)
 from workbench.tracking import quiet_mlflow
 
 LOSS_KEYS = ("loss", "value_loss", "policy_gradient_loss", "entropy_loss")
@@ -76,8 +88,8 @@ def _search(client: mlflow.MlflowClient, filter_string: str) -> list[Run]:
 def studies_in_store(client: mlflow.MlflowClient) -> list[tuple[str, str]]:
     """``(study, profile)`` pairs that have a parent run in the store, newest first, without repeats."""
     seen: list[tuple[str, str]] = []
-    for run in _search(client, "tags.`workbench.role` = 'study'"):
-        key = (run.data.tags.get("workbench.study", ""), run.data.tags.get("workbench.profile", ""))
+    for run in _search(client, f"tags.`{ROLE}` = 'study'"):
+        key = (run.data.tags.get(STUDY, ""), run.data.tags.get(PROFILE, ""))
         if key[0] and key not in seen:
             seen.append(key)
     return seen
@@ -85,8 +97,8 @@ def studies_in_store(client: mlflow.MlflowClient) -> list[tuple[str, str]]:
 
 def parent_run_id(client: mlflow.MlflowClient, study: str, profile: str) -> str | None:
     """The newest parent run of a study and profile."""
-    flt = f"tags.`workbench.role` = 'study' and tags.`workbench.study` = '{study}'"
-    flt += f" and tags.`workbench.profile` = '{profile}'"
+    flt = f"tags.`{ROLE}` = 'study' and tags.`{STUDY}` = '{study}'"
+    flt += f" and tags.`{PROFILE}` = '{profile}'"
     runs = _search(client, flt)
     return runs[0].info.run_id if runs else None
 
@@ -121,8 +133,8 @@ def baseline_trajectories(
     for name in BASELINES:
         for cycle_id in cycle_ids:
             flt = (
-                f"tags.`workbench.role` = 'baseline' and tags.`workbench.baseline` = '{name}' "
-                f"and tags.`workbench.cycle` = '{cycle_id}' and tags.`workbench.objective` = 'reward' "
+                f"tags.`{ROLE}` = 'baseline' and tags.`{BASELINE}` = '{name}' "
+                f"and tags.`{CYCLE}` = '{cycle_id}' and tags.`{OBJECTIVE}` = 'reward' "
                 "and attributes.status = 'FINISHED'"
             )
             runs = _search(client, flt)
@@ -140,34 +152,31 @@ def load_study(client: mlflow.MlflowClient, study: str, profile: str) -> StudyDa
         raise KeyError(
             f"no figures are defined for study {study!r}; studies with figures: {', '.join(LAYOUTS)}"
         )
-    flt = (
-        f"tags.`workbench.study` = '{study}' and tags.`workbench.profile` = '{profile}' "
-        "and attributes.status = 'FINISHED'"
-    )
+    flt = f"tags.`{STUDY}` = '{study}' and tags.`{PROFILE}` = '{profile}' and attributes.status = 'FINISHED'"
     found = _search(client, flt)
     newest: dict[str, Run] = {}
     for trial in found:  # newest first: a trial run links the student it used (maybe another study's)
-        linked = trial.data.tags.get("workbench.student_run_id")
-        cell = trial.data.tags.get("workbench.cell")
-        if trial.data.tags.get("workbench.role") != "trial" or linked is None or cell is None:
+        linked = trial.data.tags.get(STUDENT_RUN_ID)
+        cell = trial.data.tags.get(RUN_CELL)
+        if trial.data.tags.get(ROLE) != "trial" or linked is None or cell is None:
             continue
         if cell not in newest:
             student = client.get_run(linked)
             if student.info.status == "FINISHED":
                 newest[cell] = student
     for run in found:  # stores from before the link: the study's own student runs, newest first
-        if run.data.tags.get("workbench.role") in ("student", "scratch"):
-            newest.setdefault(run.data.tags.get("workbench.cell", run.info.run_id), run)
+        if run.data.tags.get(ROLE) in ("student", "scratch"):
+            newest.setdefault(run.data.tags.get(RUN_CELL, run.info.run_id), run)
     if not newest:
         raise NoStudyRunsError(f"no finished runs of study {study!r} (profile {profile!r}) in the store")
     runs: list[StudentRun] = []
     target_order: dict[str, str] = {}
     for run in newest.values():
         tags = run.data.tags
-        levels_of_cell = cell_levels(tags.get("workbench.cell", ""))
-        level = tags.get(f"factor.{layout.factor}", levels_of_cell.get(layout.factor, ""))
-        cycle_id = tags.get("workbench.cycle", "")
-        target_order[tags.get("factor.target", levels_of_cell.get("target", cycle_id))] = cycle_id
+        levels_of_cell = cell_levels(tags.get(RUN_CELL, ""))
+        level = tags.get(factor_tag(layout.factor), levels_of_cell.get(layout.factor, ""))
+        cycle_id = tags.get(CYCLE, "")
+        target_order[tags.get(factor_tag("target"), levels_of_cell.get("target", cycle_id))] = cycle_id
         metrics = {
             k.split("/", 2)[2]: v for k, v in run.data.metrics.items() if k.startswith(f"eval/{cycle_id}/")
         }
@@ -177,7 +186,7 @@ def load_study(client: mlflow.MlflowClient, study: str, profile: str) -> StudyDa
                 run_id=run.info.run_id,
                 level=layout.labels.get(level, level),
                 target=cycle_id,
-                seed=int(tags.get("workbench.seed", "0")),
+                seed=int(tags.get(SEED, "0")),
                 trajectory=_trajectory(client, run.info.run_id, cycle_id),
                 episode_rewards=_history(client, run.info.run_id, "episode/total_reward"),
                 losses={k: v for k, v in losses.items() if v.size},

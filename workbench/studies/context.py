@@ -13,9 +13,7 @@ import optuna
 
 from workbench.config import WorkbenchConfig, flatten, load_config
 from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash
-
-# The user attr that marks a tune study's paper-defaults reference trial.
-REFERENCE = "workbench.reference"
+from workbench.tags import REFERENCE
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,13 +20,10 @@ from optuna.trial import TrialState
 
 from workbench.config import WorkbenchConfig, to_dict
 from workbench.studies import storage as st
+from workbench.tags import REASON, REGISTRY_RESULT, REGISTRY_RUN_ID, SLOT
 
 REGISTRY_STUDY = "workbench-experts"
-RUN_ID = "workbench.run_id"
 POLL_S = 0.5
-
-
-RESULT = "workbench.result"
 
 
 class SharedFailedError(RuntimeError):
@@ -93,18 +90,22 @@ def get_or_run(
     storage = reg._storage
     while True:
         below = st.retry_below(reg)
-        mine = [t for t in reg.get_trials(deepcopy=False) if t.user_attrs.get(st.SLOT) == key]
+        mine = [t for t in reg.get_trials(deepcopy=False) if t.user_attrs.get(SLOT) == key]
         for t in mine:
             if t.state == TrialState.RUNNING and st.is_stale(t):
                 st.finish(storage, t._trial_id, TrialState.FAIL, "interrupted", "the worker stopped (stale)")
-        mine = [t for t in reg.get_trials(deepcopy=False) if t.user_attrs.get(st.SLOT) == key]
+        mine = [t for t in reg.get_trials(deepcopy=False) if t.user_attrs.get(SLOT) == key]
         holders = sorted((t for t in mine if st.counts(t, below)), key=lambda t: t.number)
         if holders:
             first = holders[0]
             if first.state == TrialState.COMPLETE:
-                return str(first.user_attrs[RUN_ID]), dict(first.user_attrs.get(RESULT) or {}), False
+                return (
+                    str(first.user_attrs[REGISTRY_RUN_ID]),
+                    dict(first.user_attrs.get(REGISTRY_RESULT) or {}),
+                    False,
+                )
             if st.status_of(first) == "failed":
-                raise error(str(first.user_attrs.get(st.REASON, "the shared computation failed")))
+                raise error(str(first.user_attrs.get(REASON, "the shared computation failed")))
             time.sleep(POLL_S)  # another worker computes it
             continue
         tid = st.create_running(reg, key, dict(describe or {}))
@@ -122,9 +123,9 @@ def get_or_run(
             status = "failed" if failed else "interrupted"
             st.finish(storage, tid, TrialState.FAIL, status, f"{type(exc).__name__}: {exc}")
             raise
-        storage.set_trial_user_attr(tid, RUN_ID, run_id)
+        storage.set_trial_user_attr(tid, REGISTRY_RUN_ID, run_id)
         if result:
-            storage.set_trial_user_attr(tid, RESULT, result)
+            storage.set_trial_user_attr(tid, REGISTRY_RESULT, result)
         st.finish(storage, tid, TrialState.COMPLETE, "done", value=0.0)
         return run_id, result, True
 

@@ -18,10 +18,8 @@ from typing import Any
 import mlflow
 from mlflow.entities import Metric, Param, RunTag
 
+from workbench.tags import PARENT_RUN_ID, PROFILE, ROLE, STUDY
 from workbench.tracking import provenance, provenance_params, resolve_tracking_uri, setup_mlflow
-
-PARENT_ATTR = "workbench.mlflow_parent_run_id"
-PARENT_URI_ATTR = "workbench.mlflow_uri"
 
 
 def client_for(uri: str, experiment: str) -> tuple[mlflow.MlflowClient, str]:
@@ -54,7 +52,7 @@ def create_parent_run(
     run = client.create_run(
         exp_id,
         run_name=f"study-{study}-{profile}",
-        tags={"workbench.role": "study", "workbench.study": study, "workbench.profile": profile, **tags},
+        tags={ROLE: "study", STUDY: study, PROFILE: profile, **tags},
     )
     run_id: str = run.info.run_id
     params = provenance_params(record)
@@ -83,7 +81,7 @@ def create_trial_run(
     run = client.create_run(
         exp_id,
         run_name=run_name,
-        tags={"mlflow.parentRunId": parent_run_id, "workbench.role": "trial", **tags},
+        tags={PARENT_RUN_ID: parent_run_id, ROLE: "trial", **tags},
     )
     run_id: str = run.info.run_id
     client.log_batch(run_id, params=[Param(k, str(v)[:6000]) for k, v in params.items()])

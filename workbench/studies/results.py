@@ -22,8 +22,9 @@ import polars as pl
 from workbench.paths import studies_dir
 from workbench.stats import greater, mean_ci95
 from workbench.studies import runner
-from workbench.studies.context import REFERENCE, RunSpec
+from workbench.studies.context import RunSpec
 from workbench.studies.definition import Claim, Design, level_str
+from workbench.tags import REFERENCE, RETRY_BELOW
 
 SUMMARY_METRICS = (
     "total_reward",
@@ -84,7 +85,7 @@ def trial_rows(study: optuna.Study) -> tuple[pl.DataFrame, list[dict[str, Any]]]
     """Recorded trials (done, pruned and failed ones that hold their slot) as a flat table."""
     rows: list[dict[str, Any]] = []
     failed: list[dict[str, Any]] = []
-    below = int(study.user_attrs.get("workbench.retry_below", -1))
+    below = int(study.user_attrs.get(RETRY_BELOW, -1))
     for r in runner.trials_table(study):
         if r["status"] not in ("done", "failed", "pruned"):
             continue

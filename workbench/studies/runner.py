@@ -34,18 +34,41 @@ from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import storage as st
 from workbench.studies import students as sr
-from workbench.studies.context import REFERENCE, RunSpec, TrialContext, TrialOutcome
+from workbench.studies.context import RunSpec, TrialContext, TrialOutcome
 from workbench.studies.definition import Cell, cells, level_str
+from workbench.tags import (
+    CELL,
+    CFG_HASH,
+    CLAIM,
+    CONFIG_FILE,
+    DEF_HASH,
+    FAILURE_REASON,
+    HEARTBEAT,
+    HOST,
+    INFO,
+    METRICS,
+    OPTUNA_STUDY,
+    PARENT_ATTR,
+    PARENT_URI_ATTR,
+    PID,
+    PROFILE,
+    REASON,
+    REFERENCE,
+    RETRY_BELOW,
+    ROLE,
+    RUN_CELL,
+    RUN_ID,
+    SEED,
+    SLOT,
+    STORAGE,
+    STUDY,
+    TIMINGS,
+    TOTAL,
+    TRIAL,
+    TRIAL_STATUS,
+    factor_tag,
+)
 from workbench.tracking import resolve_tracking_uri
-
-METRICS = "workbench.metrics"
-TIMINGS = "workbench.timings"
-INFO = "workbench.info"
-CELL = "workbench.cell"
-RUN_ID = "workbench.mlflow_run_id"
-DEF_HASH = "workbench.definition_hash"
-CFG_HASH = "workbench.config_hash"
-TOTAL = "workbench.total"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,7 +150,7 @@ def progress_of(study: optuna.Study, spec: RunSpec) -> Progress:
     total = slot_total(spec)
     if spec.definition.kind != "tune":
         keys = {c.key for c in cells(spec.definition, spec.budget)}
-        finished = [t for t in finished if t.user_attrs.get(st.SLOT) in keys]
+        finished = [t for t in finished if t.user_attrs.get(SLOT) in keys]
     return Progress(
         total=total,
         done=min(total, len(finished)),
@@ -163,17 +186,17 @@ def close_stale_runs(spec: RunSpec, storage: optuna.storages.BaseStorage) -> lis
     cfg = spec.config()
     client, exp_id = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
     resolve = _claim_resolver(storage)
-    flt = f"tags.`workbench.storage` = '{st.storage_id(spec.storage_url)}' and attributes.status = 'RUNNING'"
+    flt = f"tags.`{STORAGE}` = '{st.storage_id(spec.storage_url)}' and attributes.status = 'RUNNING'"
     ended: list[str] = []
     for run in client.search_runs([exp_id], filter_string=flt, max_results=50000):
-        if run.data.tags.get("workbench.role") == "study":
+        if run.data.tags.get(ROLE) == "study":
             continue  # a parent run's status is set by run() (re-opened on resume, ended at the end)
-        claim = run.data.tags.get("workbench.claim")
+        claim = run.data.tags.get(CLAIM)
         status = "KILLED" if claim is None else resolve(claim)
         if status is None:
             continue
         if status == "KILLED":
-            client.set_tag(run.info.run_id, "workbench.trial_status", "interrupted")
+            client.set_tag(run.info.run_id, TRIAL_STATUS, "interrupted")
         mlruns.set_status(client, run.info.run_id, status)
         ended.append(run.info.run_id)
     return ended
@@ -196,24 +219,24 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
     for reg in registries:
         st.fail_stale(reg)
     if spec.retry_failed:
-        study.set_user_attr(st.RETRY_BELOW, len(study.get_trials(deepcopy=False)))
+        study.set_user_attr(RETRY_BELOW, len(study.get_trials(deepcopy=False)))
         for reg in registries:
-            reg.set_user_attr(st.RETRY_BELOW, len(reg.get_trials(deepcopy=False)))
+            reg.set_user_attr(RETRY_BELOW, len(reg.get_trials(deepcopy=False)))
     study.set_user_attr(TOTAL, slot_total(spec))
 
     cfg = spec.config()
     client, exp_id = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
     uri = resolve_tracking_uri(cfg.tracking.mlflow_uri)
-    parent = study.user_attrs.get(mlruns.PARENT_ATTR)
+    parent = study.user_attrs.get(PARENT_ATTR)
     if not created and parent is None:
         for _ in range(30):  # the creating process is about to record it
             time.sleep(1.0)
-            parent = load_study(spec, storage).user_attrs.get(mlruns.PARENT_ATTR)
+            parent = load_study(spec, storage).user_attrs.get(PARENT_ATTR)
             if parent is not None:
                 break
     if (
         parent is None
-        or study.user_attrs.get(mlruns.PARENT_URI_ATTR) != uri
+        or study.user_attrs.get(PARENT_URI_ATTR) != uri
         or not mlruns.run_exists(client, parent)
     ):
         record = mlruns.study_record(
@@ -230,11 +253,11 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
             exp_id,
             spec.definition.name,
             spec.profile,
-            {"workbench.storage": st.storage_id(spec.storage_url), "workbench.optuna_study": spec.name},
+            {STORAGE: st.storage_id(spec.storage_url), OPTUNA_STUDY: spec.name},
             record,
         )
-        study.set_user_attr(mlruns.PARENT_ATTR, parent)
-        study.set_user_attr(mlruns.PARENT_URI_ATTR, uri)
+        study.set_user_attr(PARENT_ATTR, parent)
+        study.set_user_attr(PARENT_URI_ATTR, uri)
     else:
         mlruns.set_status(client, parent, "RUNNING")
     close_stale_runs(spec, storage)
@@ -259,11 +282,11 @@ def _enqueue_missing(spec: RunSpec, study: optuna.Study) -> int:
             )
         study.enqueue_trial(search_params(cfg), user_attrs={REFERENCE: "paper-defaults"})
         return 1
-    held = {t.user_attrs.get(st.SLOT) for t in trials if st.counts(t, below)}
+    held = {t.user_attrs.get(SLOT) for t in trials if st.counts(t, below)}
     n = 0
     for cell in cells(spec.definition, spec.budget):
         if cell.key not in held:
-            attrs = {st.SLOT: cell.key, CELL: {"levels": dict(cell.levels), "seed": cell.seed}}
+            attrs = {SLOT: cell.key, CELL: {"levels": dict(cell.levels), "seed": cell.seed}}
             study.enqueue_trial({**cell.params, "seed": cell.seed}, user_attrs=attrs)
             n += 1
     return n
@@ -316,12 +339,12 @@ def _run_one(
     cell = _cell_of(frozen)
     defn = spec.definition
     tags = {
-        "workbench.study": defn.name,
-        "workbench.profile": spec.profile,
-        "workbench.storage": st.storage_id(spec.storage_url),
-        "workbench.claim": mlruns.claim_tag(spec.name, frozen.number),
-        "workbench.trial": str(frozen.number),
-        "workbench.config_file": spec.config_file() or "(defaults)",
+        STUDY: defn.name,
+        PROFILE: spec.profile,
+        STORAGE: st.storage_id(spec.storage_url),
+        CLAIM: mlruns.claim_tag(spec.name, frozen.number),
+        TRIAL: str(frozen.number),
+        CONFIG_FILE: spec.config_file() or "(defaults)",
     }
     params: dict[str, Any] = {}
     if cell is not None:
@@ -329,10 +352,10 @@ def _run_one(
             levels = list(getattr(defn.design, name))
             params[name] = trial.suggest_categorical(name, levels)  # the enqueued value
             if name in defn.factors():
-                tags[f"factor.{name}"] = level_str(value)
+                tags[factor_tag(name)] = level_str(value)
         params["seed"] = trial.suggest_categorical("seed", list(range(spec.budget.seeds)))
-        tags["workbench.seed"] = str(cell.seed)
-        tags["workbench.cell"] = cell.key
+        tags[SEED] = str(cell.seed)
+        tags[RUN_CELL] = cell.key
         run_name = f"{defn.name}-{cell.key.replace(',', '-').replace('=', '')}"
     else:
         run_name = f"{defn.name}-trial{frozen.number}"
@@ -358,9 +381,9 @@ def _run_one(
         except optuna.TrialPruned as exc:
             ctx.timings["trial_s"] = time.perf_counter() - t0
             _record(storage, tid, ctx, {})
-            storage.set_trial_user_attr(tid, st.REASON, str(exc))
+            storage.set_trial_user_attr(tid, REASON, str(exc))
             st.finish(storage, tid, TrialState.PRUNED, "pruned")
-            mlruns.end_trial_run(client, run_id, "FINISHED", {}, {"workbench.trial_status": "pruned"})
+            mlruns.end_trial_run(client, run_id, "FINISHED", {}, {TRIAL_STATUS: "pruned"})
             return "pruned"
         except Exception as exc:
             reason = f"{type(exc).__name__}: {exc}"
@@ -370,13 +393,13 @@ def _run_one(
             tb = traceback.format_exc()
             client.log_text(run_id, tb, "traceback.txt")
             mlruns.end_trial_run(
-                client, run_id, "FAILED", {}, {"failure_reason": reason, "workbench.trial_status": "failed"}
+                client, run_id, "FAILED", {}, {FAILURE_REASON: reason, TRIAL_STATUS: "failed"}
             )
             return "failed"
         except BaseException:
             st.finish(storage, tid, TrialState.FAIL, "interrupted", "interrupted (Ctrl-C or signal)")
             with contextlib.suppress(Exception):
-                mlruns.end_trial_run(client, run_id, "KILLED", {}, {"workbench.trial_status": "interrupted"})
+                mlruns.end_trial_run(client, run_id, "KILLED", {}, {TRIAL_STATUS: "interrupted"})
             raise
     ctx.timings["trial_s"] = time.perf_counter() - t0
     _record(storage, tid, ctx, outcome.metrics)
@@ -388,18 +411,18 @@ def _run_one(
             run_id,
             "FAILED",
             metrics,
-            {"failure_reason": outcome.failure_reason, "workbench.trial_status": "failed"},
+            {FAILURE_REASON: outcome.failure_reason, TRIAL_STATUS: "failed"},
         )
         return "failed"
     value = outcome.value if math.isfinite(outcome.value) else None
     if value is None:
         st.finish(storage, tid, TrialState.FAIL, "failed", f"objective is not finite ({outcome.value})")
-        mlruns.end_trial_run(client, run_id, "FAILED", metrics, {"workbench.trial_status": "failed"})
+        mlruns.end_trial_run(client, run_id, "FAILED", metrics, {TRIAL_STATUS: "failed"})
         return "failed"
     if not st.finish(storage, tid, TrialState.COMPLETE, "done", value=value):
-        mlruns.end_trial_run(client, run_id, "KILLED", metrics, {"workbench.trial_status": "superseded"})
+        mlruns.end_trial_run(client, run_id, "KILLED", metrics, {TRIAL_STATUS: "superseded"})
         return "superseded"
-    mlruns.end_trial_run(client, run_id, "FINISHED", metrics, {"workbench.trial_status": "done"})
+    mlruns.end_trial_run(client, run_id, "FINISHED", metrics, {TRIAL_STATUS: "done"})
     return "done"
 
 
@@ -428,7 +451,7 @@ def worker(spec: RunSpec, max_trials: int | None = None) -> int:
     study = load_study(spec, storage)
     registry = ex.registry(storage)
     students = sr.registry(storage)
-    parent = str(study.user_attrs[mlruns.PARENT_ATTR])
+    parent = str(study.user_attrs[PARENT_ATTR])
     ran = 0
     while max_trials is None or ran < max_trials:
         tid = _claim(spec, study)
@@ -560,7 +583,7 @@ def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool 
             mlruns.log_results(client, parent, files, summary.claims_json())
         mlruns.set_status(client, parent, "FINISHED")
     elif prog.running == 0:
-        client.set_tag(parent, "workbench.trial_status", "interrupted" if interrupted else "incomplete")
+        client.set_tag(parent, TRIAL_STATUS, "interrupted" if interrupted else "incomplete")
         mlruns.set_status(client, parent, "KILLED")
     wall = time.perf_counter() - t0
     return RunReport(spec.name, parent, complete, interrupted, prog, wall, summary, tuple(errors))
@@ -604,9 +627,9 @@ def trials_table(study: optuna.Study) -> list[dict[str, Any]]:
         rows.append(
             {
                 "number": t.number,
-                "slot": t.user_attrs.get(st.SLOT),
+                "slot": t.user_attrs.get(SLOT),
                 "status": st.status_of(t),
-                "reason": t.user_attrs.get(st.REASON),
+                "reason": t.user_attrs.get(REASON),
                 "value": t.value if t.state == TrialState.COMPLETE else None,
                 "params": dict(t.params),
                 "cell": t.user_attrs.get(CELL),
@@ -614,9 +637,9 @@ def trials_table(study: optuna.Study) -> list[dict[str, Any]]:
                 "timings": dict(t.user_attrs.get(TIMINGS) or {}),
                 "info": dict(t.user_attrs.get(INFO) or {}),
                 "run_id": t.user_attrs.get(RUN_ID),
-                "host": t.user_attrs.get(st.HOST),
-                "pid": t.user_attrs.get(st.PID),
-                "heartbeat": t.user_attrs.get(st.HEARTBEAT),
+                "host": t.user_attrs.get(HOST),
+                "pid": t.user_attrs.get(PID),
+                "heartbeat": t.user_attrs.get(HEARTBEAT),
                 "reference": t.user_attrs.get(REFERENCE),
             }
         )

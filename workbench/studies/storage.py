@@ -39,14 +39,7 @@ from optuna.storages.journal import JournalFileBackend
 from optuna.trial import FrozenTrial, TrialState
 
 from workbench.paths import studies_dir
-
-SLOT = "workbench.slot"
-STATUS = "workbench.status"
-REASON = "workbench.failure_reason"
-HEARTBEAT = "workbench.heartbeat"
-HOST = "workbench.host"
-PID = "workbench.pid"
-RETRY_BELOW = "workbench.retry_below"
+from workbench.tags import HEARTBEAT, HOST, PID, REASON, RETRY_BELOW, SLOT, STATUS
 
 HEARTBEAT_S = 10.0
 GRACE_S = 120.0  # a worker on another machine is presumed dead after this long without a heartbeat

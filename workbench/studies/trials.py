@@ -28,6 +28,20 @@ from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import students as sr
 from workbench.studies.context import TrialContext, TrialOutcome
+from workbench.tags import (
+    CLAIM,
+    CONFIG_FILE,
+    EXPERT_KEY,
+    PROFILE,
+    SEED,
+    SPLIT_ID,
+    STORAGE,
+    STUDENT_KEY,
+    STUDENT_RUN_ID,
+    STUDENT_SHARED,
+    STUDY,
+    TUNING,
+)
 from workbench.tracking import resolve_tracking_uri
 
 EVAL_METRICS = (
@@ -91,17 +105,17 @@ def expert_run(ctx: TrialContext, split: Any, seed: int, key: str | None = None)
 
     cfg, prof = ctx.cfg, ctx.spec.budget
     key = key or _expert_key(ctx, split, seed)
-    keep = ("workbench.study", "workbench.profile", "workbench.storage", "workbench.config_file")
+    keep = (STUDY, PROFILE, STORAGE, CONFIG_FILE)
     base_tags = {k: v for k, v in ctx.tags.items() if k in keep}
 
     def train_it(claim_tid: int) -> str:
         number = ctx.experts._storage.get_trial(claim_tid).number
         tags = {
             **base_tags,
-            "workbench.claim": mlruns.claim_tag(ex.REGISTRY_STUDY, number),
-            "workbench.expert_key": key,
-            "workbench.split_id": split.split_id,
-            "workbench.seed": str(seed),
+            CLAIM: mlruns.claim_tag(ex.REGISTRY_STUDY, number),
+            EXPERT_KEY: key,
+            SPLIT_ID: split.split_id,
+            SEED: str(seed),
         }
         res = train(
             cfg,
@@ -147,10 +161,10 @@ def _student_cell(
         with ctx.timed("eval_s"):
             zero = evaluate(from_run, target, cfg=cfg, log=False)
         metrics.update({f"expert_{k}": v for k, v in _finite(zero.metrics).items()})
-    tags = {**ctx.tags, "workbench.student_key": key}
+    tags = {**ctx.tags, STUDENT_KEY: key}
     if claim_tid is not None and ctx.students is not None:
         number = ctx.students._storage.get_trial(claim_tid).number
-        tags["workbench.claim"] = mlruns.claim_tag(sr.REGISTRY_STUDY, number)
+        tags[CLAIM] = mlruns.claim_tag(sr.REGISTRY_STUDY, number)
     with ctx.timed("student_s"):
         res = transfer(
             cfg,
@@ -219,8 +233,8 @@ def transfer_trial(ctx: TrialContext) -> TrialOutcome:
     ctx.info.update(result.get("info", {}))
     ctx.info.update({"student_run_id": run_id, "student_trained_here": trained})
     client, _ = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
-    client.set_tag(ctx.run_id, "workbench.student_run_id", run_id)
-    client.set_tag(ctx.run_id, "workbench.student_shared", "trained" if trained else "reused")
+    client.set_tag(ctx.run_id, STUDENT_RUN_ID, run_id)
+    client.set_tag(ctx.run_id, STUDENT_SHARED, "trained" if trained else "reused")
     metrics = {k: (math.nan if v is None else float(v)) for k, v in result["metrics"].items()}
     return TrialOutcome(metrics.get(defn.metric, math.nan), metrics)
 
@@ -266,7 +280,7 @@ def tune_trial(ctx: TrialContext) -> TrialOutcome:
     scores: list[float] = []
     metrics: dict[str, float] = {}
     for step, seed in enumerate(range(prof.seeds)):
-        tags = {**ctx.tags, "workbench.seed": str(seed), "workbench.tuning": "true"}
+        tags = {**ctx.tags, SEED: str(seed), TUNING: "true"}
         with ctx.timed("expert_s"):
             res = train(
                 cfg,
