@@ -39,6 +39,7 @@ from workbench.agents.callbacks import (
     divergence_in_update,
 )
 from workbench.agents.mlflow_logging import MetricBuffer, MlflowOutput
+from workbench.baselines.dp import dp_reference
 from workbench.config import (
     EnvConfig,
     PPOConfig,
@@ -693,8 +694,6 @@ def dp_gaps(metrics: Mapping[str, float], cycle: Cycle, env_config: EnvConfig) -
     ``reward_gap_to_dp_pct`` (total_reward), ``dp_total_reward``; plus ``soc_corrected_gap_to_dp_pct``,
     the same value as ``gap_to_dp_pct`` under its earlier name.
     """
-    from workbench.baselines.dp import dp_reference
-
     gaps = shared_dp_gaps(metrics, dp_reference(cycle, env_config, objective="reward"))
     return {**gaps, "soc_corrected_gap_to_dp_pct": gaps["gap_to_dp_pct"]}
 

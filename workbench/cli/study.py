@@ -5,8 +5,9 @@ from __future__ import annotations
 import os
 import signal
 import time
+import types
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -21,7 +22,11 @@ from workbench.cli._common import (
     fail,
 )
 from workbench.config import ConfigError
-from workbench.tags import PARENT_ATTR, SLOT
+from workbench.tags import PARENT_ATTR
+
+if TYPE_CHECKING:
+    from workbench.studies import RunSpec
+    from workbench.studies.results import Summary
 
 app = typer.Typer(help="Optuna studies of the paper's experiments, tracked in MLflow.", no_args_is_help=True)
 
@@ -52,7 +57,8 @@ def _spec(
     study_name: str | None,
     retry_failed: bool = False,
     results_dir: Path | None = None,
-) -> Any:
+) -> RunSpec:
+    """The run spec of a study from the CLI options; a bad definition, profile or config exits with 2."""
     from workbench.studies import RunSpec, load_definition
 
     try:
@@ -74,7 +80,7 @@ def _spec(
     return spec
 
 
-def _sigterm(signum: int, frame: Any) -> None:
+def _sigterm(signum: int, frame: types.FrameType | None) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
@@ -135,23 +141,22 @@ def status_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """Counts per status, running trials with their heartbeat age, and the cells still missing."""
-    from workbench.studies import cells, runner
-    from workbench.studies import storage as st
+    from workbench.studies import records, runner
 
     spec = _spec(name, profile, storage, config, set_, study_name)
     try:
-        study = runner.load_study(spec)
+        study = records.load_study(spec)
     except KeyError:
         fail(
             f"study {spec.name!r} does not exist in this storage yet; "
             f"start it with `workbench study run {name}`"
         )
         return
-    rows = runner.trials_table(study)
+    rows = records.trials_table(study)
     counts: dict[str, int] = {}
     for r in rows:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
-    prog = runner.progress_of(study, spec)
+    prog = records.progress_of(study, spec)
     now = time.time()
     running = [
         {
@@ -166,12 +171,7 @@ def status_cmd(
     ]
     missing: list[str] = []
     if spec.definition.kind == "transfer":
-        held = {
-            t.user_attrs.get(SLOT)
-            for t in study.get_trials(deepcopy=False)
-            if st.counts(t, st.retry_below(study))
-        }
-        missing = [c.key for c in cells(spec.definition, spec.budget) if c.key not in held]
+        missing = [c.key for c in runner.missing_cells(spec, study)]
     failed = [
         {"trial": r["number"], "slot": r["slot"], "reason": r["reason"]}
         for r in rows
@@ -202,7 +202,7 @@ def status_cmd(
         console.print(f"missing cells ({len(missing)}): " + "; ".join(missing[:20]))
 
 
-def _print_summary(summary: Any) -> None:
+def _print_summary(summary: Summary) -> None:
     from workbench.studies import results
 
     for columns, what in ((results.EMS_COLUMNS, "EMS metrics"), (results.LEARNING_COLUMNS, "learning")):
@@ -234,11 +234,11 @@ def summary_cmd(
     results_dir: ResultsOption = None,
 ) -> None:
     """Mean and 95 % CI per condition, the paper's claims with verdicts; writes studies/results/<study>/."""
-    from workbench.studies import results, runner
+    from workbench.studies import records, results
 
     spec = _spec(name, profile, storage, config, set_, study_name, results_dir=results_dir)
     try:
-        study = runner.load_study(spec)
+        study = records.load_study(spec)
     except KeyError:
         fail(f"study {spec.name!r} does not exist in this storage yet")
         return
@@ -267,14 +267,14 @@ def best_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """Export the best tuned PPO config as a TOML usable with --config, and compare it to the defaults."""
-    from workbench.studies import results, runner
+    from workbench.studies import records, results
     from workbench.studies.export import write_best_config
 
     spec = _spec(name, profile, storage, config, set_, study_name)
     if spec.definition.kind != "tune":
         fail(f"study {name!r} is not a tuning study (kind = {spec.definition.kind})", code=2)
     try:
-        study = runner.load_study(spec)
+        study = records.load_study(spec)
     except KeyError:
         fail(f"study {spec.name!r} does not exist in this storage yet; run `workbench study run {name}`")
         return

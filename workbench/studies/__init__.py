@@ -22,7 +22,8 @@ from workbench.studies.definition import (
     load_definition,
     parse_definition,
 )
-from workbench.studies.runner import RunReport, prepare, progress_of, run, worker
+from workbench.studies.records import progress_of
+from workbench.studies.runner import RunReport, prepare, run, worker
 
 __all__ = [
     "STUDY_NAMES",

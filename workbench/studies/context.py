@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import importlib
+import json
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -51,9 +53,6 @@ class RunSpec:
         return load_config(self.config_file(), [*self.budget.overrides, *self.overrides])
 
     def config_hash(self) -> str:
-        import hashlib
-        import json
-
         flat = {k: v for k, v in flatten(self.config()).items() if not k.startswith("tracking.")}
         return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:12]
 

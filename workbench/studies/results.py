@@ -21,9 +21,10 @@ import polars as pl
 
 from workbench.paths import studies_dir
 from workbench.stats import greater, mean_ci95
-from workbench.studies import runner
 from workbench.studies.context import RunSpec
 from workbench.studies.definition import Claim, Design, level_str
+from workbench.studies.records import load_study, trials_table
+from workbench.studies.tuning import to_env, to_ppo
 from workbench.tags import REFERENCE, RETRY_BELOW
 
 SUMMARY_METRICS = (
@@ -86,7 +87,7 @@ def trial_rows(study: optuna.Study) -> tuple[pl.DataFrame, list[dict[str, Any]]]
     rows: list[dict[str, Any]] = []
     failed: list[dict[str, Any]] = []
     below = int(study.user_attrs.get(RETRY_BELOW, -1))
-    for r in runner.trials_table(study):
+    for r in trials_table(study):
         if r["status"] not in ("done", "failed", "pruned"):
             continue
         if r["status"] == "failed" and r["number"] < below:
@@ -170,7 +171,7 @@ def verdict(claim: Claim, done: pl.DataFrame, target: str | None) -> Verdict:
 
 def summarize_study(spec: RunSpec, study: optuna.Study | None = None) -> Summary:
     """The summary of a study from its storage (complete or not: missing cells just lower ``n``)."""
-    study = study or runner.load_study(spec)
+    study = study or load_study(spec)
     trials, failed = trial_rows(study)
     defn = spec.definition
     best = None
@@ -192,8 +193,6 @@ def summarize_study(spec: RunSpec, study: optuna.Study | None = None) -> Summary
 
 def best_vs_defaults(study: optuna.Study) -> dict[str, Any] | None:
     """The best complete tune trial against the paper-defaults reference trial."""
-    from workbench.studies.tuning import to_env, to_ppo
-
     done = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
     if not done:
         return None

@@ -21,7 +21,8 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Iterator
+import types
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,18 @@ from workbench.studies import storage as st
 from workbench.studies import students as sr
 from workbench.studies.context import RunSpec, TrialContext, TrialOutcome
 from workbench.studies.definition import Cell, cells, level_str
+from workbench.studies.records import (
+    Progress,
+    held_slots,
+    load_study,
+    progress_of,
+    pruner_for,
+    sampler_for,
+    slot_total,
+    trials_table,
+)
+from workbench.studies.results import Summary, summarize_study, write_results
+from workbench.studies.tuning import check_defaults_in_space, search_params
 from workbench.tags import (
     CELL,
     CFG_HASH,
@@ -43,14 +56,11 @@ from workbench.tags import (
     CONFIG_FILE,
     DEF_HASH,
     FAILURE_REASON,
-    HEARTBEAT,
-    HOST,
     INFO,
     METRICS,
     OPTUNA_STUDY,
     PARENT_ATTR,
     PARENT_URI_ATTR,
-    PID,
     PROFILE,
     REASON,
     REFERENCE,
@@ -70,15 +80,20 @@ from workbench.tags import (
 )
 from workbench.tracking import resolve_tracking_uri
 
-
-@dataclasses.dataclass(frozen=True)
-class Progress:
-    """Counts of a study's slots: ``done`` includes failed and pruned ones (they are recorded)."""
-
-    total: int
-    done: int
-    failed: int
-    running: int
+__all__ = [  # the reading helpers of workbench.studies.records are part of the runner's API too
+    "Progress",
+    "RunReport",
+    "close_stale_runs",
+    "eta",
+    "load_study",
+    "missing_cells",
+    "prepare",
+    "progress_of",
+    "run",
+    "slot_total",
+    "trials_table",
+    "worker",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,31 +106,8 @@ class RunReport:
     interrupted: bool
     progress: Progress
     wall_s: float
-    summary: Any = None  # workbench.studies.results.Summary when complete
+    summary: Summary | None = None  # when complete
     errors: tuple[str, ...] = ()  # workers that crashed (their traceback went to stderr)
-
-
-def _sampler(spec: RunSpec) -> optuna.samplers.BaseSampler:
-    if spec.definition.kind == "tune":
-        n = spec.budget.n_trials
-        return optuna.samplers.TPESampler(
-            n_startup_trials=max(1, min(10, n // 4)), multivariate=True, constant_liar=True
-        )
-    return optuna.samplers.RandomSampler(seed=0)  # grid cells are enqueued: every parameter is fixed
-
-
-def _pruner(spec: RunSpec) -> optuna.pruners.BasePruner:
-    if spec.definition.kind == "tune":
-        return optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=0)
-    return optuna.pruners.NopPruner()
-
-
-def load_study(spec: RunSpec, storage: optuna.storages.BaseStorage | None = None) -> optuna.Study:
-    """The existing study of ``spec`` (KeyError naming the storage when it does not exist)."""
-    storage = storage or st.open_storage(spec.storage_url)
-    return optuna.load_study(
-        study_name=spec.name, storage=storage, sampler=_sampler(spec), pruner=_pruner(spec)
-    )
 
 
 def _create_or_load(spec: RunSpec, storage: optuna.storages.BaseStorage) -> tuple[optuna.Study, bool]:
@@ -124,8 +116,8 @@ def _create_or_load(spec: RunSpec, storage: optuna.storages.BaseStorage) -> tupl
             storage=storage,
             study_name=spec.name,
             direction="maximize",
-            sampler=_sampler(spec),
-            pruner=_pruner(spec),
+            sampler=sampler_for(spec),
+            pruner=pruner_for(spec),
         )
     except optuna.exceptions.DuplicatedStudyError:
         return load_study(spec, storage), False
@@ -134,32 +126,7 @@ def _create_or_load(spec: RunSpec, storage: optuna.storages.BaseStorage) -> tupl
     return study, True
 
 
-def slot_total(spec: RunSpec) -> int:
-    """The number of slots: grid cells, or TPE trials."""
-    if spec.definition.kind == "tune":
-        return spec.budget.n_trials
-    return len(cells(spec.definition, spec.budget))
-
-
-def progress_of(study: optuna.Study, spec: RunSpec) -> Progress:
-    """Slot counts from the storage (one read)."""
-    trials = study.get_trials(deepcopy=False)
-    below = st.retry_below(study)
-    held = [t for t in trials if st.counts(t, below)]
-    finished = [t for t in held if st.status_of(t) in ("done", "failed", "pruned")]
-    total = slot_total(spec)
-    if spec.definition.kind != "tune":
-        keys = {c.key for c in cells(spec.definition, spec.budget)}
-        finished = [t for t in finished if t.user_attrs.get(SLOT) in keys]
-    return Progress(
-        total=total,
-        done=min(total, len(finished)),
-        failed=sum(st.status_of(t) == "failed" for t in finished),
-        running=sum(t.state == TrialState.RUNNING for t in held),
-    )
-
-
-def _claim_resolver(storage: optuna.storages.BaseStorage) -> Any:
+def _claim_resolver(storage: optuna.storages.BaseStorage) -> Callable[[str], str | None]:
     """Map a run's ``workbench.claim`` to the status its RUNNING MLflow run should get (None: leave)."""
     cache: dict[str, int] = {}
 
@@ -265,14 +232,17 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
     return study, str(parent)
 
 
+def missing_cells(spec: RunSpec, study: optuna.Study) -> list[Cell]:
+    """The cells of a grid study that no counting trial holds: what :func:`prepare` enqueues again."""
+    held = held_slots(study)
+    return [cell for cell in cells(spec.definition, spec.budget) if cell.key not in held]
+
+
 def _enqueue_missing(spec: RunSpec, study: optuna.Study) -> int:
     """Enqueue every grid cell that no counting trial holds (or the tune study's reference trial)."""
-    trials = study.get_trials(deepcopy=False)
-    below = st.retry_below(study)
     if spec.definition.kind == "tune":
-        from workbench.studies.tuning import check_defaults_in_space, search_params
-
-        if any(t.user_attrs.get(REFERENCE) and st.counts(t, below) for t in trials):
+        below = st.retry_below(study)
+        if any(t.user_attrs.get(REFERENCE) and st.counts(t, below) for t in study.get_trials(deepcopy=False)):
             return 0
         cfg = spec.config()
         bad = check_defaults_in_space(spec.definition.tune.space, cfg)
@@ -282,14 +252,11 @@ def _enqueue_missing(spec: RunSpec, study: optuna.Study) -> int:
             )
         study.enqueue_trial(search_params(cfg), user_attrs={REFERENCE: "paper-defaults"})
         return 1
-    held = {t.user_attrs.get(SLOT) for t in trials if st.counts(t, below)}
-    n = 0
-    for cell in cells(spec.definition, spec.budget):
-        if cell.key not in held:
-            attrs = {SLOT: cell.key, CELL: {"levels": dict(cell.levels), "seed": cell.seed}}
-            study.enqueue_trial({**cell.params, "seed": cell.seed}, user_attrs=attrs)
-            n += 1
-    return n
+    missing = missing_cells(spec, study)
+    for cell in missing:
+        attrs = {SLOT: cell.key, CELL: {"levels": dict(cell.levels), "seed": cell.seed}}
+        study.enqueue_trial({**cell.params, "seed": cell.seed}, user_attrs=attrs)
+    return len(missing)
 
 
 def _claim(spec: RunSpec, study: optuna.Study) -> int | None:
@@ -462,7 +429,7 @@ def worker(spec: RunSpec, max_trials: int | None = None) -> int:
     return ran
 
 
-def _interrupt(signum: int, frame: Any) -> None:
+def _interrupt(signum: int, frame: types.FrameType | None) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
@@ -573,11 +540,9 @@ def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool 
     close_stale_runs(spec, storage)
     prog = progress_of(study, spec)
     complete = prog.done >= prog.total
-    summary = None
+    summary: Summary | None = None
     if complete:
         if summarize:
-            from workbench.studies.results import summarize_study, write_results
-
             summary = summarize_study(spec, study)
             files = write_results(summary, Path(spec.results_dir) if spec.results_dir else None)
             mlruns.log_results(client, parent, files, summary.claims_json())
@@ -618,29 +583,3 @@ def _run_processes(spec: RunSpec, workers: int) -> list[str]:
     if any(p.exitcode == 130 for p in procs):
         raise KeyboardInterrupt
     return [f"{p.name} exited with code {p.exitcode}" for p in procs if p.exitcode != 0]
-
-
-def trials_table(study: optuna.Study) -> list[dict[str, Any]]:
-    """One row per trial: number, slot, status, reason, value, metrics, timings (for status/summary)."""
-    rows = []
-    for t in study.get_trials(deepcopy=False):
-        rows.append(
-            {
-                "number": t.number,
-                "slot": t.user_attrs.get(SLOT),
-                "status": st.status_of(t),
-                "reason": t.user_attrs.get(REASON),
-                "value": t.value if t.state == TrialState.COMPLETE else None,
-                "params": dict(t.params),
-                "cell": t.user_attrs.get(CELL),
-                "metrics": dict(t.user_attrs.get(METRICS) or {}),
-                "timings": dict(t.user_attrs.get(TIMINGS) or {}),
-                "info": dict(t.user_attrs.get(INFO) or {}),
-                "run_id": t.user_attrs.get(RUN_ID),
-                "host": t.user_attrs.get(HOST),
-                "pid": t.user_attrs.get(PID),
-                "heartbeat": t.user_attrs.get(HEARTBEAT),
-                "reference": t.user_attrs.get(REFERENCE),
-            }
-        )
-    return rows

@@ -19,15 +19,21 @@ from __future__ import annotations
 import math
 import random
 import time
+from pathlib import Path
 from typing import Any
 
+from mlflow.entities import Param
+
+from workbench.agents import evaluate, evaluate_cycles, train, transfer
 from workbench.config import WorkbenchConfig
+from workbench.data import Pool, Split, dataset_hash, load_pool, make_split
 from workbench.metrics import learning_efficiency
 from workbench.paths import project_root
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import students as sr
 from workbench.studies.context import TrialContext, TrialOutcome
+from workbench.studies.tuning import apply, suggest, to_env, to_ppo
 from workbench.tags import (
     CLAIM,
     CONFIG_FILE,
@@ -60,16 +66,12 @@ def run_trial(ctx: TrialContext) -> TrialOutcome:
     return transfer_trial(ctx)
 
 
-def _pool(cfg: WorkbenchConfig) -> Any:
-    from pathlib import Path
-
-    from workbench.data import load_pool
-
+def _pool(cfg: WorkbenchConfig) -> Pool:
     path = Path(cfg.data.pool_manifest)
     return load_pool(path if path.is_absolute() else project_root() / path)
 
 
-def resolve_target(pool: Any, name: str) -> str:
+def resolve_target(pool: Pool, name: str) -> str:
     """``TDC1``/``TDC2`` name the pool's targets; any other name is a cycle id."""
     aliases = {f"TDC{i + 1}": t for i, t in enumerate(pool.targets)}
     return str(aliases.get(name, name))
@@ -83,10 +85,8 @@ def _finite(metrics: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def _expert_key(ctx: TrialContext, split: Any, seed: int) -> str:
+def _expert_key(ctx: TrialContext, split: Split, seed: int) -> str:
     """The registry key of the expert of ``split`` and ``seed`` under this study's budget and config."""
-    from workbench.data import dataset_hash
-
     cfg, prof = ctx.cfg, ctx.spec.budget
     return ex.expert_key(
         cfg,
@@ -99,10 +99,8 @@ def _expert_key(ctx: TrialContext, split: Any, seed: int) -> str:
     )
 
 
-def expert_run(ctx: TrialContext, split: Any, seed: int, key: str | None = None) -> str:
+def expert_run(ctx: TrialContext, split: Split, seed: int, key: str | None = None) -> str:
     """The expert of ``split`` and ``seed`` under this study's budget: cached, awaited or trained here."""
-    from workbench.agents import train
-
     cfg, prof = ctx.cfg, ctx.spec.budget
     key = key or _expert_key(ctx, split, seed)
     keep = (STUDY, PROFILE, STORAGE, CONFIG_FILE)
@@ -142,14 +140,18 @@ def expert_run(ctx: TrialContext, split: Any, seed: int, key: str | None = None)
 
 
 def _student_cell(
-    ctx: TrialContext, target: str, split: Any, expert_key: str | None, key: str, claim_tid: int | None
+    ctx: TrialContext,
+    target: str,
+    split: Split | None,
+    expert_key: str | None,
+    key: str,
+    claim_tid: int | None,
 ) -> tuple[str, dict[str, Any]]:
     """The shared part of a cell: expert, zero-shot rollout, student, evaluation, efficiency metrics.
 
     Returns the student's run id and ``{"metrics", "info"}`` (JSON-able: NaN as None) for the student
     registry; raises :class:`StudentFailedError` when the student fails.
     """
-    from workbench.agents import evaluate, transfer
 
     assert ctx.cell is not None
     prof, cfg = ctx.spec.budget, ctx.cfg
@@ -192,15 +194,13 @@ def _student_cell(
 
 def transfer_trial(ctx: TrialContext) -> TrialOutcome:
     """One cell of a paper study (see the module docstring); a cell another study shares is reused."""
-    from workbench.data import dataset_hash, make_split
-
     assert ctx.cell is not None, "transfer trials run grid cells"
     defn, prof, cfg = ctx.spec.definition, ctx.spec.budget, ctx.cfg
     lv, seed = ctx.cell.params, ctx.cell.seed
     pool = _pool(cfg)
     target = resolve_target(pool, str(lv["target"]))
     ctx.info["target_cycle"] = target
-    split: Any = None
+    split: Split | None = None
     ekey: str | None = None
     if lv["init"] != "scratch":
         split_seed = seed if defn.split_seed is None else defn.split_seed
@@ -239,7 +239,7 @@ def transfer_trial(ctx: TrialContext) -> TrialOutcome:
     return TrialOutcome(metrics.get(defn.metric, math.nan), metrics)
 
 
-def validation_cycles(pool: Any, source_ids: tuple[str, ...], n: int, seed: int) -> list[str]:
+def validation_cycles(pool: Pool, source_ids: tuple[str, ...], n: int, seed: int) -> list[str]:
     """``n`` non-target pool cycles outside the source set, drawn with ``seed``, in pool order."""
     rest = [c for c in pool.non_targets if c not in source_ids]
     if len(rest) < n:
@@ -253,12 +253,6 @@ def validation_cycles(pool: Any, source_ids: tuple[str, ...], n: int, seed: int)
 
 def tune_trial(ctx: TrialContext) -> TrialOutcome:
     """One TPE trial (see the module docstring); the value is the mean validation ``tune.metric``."""
-    from mlflow.entities import Param
-
-    from workbench.agents import evaluate_cycles, train
-    from workbench.data import make_split
-    from workbench.studies.tuning import apply, suggest, to_env, to_ppo
-
     defn, prof = ctx.spec.definition, ctx.spec.budget
     tune = defn.tune
     params = suggest(ctx.trial, tune.space)
