@@ -334,7 +334,7 @@ def test_log_std_init_default_is_sb3s_and_is_saved_with_the_model(store: Path) -
 
 
 def test_reward_scale_scales_only_what_ppo_learns_from(store: Path) -> None:
-    from workbench.agents.ppo import TrainingReward, _env_for
+    from workbench.agents.training import TrainingReward, _env_for
 
     cfg = tiny_config(store)
     assert isinstance(_env_for([creep_cycle()], cfg), BatchedHybridEnv)  # the paper: no wrapper
@@ -359,7 +359,7 @@ def test_reward_scale_scales_only_what_ppo_learns_from(store: Path) -> None:
 
 def test_charge_value_shaping_telescopes_to_eq7_plus_the_valued_soc_change(store: Path) -> None:
     """Per step r + k dSOC (times the scale); per episode eq. (7)'s return + k (SOC_T - SOC_0)."""
-    from workbench.agents.ppo import TrainingReward, _env_for
+    from workbench.agents.training import TrainingReward, _env_for
 
     k, scale = 150.0, 0.01
     cfg = tiny_config(store, f"ppo.charge_value_g_per_soc={k}", f"ppo.reward_scale={scale}")

@@ -248,7 +248,7 @@ def test_split_spec_parser() -> None:
 
 
 def test_same_setup_check_reads_keys_missing_from_older_experts_as_defaults(tmp_path: Path) -> None:
-    from workbench.agents.ppo import _check_same_setup
+    from workbench.agents.training import _check_same_setup
     from workbench.config import to_dict
 
     cfg = tiny_config(tmp_path)

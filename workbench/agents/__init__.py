@@ -13,6 +13,12 @@ Public API (the CLI ``workbench train|transfer|evaluate`` and the study runner c
     run_config(run_id, cfg) -> WorkbenchConfig   # cfg with the run's ppo and env sections
     parse_split_spec("n20-incl-s0") / split_from_spec(...)   # CLI split specs
 
+Modules: :mod:`~workbench.agents.training` (train, transfer, the run lifecycle, ``TrainingReward``),
+:mod:`~workbench.agents.evaluation` (evaluate, the gaps to DP), :mod:`~workbench.agents.artifacts`
+(MLflow plumbing, model artifacts, data provenance, the loaders), :mod:`~workbench.agents.ppo` (the SB3
+model: building, expert initialisation), :mod:`~workbench.agents.callbacks` (divergence guard, episode
+recorder) and :mod:`~workbench.agents.mlflow_logging` (batched metrics).
+
 ``TrainResult(run_id, model_path, status, failure_reason, metrics, episode_rewards,
 episode_end_wall_s)``; ``EvalResult(run_id, cycle_id, trajectory, metrics)``. A cycle may be given as
 an id of the data layer (``udds``, a pool id) or as an in-memory :class:`workbench.cycles.Cycle`.
@@ -71,21 +77,12 @@ optimum of eq. (7) on the same cycle (:func:`workbench.baselines.dp.dp_reference
 
 from __future__ import annotations
 
+from workbench.agents.artifacts import load_model, load_spec, run_config
 from workbench.agents.callbacks import TrainingDivergedError
-from workbench.agents.ppo import (
-    EvalResult,
-    TrainResult,
-    build_model,
-    evaluate,
-    evaluate_cycles,
-    init_from_expert,
-    load_model,
-    load_spec,
-    run_config,
-    train,
-    transfer,
-)
+from workbench.agents.evaluation import EvalResult, evaluate, evaluate_cycles
+from workbench.agents.ppo import build_model, init_from_expert
 from workbench.agents.splits import SplitSpec, parse_split_spec, split_from_spec
+from workbench.agents.training import TrainResult, train, transfer
 
 __all__ = [
     "EvalResult",
