@@ -23,6 +23,7 @@ from workbench.studies import experts as ex
 from workbench.studies import storage as st
 from workbench.studies import students as sr
 from workbench.studies.definition import Design, Profile, Profiles
+from workbench.tags import REGISTRY_RUN_ID
 
 
 def _data_ready() -> bool:
@@ -81,7 +82,7 @@ def _tiny(name: str, tmp_path: Path, **design: object) -> RunSpec:
 
 def _experts(spec: RunSpec) -> list[str]:
     reg = ex.registry(st.open_storage(spec.storage_url))
-    return [str(t.user_attrs[ex.RUN_ID]) for t in reg.get_trials(states=(TrialState.COMPLETE,))]
+    return [str(t.user_attrs[REGISTRY_RUN_ID]) for t in reg.get_trials(states=(TrialState.COMPLETE,))]
 
 
 def test_quick_studies_end_to_end_share_experts(tmp_path: Path) -> None:
