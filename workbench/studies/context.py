@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import importlib
+import json
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -13,9 +15,7 @@ import optuna
 
 from workbench.config import WorkbenchConfig, flatten, load_config
 from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash
-
-# The user attr that marks a tune study's paper-defaults reference trial.
-REFERENCE = "workbench.reference"
+from workbench.tags import REFERENCE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,9 +53,6 @@ class RunSpec:
         return load_config(self.config_file(), [*self.budget.overrides, *self.overrides])
 
     def config_hash(self) -> str:
-        import hashlib
-        import json
-
         flat = {k: v for k, v in flatten(self.config()).items() if not k.startswith("tracking.")}
         return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
