@@ -28,7 +28,6 @@ from workbench.config import EnvConfig, PPOConfig, WorkbenchConfig, load_config
 from workbench.cycles import Cycle
 from workbench.data import Split
 from workbench.envs import BatchedHybridEnv, rollout
-from workbench.metrics import summarize
 from workbench.paths import project_root
 
 TINY = (
@@ -228,8 +227,7 @@ def test_short_training_beats_a_random_policy_on_its_cycle(
     cycle = creep_cycle()
     rng = np.random.default_rng(seed)
     random_rewards = [
-        summarize(rollout(cycle, lambda obs, t: rng.uniform(-1.0, 1.0, size=1))).total_reward
-        for _ in range(5)
+        float(rollout(cycle, lambda obs, t: rng.uniform(-1.0, 1.0, size=1))["reward"].sum()) for _ in range(5)
     ]
     result = agents.train(cfg, [cycle], seed=seed, steps=steps)
     trained_reward = agents.evaluate(result.run_id, cycle, cfg=cfg, log=False).metrics["total_reward"]

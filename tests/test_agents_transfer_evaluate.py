@@ -26,6 +26,7 @@ from workbench.config import WorkbenchConfig
 from workbench.envs import BatchedHybridEnv
 from workbench.metrics import summarize
 from workbench.paths import processed_dir
+from workbench.powertrain import load_powertrain
 
 
 @pytest.fixture(scope="module")
@@ -161,19 +162,20 @@ def test_evaluation_has_one_row_per_second_and_matches_its_metrics(
     assert result.metrics["fuel_g"] == pytest.approx(float(traj["fuel_g"].sum()), rel=1e-12)
     assert result.metrics["final_soc"] == float(traj["soc_next"][-1])
     assert result.metrics["duration_s"] == cycle.duration_s
-    for key, value in summarize(traj).to_dict().items():
+    battery = load_powertrain(cfg.env.preset).params.battery
+    for key, value in summarize(traj, battery.capacity_ah, battery.open_circuit_voltage_v).to_dict().items():
         assert result.metrics[key] == pytest.approx(value, rel=1e-12), key
     # DP of the same objective on the same cycle is the optimum: no policy beats it beyond grid error.
     assert math.isfinite(result.metrics["gap_to_dp_pct"])
     assert result.metrics["reward_gap_to_dp_pct"] >= -GRID_TOLERANCE_PCT
-    # The shared definitions of metrics.dp_gaps (the baseline suite's): gap_to_dp_pct is SOC-corrected.
-    from workbench.baselines.dp import dp_reference
-    from workbench.metrics import dp_gaps
+    # The yardstick: no policy uses less fuel than the least fuel at its own final SOC beyond grid error,
+    # and the gaps are the baseline suite's (one definition, workbench.baselines.yardstick).
+    assert result.metrics["gap_to_dp_pct"] >= -GRID_TOLERANCE_PCT
+    from workbench.baselines.yardstick import evaluation_metrics
 
-    shared = dp_gaps(result.metrics, dp_reference(cycle, cfg.env, objective="reward"))
+    shared = evaluation_metrics(traj, cycle, cfg.env)
     for key, value in shared.items():
-        assert result.metrics[key] == value, key
-    assert result.metrics["soc_corrected_gap_to_dp_pct"] == result.metrics["gap_to_dp_pct"]
+        assert result.metrics[key] == pytest.approx(value, rel=1e-12), key
 
     client = MlflowClient(cfg.tracking.mlflow_uri)
     local = client.download_artifacts(run_id, "trajectories/synthetic-urban.parquet", str(tmp_path))

@@ -67,12 +67,11 @@ MLflow convention (store ``cfg.tracking.mlflow_uri``, experiment ``cfg.tracking.
   probe actions); evaluation adds ``trajectories/<cycle_id>.parquet``, metrics ``eval/<cycle_id>/<name>``
   and tag ``workbench.evaluated.<cycle_id>`` to the evaluated run, without changing its status.
 
-Evaluation metrics: those of :func:`workbench.metrics.summarize` (``total_reward``, ``fuel_g``,
-``fuel_l_per_100km``, ``soc_corrected_fuel_l_per_100km``, ``final_soc``, ...) plus the gaps to the DP
-optimum of eq. (7) on the same cycle (:func:`workbench.baselines.dp.dp_reference`, cached):
-``gap_to_dp_pct`` (SOC-corrected fuel, as in :func:`workbench.metrics.dp_gaps`), ``fuel_gap_to_dp_pct``
-(raw fuel), ``reward_gap_to_dp_pct``, ``soc_corrected_gap_to_dp_pct`` (= ``gap_to_dp_pct``) and
-``dp_total_reward``.
+Evaluation metrics: :func:`workbench.baselines.yardstick.evaluation_metrics`, the same as every baseline
+reports (``total_reward``, ``fuel_g``, ``fuel_l_per_100km``, ``final_soc``, ``soc_corrected_fuel_g``
+and ``_l_per_100km``, ``gap_to_dp_pct`` against the least fuel at the rollout's own final SOC,
+``reward_gap_to_dp_pct`` against the eq. (7) DP; the definitions are in :mod:`workbench.metrics`),
+summarised with the battery of the run's own preset.
 """
 
 from __future__ import annotations

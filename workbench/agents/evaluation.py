@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,12 +18,9 @@ from mlflow.entities import RunTag
 
 from workbench.agents.artifacts import CycleRef, load_model, resolve_cycle, run_config, tracking_client
 from workbench.agents.mlflow_logging import MetricBuffer
-from workbench.baselines.dp import dp_reference
-from workbench.config import EnvConfig, WorkbenchConfig, load_config
-from workbench.cycles import Cycle
+from workbench.baselines.yardstick import evaluation_metrics
+from workbench.config import WorkbenchConfig, load_config
 from workbench.envs import rollout
-from workbench.metrics import dp_gaps as shared_dp_gaps
-from workbench.metrics import summarize
 from workbench.tags import evaluated_tag
 
 
@@ -37,29 +34,17 @@ class EvalResult:
     metrics: dict[str, float]
 
 
-def dp_gaps(metrics: Mapping[str, float], cycle: Cycle, env_config: EnvConfig) -> dict[str, float]:
-    """The % gaps of an evaluation to the DP optimum of eq. (7) on the same cycle and env config.
-
-    The one place where evaluation meets :func:`workbench.baselines.dp.dp_reference` (objective
-    ``reward``, cached on disk), with the shared definitions of :func:`workbench.metrics.dp_gaps` (the
-    baseline suite's): ``gap_to_dp_pct`` (soc_corrected_fuel_g), ``fuel_gap_to_dp_pct`` (fuel_g),
-    ``reward_gap_to_dp_pct`` (total_reward), ``dp_total_reward``; plus ``soc_corrected_gap_to_dp_pct``,
-    the same value as ``gap_to_dp_pct`` under its earlier name.
-    """
-    gaps = shared_dp_gaps(metrics, dp_reference(cycle, env_config, objective="reward"))
-    return {**gaps, "soc_corrected_gap_to_dp_pct": gaps["gap_to_dp_pct"]}
-
-
 def evaluate(
     run_id: str, cycle_id: CycleRef, *, cfg: WorkbenchConfig | None = None, log: bool = True
 ) -> EvalResult:
     """Deterministic rollout of run ``run_id``'s model over cycle ``cycle_id``.
 
     The env is rebuilt from the run's recorded env config; ``cfg`` (default: :func:`load_config`)
-    gives the tracking store and the dataset. Metrics: :func:`workbench.metrics.summarize` plus the
-    gaps to DP of :func:`dp_gaps`. With ``log``, the per-second trajectory is logged to the
-    run as ``trajectories/<cycle_id>.parquet`` and the metrics as ``eval/<cycle_id>/<name>``; the run's
-    status is not changed.
+    gives the tracking store and the dataset. Metrics: those of
+    :func:`workbench.baselines.yardstick.evaluation_metrics` (summarised with the run's preset battery,
+    the gaps to the equal-final-SOC yardstick and to the eq. (7) DP). With ``log``, the per-second
+    trajectory is logged to the run as ``trajectories/<cycle_id>.parquet`` and the metrics as
+    ``eval/<cycle_id>/<name>``; the run's status is not changed.
     """
     return evaluate_cycles(run_id, [cycle_id], cfg=cfg, log=log)[0]
 
@@ -81,8 +66,7 @@ def evaluate_cycles(
     for cycle_id in cycle_ids:
         cycle = resolve_cycle(cycle_id, cfg)
         trajectory = rollout(cycle, policy, config=trained.env)
-        metrics = {k: float(v) for k, v in summarize(trajectory).to_dict().items()}
-        metrics.update(dp_gaps(metrics, cycle, trained.env))
+        metrics = evaluation_metrics(trajectory, cycle, trained.env)
         if log:
             _log_evaluation(cfg, run_id, cycle.cycle_id, trajectory, metrics)
         results.append(
