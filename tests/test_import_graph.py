@@ -16,10 +16,9 @@ import workbench
 
 PACKAGE = Path(workbench.__file__).parent
 
-# Edges of a cycle outside this change's files, left to their owners; each must still exist (so the entry
-# is deleted with the fix). data.ingest imports the root package for __version__, and the root package
-# imports workbench.envs, whose env loads its default cycle from workbench.data.
-KNOWN_CYCLE_EDGES = {("workbench.data.ingest", "workbench")}
+# Edges of a known cycle that the test tolerates; each must still exist (so an entry is deleted with its
+# fix). None is left: the data layer reads the version from workbench._version, not the package root.
+KNOWN_CYCLE_EDGES: set[tuple[str, str]] = set()
 
 
 def import_graph(package: Path) -> dict[str, dict[str, int]]:

@@ -6,15 +6,9 @@ Electric Vehicles via Deep Reinforcement Learning".
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
-
 import gymnasium as gym
 
-try:
-    __version__ = version("workbench")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree without install
-    __version__ = "0.0.0"
-
+from workbench._version import __version__ as __version__
 
 # The Gymnasium env id of :class:`workbench.envs.hev.HybridEnergyEnv`. It is registered here by its
 # import path, so ``gymnasium.make(ENV_ID)`` works after ``import workbench`` while the env and its

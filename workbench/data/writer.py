@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from workbench import __version__
+from workbench._version import __version__
 from workbench.cycles import FloatArray, accel_from_speed
 from workbench.data.cleaning import RULES, Ingested
 from workbench.data.errors import DataError
