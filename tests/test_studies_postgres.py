@@ -1,91 +1,20 @@
 """The RDB storage path (the documented multi-machine set-up) against a real PostgreSQL server.
 
-The server is started by the test: ``initdb`` + ``pg_ctl`` into a temporary folder, as the ``postgres``
-user through ``runuser`` when the tests run as root. Debian's ``postgresql`` package provides the
-binaries (``.ci/run`` installs it); the test skips, saying so, only where they are missing.
+The server is the ``postgres_url`` fixture of ``conftest.py`` (started by the test, skipped with the
+reason where PostgreSQL is not installed).
 """
 
 from __future__ import annotations
 
-import os
-import shutil
-import socket
-import subprocess
-import tempfile
 from collections import Counter
-from collections.abc import Iterator
 from pathlib import Path
 
-import pytest
 from optuna.trial import TrialState
 from test_studies_runner import _assert_grid_exactly_once, _spec
 
 from workbench.studies import experts as ex
 from workbench.studies import run, runner
 from workbench.studies import storage as st
-
-
-def _pg_bin() -> Path | None:
-    found = sorted(Path("/usr/lib/postgresql").glob("*/bin/initdb"))
-    if found:
-        return found[-1].parent
-    initdb = shutil.which("initdb")
-    return Path(initdb).parent if initdb else None
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@pytest.fixture(scope="module")
-def postgres_url() -> Iterator[str]:
-    """A throw-away PostgreSQL server on 127.0.0.1; yields its URL and stops it afterwards."""
-    bindir = _pg_bin()
-    if bindir is None:
-        pytest.skip("PostgreSQL is not installed (no initdb); `.ci/run` installs Debian's postgresql")
-    as_user: list[str] = []
-    root = Path(tempfile.mkdtemp(prefix="wb-pg-"))
-    root.chmod(0o755)
-    if os.geteuid() == 0:
-        if shutil.which("runuser") is None:
-            pytest.skip("tests run as root but runuser is missing, so initdb cannot run as postgres")
-        shutil.chown(root, user="postgres")
-        as_user = ["runuser", "-u", "postgres", "--"]
-    data, sock = root / "data", root / "sock"
-    subprocess.run([*as_user, "mkdir", "-p", str(sock)], check=True)
-    subprocess.run(
-        [*as_user, str(bindir / "initdb"), "-D", str(data), "-A", "trust", "-U", "postgres"],
-        check=True,
-        capture_output=True,
-    )
-    port = _free_port()
-    opts = f"-p {port} -k {sock} -c listen_addresses=127.0.0.1 -c max_connections=50"
-    subprocess.run(
-        [
-            *as_user,
-            str(bindir / "pg_ctl"),
-            "-D",
-            str(data),
-            "-o",
-            opts,
-            "-w",
-            "-l",
-            str(root / "log"),
-            "start",
-        ],
-        check=True,
-        capture_output=True,
-    )
-    try:
-        yield f"postgresql+psycopg2://postgres@127.0.0.1:{port}/postgres"
-    finally:
-        subprocess.run(
-            [*as_user, str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"],
-            capture_output=True,
-        )
-        shutil.rmtree(root, ignore_errors=True)
 
 
 def test_two_workers_share_a_study_through_postgresql(postgres_url: str, tmp_path: Path) -> None:
