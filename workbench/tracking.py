@@ -130,8 +130,11 @@ def resolve_tracking_uri(uri: str) -> str:
     return uri
 
 
-def artifact_root_for(uri: str) -> str:
-    """Artifact root next to a SQLite store (``mlartifacts/`` beside the .db file)."""
+def artifact_root_for(uri: str) -> str | None:
+    """Artifact root next to a SQLite store (``mlartifacts/`` beside the .db file); None for a tracking
+    server, which decides (``mlflow-artifacts:/`` when it runs with ``--serve-artifacts``)."""
+    if uri.startswith(("http://", "https://")):
+        return None
     prefix = "sqlite:///"
     if uri.startswith(prefix):
         db = Path(uri[len(prefix) - 1 :]) if uri.startswith(prefix + "/") else project_root() / uri[10:]
@@ -145,7 +148,8 @@ def quiet_mlflow() -> None:
 
 
 def setup_mlflow(uri: str, experiment: str) -> str:
-    """Point MLflow at ``uri`` and return the id of ``experiment`` (created with a local artifact root)."""
+    """Point MLflow at ``uri`` and return the id of ``experiment`` (created with the artifact root of
+    :func:`artifact_root_for`; another machine may create it at the same moment)."""
     import mlflow
 
     quiet_mlflow()
@@ -154,7 +158,13 @@ def setup_mlflow(uri: str, experiment: str) -> str:
     client = mlflow.MlflowClient(resolved)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
-        exp_id = str(client.create_experiment(experiment, artifact_location=artifact_root_for(resolved)))
+        try:
+            exp_id = str(client.create_experiment(experiment, artifact_location=artifact_root_for(resolved)))
+        except mlflow.exceptions.MlflowException as exc:
+            exp = client.get_experiment_by_name(experiment)
+            if exc.error_code != "RESOURCE_ALREADY_EXISTS" or exp is None:
+                raise
+            exp_id = str(exp.experiment_id)
     else:
         exp_id = str(exp.experiment_id)
     mlflow.set_experiment(experiment_id=exp_id)
