@@ -62,6 +62,13 @@ def open_storage(url: str | None = None) -> optuna.storages.BaseStorage:
     """An Optuna storage: an RDB for URLs (``postgresql://``, ``sqlite:///``), else a journal file path."""
     url = url or default_storage_url()
     if "://" in url:
+        import sqlalchemy.exc
+
+        for _ in range(4):  # machines starting at once race to create a fresh database's schema
+            try:
+                return optuna.storages.RDBStorage(url, engine_kwargs={"pool_pre_ping": True})
+            except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.ProgrammingError):
+                time.sleep(1.0)  # the winner's DDL commits; the next attempt finds the schema there
         return optuna.storages.RDBStorage(url, engine_kwargs={"pool_pre_ping": True})
     path = Path(url).expanduser()
     path.parent.mkdir(parents=True, exist_ok=True)
