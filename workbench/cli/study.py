@@ -118,7 +118,9 @@ def run_cmd(
     if report.interrupted:
         console.print("interrupted: run the same command again to resume")
         raise typer.Exit(130)
-    if not report.complete:
+    if not report.complete and p.running and p.done + p.running >= p.total and not report.errors:
+        console.print(f"{p.running} still running on other workers; the last one to finish summarises")
+    elif not report.complete:
         console.print("incomplete: run the same command again to resume the missing cells")
         raise typer.Exit(1)
 
