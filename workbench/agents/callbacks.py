@@ -1,6 +1,6 @@
-"""SB3 callbacks of a training run: the divergence guard and the per-episode recorder.
+"""SB3 callbacks of a training run: the divergence guard, the per-episode recorder and the progress bar.
 
-Both are small ``BaseCallback`` subclasses. The guard raises :class:`TrainingDivergedError`, which ends
+All are small ``BaseCallback`` subclasses. The guard raises :class:`TrainingDivergedError`, which ends
 ``learn`` at once; the agent API turns it into a FAILED run with the reason as ``failure_reason``.
 """
 
@@ -16,6 +16,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 from workbench.agents.mlflow_logging import MetricBuffer
+from workbench.progress import Bar
 
 
 class TrainingDivergedError(RuntimeError):
@@ -153,4 +154,34 @@ class EpisodeRecorder(BaseCallback):
             infos = self.locals["infos"]
             for i in np.flatnonzero(dones):
                 self._record(infos[int(i)])
+        return True
+
+
+class ProgressBarCallback(BaseCallback):
+    """Feeds a :mod:`workbench.progress` bar: timesteps done (episodes with an episode budget), steps/s
+    and the latest episode's total reward (eq. (7), as :class:`EpisodeRecorder` recorded it).
+
+    Put it after ``recorder`` in the callback list, so an episode that ends in a step is counted in it.
+    """
+
+    def __init__(self, bar: Bar, recorder: EpisodeRecorder, count_episodes: bool) -> None:
+        super().__init__(verbose=0)
+        self.bar = bar
+        self.recorder = recorder
+        self.count_episodes = count_episodes
+        self._t0 = time.perf_counter()
+        self._start_timesteps = 0
+
+    def _on_training_start(self) -> None:
+        self._t0 = time.perf_counter()
+        self._start_timesteps = self.model.num_timesteps
+
+    def _on_step(self) -> bool:
+        rewards = self.recorder.rewards
+        elapsed_s = time.perf_counter() - self._t0
+        rate = (self.num_timesteps - self._start_timesteps) / elapsed_s if elapsed_s > 0 else 0.0
+        note = f"{rate:,.0f} steps/s"
+        if rewards:
+            note += f", episode {len(rewards)} reward {rewards[-1]:.4g}"
+        self.bar.update(len(rewards) if self.count_episodes else self.num_timesteps, note)
         return True

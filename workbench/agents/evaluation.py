@@ -21,6 +21,7 @@ from workbench.agents.mlflow_logging import MetricBuffer
 from workbench.baselines.yardstick import evaluation_metrics
 from workbench.config import WorkbenchConfig, load_config
 from workbench.envs import rollout
+from workbench.progress import show_progress
 from workbench.tags import evaluated_tag
 
 
@@ -50,9 +51,17 @@ def evaluate(
 
 
 def evaluate_cycles(
-    run_id: str, cycle_ids: Sequence[CycleRef], *, cfg: WorkbenchConfig | None = None, log: bool = True
+    run_id: str,
+    cycle_ids: Sequence[CycleRef],
+    *,
+    cfg: WorkbenchConfig | None = None,
+    log: bool = True,
+    progress_bar: bool = False,
 ) -> list[EvalResult]:
-    """:func:`evaluate` on each of ``cycle_ids``, loading the run's model and config once."""
+    """:func:`evaluate` on each of ``cycle_ids``, loading the run's model and config once.
+
+    ``progress_bar`` draws a bar of the cycles done, when stdout is a terminal (:mod:`workbench.progress`).
+    """
     cfg = cfg or load_config()
     model = load_model(run_id, cfg)
     trained = run_config(run_id, cfg)
@@ -62,16 +71,19 @@ def evaluate_cycles(
         action, _ = model.predict(obs, deterministic=True)
         return np.asarray(action)
 
-    results = []
-    for cycle_id in cycle_ids:
-        cycle = resolve_cycle(cycle_id, cfg)
-        trajectory = rollout(cycle, policy, config=trained.env)
-        metrics = evaluation_metrics(trajectory, cycle, trained.env)
-        if log:
-            _log_evaluation(cfg, run_id, cycle.cycle_id, trajectory, metrics)
-        results.append(
-            EvalResult(run_id=run_id, cycle_id=cycle.cycle_id, trajectory=trajectory, metrics=metrics)
-        )
+    results: list[EvalResult] = []
+    with show_progress(f"evaluate {run_id[:8]}", len(cycle_ids), enabled=progress_bar) as bar:
+        for cycle_id in cycle_ids:
+            cycle = resolve_cycle(cycle_id, cfg)
+            bar.update(len(results), f"on {cycle.cycle_id}")
+            trajectory = rollout(cycle, policy, config=trained.env)
+            metrics = evaluation_metrics(trajectory, cycle, trained.env)
+            if log:
+                _log_evaluation(cfg, run_id, cycle.cycle_id, trajectory, metrics)
+            results.append(
+                EvalResult(run_id=run_id, cycle_id=cycle.cycle_id, trajectory=trajectory, metrics=metrics)
+            )
+            bar.update(len(results), f"{cycle.cycle_id}: reward {metrics['total_reward']:.4g}")
     return results
 
 

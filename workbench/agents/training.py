@@ -45,6 +45,7 @@ from workbench.agents.artifacts import (
 from workbench.agents.callbacks import (
     DivergenceGuard,
     EpisodeRecorder,
+    ProgressBarCallback,
     TrainingDivergedError,
     divergence_in_update,
 )
@@ -55,12 +56,14 @@ from workbench.cycles import Cycle
 from workbench.data import Split
 from workbench.envs import BatchedHybridEnv
 from workbench.metrics import learning_efficiency
+from workbench.progress import show_progress
 from workbench.tags import CYCLE, EXPERT_RUN_ID, FAILURE_REASON, INIT, PARENT_RUN_ID, ROLE, SEED, SPLIT_ID
 from workbench.tracking import provenance, provenance_params
 
 Role = Literal["expert", "student", "scratch"]
 Init = Literal["expert", "scratch", "hidden"]
 
+_BAR_INTERVAL_S = 0.2  # the progress bar is redrawn at most this often (PPO takes thousands of steps/s)
 _UPDATE_METRICS = (  # SB3's per-update train/* values that are also reported as final_<name>
     "policy_gradient_loss",
     "value_loss",
@@ -213,7 +216,8 @@ class TrainingRequest:
 
     ``cycles`` are the resolved cycles, ``data`` their :func:`~workbench.agents.artifacts.data_provenance`,
     ``total_timesteps`` and ``max_episodes`` the budget in SB3's terms (see :func:`_total_timesteps`),
-    ``expert`` the loaded expert for ``init`` expert or hidden, ``extra_params`` more params to log.
+    ``expert`` the loaded expert for ``init`` expert or hidden, ``extra_params`` more params to log;
+    ``run_name`` names the progress bar drawn with ``progress_bar`` (see :mod:`workbench.progress`).
     """
 
     cfg: WorkbenchConfig
@@ -229,6 +233,8 @@ class TrainingRequest:
     expert: PPO | None
     init: Init
     extra_params: Mapping[str, str]
+    run_name: str = ""
+    progress_bar: bool = False
 
 
 def _run_training(
@@ -246,6 +252,7 @@ def _run_training(
     expert: PPO | None = None,
     init: Init = "scratch",
     extra_params: Mapping[str, str] | None = None,
+    progress_bar: bool = False,
 ) -> TrainResult:
     """Train one PPO agent in its own MLflow run; the run always ends FINISHED, FAILED or KILLED."""
     if not refs:
@@ -273,6 +280,8 @@ def _run_training(
         expert=expert,
         init=init,
         extra_params=dict(extra_params or {}),
+        run_name=run_name,
+        progress_bar=progress_bar,
     )
     with _sigterm_raises():
         run_id = client.create_run(experiment_id, run_name=run_name, tags=all_tags).info.run_id
@@ -322,9 +331,17 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
         output = MlflowOutput(buffer)
         model.set_logger(Logger(folder=None, output_formats=[output]))
         guard = DivergenceGuard()
+        by_episodes = request.max_episodes is not None
+        total = request.max_episodes if request.max_episodes is not None else request.total_timesteps
         t0 = time.perf_counter()
         try:
-            model.learn(request.total_timesteps, callback=CallbackList([guard, recorder]), log_interval=1)
+            with show_progress(
+                request.run_name, total, enabled=request.progress_bar, min_interval_s=_BAR_INTERVAL_S
+            ) as bar:
+                callbacks = [guard, recorder]
+                if bar.drawn:
+                    callbacks.append(ProgressBarCallback(bar, recorder, by_episodes))
+                model.learn(request.total_timesteps, callback=CallbackList(callbacks), log_interval=1)
             guard.check_update()
             status = RunStatus.to_string(RunStatus.FINISHED)
         except TrainingDivergedError as exc:
@@ -392,12 +409,14 @@ def train(
     tags: Mapping[str, str] | None = None,
     run_name: str | None = None,
     parent_run_id: str | None = None,
+    progress_bar: bool = False,
 ) -> TrainResult:
     """Train PPO from scratch on ``cycle_ids`` through the batched env for ``episodes`` or ``steps``.
 
     ``split`` (optional) is recorded: its id as the ``workbench.split_id`` tag, its fields as
     ``split.*`` params. A divergence returns a FAILED result; any other error marks the run FAILED and
-    is raised.
+    is raised. ``progress_bar`` draws a bar (timesteps or episodes, steps/s, the latest episode's reward,
+    ETA) while PPO learns, when stdout is a terminal (:mod:`workbench.progress`).
     """
     refs = list(cycle_ids)
     ids = [r.cycle_id if isinstance(r, Cycle) else r for r in refs]
@@ -413,6 +432,7 @@ def train(
         run_name=run_name or f"{role}-{label}-seed{seed}",
         parent_run_id=parent_run_id,
         split=split,
+        progress_bar=progress_bar,
     )
 
 
@@ -447,6 +467,7 @@ def transfer(
     tags: Mapping[str, str] | None = None,
     run_name: str | None = None,
     parent_run_id: str | None = None,
+    progress_bar: bool = False,
 ) -> TrainResult:
     """Train a fresh agent on the target cycle for ``episodes`` episodes, initialised per ``init``.
 
@@ -454,7 +475,7 @@ def transfer(
     ``student``); ``"hidden"`` only the hidden layers (role ``student``); ``"scratch"`` keeps the random
     initialisation and ignores ``from_run_id`` (role ``scratch``). With an expert, ``cfg.ppo`` and
     ``cfg.env`` must equal the expert's (a ``ValueError`` names any difference); the optimizer state
-    starts empty (see :func:`init_from_expert`).
+    starts empty (see :func:`init_from_expert`). ``progress_bar`` as in :func:`train`.
     """
     if init not in ("expert", "scratch", "hidden"):
         raise ValueError(f"init must be 'expert', 'scratch' or 'hidden', got {init!r}")
@@ -484,4 +505,5 @@ def transfer(
         expert=expert,
         init=init,
         extra_params=extra,
+        progress_bar=progress_bar,
     )

@@ -29,6 +29,7 @@ from workbench.config import EnvConfig, WorkbenchConfig, to_dict
 from workbench.cycles import Cycle
 from workbench.metrics import summarize
 from workbench.powertrain import Powertrain, load_powertrain
+from workbench.progress import show_progress
 from workbench.tags import BASELINE, CYCLE, OBJECTIVE, ROLE
 
 BASELINES = ("dp", "ecms", "aecms", "rule")
@@ -202,8 +203,13 @@ def run_suite(
     baselines: Sequence[str] = BASELINES,
     log: bool = True,
     progress: Callable[[BaselineRun], Any] | None = None,
+    progress_bar: bool = False,
 ) -> list[BaselineRun]:
-    """Every baseline on every cycle; with ``log``, one MLflow run per (baseline, cycle)."""
+    """Every baseline on every cycle; with ``log``, one MLflow run per (baseline, cycle).
+
+    ``progress`` is called with each finished run; ``progress_bar`` draws a bar of the cycles done, when
+    stdout is a terminal (:mod:`workbench.progress`).
+    """
     from workbench.data import load_cycle
     from workbench.tracking import setup_mlflow
 
@@ -211,12 +217,16 @@ def run_suite(
     pt = load_powertrain(cfg.env.preset)
     experiment_id = setup_mlflow(cfg.tracking.mlflow_uri, cfg.tracking.experiment) if log else ""
     runs: list[BaselineRun] = []
-    for ref in cycle_ids:
-        cycle = ref if isinstance(ref, Cycle) else load_cycle(ref, cfg.data.dataset)
-        for run in run_all_on_cycle(cycle, cfg.env, objective, grid, baselines, pt):
-            if log:
-                log_run(run, cfg, grid, experiment_id)
-            if progress is not None:
-                progress(run)
-            runs.append(run)
+    refs = list(cycle_ids)
+    with show_progress(f"baselines {','.join(baselines)}", len(refs), enabled=progress_bar) as bar:
+        for done, ref in enumerate(refs):
+            cycle = ref if isinstance(ref, Cycle) else load_cycle(ref, cfg.data.dataset)
+            bar.update(done, f"on {cycle.cycle_id}")
+            for run in run_all_on_cycle(cycle, cfg.env, objective, grid, baselines, pt):
+                if log:
+                    log_run(run, cfg, grid, experiment_id)
+                if progress is not None:
+                    progress(run)
+                runs.append(run)
+            bar.update(done + 1, f"done {cycle.cycle_id}")
     return runs

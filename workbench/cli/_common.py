@@ -39,6 +39,13 @@ SetOption = Annotated[
     typer.Option("--set", help="Override one config value, e.g. --set ppo.learning_rate=0.001 (repeatable)."),
 ]
 JsonOption = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")]
+ProgressOption = Annotated[
+    bool,
+    typer.Option(
+        "--progress/--no-progress",
+        help="Progress bar with ETA (only when stdout is a terminal, never with --json).",
+    ),
+]
 
 
 def resolve_config(path: Path | None, overrides: list[str] | None) -> WorkbenchConfig:

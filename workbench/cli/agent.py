@@ -1,8 +1,10 @@
 """``workbench train``, ``workbench transfer`` and ``workbench evaluate``: the PPO agent on the CLI.
 
 Thin shells over :mod:`workbench.agents` (imported inside the commands, so ``workbench --help`` stays
-fast). With ``--json`` each prints ``{"run_id": ..., "status": ..., "metrics": {...}}``; a FAILED
-(diverged) run exits with code 1 after printing, a bad argument with code 2.
+fast). With ``--json`` each prints ``{"run_id": ..., "status": ..., "metrics": {...}}`` (``evaluate`` on
+several cycles: a list of them, one per cycle); a FAILED (diverged) run exits with code 1 after printing, a
+bad argument with code 2. On a terminal and without ``--json`` or ``--no-progress`` each draws a progress
+bar while it works (:mod:`workbench.progress`).
 
 ``--split`` takes a spec ``n<N>-<incl|excl>-s<SEED>`` (see :mod:`workbench.agents.splits`):
 ``n20-incl-s0`` is ``make_split(load_pool(), 20, True, seed=0)``.
@@ -17,6 +19,7 @@ import typer
 from workbench.cli._common import (
     ConfigOption,
     JsonOption,
+    ProgressOption,
     SetOption,
     emit_json,
     emit_table,
@@ -37,7 +40,8 @@ def _user_errors() -> tuple[type[Exception], ...]:
     return (ValueError, ConfigError, DataError)
 
 
-def _report(result: TrainResult | EvalResult, as_json: bool, title: str) -> None:
+def _payload(result: TrainResult | EvalResult) -> dict[str, Any]:
+    """What ``--json`` prints of one result."""
     from workbench.agents import TrainResult
 
     payload: dict[str, Any] = {"run_id": result.run_id}
@@ -48,6 +52,13 @@ def _report(result: TrainResult | EvalResult, as_json: bool, title: str) -> None
     else:
         payload["cycle_id"] = result.cycle_id
     payload["metrics"] = result.metrics
+    return payload
+
+
+def _report(result: TrainResult | EvalResult, as_json: bool, title: str) -> None:
+    from workbench.agents import TrainResult
+
+    payload = _payload(result)
     if as_json:
         emit_json(payload)
     else:
@@ -73,6 +84,7 @@ def train_cmd(
     config: ConfigOption = None,
     set_: SetOption = None,
     as_json: JsonOption = False,
+    progress: ProgressOption = True,
 ) -> None:
     """Train a PPO expert on source cycles (a split's or a list) and log it to MLflow."""
     if (split is None) == (cycles is None):
@@ -84,9 +96,16 @@ def train_cmd(
 
     try:
         the_split = agents.split_from_spec(split, cfg.data.pool_manifest) if split is not None else None
-        ids = list(the_split.source_ids) if the_split is not None else _ids(cycles or "")
+        ids = list(the_split.source_ids) if the_split is not None else _ids(cycles or "", "--cycles")
         result = agents.train(
-            cfg, ids, seed=seed, episodes=episodes, steps=steps, split=the_split, run_name=run_name
+            cfg,
+            ids,
+            seed=seed,
+            episodes=episodes,
+            steps=steps,
+            split=the_split,
+            run_name=run_name,
+            progress_bar=progress and not as_json,
         )
     except _user_errors() as exc:
         fail(str(exc), code=2)
@@ -94,10 +113,10 @@ def train_cmd(
     _report(result, as_json, "training")
 
 
-def _ids(text: str) -> list[str]:
+def _ids(text: str, option: str) -> list[str]:
     ids = [t.strip() for t in text.split(",") if t.strip()]
     if not ids:
-        fail("--cycles needs at least one cycle id", code=2)
+        fail(f"{option} needs at least one cycle id", code=2)
     return ids
 
 
@@ -120,6 +139,7 @@ def transfer_cmd(
     config: ConfigOption = None,
     set_: SetOption = None,
     as_json: JsonOption = False,
+    progress: ProgressOption = True,
 ) -> None:
     """Train a student on a target cycle from an expert (or from scratch, for the comparison).
 
@@ -140,7 +160,14 @@ def transfer_cmd(
         if from_run is not None and config is None and not _overrides_model(set_):
             cfg = agents.run_config(from_run, cfg)
         result = agents.transfer(
-            cfg, from_run, cycle, episodes=episodes, seed=seed, init=mode, run_name=run_name
+            cfg,
+            from_run,
+            cycle,
+            episodes=episodes,
+            seed=seed,
+            init=mode,
+            run_name=run_name,
+            progress_bar=progress and not as_json,
         )
     except _user_errors() as exc:
         fail(str(exc), code=2)
@@ -155,26 +182,39 @@ def _overrides_model(overrides: list[str] | None) -> bool:
 
 def evaluate_cmd(
     run: Annotated[str, typer.Option("--run", help="Run id of a trained model.")] = "",
-    cycle: Annotated[str, typer.Option("--cycle", help="Cycle id to evaluate on.")] = "",
+    cycle: Annotated[
+        str, typer.Option("--cycle", help="Cycle id to evaluate on, or several comma-separated: udds,hwfet.")
+    ] = "",
     log: Annotated[
         bool, typer.Option("--log/--no-log", help="Log trajectory and metrics to the run.")
     ] = True,
     config: ConfigOption = None,
     set_: SetOption = None,
     as_json: JsonOption = False,
+    progress: ProgressOption = True,
 ) -> None:
-    """Deterministic rollout of a trained model over a cycle: metrics and a per-second trajectory."""
+    """Deterministic rollout of a trained model over a cycle (or several): metrics and a per-second
+    trajectory each."""
     if not run or not cycle:
         fail("--run RUN_ID and --cycle ID are required", code=2)
+    ids = _ids(cycle, "--cycle")
     cfg = resolve_config(config, set_)
     from workbench import agents
 
     try:
-        result = agents.evaluate(run, cycle, cfg=cfg, log=log)
+        results = agents.evaluate_cycles(
+            run, ids, cfg=cfg, log=log, progress_bar=progress and len(ids) > 1 and not as_json
+        )
     except _user_errors() as exc:
         fail(str(exc), code=2)
         return
-    _report(result, as_json, f"evaluation on {cycle}")
+    if len(results) == 1:
+        _report(results[0], as_json, f"evaluation on {results[0].cycle_id}")
+    elif as_json:
+        emit_json([_payload(r) for r in results])
+    else:
+        for r in results:
+            _report(r, False, f"evaluation on {r.cycle_id}")
 
 
 def register(root: typer.Typer) -> None:

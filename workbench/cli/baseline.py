@@ -10,6 +10,7 @@ import typer
 from workbench.cli._common import (
     ConfigOption,
     JsonOption,
+    ProgressOption,
     SetOption,
     console,
     emit_json,
@@ -166,6 +167,7 @@ def all_cmd(
     config: ConfigOption = None,
     set_: SetOption = None,
     as_json: JsonOption = False,
+    progress: ProgressOption = True,
 ) -> None:
     """Every baseline on the pool and the certification cycles: one table, one MLflow run each."""
     from workbench.baselines.suite import BASELINES, default_cycle_ids, run_suite
@@ -181,7 +183,7 @@ def all_cmd(
     try:
         ids = [c.strip() for c in cycles.split(",") if c.strip()] if cycles else default_cycle_ids(cfg)
 
-        def progress(run: Any) -> None:
+        def print_run(run: Any) -> None:
             if not as_json:
                 m = run.metrics
                 console.print(
@@ -190,7 +192,9 @@ def all_cmd(
                     highlight=False,
                 )
 
-        runs = run_suite(ids, cfg, obj, grid, names, log=log, progress=progress)
+        runs = run_suite(
+            ids, cfg, obj, grid, names, log=log, progress=print_run, progress_bar=progress and not as_json
+        )
     except DataError as exc:
         fail(str(exc))
         raise

@@ -14,6 +14,7 @@ import typer
 from workbench.cli._common import (
     ConfigOption,
     JsonOption,
+    ProgressOption,
     SetOption,
     console,
     emit_json,
@@ -96,7 +97,7 @@ def run_cmd(
     set_: SetOption = None,
     study_name: StudyNameOption = None,
     retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Run failed cells again.")] = False,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar with ETA.")] = True,
+    progress: ProgressOption = True,
     results_dir: ResultsOption = None,
 ) -> None:
     """Run (or resume: the same command) a study: only missing cells run, nothing is duplicated."""

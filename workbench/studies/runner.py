@@ -31,6 +31,7 @@ import optuna
 from optuna.trial import FrozenTrial, TrialState
 
 from workbench.config import ConfigError, to_dict
+from workbench.progress import eta, on_terminal, show_progress
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import storage as st
@@ -459,53 +460,25 @@ def _worker_process(spec: RunSpec) -> None:
         os._exit(130)
 
 
-def eta(elapsed_s: float, finished: int, remaining: int) -> str:
-    """Time left at this session's pace (trials take minutes, so a moving window would show nothing)."""
-    if remaining <= 0:
-        return "0:00:00"
-    if finished <= 0:
-        return "-"
-    left = int(elapsed_s / finished * remaining)
-    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
-
-
 @contextlib.contextmanager
 def _progress_bar(spec: RunSpec, enabled: bool) -> Iterator[None]:
-    """A rich progress bar with ETA, fed by polling the storage from a background thread."""
-    if not enabled:
+    """The study's :mod:`workbench.progress` bar (trials done, ETA), fed by polling the storage from a
+    background thread; only on a terminal."""
+    if not (enabled and on_terminal()):
         yield
         return
-    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
-    from rich.progress import Progress as RichProgress
-
     stop = threading.Event()
     storage = st.open_storage(spec.storage_url)
     study = load_study(spec, storage)
     start = progress_of(study, spec)
-    bar = RichProgress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[note]}"),
-        TimeElapsedColumn(),
-        TextColumn("ETA {task.fields[eta]}"),
-    )
-    task = bar.add_task(spec.name, total=start.total, completed=start.done, note="", eta="-")
-    t0 = time.monotonic()
+    with show_progress(spec.name, start.total, enabled=True, completed=start.done) as bar:
 
-    def poll() -> None:
-        while not stop.wait(1.0):
-            with contextlib.suppress(Exception):
-                p = progress_of(study, spec)
-                note = f"running {p.running}" + (f", failed {p.failed}" if p.failed else "")
-                bar.update(
-                    task,
-                    completed=p.done,
-                    note=note,
-                    eta=eta(time.monotonic() - t0, p.done - start.done, p.total - p.done),
-                )
+        def poll() -> None:
+            while not stop.wait(1.0):
+                with contextlib.suppress(Exception):
+                    p = progress_of(study, spec)
+                    bar.update(p.done, f"running {p.running}" + (f", failed {p.failed}" if p.failed else ""))
 
-    with bar:
         thread = threading.Thread(target=poll, daemon=True)
         thread.start()
         try:
@@ -514,7 +487,7 @@ def _progress_bar(spec: RunSpec, enabled: bool) -> Iterator[None]:
             stop.set()
             thread.join(timeout=5)
             with contextlib.suppress(Exception):
-                bar.update(task, completed=progress_of(study, spec).done)
+                bar.update(progress_of(study, spec).done)
 
 
 def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool = True) -> RunReport:
