@@ -29,6 +29,7 @@ from workbench.config import EnvConfig, PPOConfig, WorkbenchConfig, from_mapping
 from workbench.cycles import Cycle
 from workbench.data import dataset_hash, load_cycle
 from workbench.data.store import resolve_dataset
+from workbench.redact import mask_uri
 from workbench.tracking import quiet_mlflow, resolve_tracking_uri, setup_mlflow
 
 MODEL_ARTIFACT = "model/model.zip"
@@ -125,7 +126,7 @@ def _download_training_artifact(cfg: WorkbenchConfig, run_id: str, artifact: str
         return Path(tracking_client(cfg).download_artifacts(run_id, artifact, folder))
     except Exception as exc:
         raise ValueError(
-            f"run {run_id} has no {artifact} in {cfg.tracking.mlflow_uri}: is it a FINISHED "
+            f"run {run_id} has no {artifact} in {mask_uri(cfg.tracking.mlflow_uri)}: is it a FINISHED "
             "training run of this store?"
         ) from exc
 

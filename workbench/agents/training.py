@@ -57,6 +57,7 @@ from workbench.data import Split
 from workbench.envs import BatchedHybridEnv
 from workbench.metrics import learning_efficiency
 from workbench.progress import show_progress
+from workbench.redact import mask_text
 from workbench.tags import CYCLE, EXPERT_RUN_ID, FAILURE_REASON, INIT, PARENT_RUN_ID, ROLE, SEED, SPLIT_ID
 from workbench.tracking import provenance, provenance_params
 
@@ -370,7 +371,7 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
         failure = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else f"terminated ({exc.code})"
         raise
     except BaseException as exc:
-        failure = f"{type(exc).__name__}: {exc}"
+        failure = mask_text(f"{type(exc).__name__}: {exc}")  # an MLflow error can carry a URI's password
         raise
     finally:
         try:

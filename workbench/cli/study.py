@@ -23,6 +23,7 @@ from workbench.cli._common import (
     fail,
 )
 from workbench.config import ConfigError
+from workbench.redact import mask_text
 from workbench.tags import PARENT_ATTR
 
 if TYPE_CHECKING:
@@ -122,7 +123,7 @@ def run_cmd(
         _print_summary(report.summary)
         console.print(f"results in {spec.results_dir or results.results_dir(spec.name)}")
     for error in report.errors:
-        console.print(f"[red]{error}[/] (its traceback is above)")
+        console.print(f"[red]{mask_text(error)}[/] (its traceback is above)", highlight=False)
     if report.interrupted:
         console.print("interrupted: run the same command again to resume")
         raise typer.Exit(130)

@@ -32,6 +32,7 @@ from optuna.trial import FrozenTrial, TrialState
 
 from workbench.config import ConfigError, to_dict
 from workbench.progress import eta, on_terminal, show_progress
+from workbench.redact import mask_text, mask_uri
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import storage as st
@@ -194,7 +195,7 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
 
     cfg = spec.config()
     client, exp_id = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
-    uri = resolve_tracking_uri(cfg.tracking.mlflow_uri)
+    uri = mask_uri(resolve_tracking_uri(cfg.tracking.mlflow_uri))  # stored and compared masked
     parent = study.user_attrs.get(PARENT_ATTR)
     if not created and parent is None:
         for _ in range(30):  # the creating process is about to record it
@@ -204,7 +205,7 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
                 break
     if (
         parent is None
-        or study.user_attrs.get(PARENT_URI_ATTR) != uri
+        or mask_uri(str(study.user_attrs.get(PARENT_URI_ATTR))) != uri  # also a study stored unmasked
         or not mlruns.run_exists(client, parent)
     ):
         record = mlruns.study_record(
@@ -228,6 +229,8 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
         study.set_user_attr(PARENT_URI_ATTR, uri)
     else:
         mlruns.set_status(client, parent, "RUNNING")
+        if study.user_attrs.get(PARENT_URI_ATTR) != uri:  # an older workbench stored it unmasked
+            study.set_user_attr(PARENT_URI_ATTR, uri)
     close_stale_runs(spec, storage)
     _enqueue_missing(spec, study)
     return study, str(parent)
@@ -354,11 +357,11 @@ def _run_one(
             mlruns.end_trial_run(client, run_id, "FINISHED", {}, {TRIAL_STATUS: "pruned"})
             return "pruned"
         except Exception as exc:
-            reason = f"{type(exc).__name__}: {exc}"
+            reason = mask_text(f"{type(exc).__name__}: {exc}")  # MLflow's errors can carry a URI's password
             ctx.timings["trial_s"] = time.perf_counter() - t0
             _record(storage, tid, ctx, {})
             st.finish(storage, tid, TrialState.FAIL, "failed", reason)
-            tb = traceback.format_exc()
+            tb = mask_text(traceback.format_exc())
             client.log_text(run_id, tb, "traceback.txt")
             mlruns.end_trial_run(
                 client, run_id, "FAILED", {}, {FAILURE_REASON: reason, TRIAL_STATUS: "failed"}
@@ -373,13 +376,14 @@ def _run_one(
     _record(storage, tid, ctx, outcome.metrics)
     metrics = {**outcome.metrics, **{f"time/{k}": v for k, v in ctx.timings.items()}}
     if outcome.failure_reason is not None:
-        st.finish(storage, tid, TrialState.FAIL, "failed", outcome.failure_reason)
+        failure = mask_text(outcome.failure_reason)
+        st.finish(storage, tid, TrialState.FAIL, "failed", failure)
         mlruns.end_trial_run(
             client,
             run_id,
             "FAILED",
             metrics,
-            {FAILURE_REASON: outcome.failure_reason, TRIAL_STATUS: "failed"},
+            {FAILURE_REASON: failure, TRIAL_STATUS: "failed"},
         )
         return "failed"
     value = outcome.value if math.isfinite(outcome.value) else None
