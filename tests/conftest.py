@@ -1,4 +1,5 @@
-"""Fixtures shared by several test modules: a throw-away PostgreSQL server (the multi-machine storage).
+"""Fixtures for every test (the shell's MLflow environment does not leak in) and a throw-away PostgreSQL
+server shared by the RDB study tests (the multi-machine storage).
 
 The server is started by the test: ``initdb`` + ``pg_ctl`` into a temporary folder, as the ``postgres``
 user through ``runuser`` when the tests run as root. Debian's ``postgresql`` package provides the
@@ -81,3 +82,11 @@ def postgres_url() -> Iterator[str]:
             capture_output=True,
         )
         shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(autouse=True)
+def _no_mlflow_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Clear ``MLFLOW_TRACKING_URI`` and ``MLFLOW_EXPERIMENT_NAME``: the config honours them (a layer
+    between the defaults and a config file), so a value set in the shell would redirect a test's store."""
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.delenv("MLFLOW_EXPERIMENT_NAME", raising=False)

@@ -14,6 +14,7 @@ import typer
 from workbench.cli._common import (
     ConfigOption,
     JsonOption,
+    ProgressOption,
     SetOption,
     console,
     emit_json,
@@ -22,6 +23,7 @@ from workbench.cli._common import (
     fail,
 )
 from workbench.config import ConfigError
+from workbench.redact import mask_text
 from workbench.tags import PARENT_ATTR
 
 if TYPE_CHECKING:
@@ -96,7 +98,7 @@ def run_cmd(
     set_: SetOption = None,
     study_name: StudyNameOption = None,
     retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Run failed cells again.")] = False,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar with ETA.")] = True,
+    progress: ProgressOption = True,
     results_dir: ResultsOption = None,
 ) -> None:
     """Run (or resume: the same command) a study: only missing cells run, nothing is duplicated."""
@@ -121,7 +123,7 @@ def run_cmd(
         _print_summary(report.summary)
         console.print(f"results in {spec.results_dir or results.results_dir(spec.name)}")
     for error in report.errors:
-        console.print(f"[red]{error}[/] (its traceback is above)")
+        console.print(f"[red]{mask_text(error)}[/] (its traceback is above)", highlight=False)
     if report.interrupted:
         console.print("interrupted: run the same command again to resume")
         raise typer.Exit(130)

@@ -31,6 +31,8 @@ import optuna
 from optuna.trial import FrozenTrial, TrialState
 
 from workbench.config import ConfigError, to_dict
+from workbench.progress import eta, on_terminal, show_progress
+from workbench.redact import mask_text, mask_uri
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import storage as st
@@ -193,7 +195,7 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
 
     cfg = spec.config()
     client, exp_id = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
-    uri = resolve_tracking_uri(cfg.tracking.mlflow_uri)
+    uri = mask_uri(resolve_tracking_uri(cfg.tracking.mlflow_uri))  # stored and compared masked
     parent = study.user_attrs.get(PARENT_ATTR)
     if not created and parent is None:
         for _ in range(30):  # the creating process is about to record it
@@ -203,7 +205,7 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
                 break
     if (
         parent is None
-        or study.user_attrs.get(PARENT_URI_ATTR) != uri
+        or mask_uri(str(study.user_attrs.get(PARENT_URI_ATTR))) != uri  # also a study stored unmasked
         or not mlruns.run_exists(client, parent)
     ):
         record = mlruns.study_record(
@@ -227,6 +229,8 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
         study.set_user_attr(PARENT_URI_ATTR, uri)
     else:
         mlruns.set_status(client, parent, "RUNNING")
+        if study.user_attrs.get(PARENT_URI_ATTR) != uri:  # an older workbench stored it unmasked
+            study.set_user_attr(PARENT_URI_ATTR, uri)
     close_stale_runs(spec, storage)
     _enqueue_missing(spec, study)
     return study, str(parent)
@@ -353,11 +357,11 @@ def _run_one(
             mlruns.end_trial_run(client, run_id, "FINISHED", {}, {TRIAL_STATUS: "pruned"})
             return "pruned"
         except Exception as exc:
-            reason = f"{type(exc).__name__}: {exc}"
+            reason = mask_text(f"{type(exc).__name__}: {exc}")  # MLflow's errors can carry a URI's password
             ctx.timings["trial_s"] = time.perf_counter() - t0
             _record(storage, tid, ctx, {})
             st.finish(storage, tid, TrialState.FAIL, "failed", reason)
-            tb = traceback.format_exc()
+            tb = mask_text(traceback.format_exc())
             client.log_text(run_id, tb, "traceback.txt")
             mlruns.end_trial_run(
                 client, run_id, "FAILED", {}, {FAILURE_REASON: reason, TRIAL_STATUS: "failed"}
@@ -372,13 +376,14 @@ def _run_one(
     _record(storage, tid, ctx, outcome.metrics)
     metrics = {**outcome.metrics, **{f"time/{k}": v for k, v in ctx.timings.items()}}
     if outcome.failure_reason is not None:
-        st.finish(storage, tid, TrialState.FAIL, "failed", outcome.failure_reason)
+        failure = mask_text(outcome.failure_reason)
+        st.finish(storage, tid, TrialState.FAIL, "failed", failure)
         mlruns.end_trial_run(
             client,
             run_id,
             "FAILED",
             metrics,
-            {FAILURE_REASON: outcome.failure_reason, TRIAL_STATUS: "failed"},
+            {FAILURE_REASON: failure, TRIAL_STATUS: "failed"},
         )
         return "failed"
     value = outcome.value if math.isfinite(outcome.value) else None
@@ -459,53 +464,25 @@ def _worker_process(spec: RunSpec) -> None:
         os._exit(130)
 
 
-def eta(elapsed_s: float, finished: int, remaining: int) -> str:
-    """Time left at this session's pace (trials take minutes, so a moving window would show nothing)."""
-    if remaining <= 0:
-        return "0:00:00"
-    if finished <= 0:
-        return "-"
-    left = int(elapsed_s / finished * remaining)
-    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
-
-
 @contextlib.contextmanager
 def _progress_bar(spec: RunSpec, enabled: bool) -> Iterator[None]:
-    """A rich progress bar with ETA, fed by polling the storage from a background thread."""
-    if not enabled:
+    """The study's :mod:`workbench.progress` bar (trials done, ETA), fed by polling the storage from a
+    background thread; only on a terminal."""
+    if not (enabled and on_terminal()):
         yield
         return
-    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
-    from rich.progress import Progress as RichProgress
-
     stop = threading.Event()
     storage = st.open_storage(spec.storage_url)
     study = load_study(spec, storage)
     start = progress_of(study, spec)
-    bar = RichProgress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[note]}"),
-        TimeElapsedColumn(),
-        TextColumn("ETA {task.fields[eta]}"),
-    )
-    task = bar.add_task(spec.name, total=start.total, completed=start.done, note="", eta="-")
-    t0 = time.monotonic()
+    with show_progress(spec.name, start.total, enabled=True, completed=start.done) as bar:
 
-    def poll() -> None:
-        while not stop.wait(1.0):
-            with contextlib.suppress(Exception):
-                p = progress_of(study, spec)
-                note = f"running {p.running}" + (f", failed {p.failed}" if p.failed else "")
-                bar.update(
-                    task,
-                    completed=p.done,
-                    note=note,
-                    eta=eta(time.monotonic() - t0, p.done - start.done, p.total - p.done),
-                )
+        def poll() -> None:
+            while not stop.wait(1.0):
+                with contextlib.suppress(Exception):
+                    p = progress_of(study, spec)
+                    bar.update(p.done, f"running {p.running}" + (f", failed {p.failed}" if p.failed else ""))
 
-    with bar:
         thread = threading.Thread(target=poll, daemon=True)
         thread.start()
         try:
@@ -514,7 +491,7 @@ def _progress_bar(spec: RunSpec, enabled: bool) -> Iterator[None]:
             stop.set()
             thread.join(timeout=5)
             with contextlib.suppress(Exception):
-                bar.update(task, completed=progress_of(study, spec).done)
+                bar.update(progress_of(study, spec).done)
 
 
 def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool = True) -> RunReport:
