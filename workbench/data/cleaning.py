@@ -268,25 +268,15 @@ def _clean_piece(
 ) -> CleanCycle | None:
     t_rel = t - t[0]
     n = int(t_rel[-1]) + 1
+
+    def reject(reason: str, detail: str) -> None:
+        log.add("rejected", reason, source_file=source_file, line=int(lines[0]), trip=trip, detail=detail)
+
     if n < MIN_CYCLE_S:
-        log.add(
-            "rejected",
-            "too_short",
-            source_file=source_file,
-            line=int(lines[0]),
-            trip=trip,
-            detail=f"{n} s < {MIN_CYCLE_S} s",
-        )
+        reject("too_short", f"{n} s < {MIN_CYCLE_S} s")
         return None
     if _is_stopped(v_raw).all():
-        log.add(
-            "rejected",
-            "never_moves",
-            source_file=source_file,
-            line=int(lines[0]),
-            trip=trip,
-            detail=f"speed never reaches {STOPPED_SPEED_M_PER_S} m/s",
-        )
+        reject("never_moves", f"speed never reaches {STOPPED_SPEED_M_PER_S} m/s")
         return None
     log_start = log.mark()
     grid = np.arange(n, dtype=np.int64)

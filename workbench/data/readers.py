@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import csv
 import datetime as _dt
+import functools
 import hashlib
 import re
 from collections.abc import Sequence
@@ -270,26 +271,18 @@ def _ingest_vehicle(vdir: Path, base: Path, *, skip_bad: bool, out: Ingested) ->
             _dt.datetime.fromtimestamp(s, _dt.UTC).date().isoformat(),
             _dt.datetime.fromtimestamp(e, _dt.UTC).date().isoformat(),
         }
+
+        reject = functools.partial(
+            out.log.add, "rejected", source_file=trips_rel, line=int(k) + 2, trip=trip_id
+        )
         if days & skipped_days:
-            out.log.add(
-                "rejected",
-                "source_file_skipped",
-                source_file=trips_rel,
-                line=int(k) + 2,
-                trip=trip_id,
-                detail=f"its day file ({', '.join(sorted(days & skipped_days))}.csv) was skipped as broken",
-            )
+            skipped = ", ".join(sorted(days & skipped_days))
+            reject("source_file_skipped", detail=f"its day file ({skipped}.csv) was skipped as broken")
             continue
         lo, hi = np.searchsorted(ts_all, [s, e + 1])
         if hi <= lo:
-            out.log.add(
-                "rejected",
-                "no_samples",
-                source_file=trips_rel,
-                line=int(k) + 2,
-                trip=trip_id,
-                detail=f"no day-file rows between {start_txt} and {str(trips['end_ts'][int(k)]).strip()}",
-            )
+            end_txt = str(trips["end_ts"][int(k)]).strip()
+            reject("no_samples", detail=f"no day-file rows between {start_txt} and {end_txt}")
             continue
         fidx = int(files_all[lo])
         src = _rel(day_files[fidx], base)
