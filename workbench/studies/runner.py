@@ -18,7 +18,6 @@ import multiprocessing
 import os
 import signal
 import sys
-import threading
 import time
 import traceback
 import types
@@ -471,25 +470,19 @@ def _progress_bar(spec: RunSpec, enabled: bool) -> Iterator[None]:
     if not (enabled and on_terminal()):
         yield
         return
-    stop = threading.Event()
     storage = st.open_storage(spec.storage_url)
     study = load_study(spec, storage)
     start = progress_of(study, spec)
     with show_progress(spec.name, start.total, enabled=True, completed=start.done) as bar:
 
         def poll() -> None:
-            while not stop.wait(1.0):
-                with contextlib.suppress(Exception):
-                    p = progress_of(study, spec)
-                    bar.update(p.done, f"running {p.running}" + (f", failed {p.failed}" if p.failed else ""))
+            p = progress_of(study, spec)
+            bar.update(p.done, f"running {p.running}" + (f", failed {p.failed}" if p.failed else ""))
 
-        thread = threading.Thread(target=poll, daemon=True)
-        thread.start()
         try:
-            yield
+            with st.every(1.0, poll, "workbench-progress"):
+                yield
         finally:
-            stop.set()
-            thread.join(timeout=5)
             with contextlib.suppress(Exception):
                 bar.update(progress_of(study, spec).done)
 

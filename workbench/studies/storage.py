@@ -29,7 +29,7 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -209,20 +209,33 @@ def create_running(study: optuna.Study, slot: str, user_attrs: dict[str, Any] | 
 
 
 @contextlib.contextmanager
-def heartbeat(storage: optuna.storages.BaseStorage, trial_ids: Sequence[int]) -> Iterator[None]:
-    """Record a heartbeat on ``trial_ids`` every HEARTBEAT_S seconds while the block runs."""
+def every(interval_s: float, task: Callable[[], None], name: str) -> Iterator[None]:
+    """Run ``task`` every ``interval_s`` seconds in a daemon thread while the block runs; an exception
+    in ``task`` skips that round (a storage hiccup must not end a study)."""
     stop = threading.Event()
 
-    def beat() -> None:
-        while not stop.wait(HEARTBEAT_S):
-            for tid in trial_ids:
-                with contextlib.suppress(Exception):  # a finished trial or a storage hiccup: next beat
-                    storage.set_trial_user_attr(tid, HEARTBEAT, time.time())
+    def loop() -> None:
+        while not stop.wait(interval_s):
+            with contextlib.suppress(Exception):
+                task()
 
-    thread = threading.Thread(target=beat, name="workbench-heartbeat", daemon=True)
+    thread = threading.Thread(target=loop, name=name, daemon=True)
     thread.start()
     try:
         yield
     finally:
         stop.set()
         thread.join(timeout=5)
+
+
+def heartbeat(
+    storage: optuna.storages.BaseStorage, trial_ids: Sequence[int]
+) -> contextlib.AbstractContextManager[None]:
+    """Record a heartbeat on ``trial_ids`` every HEARTBEAT_S seconds while the block runs."""
+
+    def beat() -> None:
+        for tid in trial_ids:
+            with contextlib.suppress(Exception):  # a finished trial or a storage hiccup: the next one
+                storage.set_trial_user_attr(tid, HEARTBEAT, time.time())
+
+    return every(HEARTBEAT_S, beat, "workbench-heartbeat")
