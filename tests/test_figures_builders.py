@@ -2,22 +2,29 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import polars as pl
 import pytest
 
 from workbench.figures.builders import (
+    BaselineTrace,
     StudentRun,
     StudyData,
+    fuel_map_figure,
     loss_figure,
     mean_band,
     normalized_learning_curves,
     power_boxplot_figure,
     power_split_figure,
     target_speed_figure,
+    total_reward_bars,
     total_reward_heatmap,
     trajectory_figure,
 )
+from workbench.powertrain import load_powertrain
+from workbench.powertrain.maps import ENGINE_ANCHORS
 
 LEVELS = ("5 SDC", "10 SDC", "20 SDC")
 TARGETS = ("tdc1", "tdc2")
@@ -34,8 +41,15 @@ def _traj(n: int, offset: float) -> pl.DataFrame:
             "battery_power_kw": 2 - offset * 100 + np.sin(t),
             "engine_torque_nm": 60 + offset * 100 + 0 * t,
             "reward": -0.3 - offset + 0 * t,
+            "engine_on": t % 2 == 0,  # every other second
+            "engine_speed_rpm": 1500 + 0 * t,
+            "fuel_rate_g_per_s": 2.0 + 0 * t,
         }
     )
+
+
+def _baseline(name: str, target: str, total_reward: float, offset: float) -> BaselineTrace:
+    return BaselineTrace(name, target, _traj(50, offset), {"total_reward": total_reward})
 
 
 @pytest.fixture()
@@ -57,7 +71,19 @@ def study() -> StudyData:
                         metrics={"total_reward": -100.0 + 5 * k + seed},
                     )
                 )
-    return StudyData("source_count", LEVELS, TARGETS, tuple(runs), {("dp", "tdc1"): _traj(50, -0.02)})
+    baselines = {("dp", "tdc1"): _baseline("dp", "tdc1", -80.0, -0.02)}
+    return StudyData("source_count", LEVELS, TARGETS, tuple(runs), baselines)
+
+
+@pytest.fixture()
+def with_baselines(study: StudyData) -> StudyData:
+    """``study`` with DP and the three other baselines on both targets (DP: -80 and -200)."""
+    dp = {"tdc1": -80.0, "tdc2": -200.0}
+    traces = {}
+    for target in TARGETS:
+        for name, factor in (("dp", 1.0), ("aecms", 1.1), ("rule", 1.2), ("ecms", 1.05)):
+            traces[(name, target)] = _baseline(name, target, dp[target] * factor, -0.02)
+    return dataclasses.replace(study, baselines=traces)
 
 
 def _names(fig: object) -> list[str]:
@@ -98,7 +124,8 @@ def test_power_split_and_boxplot(study: StudyData) -> None:
     assert fig.layout.yaxis.title.text == "power (kW)"
     box = power_boxplot_figure(study, "Fig. 10")
     assert {t.type for t in box.data} == {"box"}
-    assert len(box.data) == len(LEVELS) * len(TARGETS) * 2
+    assert len([t for t in box.data if t.name in LEVELS]) == len(LEVELS) * len(TARGETS) * 2
+    assert [t.name for t in box.data if t.name not in LEVELS] == ["DP optimum"] * 2  # ICE, Bat on tdc1
 
 
 def test_heatmap_values_are_means(study: StudyData) -> None:
@@ -135,3 +162,71 @@ def test_target_speed_in_kmh(study: StudyData) -> None:
     fig = target_speed_figure(study)
     np.testing.assert_allclose(fig.data[0].y[0], 36.0)
     assert fig.layout.yaxis.title.text == "speed (km/h)"
+
+
+def test_trajectory_figures_overlay_dp_and_every_baseline(with_baselines: StudyData) -> None:
+    fig = trajectory_figure(with_baselines, "soc", "SOC (-)", "Fig. 5")
+    names = _names(fig)
+    for label in ("DP optimum", "A-ECMS", "rule-based", "ECMS (knows the cycle)"):
+        assert names.count(label) == len(TARGETS), label  # once per target row, in the legend once
+    legend = [t.name for t in fig.data if t.showlegend is not False]
+    assert legend.count("DP optimum") == 1
+    split = power_split_figure(with_baselines, "Fig. 6")
+    dp_engine = [t for t in split.data if t.name == "DP optimum: engine power"]
+    assert len(dp_engine) == len(TARGETS) * len(LEVELS)  # in every condition's panel
+    box = power_boxplot_figure(with_baselines, "Fig. 10")
+    assert {"DP optimum", "A-ECMS", "rule-based", "ECMS (knows the cycle)"} <= set(_names(box))
+
+
+def test_total_reward_bars_show_ci_dp_and_gap(with_baselines: StudyData) -> None:
+    fig = total_reward_bars(with_baselines, "Fig. 8")
+    bars = [t for t in fig.data if t.type == "bar"]
+    tdc1 = {t.name: t for t in bars if t.xaxis == "x"}
+    # seeds 0, 1, 2 of 5 SDC on tdc1: -100, -99, -98; mean -99, t(0.975, 2) * 1 / sqrt(3) = 2.484
+    assert tdc1["5 SDC"].y[0] == pytest.approx(-99.0)
+    assert tdc1["5 SDC"].error_y.array[0] == pytest.approx(2.484, abs=1e-3)
+    assert tdc1["DP optimum"].y[0] == pytest.approx(-80.0)
+    assert tdc1["A-ECMS"].y[0] == pytest.approx(-88.0)
+    # one panel per target: each has its own y axis, and DP as a dashed line at its value
+    hlines = [s.y0 for s in fig.layout.shapes]
+    assert hlines.count(-80.0) == 1 and hlines.count(-200.0) == 1
+    # second row: reward_gap_to_dp_pct = (-reward - 80) / 80 * 100 on tdc1
+    gap = next(t for t in bars if t.xaxis == "x3" and t.name == "5 SDC")
+    assert gap.y[0] == pytest.approx(np.mean([(v - 80.0) / 80.0 * 100 for v in (100.0, 99.0, 98.0)]))
+    aecms_gap = next(t for t in bars if t.xaxis == "x3" and t.name == "A-ECMS")
+    assert aecms_gap.y[0] == pytest.approx(10.0)
+    assert "reward_gap_to_dp_pct" in fig.layout.yaxis3.title.text
+    assert fig.layout.yaxis.title.text == "total reward (eq. 7)"
+
+
+def test_learning_curves_scale_one_is_the_dp_optimum(with_baselines: StudyData) -> None:
+    fig = normalized_learning_curves(with_baselines, "Fig. 13")
+    dp = next(t for t in fig.data if t.name == "DP optimum" and t.xaxis == "x")
+    np.testing.assert_allclose(dp.y, [1.0, 1.0])
+    for trace in fig.data:
+        if trace.name and trace.name.endswith("seeds)"):
+            assert np.max(trace.y) <= 1 + 1e-9
+
+
+def test_fuel_map_bsfc_contours_ool_and_engine_on_points(with_baselines: StudyData) -> None:
+    # 2 g/s at 30 kW whenever the engine is on: 2 * 3600 / 30 = 240 g/kWh
+    runs = tuple(
+        dataclasses.replace(r, trajectory=r.trajectory.with_columns(engine_power_kw=pl.lit(30.0)))
+        for r in with_baselines.runs
+        if r.trajectory is not None
+    )
+    data = dataclasses.replace(with_baselines, runs=runs)
+    pt = load_powertrain("paper")
+    fig = fuel_map_figure(data, pt.engine_map, pt.ool, "fuel map")
+    contour = next(t for t in fig.data if t.type == "contour")
+    # the map's best BSFC is the calibration anchor (about 225 g/kWh, workbench.powertrain.maps)
+    assert np.nanmin(np.asarray(contour.z)) == pytest.approx(ENGINE_ANCHORS["min_bsfc_g_per_kwh"], rel=0.03)
+    assert "optimal operating line" in _names(fig)
+    points = [t for t in fig.data if t.name == "5 SDC: engine-on seconds"]
+    assert len(points) == len(TARGETS)
+    assert len(points[0].x) == 3 * 25  # three seeds, the engine on every other of 50 s
+    # columns: the three levels and DP; titles state the share on and the mean BSFC over those seconds
+    titles = [a.text for a in fig.layout.annotations]
+    assert len(titles) == len(TARGETS) * (len(LEVELS) + 1)
+    assert titles[1].endswith("engine on 50 % of the time, mean BSFC 240 g/kWh"), titles[1]
+    assert titles[3].startswith("tdc1: DP optimum")

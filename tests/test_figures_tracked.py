@@ -1,8 +1,17 @@
-"""The dashboards read a study back from a real (temporary) MLflow store and draw every figure."""
+"""The dashboards read a study back from a real (temporary) MLflow store and draw every figure.
+
+The stores here are written the way the agents, the baseline suite and the study runner write them
+(their tags, ``cfg.*`` params, trajectory artifacts, and the runner's own summary writer); the slow test
+at the end runs a real quick study instead.
+"""
 
 from __future__ import annotations
 
 import base64
+import html
+import dataclasses
+import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import mlflow
@@ -10,13 +19,20 @@ import numpy as np
 import plotly.io
 import polars as pl
 import pytest
-from mlflow.entities import Metric
+from mlflow.entities import Metric, Param
 
+from workbench.baselines import DpGrid
+from workbench.config import EnvConfig, flatten
 from workbench.figures.build import FIGURES, build_study
-from workbench.figures.tracked import NoStudyRunsError, load_study, studies_in_store
+from workbench.figures.study_page import mlflow_run_url
+from workbench.figures.tracked import LAYOUTS, NoStudyRunsError, load_results, load_study, studies_in_store
+from workbench.studies import load_definition
+from workbench.studies.mlruns import log_results
+from workbench.studies.results import Summary, condition_table, verdict, write_results
 from workbench.tracking import setup_mlflow
 
 TDC = {"TDC1": "cyc_a", "TDC2": "cyc_b"}
+ENV = EnvConfig()
 
 
 def _trajectory(n: int, shift: float) -> pl.DataFrame:
@@ -34,15 +50,36 @@ def _trajectory(n: int, shift: float) -> pl.DataFrame:
     )
 
 
+def _env_params(env: EnvConfig) -> list[Param]:
+    """The ``cfg.env.*`` and ``cfg.data.dataset`` params every run's provenance logs."""
+    flat = {f"cfg.env.{k}": str(v) for k, v in flatten(env).items()}
+    return [Param(k, v) for k, v in {**flat, "cfg.data.dataset": "cmap"}.items()]
+
+
 def _log_run(
-    client: mlflow.MlflowClient, exp: str, tags: dict[str, str], cycle: str, shift: float, tmp: Path
+    client: mlflow.MlflowClient,
+    exp: str,
+    tags: dict[str, str],
+    cycle: str,
+    shift: float,
+    tmp: Path,
+    env: EnvConfig | None = ENV,
+    baseline: bool = False,
 ) -> str:
     run = client.create_run(exp, tags=tags)
     rid: str = run.info.run_id
-    metrics = [Metric("episode/total_reward", -300 + 10 * i + 100 * shift, 0, i) for i in range(10)]
-    metrics += [Metric("train/loss", 5.0 - 0.3 * i, 0, 512 * (i + 1)) for i in range(8)]
-    metrics.append(Metric(f"eval/{cycle}/total_reward", -120.0 + 100 * shift, 0, 0))
-    client.log_batch(rid, metrics=metrics)
+    reward = -120.0 + 100 * shift
+    if baseline:  # workbench.baselines.suite.log_run: plain metric names and the DP grid as params
+        metrics = [Metric("total_reward", reward, 0, 0)]
+        params = [Param(f"grid.{k}", str(v)) for k, v in dataclasses.asdict(DpGrid()).items()]
+    else:
+        metrics = [Metric("episode/total_reward", -300 + 10 * i + 100 * shift, 0, i) for i in range(10)]
+        metrics += [Metric("train/loss", 5.0 - 0.3 * i, 0, 512 * (i + 1)) for i in range(8)]
+        metrics.append(Metric(f"eval/{cycle}/total_reward", reward, 0, 0))
+        metrics.append(Metric(f"eval/{cycle}/dp_total_reward", -115.0, 0, 0))
+        params = []
+    params += _env_params(env) if env is not None else []
+    client.log_batch(rid, metrics=metrics, params=params)
     path = tmp / f"{rid}" / f"{cycle}.parquet"
     path.parent.mkdir(parents=True)
     _trajectory(40, shift).write_parquet(path)
@@ -52,55 +89,116 @@ def _log_run(
 
 
 def _decode(value: object) -> np.ndarray:
-    """plotly.js typed-array JSON ({dtype, bdata, shape}) as a numpy array."""
+    """plotly.js typed-array JSON ({dtype, bdata, shape}) as a numpy array (short arrays stay lists)."""
+    if isinstance(value, (list, tuple)):
+        return np.asarray(value, dtype=np.float64)
     assert isinstance(value, dict), value
     shape = tuple(int(n) for n in str(value["shape"]).split(","))
     return np.frombuffer(base64.b64decode(value["bdata"]), dtype=value["dtype"]).reshape(shape)
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory: pytest.TempPathFactory) -> mlflow.MlflowClient:
-    tmp_path = tmp_path_factory.mktemp("store")
+METRICS = {  # per (level index k, seed): a clear order over k for the reward, none for the fuel
+    "total_reward": lambda k, seed: -120.0 + 100 * (0.01 * k + 0.001 * seed),
+    "soc_corrected_fuel_l_per_100km": lambda k, seed: 4.0 + 0.01 * seed,
+    "final_soc": lambda k, seed: 0.64 + 0.001 * k,
+    "jumpstart_reward": lambda k, seed: -200.0 + 5 * k + seed,
+    "normalized_auc": lambda k, seed: 0.5 + 0.1 * seed,
+    "final_reward": lambda k, seed: -119.0 + 3 * k + seed,
+}
+
+
+def write_summary(
+    client: mlflow.MlflowClient, parent: str, study: str, seeds: Sequence[int], tmp: Path
+) -> None:
+    """The study's summary from its cells, by the study runner's own writer (condition table, verdicts,
+    ``studies/results`` files, the parent run's ``results/`` artifacts)."""
+    defn = load_definition(study)
+    layout = LAYOUTS[study]
+    rows = []
+    for k, level in enumerate(layout.labels):
+        for target in TDC:
+            for seed in seeds:
+                metrics = {m: f(k, seed) for m, f in METRICS.items()}
+                rows.append(
+                    {
+                        "trial": len(rows),
+                        "status": "done",
+                        layout.factor: level,
+                        "target": target,
+                        "seed": seed,
+                        **metrics,
+                    }
+                )
+    trials = pl.DataFrame(rows)
+    done = trials.filter(pl.col("status") == "done")
+    verdicts = tuple(verdict(c, done, t) for c in defn.claims for t in TDC)
+    summary = Summary(
+        study=study,
+        name=f"{study}-quick",
+        trials=trials,
+        table=condition_table(trials, [layout.factor, "target"]),
+        verdicts=verdicts,
+        failed=(),
+    )
+    files = write_results(summary, tmp / "results" / summary.name)
+    log_results(client, parent, files, summary.claims_json())
+
+
+def make_store(
+    tmp_path: Path, study: str = "source_count", seeds: Sequence[int] = (0, 1), summary: bool = True
+) -> mlflow.MlflowClient:
+    """A finished quick-profile study: its students (one per level, target and seed), a DP run on cyc_a
+    for the study's env and one on cyc_b for another env, a killed duplicate, the parent and its summary."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     exp = setup_mlflow(uri, "fixture")
     client = mlflow.MlflowClient(uri)
     parent = client.create_run(
-        exp, tags={"workbench.role": "study", "workbench.study": "source_count", "workbench.profile": "quick"}
+        exp, tags={"workbench.role": "study", "workbench.study": study, "workbench.profile": "quick"}
     )
-    for k, n_source in enumerate(("5", "10", "20")):
+    layout = LAYOUTS[study]
+    for k, level in enumerate(layout.labels):
         for target, cycle in TDC.items():
-            for seed in (0, 1):
+            for seed in seeds:
                 tags = {
-                    "workbench.role": "student",
-                    "workbench.study": "source_count",
+                    "workbench.role": "student" if level != "scratch" else "scratch",
+                    "workbench.study": study,
                     "workbench.profile": "quick",
                     "workbench.seed": str(seed),
                     "workbench.cycle": cycle,
-                    "workbench.cell": f"n_source={n_source},target={target},seed={seed}",
-                    "factor.n_source": n_source,
+                    "workbench.cell": f"{layout.factor}={level},target={target},seed={seed}",
+                    f"factor.{layout.factor}": level,
                     "factor.target": target,
                 }
                 _log_run(client, exp, tags, cycle, 0.01 * k + 0.001 * seed, tmp_path)
     # a killed duplicate of one cell must not count
+    first = next(iter(layout.labels))
     dup = client.create_run(
         exp,
         tags={
             "workbench.role": "student",
-            "workbench.study": "source_count",
+            "workbench.study": study,
             "workbench.profile": "quick",
-            "workbench.cell": "n_source=5,target=TDC1,seed=0",
+            "workbench.cell": f"{layout.factor}={first},target=TDC1,seed=0",
         },
     )
     client.set_terminated(dup.info.run_id, "KILLED")
-    dp_tags = {
-        "workbench.role": "baseline",
-        "workbench.baseline": "dp",
-        "workbench.cycle": "cyc_a",
-        "workbench.objective": "reward",
-    }
-    _log_run(client, exp, dp_tags, "cyc_a", -0.03, tmp_path)
+    for cycle, env in (("cyc_a", ENV), ("cyc_b", dataclasses.replace(ENV, soc_penalty_weight=1.0))):
+        dp_tags = {
+            "workbench.role": "baseline",
+            "workbench.baseline": "dp",
+            "workbench.cycle": cycle,
+            "workbench.objective": "reward",
+        }
+        _log_run(client, exp, dp_tags, cycle, -0.03, tmp_path, env=env, baseline=True)
+    if summary:
+        write_summary(client, parent.info.run_id, study, seeds, tmp_path)
     client.set_terminated(parent.info.run_id, "FINISHED")
     return client
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> mlflow.MlflowClient:
+    return make_store(tmp_path_factory.mktemp("store"))
 
 
 def test_load_study_reads_levels_targets_curves_and_baselines(store: mlflow.MlflowClient) -> None:
@@ -115,6 +213,33 @@ def test_load_study_reads_levels_targets_curves_and_baselines(store: mlflow.Mlfl
     assert run.episode_rewards.size == 10 and run.losses["loss"].size == 8
     assert run.metrics["total_reward"] == pytest.approx(-120.0 + 2.0 + 100 * 0.001 * run.seed)
     assert ("dp", "cyc_a") in data.baselines and ("dp", "cyc_b") not in data.baselines
+    # cyc_b's DP run was made with another env config (soc_penalty_weight 1): another optimum, not read
+    assert data.env == ENV and data.dataset == "cmap"
+    dp = data.baselines[("dp", "cyc_a")]
+    assert dp.metrics["total_reward"] == pytest.approx(-123.0) and dp.run_id is not None
+    assert dp.trajectory.height == 40
+    assert data.dp_total_reward("cyc_b") == pytest.approx(-115.0)  # the runs' evaluation reference
+    assert all(r.experiment_id for r in data.runs) and data.parent_run_id is not None
+
+
+def test_study_env_disagreeing_runs_is_an_error(tmp_path: Path) -> None:
+    client = make_store(tmp_path, seeds=(0,), summary=False)
+    exp = client.get_experiment_by_name("fixture")
+    assert exp is not None
+    other = dataclasses.replace(ENV, initial_soc=0.6)
+    tags = {
+        "workbench.role": "student",
+        "workbench.study": "source_count",
+        "workbench.profile": "quick",
+        "workbench.seed": "7",
+        "workbench.cycle": "cyc_a",
+        "workbench.cell": "n_source=5,target=TDC1,seed=7",
+    }
+    _log_run(client, exp.experiment_id, tags, "cyc_a", 0.0, tmp_path, env=other)
+    with pytest.raises(
+        ValueError, match=r"env configs: run \w+ has cfg\.env\.initial_soc=0\.6(5)?, run \w+ has 0\.6(5)?;"
+    ):
+        load_study(client, "source_count", "quick")
 
 
 def test_missing_study_is_a_clear_error(store: mlflow.MlflowClient) -> None:
@@ -137,8 +262,67 @@ def test_build_study_writes_pages_and_logs_to_parent(store: mlflow.MlflowClient,
     assert "figures/fig05_soc.json" in logged
     fig = plotly.io.from_json(
         Path(
-            store.download_artifacts(parent.info.run_id, "figures/fig08_total_reward.json", str(tmp_path))
+            store.download_artifacts(
+                parent.info.run_id, "figures/fig08b_total_reward_heatmap.json", str(tmp_path)
+            )
         ).read_text()
     )
     z = _decode(fig.data[0].z)
     np.testing.assert_allclose(z[0], [-119.95, -118.95, -117.95])
+    bars = plotly.io.from_json(
+        Path(
+            store.download_artifacts(parent.info.run_id, "figures/fig08_total_reward.json", str(tmp_path))
+        ).read_text()
+    )
+    tdc1 = {t.name: t for t in bars.data if t.type == "bar" and t.xaxis == "x"}
+    assert _decode(tdc1["5 SDC"].y)[0] == pytest.approx(-119.95)
+    assert _decode(tdc1["DP optimum"].y)[0] == pytest.approx(-123.0)  # the tracked DP run of cyc_a
+    # cyc_a, cyc_b are no cycles of the data layer: nothing else can be computed, and the page says so
+    assert {t.name for t in bars.data if t.type == "bar" and t.xaxis == "x2"} == {"5 SDC", "10 SDC", "20 SDC"}
+    assert "no baselines computed on cyc_a: unknown cycle id 'cyc_a'" in html.unescape(index)
+    soc = plotly.io.from_json(
+        Path(
+            store.download_artifacts(parent.info.run_id, "figures/fig05_soc.json", str(tmp_path))
+        ).read_text()
+    )
+    assert [t.name for t in soc.data].count("DP optimum") == 1  # on TDC1 only
+    assert (folder / "ems_fuel_map.html").exists()
+
+
+def test_study_page_opens_with_results_verdicts_and_run_links(
+    store: mlflow.MlflowClient, tmp_path: Path
+) -> None:
+    build_study(store, "source_count", "quick", tmp_path / "dash", png=False, mlflow_ui_url="http://ui:9/")
+    page = (tmp_path / "dash" / "source_count-quick" / "index.html").read_text()
+    body = page.split("<body>", 1)[1]
+    assert (
+        body.index("Results: mean [95 % CI]") < body.index("Claims of the paper") < body.index("<h2>Figures")
+    )
+    # 5 SDC on TDC1: seeds 0, 1 give -120 and -119.9; mean -119.95, t(0.975, 1) * 0.0707 = 0.635
+    assert '<td>5</td><td>TDC1</td><td>2</td><td class="num">-119.95 [-120.59, -119.31]</td>' in body
+    # the reward claim holds on both targets (20 > 10 > 5 by 1 with a seed spread of 0.07), the fuel
+    # claim on neither (equal fuel): both verdicts are shown per target with their p-values
+    assert body.count('<td class="yes">yes</td>') == 2 and body.count('<td class="no">no</td>') == 2
+    assert "n_source=20 &gt; n_source=10: p = " in body
+    data = load_study(store, "source_count", "quick")
+    run = data.runs[0]
+    assert f'href="{mlflow_run_url("http://ui:9/", run.experiment_id, run.run_id)}"' in body
+    assert f"http://ui:9/#/experiments/{run.experiment_id}/runs/{run.run_id}" in body
+
+
+def test_results_read_from_the_runner_file_without_a_parent_artifact(tmp_path: Path) -> None:
+    client = make_store(tmp_path, seeds=(0, 1), summary=False)
+    parent = next(r for r in client.search_runs(["1"]) if r.data.tags.get("workbench.role") == "study")
+    assert load_results(client, parent.info.run_id, "source_count", "quick", tmp_path / "none") is None
+    write_summary(client, parent.info.run_id, "source_count", (0, 1), tmp_path / "files")
+    from_parent = load_results(client, parent.info.run_id, "source_count", "quick", tmp_path / "none")
+    from_file = load_results(client, None, "source_count", "quick", tmp_path / "files" / "results")
+    assert from_parent is not None and from_file is not None
+    assert from_file.source.endswith("source_count-quick/claims.json")
+    assert len(from_file.claims) == len(from_parent.claims) == 4  # two claims on two targets
+    assert len(from_file.conditions) == len(from_parent.conditions)
+    bad = tmp_path / "bad" / "source_count-quick" / "claims.json"
+    bad.parent.mkdir(parents=True)
+    bad.write_text(json.dumps({"claims": [{"target": "TDC1"}]}))
+    with pytest.raises(ValueError, match=r"claims.json: claims\[0\] lacks statement"):
+        load_results(client, None, "source_count", "quick", tmp_path / "bad")

@@ -27,12 +27,22 @@ def build(
         typer.Option("--study", help="Only this study (repeatable); default: every finished one."),
     ] = None,
     out: Annotated[Path | None, typer.Option(help="Output folder (default dashboards/).")] = None,
+    mlflow_ui_url: Annotated[
+        str | None,
+        typer.Option(
+            "--mlflow-ui-url",
+            envvar="WORKBENCH_MLFLOW_UI_URL",
+            help="Base URL of the MLflow UI the study pages link runs to (default http://127.0.0.1:5000, "
+            "where `make ui` serves).",
+        ),
+    ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     as_json: JsonOption = False,
 ) -> None:
     """Write every figure of the finished studies as offline HTML (+ PNG) with index pages."""
     from workbench.figures.build import build_all
+    from workbench.figures.study_page import DEFAULT_MLFLOW_UI_URL
     from workbench.figures.tracked import LAYOUTS
 
     unknown = [s for s in study or [] if s not in LAYOUTS]
@@ -41,7 +51,9 @@ def build(
     cfg = resolve_config(config, set_)
     client = mlflow.MlflowClient(resolve_tracking_uri(cfg.tracking.mlflow_uri))
     root = out or dashboards_dir()
-    report = build_all(client, root, studies=study or None)
+    report = build_all(
+        client, root, studies=study or None, mlflow_ui_url=mlflow_ui_url or DEFAULT_MLFLOW_UI_URL
+    )
     if as_json:
         emit_json({"out": root, "sections": report.sections, "skipped": report.skipped, "png": report.png})
         return

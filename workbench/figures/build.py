@@ -3,6 +3,10 @@
 Layout: ``dashboards/index.html`` links one section per study (``<study>/`` for the paper profile,
 ``<study>-<profile>/`` for others) and a ``dataset/`` section (Fig. 3 from the pool manifest). Each
 section has its own ``index.html``, one HTML page per figure and, where Chromium is available, a PNG.
+A study's ``index.html`` starts with its results table, claim verdicts and runs
+(:mod:`workbench.figures.study_page`); its figures overlay DP and the baselines, computed where the store
+has no run of them (:mod:`workbench.figures.overlays`), and end with the engine's operating points on
+its fuel map (a figure the paper lacks).
 """
 
 from __future__ import annotations
@@ -16,8 +20,11 @@ import mlflow
 import plotly.graph_objects as go
 
 from workbench.figures import builders as b
+from workbench.figures.overlays import complete_baselines
 from workbench.figures.pages import FigurePage, browser_path, write_figure_page, write_index, write_top_index
-from workbench.figures.tracked import LAYOUTS, NoStudyRunsError, load_study, parent_run_id, studies_in_store
+from workbench.figures.study_page import DEFAULT_MLFLOW_UI_URL, claims_html, results_html, runs_html
+from workbench.figures.tracked import LAYOUTS, NoStudyRunsError, load_results, load_study, studies_in_store
+from workbench.powertrain import load_powertrain
 
 Builder = Callable[[b.StudyData], go.Figure]
 
@@ -33,6 +40,15 @@ class FigureSpec:
 
 def _traj(column: str, y_title: str, title: str, zoom: tuple[float, float] | None = None) -> Builder:
     return lambda data: b.trajectory_figure(data, column, y_title, title, zoom)
+
+
+def _fuel_map(data: b.StudyData) -> go.Figure:
+    pt = load_powertrain(data.env.preset if data.env is not None else "paper")
+    title = "Engine operating points on the fuel map (BSFC), per condition and TDC"
+    return b.fuel_map_figure(data, pt.engine_map, pt.ool, title)
+
+
+FUEL_MAP = FigureSpec("ems_fuel_map", "EMS: engine operating points on the fuel map", _fuel_map)
 
 
 FIGURES: dict[str, tuple[FigureSpec, ...]] = {
@@ -55,9 +71,15 @@ FIGURES: dict[str, tuple[FigureSpec, ...]] = {
         ),
         FigureSpec(
             "fig08_total_reward",
-            "Fig. 8: total reward by SDC count and TDC",
+            "Fig. 8: total reward by SDC count and TDC, with DP and the baselines",
+            lambda d: b.total_reward_bars(d, "Fig. 8: total reward (eq. 7), mean and 95 % CI over seeds"),
+        ),
+        FigureSpec(
+            "fig08b_total_reward_heatmap",
+            "Fig. 8 (heat map view): total reward by SDC count and TDC",
             lambda d: b.total_reward_heatmap(d, "Fig. 8: total reward (eq. 7), mean and 95 % CI over seeds"),
         ),
+        FUEL_MAP,
     ),
     "target_inclusion": (
         FigureSpec(
@@ -80,6 +102,7 @@ FIGURES: dict[str, tuple[FigureSpec, ...]] = {
             "Fig. 12: reward trajectories",
             _traj("reward", "reward (-)", "Fig. 12: reward per second"),
         ),
+        FUEL_MAP,
     ),
     "transfer_vs_scratch": (
         FigureSpec(
@@ -92,6 +115,7 @@ FIGURES: dict[str, tuple[FigureSpec, ...]] = {
             "Fig. 14: PPO loss, with vs without transfer",
             lambda d: b.loss_figure(d, "Fig. 14: PPO loss per update (points, lines, smoothed, linear fit)"),
         ),
+        FUEL_MAP,
     ),
 }
 
@@ -103,17 +127,26 @@ def section_folder(study: str, profile: str) -> str:
 def _caption(spec: FigureSpec, data: b.StudyData) -> str:
     seeds = data.seeds()
     ids = ", ".join(r.run_id[:8] for r in data.runs)
-    return (
-        f"Reproduces the paper's {spec.title.split(':')[0]}. {len(data.runs)} runs, seeds {seeds}, "
-        f"levels {', '.join(data.levels)}; runs {ids}."
-    )
+    what = spec.title.split(":")[0]
+    lead = f"Reproduces the paper's {what}." if what.startswith("Fig.") else "Not in the paper."
+    return f"{lead} {len(data.runs)} runs, seeds {seeds}, levels {', '.join(data.levels)}; runs {ids}."
 
 
 def build_study(
-    client: mlflow.MlflowClient, study: str, profile: str, out_root: Path, png: bool = True
+    client: mlflow.MlflowClient,
+    study: str,
+    profile: str,
+    out_root: Path,
+    png: bool = True,
+    mlflow_ui_url: str = DEFAULT_MLFLOW_UI_URL,
 ) -> list[FigurePage]:
-    """Write the figures of one study and log them (PNG + plotly JSON) to its parent run."""
-    data = load_study(client, study, profile)
+    """Write the figures and page of one study and log the figures (PNG + plotly JSON) to its parent run.
+
+    The baselines the store lacks for the study's env config are computed first (DP from its disk cache),
+    so every trajectory and reward figure shows them; the page opens with the study's results, verdicts
+    and runs (links into the MLflow UI at ``mlflow_ui_url``).
+    """
+    data = complete_baselines(load_study(client, study, profile))
     folder = out_root / section_folder(study, profile)
     figures = [spec.builder(data) for spec in FIGURES[study]]
     pages = [
@@ -121,8 +154,11 @@ def build_study(
         for spec, fig in zip(FIGURES[study], figures, strict=True)
     ]
     title = f"{study} ({profile} profile)"
-    write_index(folder, title, pages, intro=f"{len(data.runs)} tracked runs; seeds {data.seeds()}.")
-    parent = parent_run_id(client, study, profile)
+    results = load_results(client, data.parent_run_id, study, profile)
+    blocks = (results_html(results), claims_html(results), runs_html(data, mlflow_ui_url))
+    intro = f"{len(data.runs)} tracked runs; seeds {data.seeds()}."
+    write_index(folder, title, pages, intro=intro, blocks=blocks)
+    parent = data.parent_run_id
     if parent is not None:
         for page, fig in zip(pages, figures, strict=True):
             client.log_text(parent, fig.to_json(), f"figures/{page.name}.json")
@@ -155,7 +191,11 @@ class BuildReport:
 
 
 def build_all(
-    client: mlflow.MlflowClient, out_root: Path, studies: Sequence[str] | None = None, dataset: bool = True
+    client: mlflow.MlflowClient,
+    out_root: Path,
+    studies: Sequence[str] | None = None,
+    dataset: bool = True,
+    mlflow_ui_url: str = DEFAULT_MLFLOW_UI_URL,
 ) -> BuildReport:
     """Figures of every finished study in the store (or of ``studies``), the dataset, and the top index."""
     png = browser_path() is not None
@@ -171,7 +211,7 @@ def build_all(
         if study not in LAYOUTS or (studies and study not in studies):
             continue
         try:
-            pages = build_study(client, study, profile, out_root, png=png)
+            pages = build_study(client, study, profile, out_root, png=png, mlflow_ui_url=mlflow_ui_url)
         except NoStudyRunsError as exc:
             skipped.append(str(exc))
             continue

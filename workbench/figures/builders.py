@@ -4,13 +4,16 @@ The builders never touch MLflow or training state: :mod:`workbench.figures.track
 :class:`StudyData` from the tracking store and the builders only draw it, so any finished study can be
 drawn again at any time and the builders are tested on small in-memory fixtures.
 
-Beyond the paper, seeds are shown as a mean line with a 95 % Student-t band, and the DP optimum (and
-ECMS where tracked) is overlaid on trajectory and reward figures.
+Beyond the paper, seeds are shown as a mean line with a 95 % Student-t band, the DP optimum and the
+baselines (A-ECMS, rule-based, and ECMS, which is tuned knowing the whole cycle) are overlaid on every
+trajectory and reward figure, and :func:`fuel_map_figure` adds the classic EMS view the paper lacks: the
+engine's operating points over its fuel map.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -20,12 +23,39 @@ import polars as pl
 from plotly.subplots import make_subplots
 from scipy import stats as _st
 
-from workbench.stats import mean_ci95
+from workbench.config import EnvConfig
+from workbench.metrics import reward_gap_to_dp_pct
+from workbench.powertrain import DT_S
+from workbench.powertrain.maps import RPM_TO_RAD_PER_S, EngineMap, OperatingLine
+from workbench.stats import MeanCI, mean_ci95
 
 FloatArray = npt.NDArray[np.float64]
 
 LEVEL_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
-BASELINE_STYLE = {"dp": ("#000000", "dash", "DP optimum"), "ecms": ("#7f7f7f", "dot", "ECMS")}
+# Baseline name (workbench.baselines.BASELINES) -> (colour, line dash, label), in legend order: the
+# optimum, the causal baselines, then ECMS, whose equivalence factor is tuned on the whole cycle.
+BASELINE_STYLE = {
+    "dp": ("#000000", "dash", "DP optimum"),
+    "aecms": ("#17becf", "dashdot", "A-ECMS"),
+    "rule": ("#bcbd22", "longdash", "rule-based"),
+    "ecms": ("#7f7f7f", "dot", "ECMS (knows the cycle)"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineTrace:
+    """One baseline on one target cycle: its env trajectory and metrics, tracked or computed.
+
+    ``run_id``/``experiment_id``: the MLflow baseline run it was read from; None when it was computed
+    for the figures (:mod:`workbench.figures.overlays`) and is tracked nowhere.
+    """
+
+    name: str  # dp | ecms | aecms | rule
+    target: str
+    trajectory: pl.DataFrame
+    metrics: Mapping[str, float]  # total_reward (eq. 7), reward_gap_to_dp_pct, fuel, final SOC, ...
+    run_id: str | None = None
+    experiment_id: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +70,7 @@ class StudentRun:
     episode_rewards: FloatArray  # learning curve: total reward of each training episode
     losses: Mapping[str, FloatArray]  # per-update loss series, e.g. {"loss": ..., "value_loss": ...}
     metrics: Mapping[str, float]
+    experiment_id: str = ""  # the MLflow experiment of the run (for its UI link)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,8 +81,13 @@ class StudyData:
     levels: tuple[str, ...]  # factor levels in display order
     targets: tuple[str, ...]  # TDC ids in display order (TDC1, TDC2)
     runs: tuple[StudentRun, ...]
-    baselines: Mapping[tuple[str, str], pl.DataFrame]  # (baseline name, cycle id) -> trajectory
+    baselines: Mapping[tuple[str, str], BaselineTrace]  # (baseline name, cycle id) -> its trace
     target_labels: Mapping[str, str] = dataclasses.field(default_factory=dict)  # cycle id -> "TDC1"
+    env: EnvConfig | None = None  # the env config the runs were trained and evaluated with (None: unknown)
+    dataset: str = "cmap"  # the dataset the target cycle ids resolve in
+    parent_run_id: str | None = None  # the study's parent run in MLflow
+    parent_experiment_id: str | None = None
+    notes: tuple[str, ...] = ()  # what the figures lack and why (e.g. a baseline that could not be run)
 
     def label(self, target: str) -> str:
         """Display name of a target cycle, e.g. ``TDC1 (4108468_1_022)``."""
@@ -63,6 +99,38 @@ class StudyData:
 
     def seeds(self) -> list[int]:
         return sorted({r.seed for r in self.runs})
+
+    def dp_total_reward(self, target: str) -> float | None:
+        """The eq. (7) DP optimum's total reward on ``target``: the DP baseline's, else the reference the
+        runs' evaluation logged (``dp_total_reward``, same env config), else None."""
+        dp = self.baselines.get(("dp", target))
+        if dp is not None and "total_reward" in dp.metrics:
+            return float(dp.metrics["total_reward"])
+        logged = [
+            r.metrics["dp_total_reward"]
+            for r in self.runs
+            if r.target == target and "dp_total_reward" in r.metrics
+        ]
+        return float(logged[0]) if logged else None
+
+    def reward_gap(self, target: str, metrics: Mapping[str, float]) -> float | None:
+        """``reward_gap_to_dp_pct`` of a run or baseline on ``target``: logged, else from its total reward
+        and :meth:`dp_total_reward`; None when neither is known."""
+        if "reward_gap_to_dp_pct" in metrics:
+            return float(metrics["reward_gap_to_dp_pct"])
+        dp = self.dp_total_reward(target)
+        if dp is None or "total_reward" not in metrics:
+            return None
+        return reward_gap_to_dp_pct(metrics["total_reward"], dp)
+
+    def reward_gaps(self, level: str, target: str) -> list[float]:
+        """:meth:`reward_gap` of each run of a condition that has one."""
+        gaps = (self.reward_gap(target, r.metrics) for r in self.select(level, target))
+        return [g for g in gaps if g is not None]
+
+    def baselines_on(self, target: str) -> list[BaselineTrace]:
+        """The baselines available on ``target``, in :data:`BASELINE_STYLE` order."""
+        return [self.baselines[(n, target)] for n in BASELINE_STYLE if (n, target) in self.baselines]
 
 
 def mean_band(series: Sequence[FloatArray]) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -126,19 +194,28 @@ def _add_mean_band(
 
 
 def _add_baselines(
-    fig: go.Figure, data: StudyData, target: str, column: str, row: int, col: int, showlegend: bool
+    fig: go.Figure,
+    data: StudyData,
+    target: str,
+    column: str,
+    row: int,
+    col: int,
+    showlegend: bool,
+    names: Sequence[str] = tuple(BASELINE_STYLE),
+    suffix: str = "",
 ) -> None:
-    for name, (color, dash, label) in BASELINE_STYLE.items():
-        traj = data.baselines.get((name, target))
-        if traj is None or column not in traj.columns:
+    """Overlay the baselines' ``column`` on ``target`` (each in its :data:`BASELINE_STYLE`)."""
+    for trace in data.baselines_on(target):
+        if trace.name not in names or column not in trace.trajectory.columns:
             continue
+        color, dash, label = BASELINE_STYLE[trace.name]
         fig.add_trace(
             go.Scatter(
-                x=traj["t_s"].to_numpy(),
-                y=traj[column].to_numpy(),
+                x=trace.trajectory["t_s"].to_numpy(),
+                y=trace.trajectory[column].to_numpy(),
                 mode="lines",
-                name=label,
-                legendgroup=label,
+                name=label + suffix,
+                legendgroup=label + suffix,
                 line={"color": color, "dash": dash, "width": 1.2},
                 showlegend=showlegend,
             ),
@@ -202,7 +279,11 @@ def trajectory_figure(
 
 
 def power_split_figure(data: StudyData, title: str) -> go.Figure:
-    """Engine vs battery power per level, one row per TDC and one column per level (Fig. 6)."""
+    """Engine vs battery power per level, one row per TDC and one column per level (Fig. 6).
+
+    Each panel also draws the DP optimum's engine and battery power on the same TDC (dashed), the
+    reference split the level's agent is to be compared with.
+    """
     fig = make_subplots(
         rows=len(data.targets),
         cols=len(data.levels),
@@ -220,13 +301,34 @@ def power_split_figure(data: StudyData, title: str) -> go.Figure:
                 series = _trajectory_series(runs, column)
                 if series:
                     _add_mean_band(fig, t, series, name, color, i, j, i == 1 and j == 1)
+                dp = data.baselines.get(("dp", target))
+                if dp is not None and column in dp.trajectory.columns:
+                    fig.add_trace(
+                        go.Scatter(
+                            x=dp.trajectory["t_s"].to_numpy(),
+                            y=dp.trajectory[column].to_numpy(),
+                            mode="lines",
+                            name=f"DP optimum: {name}",
+                            legendgroup=f"DP optimum: {name}",
+                            line={"color": _darker(color), "dash": "dash", "width": 1.0},
+                            showlegend=i == 1 and j == 1,
+                        ),
+                        row=i,
+                        col=j,
+                    )
             fig.update_xaxes(title_text="time (s)", row=i, col=j)
         fig.update_yaxes(title_text="power (kW)", row=i, col=1)
     return _layout(fig, title, 330 * len(data.targets) + 120)
 
 
+def _darker(hex_color: str, factor: float = 0.55) -> str:
+    r, g, b = (int(int(hex_color[i : i + 2], 16) * factor) for i in (1, 3, 5))
+    return f"#{r:02x}{g:02x}{b:02x}"
+
+
 def power_boxplot_figure(data: StudyData, title: str) -> go.Figure:
-    """Distribution of engine and battery power per level and TDC, all seeds pooled (Fig. 10)."""
+    """Distribution of engine and battery power per level and TDC, all seeds pooled (Fig. 10), next to
+    the baselines' on the same TDC."""
     fig = make_subplots(rows=1, cols=len(data.targets), subplot_titles=[data.label(t) for t in data.targets])
     for j, target in enumerate(data.targets, start=1):
         for k, level in enumerate(data.levels):
@@ -244,6 +346,23 @@ def power_boxplot_figure(data: StudyData, title: str) -> go.Figure:
                         legendgroup=level,
                         boxpoints=False,
                         marker_color=LEVEL_COLORS[k % len(LEVEL_COLORS)],
+                        showlegend=(j == 1 and short == "ICE"),
+                    ),
+                    row=1,
+                    col=j,
+                )
+        for trace in data.baselines_on(target):
+            color, _, label = BASELINE_STYLE[trace.name]
+            for column, short in (("engine_power_kw", "ICE"), ("battery_power_kw", "Bat")):
+                values = trace.trajectory[column].to_numpy()
+                fig.add_trace(
+                    go.Box(
+                        y=values,
+                        x=[short] * values.size,
+                        name=label,
+                        legendgroup=label,
+                        boxpoints=False,
+                        marker_color=color,
                         showlegend=(j == 1 and short == "ICE"),
                     ),
                     row=1,
@@ -287,11 +406,266 @@ def total_reward_heatmap(data: StudyData, title: str) -> go.Figure:
     return _layout(fig, title, 420)
 
 
+def _ci_bar(
+    fig: go.Figure,
+    x: str,
+    ci: MeanCI,
+    color: str,
+    name: str,
+    row: int,
+    col: int,
+    showlegend: bool,
+    values: Sequence[float] = (),
+) -> None:
+    """One bar at the mean with its 95 % CI as whiskers, and the values it averages as dots."""
+    has_ci = ci.n > 1 and math.isfinite(ci.low)
+    fig.add_trace(
+        go.Bar(
+            x=[x],
+            y=[ci.mean],
+            name=name,
+            legendgroup=name,
+            marker_color=color,
+            opacity=0.8,
+            error_y={
+                "type": "data",
+                "symmetric": False,
+                "array": [ci.high - ci.mean if has_ci else 0.0],
+                "arrayminus": [ci.mean - ci.low if has_ci else 0.0],
+                "visible": has_ci,
+                "color": "#222",
+                "thickness": 1.5,
+                "width": 6,
+            },
+            hovertemplate=(
+                f"{name}<br>mean %{{y:.4g}}"
+                + (f"<br>95 % CI [{ci.low:.4g}, {ci.high:.4g}]" if has_ci else "")
+                + f"<br>n = {ci.n}<extra></extra>"
+            ),
+            showlegend=showlegend,
+        ),
+        row=row,
+        col=col,
+    )
+    if len(values) > 1:
+        fig.add_trace(
+            go.Scatter(
+                x=[x] * len(values),
+                y=list(values),
+                mode="markers",
+                marker={"color": "#222", "size": 5, "symbol": "circle-open"},
+                name=f"{name}: seeds",
+                legendgroup=name,
+                showlegend=False,
+                hoverinfo="y",
+            ),
+            row=row,
+            col=col,
+        )
+
+
+def total_reward_bars(data: StudyData, title: str) -> go.Figure:
+    """Total reward (eq. 7) per level as bars with 95 % CI whiskers, one column per TDC (Fig. 8).
+
+    The TDC differ in scale (TDC2's reward is about 2.5 times TDC1's), so each TDC has its own panel and
+    y axis; the DP optimum is the dashed line of each panel and the baselines are bars next to the
+    levels. The second row shows the same as ``reward_gap_to_dp_pct`` (percent below DP's total reward),
+    which puts both TDC on one scale.
+    """
+    fig = make_subplots(
+        rows=2,
+        cols=len(data.targets),
+        subplot_titles=[f"{data.label(t)}: total reward, higher is better" for t in data.targets]
+        + [f"{data.label(t)}: gap to DP, lower is better" for t in data.targets],
+        vertical_spacing=0.16,
+    )
+    for j, target in enumerate(data.targets, start=1):
+        for k, level in enumerate(data.levels):
+            color = LEVEL_COLORS[k % len(LEVEL_COLORS)]
+            rewards = [
+                r.metrics["total_reward"] for r in data.select(level, target) if "total_reward" in r.metrics
+            ]
+            if rewards:
+                _ci_bar(fig, level, mean_ci95(rewards), color, level, 1, j, j == 1, rewards)
+            gaps = data.reward_gaps(level, target)
+            if gaps:
+                _ci_bar(fig, level, mean_ci95(gaps), color, level, 2, j, False, gaps)
+        for trace in data.baselines_on(target):
+            color, _, label = BASELINE_STYLE[trace.name]
+            if "total_reward" in trace.metrics:
+                one = mean_ci95([float(trace.metrics["total_reward"])])
+                _ci_bar(fig, label, one, color, label, 1, j, j == 1)
+            gap = data.reward_gap(target, trace.metrics)
+            if gap is not None and trace.name != "dp":
+                _ci_bar(fig, label, mean_ci95([gap]), color, label, 2, j, False)
+        dp = data.dp_total_reward(target)
+        if dp is not None:
+            fig.add_hline(
+                y=dp,
+                line={"color": "#000", "dash": "dash", "width": 1.2},
+                annotation_text=f"DP optimum {dp:.4g}",
+                annotation_position="bottom right",
+                row=1,
+                col=j,
+            )
+            fig.add_hline(y=0.0, line={"color": "#000", "dash": "dash", "width": 1.2}, row=2, col=j)
+        fig.update_yaxes(title_text="total reward (eq. 7)", row=1, col=j)
+        fig.update_yaxes(title_text="reward_gap_to_dp_pct (%)", row=2, col=j)
+    fig = _layout(fig, title, 820)
+    fig.update_layout(barmode="overlay", bargap=0.3)  # one bar per category: no empty group slots
+    return fig
+
+
+_OPERATING_COLUMNS = (
+    "engine_on",
+    "engine_speed_rpm",
+    "engine_torque_nm",
+    "engine_power_kw",
+    "fuel_rate_g_per_s",
+)
+BSFC_MIN_TORQUE_NM = 5.0  # below it BSFC grows without bound and its contours would crowd the plot
+
+
+def _bsfc_grid(engine: EngineMap) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Brake-specific fuel consumption (g/kWh) of the engine map, NaN above full load and near 0 Nm."""
+    speed = engine.speed_rpm
+    torque = engine.torque_nm
+    power_kw = np.outer(speed * RPM_TO_RAD_PER_S, torque) * 1e-3  # (n_speed, n_torque)
+    full_load = np.interp(speed, engine.full_load_speed_rpm, engine.full_load_torque_nm)
+    valid = (torque[None, :] >= BSFC_MIN_TORQUE_NM) & (torque[None, :] <= full_load[:, None] + 1e-9)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bsfc = np.where(valid, engine.fuel_rate_g_per_s * 3600.0 / power_kw, np.nan)
+    return speed, torque, bsfc
+
+
+def fuel_map_figure(data: StudyData, engine: EngineMap, ool: OperatingLine, title: str) -> go.Figure:
+    """Engine-on operating points over the fuel map: one row per TDC, one column per level and one for DP.
+
+    BSFC contours (g/kWh) of ``engine``, its full-load curve and optimal operating line ``ool``; the
+    points are every second the engine runs in the level's evaluation trajectories (all seeds), so a
+    column shows where on the map that EMS puts the engine. The model runs the engine on the OOL, so the
+    points lie on it (up to the projection's exceptions) and the EMS decides only how far along it:
+    how often the engine runs at the low loads where BSFC is high. Each panel's title gives the share of
+    seconds with the engine on and the mean BSFC over them (engine-on fuel over engine-on work).
+    """
+    columns = [*data.levels]
+    if any(("dp", t) in data.baselines for t in data.targets):
+        columns.append(BASELINE_STYLE["dp"][2])
+    titles = []
+    points: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
+    for i, target in enumerate(data.targets, start=1):
+        for j, column in enumerate(columns, start=1):
+            if column in data.levels:
+                frames = [r.trajectory for r in data.select(column, target) if r.trajectory is not None]
+            else:
+                frames = (
+                    [data.baselines[("dp", target)].trajectory] if ("dp", target) in data.baselines else []
+                )
+            frames = [f for f in frames if set(_OPERATING_COLUMNS) <= set(f.columns)]
+            name = f"{data.target_labels.get(target, target)}: {column}"
+            if not frames:
+                titles.append(f"{name}<br>no trajectory")
+                continue
+            both = pl.concat([f.select(_OPERATING_COLUMNS) for f in frames])
+            on = both.filter(pl.col("engine_on"))
+            share = on.height / both.height if both.height else 0.0
+            points[(i, j)] = (on["engine_speed_rpm"].to_numpy(), on["engine_torque_nm"].to_numpy())
+            fuel_g = float(on["fuel_rate_g_per_s"].sum()) * DT_S
+            work_kwh = float(on["engine_power_kw"].sum()) * DT_S / 3600.0
+            mean_bsfc = fuel_g / work_kwh if work_kwh > 0 else math.nan
+            bsfc_text = f", mean BSFC {mean_bsfc:.0f} g/kWh" if math.isfinite(mean_bsfc) else ""
+            titles.append(f"{name}<br>engine on {100 * share:.0f} % of the time{bsfc_text}")
+    fig = make_subplots(
+        rows=len(data.targets),
+        cols=len(columns),
+        shared_xaxes=True,
+        shared_yaxes=True,
+        subplot_titles=titles,
+        horizontal_spacing=0.03,
+        vertical_spacing=0.1,
+    )
+    speed, torque, bsfc = _bsfc_grid(engine)
+    full_speed = engine.full_load_speed_rpm
+    ool_rpm = ool.speed_rad_per_s / RPM_TO_RAD_PER_S
+    for i in range(1, len(data.targets) + 1):
+        for j, column in enumerate(columns, start=1):
+            first = i == 1 and j == 1
+            fig.add_trace(
+                go.Contour(
+                    x=speed,
+                    y=torque,
+                    z=bsfc.T,
+                    contours={"start": 220, "end": 500, "size": 20, "coloring": "lines", "showlabels": True},
+                    colorscale=[[0.0, "#2c7fb8"], [1.0, "#bdbdbd"]],
+                    line={"width": 0.8},
+                    showscale=False,
+                    name="BSFC (g/kWh)",
+                    hovertemplate="%{x:.0f} rpm, %{y:.0f} Nm: BSFC %{z:.0f} g/kWh<extra></extra>",
+                ),
+                row=i,
+                col=j,
+            )
+            fig.add_trace(
+                go.Scatter(
+                    x=full_speed,
+                    y=engine.full_load_torque_nm,
+                    mode="lines",
+                    name="full-load torque",
+                    legendgroup="full-load torque",
+                    line={"color": "#444", "width": 1.5},
+                    showlegend=first,
+                ),
+                row=i,
+                col=j,
+            )
+            fig.add_trace(
+                go.Scatter(
+                    x=ool_rpm,
+                    y=ool.torque_nm,
+                    mode="lines",
+                    name="optimal operating line",
+                    legendgroup="optimal operating line",
+                    line={"color": "#ff7f0e", "width": 2.5},
+                    showlegend=first,
+                ),
+                row=i,
+                col=j,
+            )
+            if (i, j) in points:
+                x, y = points[(i, j)]
+                color = LEVEL_COLORS[(j - 1) % len(LEVEL_COLORS)] if column in data.levels else "#000000"
+                fig.add_trace(
+                    go.Scatter(
+                        x=x,
+                        y=y,
+                        mode="markers",
+                        name=f"{column}: engine-on seconds",
+                        legendgroup=column,
+                        marker={"color": color, "size": 5, "opacity": 0.35},
+                        showlegend=i == 1,
+                    ),
+                    row=i,
+                    col=j,
+                )
+            fig.update_xaxes(
+                title_text="engine speed (rpm)" if i == len(data.targets) else None, row=i, col=j
+            )
+        fig.update_yaxes(title_text="engine torque (Nm)", row=i, col=1)
+    fig = _layout(fig, title, 400 * len(data.targets) + 160)
+    margin_rpm = 0.03 * float(
+        speed[-1] - speed[0]
+    )  # the OOL starts on the map's lowest speed: keep it in view
+    fig.update_xaxes(range=[float(speed[0]) - margin_rpm, float(speed[-1])])
+    fig.update_yaxes(range=[0.0, float(np.max(engine.full_load_torque_nm)) * 1.05])
+    return fig
+
+
 def normalized_learning_curves(data: StudyData, title: str) -> go.Figure:
     """Normalised cumulative (episode total) reward over training episodes per level and TDC (Fig. 13).
 
-    Normalisation per TDC: 0 = the worst and 1 = the best episode reward of any run on that TDC, so
-    curves of both levels share one scale.
+    Normalisation per TDC: 0 = the worst episode reward of any run on that TDC and 1 = the DP optimum's
+    total reward (else the best episode's, should an episode beat DP or DP be unknown), so curves of both
+    levels share one scale. The baselines' total rewards on the TDC are drawn as horizontal lines on it.
     """
     fig = make_subplots(rows=1, cols=len(data.targets), subplot_titles=[data.label(t) for t in data.targets])
     for j, target in enumerate(data.targets, start=1):
@@ -300,7 +674,28 @@ def normalized_learning_curves(data: StudyData, title: str) -> go.Figure:
             continue
         lo = min(float(r.episode_rewards.min()) for r in runs)
         hi = max(float(r.episode_rewards.max()) for r in runs)
+        dp = data.dp_total_reward(target)
+        hi = max(hi, dp) if dp is not None else hi
         scale = hi - lo if hi > lo else 1.0
+        n_episodes = max(r.episode_rewards.size for r in runs)
+        for trace in data.baselines_on(target):
+            if "total_reward" not in trace.metrics:
+                continue
+            color, dash, label = BASELINE_STYLE[trace.name]
+            level_value = (float(trace.metrics["total_reward"]) - lo) / scale
+            fig.add_trace(
+                go.Scatter(
+                    x=[1.0, float(n_episodes)],
+                    y=[level_value, level_value],
+                    mode="lines",
+                    name=label,
+                    legendgroup=label,
+                    line={"color": color, "dash": dash, "width": 1.2},
+                    showlegend=j == 1,
+                ),
+                row=1,
+                col=j,
+            )
         for k, level in enumerate(data.levels):
             series = [
                 (r.episode_rewards - lo) / scale for r in data.select(level, target) if r.episode_rewards.size

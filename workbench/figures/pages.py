@@ -4,6 +4,9 @@ Each folder of ``dashboards/`` holds one ``plotly.min.js`` and one HTML page per
 by relative path (``include_plotlyjs="directory"``), so the pages work offline and the library is not
 copied into every page. PNGs are written by kaleido through the system's Chromium; where no browser
 is available the PNG step is skipped with a message saying why.
+
+A study's page (its folder's ``index.html``) opens with the blocks of :mod:`workbench.figures.study_page`
+(results, verdicts, runs), then the figures.
 """
 
 from __future__ import annotations
@@ -21,6 +24,12 @@ body { font-family: system-ui, sans-serif; margin: 2rem auto; max-width: 70rem; 
 h1 { font-size: 1.5rem; } h2 { font-size: 1.15rem; margin-top: 1.6rem; }
 li { margin: 0.35rem 0; } .meta { color: #666; font-size: 0.9rem; }
 img.thumb { max-width: 32rem; border: 1px solid #ddd; display: block; margin: 0.3rem 0 1rem; }
+.scroll { overflow-x: auto; }
+table.results { border-collapse: collapse; font-size: 0.85rem; margin: 0.4rem 0 1rem; }
+table.results th, table.results td { border: 1px solid #ccc; padding: 0.25rem 0.5rem; text-align: left; }
+table.results th { background: #dbe9f6; } table.results td.num { font-variant-numeric: tabular-nums; }
+td.yes { background: #b7e4c0; font-weight: 600; } td.no { background: #f5b7b1; font-weight: 600; }
+td.undecided { background: #e3e3e3; } .note { color: #8a4b00; }
 """
 
 
@@ -70,8 +79,13 @@ def write_figure_page(
     return FigurePage(name, title, caption, html_path, png_path if wrote_png else None)
 
 
-def write_index(folder: Path, title: str, pages: Sequence[FigurePage], intro: str = "") -> Path:
-    """Write ``<folder>/index.html`` linking every page with its caption (and PNG thumbnail)."""
+def write_index(
+    folder: Path, title: str, pages: Sequence[FigurePage], intro: str = "", blocks: Sequence[str] = ()
+) -> Path:
+    """Write ``<folder>/index.html`` linking every page with its caption (and PNG thumbnail).
+
+    ``blocks``: HTML shown before the figures, in order (a study's results, verdicts and runs).
+    """
     items = []
     for page in pages:
         thumb = ""
@@ -90,7 +104,8 @@ def write_index(folder: Path, title: str, pages: Sequence[FigurePage], intro: st
     path.write_text(
         "<!doctype html>\n<html lang='en'><head><meta charset='utf-8'>"
         f"<title>{html.escape(title)}</title><style>{_PAGE_CSS}</style></head>"
-        f"<body><h1>{html.escape(title)}</h1>{intro_html}<ul>{body}</ul></body></html>\n"
+        f"<body><h1>{html.escape(title)}</h1>{intro_html}{''.join(blocks)}"
+        f"<h2>Figures</h2><ul>{body}</ul></body></html>\n"
     )
     return path
 

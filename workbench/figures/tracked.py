@@ -11,23 +11,34 @@ This is the only I/O of the dashboards. It reads what the study runner and the a
   runs count and, should a cell have several (a resumed study), the newest;
 * their metric histories ``episode/total_reward`` (learning curve) and ``train/*`` losses, final
   metrics ``eval/<cycle>/<name>``, and the artifact ``trajectories/<cycle>.parquet``;
+* the env config the runs were trained and evaluated with, from their ``cfg.env.*`` params (every run's
+  provenance logs its resolved config so), and the dataset their cycle ids resolve in (``cfg.data.dataset``);
 * baseline runs (``workbench.role=baseline``, ``workbench.baseline``, ``workbench.cycle``,
-  ``workbench.objective=reward``) for the DP and ECMS overlays.
+  ``workbench.objective=reward``) for the DP and baseline overlays, only those whose own ``cfg.env.*``
+  params give the study's env config and whose ``grid.*`` params the default DP grid: another config's
+  DP is another optimum. What is missing is computed by :mod:`workbench.figures.overlays`;
+* the study's summary (:func:`load_results`): the parent run's ``results/`` artifacts, written when the
+  study completed, else ``studies/results/<study>-<profile>/claims.json``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import mlflow
 import numpy as np
 import polars as pl
 from mlflow.entities import Run
 
-from workbench.figures.builders import StudentRun, StudyData
+from workbench.baselines import BASELINES, DpGrid
+from workbench.config import EnvConfig, from_mapping
+from workbench.figures.builders import BaselineTrace, StudentRun, StudyData
+from workbench.paths import studies_dir
 from workbench.tags import (
     BASELINE,
     CYCLE,
@@ -43,7 +54,9 @@ from workbench.tags import (
 from workbench.tracking import quiet_mlflow
 
 LOSS_KEYS = ("loss", "value_loss", "policy_gradient_loss", "entropy_loss")
-BASELINES = ("dp", "ecms")
+ENV_PARAM_PREFIX = "cfg.env."  # provenance_params' flattened ``config.env`` section
+DATASET_PARAM = "cfg.data.dataset"
+GRID_PARAM_PREFIX = "grid."  # workbench.baselines.suite.log_run's DP grid params
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,11 +138,57 @@ def _trajectory(client: mlflow.MlflowClient, run_id: str, cycle_id: str) -> pl.D
         return pl.read_parquet(Path(local))
 
 
+def run_env(run: Run) -> EnvConfig | None:
+    """The env config a run logged in its ``cfg.env.*`` params; None when it logged none."""
+    values = {
+        k[len(ENV_PARAM_PREFIX) :]: v for k, v in run.data.params.items() if k.startswith(ENV_PARAM_PREFIX)
+    }
+    if not values:
+        return None
+    return from_mapping(EnvConfig, values, f"run {run.info.run_id} params {ENV_PARAM_PREFIX}*")
+
+
+def study_env(runs: Sequence[Run]) -> EnvConfig | None:
+    """The one env config of a study's runs (None: none of them logged one); an error naming two runs
+    and the field where they differ, should they disagree (its figures compare against one DP)."""
+    found: tuple[Run, EnvConfig] | None = None
+    for run in runs:
+        env = run_env(run)
+        if env is None:
+            continue
+        if found is None:
+            found = (run, env)
+        elif env != found[1]:
+            first, other = dataclasses.asdict(found[1]), dataclasses.asdict(env)
+            field = next(k for k in first if first[k] != other[k])
+            raise ValueError(
+                f"the study's runs use different env configs: run {found[0].info.run_id} has "
+                f"{ENV_PARAM_PREFIX}{field}={first[field]!r}, run {run.info.run_id} has {other[field]!r}; "
+                "its figures compare every run with one DP optimum, so they need one env config"
+            )
+    return None if found is None else found[1]
+
+
+def _default_grid(run: Run) -> bool:
+    """The baseline run used the default DP grid (the one :mod:`workbench.figures.overlays` computes with)."""
+    grid = dataclasses.asdict(DpGrid())
+    for key, value in run.data.params.items():
+        if key.startswith(GRID_PARAM_PREFIX):
+            name = key[len(GRID_PARAM_PREFIX) :]
+            if name not in grid or abs(float(value) - float(grid[name])) > 1e-12:
+                return False
+    return True
+
+
 def baseline_trajectories(
-    client: mlflow.MlflowClient, cycle_ids: tuple[str, ...]
-) -> dict[tuple[str, str], pl.DataFrame]:
-    """The newest tracked trajectory of each baseline (DP, ECMS; objective eq. 7) on each cycle."""
-    out: dict[tuple[str, str], pl.DataFrame] = {}
+    client: mlflow.MlflowClient, cycle_ids: tuple[str, ...], env: EnvConfig | None
+) -> dict[tuple[str, str], BaselineTrace]:
+    """The newest tracked run of each baseline (objective eq. 7) on each cycle made with ``env`` and the
+    default DP grid, with its trajectory and metrics. ``env`` None (the study logged none): no baseline
+    run can be told to fit, so none is read."""
+    out: dict[tuple[str, str], BaselineTrace] = {}
+    if env is None:
+        return out
     for name in BASELINES:
         for cycle_id in cycle_ids:
             flt = (
@@ -137,11 +196,15 @@ def baseline_trajectories(
                 f"and tags.`{CYCLE}` = '{cycle_id}' and tags.`{OBJECTIVE}` = 'reward' "
                 "and attributes.status = 'FINISHED'"
             )
-            runs = _search(client, flt)
-            if runs:
-                traj = _trajectory(client, runs[0].info.run_id, cycle_id)
+            for run in _search(client, flt):
+                if run_env(run) != env or not _default_grid(run):
+                    continue
+                traj = _trajectory(client, run.info.run_id, cycle_id)
                 if traj is not None:
-                    out[(name, cycle_id)] = traj
+                    out[(name, cycle_id)] = BaselineTrace(
+                        name, cycle_id, traj, dict(run.data.metrics), run.info.run_id, run.info.experiment_id
+                    )
+                    break
     return out
 
 
@@ -191,6 +254,7 @@ def load_study(client: mlflow.MlflowClient, study: str, profile: str) -> StudyDa
                 episode_rewards=_history(client, run.info.run_id, "episode/total_reward"),
                 losses={k: v for k, v in losses.items() if v.size},
                 metrics=metrics,
+                experiment_id=run.info.experiment_id,
             )
         )
     present = {r.level for r in runs}
@@ -199,4 +263,99 @@ def load_study(client: mlflow.MlflowClient, study: str, profile: str) -> StudyDa
     targets = tuple(target_order[k] for k in sorted(target_order))
     runs.sort(key=lambda r: (levels.index(r.level), targets.index(r.target), r.seed))
     labels = {cycle: name for name, cycle in target_order.items() if name != cycle}
-    return StudyData(study, levels, targets, tuple(runs), baseline_trajectories(client, targets), labels)
+    students = list(newest.values())
+    env = study_env(students)
+    datasets = {r.data.params[DATASET_PARAM] for r in students if DATASET_PARAM in r.data.params}
+    parent = parent_run_id(client, study, profile)
+    return StudyData(
+        study,
+        levels,
+        targets,
+        tuple(runs),
+        baseline_trajectories(client, targets, env),
+        labels,
+        env=env,
+        dataset=min(datasets) if datasets else "cmap",
+        parent_run_id=parent,
+        parent_experiment_id=None if parent is None else client.get_run(parent).info.experiment_id,
+        notes=()
+        if env is not None
+        else (f"the runs log no env config ({ENV_PARAM_PREFIX}*): no baseline overlays",),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyResults:
+    """A study's summary as its runner wrote it (read generically, so new metrics and claims show).
+
+    ``conditions``: one row per condition and metric (the condition's factor levels, ``metric``,
+    ``mean``, ``ci_low``, ``ci_high``, ``n``); ``claims``: one verdict per claim and target (``statement``,
+    ``target``, ``metric``, ``supported``, ``text``, ``tests`` with their ``p_value``); ``source``: where
+    it was read from.
+    """
+
+    source: str
+    conditions: tuple[dict[str, Any], ...]
+    claims: tuple[dict[str, Any], ...]
+    failed: tuple[dict[str, Any], ...] = ()
+
+
+def _rows(value: object, source: str, field: str, required: tuple[str, ...]) -> tuple[dict[str, Any], ...]:
+    if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+        raise ValueError(f"{source}: field {field!r} should be a list of tables, got {str(value)[:200]!r}")
+    for i, row in enumerate(value):
+        missing = [k for k in required if k not in row]
+        if missing:
+            raise ValueError(f"{source}: {field}[{i}] lacks {', '.join(missing)}: {str(row)[:200]!r}")
+    return tuple(value)
+
+
+def _parse_results(claims_doc: object, conditions: list[dict[str, Any]] | None, source: str) -> StudyResults:
+    """``claims.json`` as the runner writes it: the whole summary (a table with ``conditions`` and
+    ``claims``) or, as the parent run's ``results/claims.json``, the list of claims alone."""
+    failed: object = []
+    if isinstance(claims_doc, dict):
+        claims = claims_doc.get("claims", [])
+        failed = claims_doc.get("failed") or []
+        if "conditions" in claims_doc:
+            conditions = claims_doc["conditions"]
+    else:
+        claims = claims_doc
+    return StudyResults(
+        source,
+        _rows(conditions or [], source, "conditions", ("metric", "mean")),
+        _rows(claims, source, "claims", ("statement",)),
+        _rows(failed, source, "failed", ()),
+    )
+
+
+def load_results(
+    client: mlflow.MlflowClient,
+    parent: str | None,
+    study: str,
+    profile: str,
+    results_root: Path | None = None,
+) -> StudyResults | None:
+    """The study's summary: its parent run's ``results/`` artifacts (``claims.json`` and
+    ``summary.parquet``), else the runner's file ``<results_root>/<study>-<profile>/claims.json``
+    (default root ``studies/results``); None when neither exists (the study is not complete yet)."""
+    if parent is not None:
+        names = {a.path for a in client.list_artifacts(parent, "results")}
+        if "results/claims.json" in names:
+            with tempfile.TemporaryDirectory(prefix="wb-fig-") as tmp:
+                doc = json.loads(
+                    Path(client.download_artifacts(parent, "results/claims.json", tmp)).read_text()
+                )
+                conditions = None
+                if "results/summary.parquet" in names:
+                    table = client.download_artifacts(parent, "results/summary.parquet", tmp)
+                    conditions = pl.read_parquet(Path(table)).to_dicts()
+            return _parse_results(doc, conditions, f"MLflow run {parent} artifacts results/")
+    path = (results_root or studies_dir() / "results") / f"{study}-{profile}" / "claims.json"
+    if path.is_file():
+        try:
+            doc = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not JSON ({exc})") from exc
+        return _parse_results(doc, None, str(path))
+    return None
