@@ -8,8 +8,8 @@ at the end runs a real quick study instead.
 from __future__ import annotations
 
 import base64
-import html
 import dataclasses
+import html
 import json
 from collections.abc import Sequence
 from pathlib import Path

@@ -29,7 +29,7 @@ table.results { border-collapse: collapse; font-size: 0.85rem; margin: 0.4rem 0 
 table.results th, table.results td { border: 1px solid #ccc; padding: 0.25rem 0.5rem; text-align: left; }
 table.results th { background: #dbe9f6; } table.results td.num { font-variant-numeric: tabular-nums; }
 td.yes { background: #b7e4c0; font-weight: 600; } td.no { background: #f5b7b1; font-weight: 600; }
-td.undecided { background: #e3e3e3; } .note { color: #8a4b00; }
+td.undecided { background: #e3e3e3; } .note { color: #8a4b00; } table.runs th { background: #eeeeee; }
 """
 
 

@@ -60,8 +60,13 @@ def _mean_ci(mean: object, low: object, high: object) -> str:
     return f"{m:.{decimals}f} [{lo:.{decimals}f}, {hi:.{decimals}f}]"
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[str]], css: Sequence[Sequence[str]] = ()) -> str:
-    """An HTML table; cells are HTML already (escape text before), ``css`` their classes."""
+def _table(
+    header: Sequence[str],
+    rows: Sequence[Sequence[str]],
+    css: Sequence[Sequence[str]] = (),
+    kind: str = "results",
+) -> str:
+    """An HTML table of class ``kind``; cells are HTML already (escape text before), ``css`` their classes."""
     head = "".join(f"<th>{h}</th>" for h in header)
     body = []
     for i, row in enumerate(rows):
@@ -71,7 +76,7 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]], css: Sequence[S
             for j, cell in enumerate(row)
         )
         body.append(f"<tr>{cells}</tr>")
-    return f'<div class="scroll"><table class="results"><tr>{head}</tr>{"".join(body)}</table></div>'
+    return f'<div class="scroll"><table class="{kind}"><tr>{head}</tr>{"".join(body)}</table></div>'
 
 
 def results_html(results: StudyResults | None) -> str:
@@ -205,4 +210,4 @@ def runs_html(data: StudyData, mlflow_ui_url: str = DEFAULT_MLFLOW_UI_URL) -> st
         link = _run_link(mlflow_ui_url, data.parent_experiment_id, data.parent_run_id)
         parent = f"<p>Study parent run: {link} (MLflow UI at {html.escape(mlflow_ui_url)}, `make ui`).</p>"
     notes = "".join(f"<p class='note'>Note: {html.escape(n)}</p>" for n in data.notes)
-    return f"<h2>Runs</h2>{parent}{notes}" + _table(header, rows, css)
+    return f"<h2>Runs</h2>{parent}{notes}" + _table(header, rows, css, kind="results runs")
