@@ -11,7 +11,7 @@ import base64
 import dataclasses
 import html
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import mlflow
@@ -93,8 +93,10 @@ def _decode(value: object) -> np.ndarray:
     if isinstance(value, (list, tuple)):
         return np.asarray(value, dtype=np.float64)
     assert isinstance(value, dict), value
-    shape = tuple(int(n) for n in str(value["shape"]).split(","))
-    return np.frombuffer(base64.b64decode(value["bdata"]), dtype=value["dtype"]).reshape(shape)
+    flat = np.frombuffer(base64.b64decode(value["bdata"]), dtype=value["dtype"])
+    if "shape" not in value:  # 1-D
+        return flat
+    return flat.reshape(tuple(int(n) for n in str(value["shape"]).split(",")))
 
 
 METRICS = {  # per (level index k, seed): a clear order over k for the reward, none for the fuel
@@ -145,7 +147,11 @@ def write_summary(
 
 
 def make_store(
-    tmp_path: Path, study: str = "source_count", seeds: Sequence[int] = (0, 1), summary: bool = True
+    tmp_path: Path,
+    study: str = "source_count",
+    seeds: Sequence[int] = (0, 1),
+    summary: bool = True,
+    targets: Mapping[str, str] = TDC,
 ) -> mlflow.MlflowClient:
     """A finished quick-profile study: its students (one per level, target and seed), a DP run on cyc_a
     for the study's env and one on cyc_b for another env, a killed duplicate, the parent and its summary."""
@@ -157,7 +163,7 @@ def make_store(
     )
     layout = LAYOUTS[study]
     for k, level in enumerate(layout.labels):
-        for target, cycle in TDC.items():
+        for target, cycle in targets.items():
             for seed in seeds:
                 tags = {
                     "workbench.role": "student" if level != "scratch" else "scratch",
@@ -326,3 +332,83 @@ def test_results_read_from_the_runner_file_without_a_parent_artifact(tmp_path: P
     bad.write_text(json.dumps({"claims": [{"target": "TDC1"}]}))
     with pytest.raises(ValueError, match=r"claims.json: claims\[0\] lacks statement"):
         load_results(client, None, "source_count", "quick", tmp_path / "bad")
+
+
+def _data_ready() -> bool:
+    from test_studies_e2e import _data_ready as ready
+
+    return ready()
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+@pytest.mark.skipif(not _data_ready(), reason="the pool cycles are not ingested: run `make data`")
+def test_a_real_quick_study_draws_dp_and_the_baselines_without_a_baseline_command(tmp_path: Path) -> None:
+    """A real (tiny) quick study, then its figures: DP, A-ECMS, the rule and ECMS are on the trajectory
+    figures with nothing else run (read if the runner tracked them, else computed with the study's env
+    config), and its page opens with the runner's summary."""
+    from test_studies_e2e import _tiny
+
+    from workbench.figures.browser import load_page
+    from workbench.figures.pages import browser_path
+    from workbench.studies import run
+
+    spec = _tiny("source_count", tmp_path, n_source=(5,))
+    assert run(spec, workers=1, progress=False).complete
+    client = mlflow.MlflowClient(spec.config().tracking.mlflow_uri)
+    build_study(client, "source_count", "quick", tmp_path / "dash", png=False)
+    data = load_study(client, "source_count", "quick")
+    assert data.env == spec.config().env  # as logged on the study's runs
+    parent = data.parent_run_id
+    assert parent is not None
+    (student,) = data.runs
+    assert student.trajectory is not None
+    for name in ("fig05_soc", "fig07_engine_torque"):
+        path = client.download_artifacts(parent, f"figures/{name}.json", str(tmp_path))
+        traces = {t.name: t for t in plotly.io.from_json(Path(path).read_text()).data}
+        for label in ("DP optimum", "A-ECMS", "rule-based", "ECMS (knows the cycle)"):
+            assert label in traces, (name, label)
+            assert len(_decode(traces[label].x)) == student.trajectory.height  # the study's target cycle
+    path = client.download_artifacts(parent, "figures/fig08_total_reward.json", str(tmp_path))
+    bars = {t.name: t for t in plotly.io.from_json(Path(path).read_text()).data if t.type == "bar"}
+    # the DP drawn is the optimum the study's own evaluation measured its gap against
+    dp_reward = _decode(bars["DP optimum"].y)[0]
+    assert dp_reward == pytest.approx(student.metrics["dp_total_reward"], rel=1e-9)
+    index = tmp_path / "dash" / "source_count-quick" / "index.html"
+    page = index.read_text()
+    assert "Results: mean [95 % CI]" in page and "Claims of the paper" in page
+    assert "20 SDC &gt; 10 SDC &gt; 5 SDC (total reward on the TDC)" in page
+    assert f"/#/experiments/{student.experiment_id}/runs/{student.run_id}" in page
+    if browser_path() is not None:
+        check = load_page(index.as_uri(), tmp_path / "page.png")
+        assert check.console_messages == ()
+
+
+@pytest.mark.realdata
+@pytest.mark.skipif(not _data_ready(), reason="the pool cycles are not ingested: run `make data`")
+def test_baseline_runs_the_suite_logged_are_read_and_the_rest_computed(tmp_path: Path) -> None:
+    """What ``make baselines`` logs (workbench.baselines.run_suite) is read for a study of the same env
+    config; the baselines it did not run are computed with that config."""
+    from workbench.baselines import dp_reference, run_suite
+    from workbench.config import TrackingConfig, WorkbenchConfig
+    from workbench.data import load_pool
+    from workbench.figures.overlays import complete_baselines
+
+    tdc2 = load_pool().targets[1]
+    cfg = WorkbenchConfig(tracking=TrackingConfig(f"sqlite:///{tmp_path / 'mlflow.db'}", "fixture"), env=ENV)
+    run_suite([tdc2], cfg, baselines=("dp", "rule"))
+    client = make_store(tmp_path, seeds=(0,), summary=False, targets={"TDC2": tdc2})
+    data = load_study(client, "source_count", "quick")
+    assert {k for k in data.baselines if k[1] == tdc2} == {("dp", tdc2), ("rule", tdc2)}
+    assert all(data.baselines[(n, tdc2)].run_id for n in ("dp", "rule"))
+    full = complete_baselines(data)
+    assert {n for n, t in full.baselines if t == tdc2} == {"dp", "rule", "aecms", "ecms"}
+    assert full.baselines[("aecms", tdc2)].run_id is None  # computed for the figures
+    assert full.baselines[("dp", tdc2)].run_id == data.baselines[("dp", tdc2)].run_id  # not recomputed
+    dp = dp_reference(tdc2, ENV)["total_reward"]
+    assert full.dp_total_reward(tdc2) == pytest.approx(dp, rel=1e-9)
+    aecms = full.baselines[("aecms", tdc2)]
+    assert aecms.metrics["reward_gap_to_dp_pct"] == pytest.approx(
+        (aecms.metrics["total_reward"] - dp) / dp * 100, rel=1e-9
+    )
+    assert aecms.trajectory.height == full.baselines[("dp", tdc2)].trajectory.height
