@@ -417,8 +417,12 @@ def _ci_bar(
     showlegend: bool,
     values: Sequence[float] = (),
 ) -> None:
-    """One bar at the mean with its 95 % CI as whiskers, and the values it averages as dots."""
+    """One bar at the mean with its 95 % CI as whiskers, and the values it averages as dots.
+
+    The category label carries the mean, legible also where another bar sets a much larger scale.
+    """
     has_ci = ci.n > 1 and math.isfinite(ci.low)
+    x = f"{x}<br>{ci.mean:.4g}"
     fig.add_trace(
         go.Bar(
             x=[x],
@@ -652,6 +656,7 @@ def fuel_map_figure(data: StudyData, engine: EngineMap, ool: OperatingLine, titl
             )
         fig.update_yaxes(title_text="engine torque (Nm)", row=i, col=1)
     fig = _layout(fig, title, 400 * len(data.targets) + 160)
+    fig.update_layout(margin={"t": 110})  # two-line panel titles
     margin_rpm = 0.03 * float(
         speed[-1] - speed[0]
     )  # the OOL starts on the map's lowest speed: keep it in view
