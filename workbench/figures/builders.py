@@ -149,6 +149,33 @@ def _rgba(hex_color: str, alpha: float) -> str:
     return f"rgba({r},{g},{b},{alpha})"
 
 
+def _add_line(
+    fig: go.Figure,
+    x: npt.ArrayLike,
+    y: npt.ArrayLike,
+    name: str,
+    line: Mapping[str, object],
+    row: int,
+    col: int,
+    showlegend: bool,
+    group: str | None = None,
+) -> None:
+    """One line trace in panel (row, col), in legend group ``group`` (default: its name)."""
+    fig.add_trace(
+        go.Scatter(
+            x=x,
+            y=y,
+            mode="lines",
+            name=name,
+            legendgroup=group or name,
+            line=dict(line),
+            showlegend=showlegend,
+        ),
+        row=row,
+        col=col,
+    )
+
+
 def _add_mean_band(
     fig: go.Figure,
     x: FloatArray,
@@ -178,19 +205,7 @@ def _add_mean_band(
             row=row,
             col=col,
         )
-    fig.add_trace(
-        go.Scatter(
-            x=x,
-            y=mean,
-            mode="lines",
-            name=label,
-            legendgroup=name,
-            line={"color": color, "width": 1.5},
-            showlegend=showlegend,
-        ),
-        row=row,
-        col=col,
-    )
+    _add_line(fig, x, mean, label, {"color": color, "width": 1.5}, row, col, showlegend, group=name)
 
 
 def _add_baselines(
@@ -209,19 +224,9 @@ def _add_baselines(
         if trace.name not in names or column not in trace.trajectory.columns:
             continue
         color, dash, label = BASELINE_STYLE[trace.name]
-        fig.add_trace(
-            go.Scatter(
-                x=trace.trajectory["t_s"].to_numpy(),
-                y=trace.trajectory[column].to_numpy(),
-                mode="lines",
-                name=label + suffix,
-                legendgroup=label + suffix,
-                line={"color": color, "dash": dash, "width": 1.2},
-                showlegend=showlegend,
-            ),
-            row=row,
-            col=col,
-        )
+        line = {"color": color, "dash": dash, "width": 1.2}
+        t_s, y = trace.trajectory["t_s"].to_numpy(), trace.trajectory[column].to_numpy()
+        _add_line(fig, t_s, y, label + suffix, line, row, col, showlegend)
 
 
 def _trajectory_series(runs: Sequence[StudentRun], column: str) -> list[FloatArray]:
@@ -303,19 +308,9 @@ def power_split_figure(data: StudyData, title: str) -> go.Figure:
                     _add_mean_band(fig, t, series, name, color, i, j, i == 1 and j == 1)
                 dp = data.baselines.get(("dp", target))
                 if dp is not None and column in dp.trajectory.columns:
-                    fig.add_trace(
-                        go.Scatter(
-                            x=dp.trajectory["t_s"].to_numpy(),
-                            y=dp.trajectory[column].to_numpy(),
-                            mode="lines",
-                            name=f"DP optimum: {name}",
-                            legendgroup=f"DP optimum: {name}",
-                            line={"color": _darker(color), "dash": "dash", "width": 1.0},
-                            showlegend=i == 1 and j == 1,
-                        ),
-                        row=i,
-                        col=j,
-                    )
+                    line = {"color": _darker(color), "dash": "dash", "width": 1.0}
+                    t_s, y = dp.trajectory["t_s"].to_numpy(), dp.trajectory[column].to_numpy()
+                    _add_line(fig, t_s, y, f"DP optimum: {name}", line, i, j, i == 1 and j == 1)
             fig.update_xaxes(title_text="time (s)", row=i, col=j)
         fig.update_yaxes(title_text="power (kW)", row=i, col=1)
     return _layout(fig, title, 330 * len(data.targets) + 120)
@@ -331,10 +326,16 @@ def power_boxplot_figure(data: StudyData, title: str) -> go.Figure:
     the baselines' on the same TDC."""
     fig = make_subplots(rows=1, cols=len(data.targets), subplot_titles=[data.label(t) for t in data.targets])
     for j, target in enumerate(data.targets, start=1):
-        for k, level in enumerate(data.levels):
-            runs = data.select(level, target)
+        groups = [  # (legend name, colour, trajectories pooled in its boxes)
+            (level, LEVEL_COLORS[k % len(LEVEL_COLORS)], [r.trajectory for r in data.select(level, target)])
+            for k, level in enumerate(data.levels)
+        ]
+        for trace in data.baselines_on(target):
+            color, _, label = BASELINE_STYLE[trace.name]
+            groups.append((label, color, [trace.trajectory]))
+        for name, color, frames in groups:
             for column, short in (("engine_power_kw", "ICE"), ("battery_power_kw", "Bat")):
-                series = _trajectory_series(runs, column)
+                series = [f[column].to_numpy() for f in frames if f is not None and column in f.columns]
                 if not series:
                     continue
                 values = np.concatenate(series)
@@ -342,25 +343,8 @@ def power_boxplot_figure(data: StudyData, title: str) -> go.Figure:
                     go.Box(
                         y=values,
                         x=[short] * values.size,
-                        name=level,
-                        legendgroup=level,
-                        boxpoints=False,
-                        marker_color=LEVEL_COLORS[k % len(LEVEL_COLORS)],
-                        showlegend=(j == 1 and short == "ICE"),
-                    ),
-                    row=1,
-                    col=j,
-                )
-        for trace in data.baselines_on(target):
-            color, _, label = BASELINE_STYLE[trace.name]
-            for column, short in (("engine_power_kw", "ICE"), ("battery_power_kw", "Bat")):
-                values = trace.trajectory[column].to_numpy()
-                fig.add_trace(
-                    go.Box(
-                        y=values,
-                        x=[short] * values.size,
-                        name=label,
-                        legendgroup=label,
+                        name=name,
+                        legendgroup=name,
                         boxpoints=False,
                         marker_color=color,
                         showlegend=(j == 1 and short == "ICE"),
@@ -609,32 +593,11 @@ def fuel_map_figure(data: StudyData, engine: EngineMap, ool: OperatingLine, titl
                 row=i,
                 col=j,
             )
-            fig.add_trace(
-                go.Scatter(
-                    x=full_speed,
-                    y=engine.full_load_torque_nm,
-                    mode="lines",
-                    name="full-load torque",
-                    legendgroup="full-load torque",
-                    line={"color": "#444", "width": 1.5},
-                    showlegend=first,
-                ),
-                row=i,
-                col=j,
-            )
-            fig.add_trace(
-                go.Scatter(
-                    x=ool_rpm,
-                    y=ool.torque_nm,
-                    mode="lines",
-                    name="optimal operating line",
-                    legendgroup="optimal operating line",
-                    line={"color": "#ff7f0e", "width": 2.5},
-                    showlegend=first,
-                ),
-                row=i,
-                col=j,
-            )
+            for x, y, name, color, width in (
+                (full_speed, engine.full_load_torque_nm, "full-load torque", "#444", 1.5),
+                (ool_rpm, ool.torque_nm, "optimal operating line", "#ff7f0e", 2.5),
+            ):
+                _add_line(fig, x, y, name, {"color": color, "width": width}, i, j, first)
             if (i, j) in points:
                 x, y = points[(i, j)]
                 color = LEVEL_COLORS[(j - 1) % len(LEVEL_COLORS)] if column in data.levels else "#000000"
@@ -657,9 +620,8 @@ def fuel_map_figure(data: StudyData, engine: EngineMap, ool: OperatingLine, titl
         fig.update_yaxes(title_text="engine torque (Nm)", row=i, col=1)
     fig = _layout(fig, title, 400 * len(data.targets) + 160)
     fig.update_layout(margin={"t": 110})  # two-line panel titles
-    margin_rpm = 0.03 * float(
-        speed[-1] - speed[0]
-    )  # the OOL starts on the map's lowest speed: keep it in view
+    # the OOL starts on the map's lowest speed: keep it off the panel's edge
+    margin_rpm = 0.03 * float(speed[-1] - speed[0])
     fig.update_xaxes(range=[float(speed[0]) - margin_rpm, float(speed[-1])])
     fig.update_yaxes(range=[0.0, float(np.max(engine.full_load_torque_nm)) * 1.05])
     return fig
@@ -688,19 +650,8 @@ def normalized_learning_curves(data: StudyData, title: str) -> go.Figure:
                 continue
             color, dash, label = BASELINE_STYLE[trace.name]
             level_value = (float(trace.metrics["total_reward"]) - lo) / scale
-            fig.add_trace(
-                go.Scatter(
-                    x=[1.0, float(n_episodes)],
-                    y=[level_value, level_value],
-                    mode="lines",
-                    name=label,
-                    legendgroup=label,
-                    line={"color": color, "dash": dash, "width": 1.2},
-                    showlegend=j == 1,
-                ),
-                row=1,
-                col=j,
-            )
+            line = {"color": color, "dash": dash, "width": 1.2}
+            _add_line(fig, [1.0, float(n_episodes)], [level_value] * 2, label, line, 1, j, j == 1)
         for k, level in enumerate(data.levels):
             series = [
                 (r.episode_rewards - lo) / scale for r in data.select(level, target) if r.episode_rewards.size
