@@ -39,7 +39,9 @@ def mlflow_run_url(base_url: str, experiment_id: str, run_id: str) -> str:
 def _run_link(base_url: str, experiment_id: str | None, run_id: str | None) -> str:
     if not run_id:
         return "computed for these figures (not tracked)"
-    url = mlflow_run_url(base_url, experiment_id or "0", run_id)
+    if not experiment_id:  # no page address without it
+        return html.escape(run_id[:12])
+    url = mlflow_run_url(base_url, experiment_id, run_id)
     return f'<a href="{html.escape(url)}">{html.escape(run_id[:12])}</a>'
 
 
