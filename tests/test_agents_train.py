@@ -356,11 +356,17 @@ def test_reward_scale_scales_only_what_ppo_learns_from(store: Path) -> None:
 
 
 def test_charge_value_shaping_telescopes_to_eq7_plus_the_valued_soc_change(store: Path) -> None:
-    """Per step r + k dSOC (times the scale); per episode eq. (7)'s return + k (SOC_T - SOC_0)."""
+    """The "difference" shaping: per step r + k dSOC (times the scale), so per episode eq. (7)'s return
+    + k (SOC_T - SOC_0)."""
     from workbench.agents.training import TrainingReward, _env_for
 
     k, scale = 150.0, 0.01
-    cfg = tiny_config(store, f"ppo.charge_value_g_per_soc={k}", f"ppo.reward_scale={scale}")
+    cfg = tiny_config(
+        store,
+        f"ppo.charge_value_g_per_soc={k}",
+        f"ppo.reward_scale={scale}",
+        "ppo.charge_shaping=difference",
+    )
     shaped = _env_for([creep_cycle()], cfg)
     assert isinstance(shaped, TrainingReward)
     bare = BatchedHybridEnv.from_pool([creep_cycle()], 2, cfg.env)
@@ -389,4 +395,58 @@ def test_charge_value_shaping_telescopes_to_eq7_plus_the_valued_soc_change(store
             episodes += 1
     assert episodes == 2
     result = agents.train(cfg, [creep_cycle()], seed=0, steps=256)
-    assert agents.run_config(result.run_id, cfg).ppo.charge_value_g_per_soc == k
+    trained = agents.run_config(result.run_id, cfg).ppo
+    assert (trained.charge_value_g_per_soc, trained.charge_shaping) == (k, "difference")
+
+
+def _discounted_returns(rewards: list[float], gamma: float) -> list[float]:
+    """``G_t = sum_{j >= t} gamma^(j - t) r_j`` for every step ``t`` of one episode."""
+    returns, g = [], 0.0
+    for r in reversed(rewards):
+        g = r + gamma * g
+        returns.append(g)
+    return returns[::-1]
+
+
+def test_potential_shaping_returns_are_eq7_returns_minus_the_potential(store: Path) -> None:
+    """Ng et al.: from every state, the discounted shaped return is eq. (7)'s minus ``Phi = k SOC``.
+
+    One 120 s episode of random actions, the default ``charge_shaping`` ("potential"), the tuned gamma
+    0.98: the shaped return from the start state is eq. (7)'s return minus ``k SOC_0`` (and from any
+    later state minus ``k SOC_t``), because ``Phi`` is 0 past the last step. The old "difference" credit
+    on the same actions is off by much more than rounding.
+    """
+    from workbench.agents.training import TrainingReward, _env_for
+
+    k, scale, gamma = 150.0, 0.01, 0.98
+    overrides = (f"ppo.charge_value_g_per_soc={k}", f"ppo.reward_scale={scale}", f"ppo.gamma={gamma}")
+    cfg = tiny_config(store, *overrides, "ppo.n_envs=1")
+    assert cfg.ppo.charge_shaping == "potential"
+    difference = tiny_config(store, *overrides, "ppo.n_envs=1", "ppo.charge_shaping=difference")
+    envs = {"potential": _env_for([creep_cycle()], cfg), "difference": _env_for([creep_cycle()], difference)}
+    bare = BatchedHybridEnv.from_pool([creep_cycle()], 1, cfg.env)
+    for env in (*envs.values(), bare):
+        env.seed(7)
+        env.reset()
+    rng = np.random.default_rng(1)
+    eq7: list[float] = []
+    socs = [float(bare.soc[0])]
+    shaped: dict[str, list[float]] = {name: [] for name in envs}
+    done = False
+    while not done:
+        actions = rng.uniform(-1.0, 1.0, size=(1, 1)).astype(np.float32)
+        _, r_bare, dones, infos = bare.step(actions)
+        for name, env in envs.items():
+            assert isinstance(env, TrainingReward)
+            shaped[name].append(float(env.step(actions)[1][0]) / scale)
+        eq7.append(float(r_bare[0]))
+        done = bool(dones[0])
+        socs.append(float(infos[0]["episode_final_soc"]) if done else float(bare.soc[0]))
+    assert len(eq7) == 120 and abs(socs[-1] - socs[0]) > 1e-3  # a whole episode, the SOC moved
+    g_eq7 = _discounted_returns(eq7, gamma)
+    g_potential = _discounted_returns(shaped["potential"], gamma)
+    expected = [g - k * soc for g, soc in zip(g_eq7, socs[:-1], strict=True)]
+    np.testing.assert_allclose(g_potential, expected, rtol=0, atol=1e-3 * max(map(abs, g_eq7)))
+    assert g_potential[0] == pytest.approx(g_eq7[0] - k * cfg.env.initial_soc, rel=1e-5)
+    g_difference = _discounted_returns(shaped["difference"], gamma)
+    assert abs(g_difference[0] - expected[0]) > 1.0  # not potential-based: another objective

@@ -68,13 +68,21 @@ class PPOConfig:
     # values and value loss, so the value gradient weighs less in the joint max_grad_norm clip; episode
     # metrics and evaluation always report the unscaled eq. (7).
     reward_scale: float = 1.0
-    # Not in the paper: PPO learns from eq. (7) + charge_value_g_per_soc * (SOC_{t+1} - SOC_t) per step
-    # (0.0: eq. (7) as is). Over an episode the credits telescope to charge_value_g_per_soc * (SOC_T -
-    # SOC_0), so PPO maximises eq. (7) with the battery's net change valued as fuel; a short-horizon
-    # learner (gamma 0.98, ~50 s) then sees what charge is worth at once instead of only through the
-    # SOC penalty it avoids later. For reference, workbench.metrics' SOC correction values one unit of
-    # SOC at 342 g. Training only, like reward_scale: episode metrics and evaluation report eq. (7).
+    # Not in the paper: PPO learns from eq. (7) plus a credit for the battery's charge, valued at
+    # charge_value_g_per_soc grams of fuel per unit SOC (0.0: eq. (7) as is), so a short-horizon learner
+    # (gamma 0.98, ~50 s) sees what a charge is worth at once instead of only through the SOC penalty it
+    # avoids later. charge_shaping says how (workbench.agents.training.TrainingReward):
+    # * "potential" (default): potential-based shaping (Ng, Harada and Russell 1999), per step
+    #   gamma * Phi(s') - Phi(s) with Phi(s) = charge_value_g_per_soc * SOC and Phi = 0 after the
+    #   episode's last step. The shaped return from any state is eq. (7)'s minus Phi of that state, so
+    #   the optimal policy is eq. (7)'s.
+    # * "difference": charge_value_g_per_soc * (SOC_{t+1} - SOC_t) per step, the only meaning before
+    #   charge_shaping existed (kept to reproduce those runs). Under gamma < 1 it is not potential-based:
+    #   it pays about (1 - gamma) / gamma * charge_value * SOC per step for holding charge, so PPO
+    #   optimises another objective than eq. (7).
+    # Training only, like reward_scale: episode metrics and evaluation report eq. (7).
     charge_value_g_per_soc: float = 0.0
+    charge_shaping: Literal["potential", "difference"] = "potential"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -136,6 +136,8 @@ def load_spec(run_id: str, cfg: WorkbenchConfig) -> dict[str, Any]:
         spec: dict[str, Any] = json.loads(
             _download_training_artifact(cfg, run_id, SPEC_ARTIFACT, tmp).read_text()
         )
+    # a run saved before ppo.charge_shaping existed credited the per-step SOC difference
+    spec.get("ppo", {}).setdefault("charge_shaping", "difference")
     return spec
 
 
