@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from test_studies_runner import FAKE, TUNE_FAKE
+from test_studies_runner import BASELINE_FAKE, FAKE, TUNE_FAKE
 from typer.testing import CliRunner
 
 from workbench.cli import app
@@ -27,6 +27,7 @@ def _spec(tmp_path: Path, name: str, fn: str) -> RunSpec:
         storage_url=str(tmp_path / "j.log"),
         overrides=(f"tracking.mlflow_uri=sqlite:///{tmp_path / 'mlflow.db'}",),
         trial_fn=fn,
+        baseline_fn=BASELINE_FAKE,
         results_dir=str(tmp_path / "results"),
     )
 
@@ -47,6 +48,16 @@ def test_status_and_summary_of_a_finished_study(tmp_path: Path) -> None:
         "20 SDC > 10 SDC > 5 SDC (total reward on the TDC) on TDC1",
         "20 SDC > 10 SDC > 5 SDC (total reward on the TDC) on TDC2",
     ]
+    assert {(b["target"], b["baseline"]) for b in summary["baselines"]} == {
+        (t, b) for t in ("TDC1", "TDC2") for b in ("dp", "ecms", "aecms", "rule")
+    }
+    against = [c for c in summary["claims"] if c["statement"].startswith("the learned EMS uses less fuel")]
+    assert len(against) == 4 and all(
+        c["condition"] == "n_source=20, include_targets=true, init=expert" for c in against
+    )
+    assert all("undecidable (needs >= 2 seeds)" in c["text"] for c in against)  # quick: one seed
+    res = runner.invoke(app, ["study", "summary", "source_count", *_opts(tmp_path), *out])
+    assert res.exit_code == 0 and "ECMS (tuned on the known cycle, not causal)" in res.output, res.output
     res = runner.invoke(app, ["study", "status", "target_inclusion", *_opts(tmp_path)])
     assert res.exit_code == 1 and "does not exist" in res.output
 

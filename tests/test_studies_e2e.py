@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import json
+import math
 from pathlib import Path
 
 import mlflow
@@ -22,6 +24,7 @@ from workbench.studies import RunSpec, load_definition, run, runner
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
 from workbench.studies import students as sr
+from workbench.studies.baselines import BASELINE_METRICS
 from workbench.studies.definition import Design, Profile, Profiles
 from workbench.tags import REGISTRY_RUN_ID
 
@@ -106,6 +109,7 @@ def test_quick_studies_end_to_end_share_experts(tmp_path: Path) -> None:
     assert set(summary.table["n_source"].to_list()) == {"5", "20"}
     assert all("undecidable" in v.text for v in summary.verdicts)  # one seed: no test is possible
     assert (tmp_path / "results" / "source_count" / "summary.parquet").exists()
+    _assert_real_baselines(spec, report.parent_run_id, client)
 
     # target_inclusion reuses source_count's 20-SDC-including expert: only the excluding one is new
     incl = _tiny("target_inclusion", tmp_path)
@@ -124,11 +128,41 @@ def test_quick_studies_end_to_end_share_experts(tmp_path: Path) -> None:
         data = load_study(client, name, "quick")
         assert data.levels == levels
         assert len(data.targets) == 1 and data.label(data.targets[0]).startswith("TDC2 (")
+        assert ("dp", data.targets[0]) in data.baselines  # the study's baseline run, found by its tags
         for r in data.runs:
             assert r.trajectory is not None and r.trajectory.height > 0
             assert r.episode_rewards.size >= 1 and "total_reward" in r.metrics
         pages = build_study(client, name, "quick", tmp_path / "dash", png=False)
         assert all(p.html_path.exists() for p in pages)
+
+
+def _assert_real_baselines(spec: RunSpec, parent_id: str, client: mlflow.MlflowClient) -> None:
+    """The quick study's summary JSON holds the four baselines on TDC2 (real DP, ECMS, A-ECMS, rule runs
+    logged under the study's parent run) and the two claims against A-ECMS and the rule."""
+    written = json.loads((Path(str(spec.results_dir)) / "claims.json").read_text())
+    rows = {b["baseline"]: b for b in written["baselines"]}
+    assert set(rows) == {"dp", "ecms", "aecms", "rule"} and {b["target"] for b in rows.values()} == {"TDC2"}
+    for b in rows.values():
+        assert all(math.isfinite(b[m]) for m in BASELINE_METRICS), b
+        assert b["gap_to_dp_pct"] > -0.5  # at most the DP grid's error below the yardstick
+        run_ = client.get_run(b["mlflow_run_id"])
+        assert (
+            run_.data.tags["mlflow.parentRunId"] == parent_id and run_.data.tags["workbench.baseline"] in rows
+        )
+    assert rows["dp"]["reward_gap_to_dp_pct"] == pytest.approx(0.0, abs=1e-9)  # the eq. (7) optimum itself
+    assert rows["aecms"]["causal"] and not rows["ecms"]["causal"]
+    claims = [
+        c for c in written["claims"] if c["statement"].startswith("the learned EMS uses less fuel than")
+    ]
+    assert [c["statement"].split(" (")[0] for c in claims] == [
+        "the learned EMS uses less fuel than A-ECMS",
+        "the learned EMS uses less fuel than the rule-based EMS",
+    ]
+    best = min((c for c in written["conditions"] if c["metric"] == "gap_to_dp_pct"), key=lambda c: c["mean"])
+    assert all(
+        c["condition"] == f"n_source={best['n_source']}, include_targets=true, init=expert" for c in claims
+    )
+    assert all("undecidable (needs >= 2 seeds)" in c["text"] for c in claims)  # quick: one seed
 
 
 def _students(spec: RunSpec) -> list[object]:

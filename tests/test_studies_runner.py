@@ -9,6 +9,7 @@ agents are in ``test_studies_e2e.py``.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import signal
@@ -21,10 +22,14 @@ from pathlib import Path
 
 import mlflow
 import optuna
+import polars as pl
 import pytest
+from mlflow.entities import Run
 from optuna.trial import TrialState
 
-from workbench.config import ConfigError
+from workbench.baselines.suite import BaselineRun
+from workbench.config import ConfigError, WorkbenchConfig
+from workbench.cycles import Cycle
 from workbench.studies import (
     STUDY_NAMES,
     RunSpec,
@@ -39,10 +44,12 @@ from workbench.studies import (
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
 from workbench.studies.context import REFERENCE
-from workbench.studies.results import summarize_study
+from workbench.studies.results import Summary, summarize_study
 
 FAKE = f"{__name__}:fake_trial"
 TUNE_FAKE = f"{__name__}:fake_tune_trial"
+BASELINE_FAKE = f"{__name__}:fake_baselines"
+FAKE_BASELINE_GAPS = {"dp": 0.4, "ecms": 0.7, "aecms": 1.02, "rule": 4.8}  # gap_to_dp_pct, %
 
 
 def fake_trial(ctx: TrialContext) -> TrialOutcome:
@@ -77,10 +84,33 @@ def fake_trial(ctx: TrialContext) -> TrialOutcome:
         "fuel_l_per_100km": 5.0 - reward / 100.0,
         "soc_corrected_fuel_l_per_100km": 5.1 - reward / 100.0,
         "final_soc": 0.6,
-        "gap_to_dp_pct": math.nan,
+        "gap_to_dp_pct": 2.0 - 0.05 * float(lv["n_source"]) + 0.1 * ctx.cell.seed,  # 20 SDC: 1.0, 1.1
+        "expert_gap_to_dp_pct": math.nan,
         "jumpstart_reward": reward - 10.0,
     }
     return TrialOutcome(reward, metrics)
+
+
+def fake_baselines(cycle: Cycle, cfg: WorkbenchConfig) -> list[BaselineRun]:
+    """The four study baselines with fixed metrics (:data:`FAKE_BASELINE_GAPS`) and a 3 s trajectory."""
+    trajectory = pl.DataFrame({"t_s": [0, 1, 2], "soc": [cfg.env.initial_soc] * 3})
+    return [
+        BaselineRun(
+            name,
+            cycle.cycle_id,
+            "reward",
+            trajectory,
+            {
+                "gap_to_dp_pct": gap,
+                "reward_gap_to_dp_pct": 2.0 * gap,
+                "total_reward": -100.0 - gap,
+                "final_soc": cfg.env.initial_soc,
+                "soc_corrected_fuel_l_per_100km": 3.0 + gap / 100.0,
+            },
+            {},
+        )
+        for name, gap in FAKE_BASELINE_GAPS.items()
+    ]
 
 
 def fake_tune_trial(ctx: TrialContext) -> TrialOutcome:
@@ -121,6 +151,7 @@ def _spec(tmp_path: Path, data: dict[str, object] | None = None, **kw: object) -
         "storage_url": str(tmp_path / "journal.log"),
         "overrides": (f"tracking.mlflow_uri=sqlite:///{tmp_path / 'mlflow.db'}", "tracking.experiment=t"),
         "trial_fn": FAKE,
+        "baseline_fn": BASELINE_FAKE,
         "results_dir": str(tmp_path / "results"),
     }
     fields.update(kw)
@@ -241,7 +272,7 @@ def test_grid_runs_every_cell_once_and_resume_adds_nothing(tmp_path: Path) -> No
     parent = client.get_run(report.parent_run_id)
     assert parent.info.status == "FINISHED" and parent.data.tags["workbench.role"] == "study"
     nested = client.search_runs([exp_id], f"tags.`mlflow.parentRunId` = '{report.parent_run_id}'")
-    assert len(nested) == 8
+    assert Counter(r.data.tags["workbench.role"] for r in nested) == {"trial": 8, "baseline": 8}
     # experts: one per (n_source, seed), shared by both targets
     reg = ex.registry(st.open_storage(spec.storage_url))
     assert len(reg.get_trials(states=(TrialState.COMPLETE,))) == 4
@@ -257,12 +288,58 @@ def test_grid_runs_every_cell_once_and_resume_adds_nothing(tmp_path: Path) -> No
         (summary.table["metric"] == "total_reward") & (summary.table["n_source"] == "20")
     )
     assert row["n"].to_list() == [2, 2] and row["mean"].to_list() == [-74.75, -74.75]
-    assert [v.supported for v in summary.verdicts] == [True, True]
+    assert [v.supported for v in summary.verdicts[:2]] == [True, True]
     assert "20 SDC > 5 SDC on TDC1: supported at 95 %" in summary.verdicts[0].text
     for f in ("trials.csv", "trials.parquet", "summary.csv", "summary.parquet", "claims.json"):
         assert (tmp_path / "results" / f).exists()
     arts = {a.path for a in client.list_artifacts(report.parent_run_id, "results")}
     assert "results/claims.json" in arts and "results/summary.parquet" in arts
+    _assert_baselines(spec, report.parent_run_id, summary, nested)
+
+
+def _assert_baselines(spec: RunSpec, parent_id: str, summary: Summary, nested: list[Run]) -> None:
+    """The fake grid's baselines: logged once per target under the parent, in the summary and its files,
+    and the two claims against them (20 SDC, gaps 1.0 and 1.1 %: above A-ECMS's 1.02, below the rule's)."""
+    client, _ = _client(spec)
+    runs = [r for r in nested if r.data.tags["workbench.role"] == "baseline"]
+    found = {(r.data.tags["workbench.target"], r.data.tags["workbench.baseline"]): r for r in runs}
+    assert sorted(found) == sorted((t, b) for t in ("TDC1", "TDC2") for b in FAKE_BASELINE_GAPS)
+    for (_, name), r in found.items():
+        assert r.data.tags["workbench.study"] == "fake_grid" and r.info.status == "FINISHED"
+        assert r.data.tags["workbench.causal"] == ("true" if name in ("aecms", "rule") else "false")
+        assert r.data.metrics["gap_to_dp_pct"] == FAKE_BASELINE_GAPS[name]
+        assert [a.path for a in client.list_artifacts(r.info.run_id, "trajectories")] == [
+            f"trajectories/{r.data.tags['workbench.cycle']}.parquet"
+        ]
+    parent = client.get_run(parent_id)
+    ids = json.loads(parent.data.tags["workbench.baseline_runs"])
+    assert {(t, b): i for t, by in ids.items() for b, i in by.items()} == {
+        k: r.info.run_id for k, r in found.items()
+    }
+    assert parent.data.metrics["baseline/TDC2/aecms/reward_gap_to_dp_pct"] == 2.04
+    assert parent.data.params["baselines.objective"] == "reward"
+    rows = {(r["target"], r["baseline"]): r for r in summary.baselines}
+    assert rows.keys() == found.keys() and rows["TDC1", "rule"]["total_reward"] == -104.8
+    assert rows["TDC1", "ecms"]["label"] == "ECMS (tuned on the known cycle, not causal)"
+    assert not rows["TDC1", "ecms"]["causal"] and rows["TDC1", "aecms"]["causal"]
+    claims = summary.verdicts[2:]
+    assert [(v.target, v.supported) for v in claims] == [
+        ("TDC1", False),
+        ("TDC2", False),
+        ("TDC1", True),
+        ("TDC2", True),
+    ]
+    assert claims[0].statement.startswith("the learned EMS uses less fuel than A-ECMS")
+    assert claims[2].statement.startswith("the learned EMS uses less fuel than the rule-based EMS")
+    assert all(v.condition == "n_source=20, include_targets=true, init=expert" for v in claims)
+    assert (
+        "best-mean condition n_source=20, include_targets=true, init=expert: 1.05 % over 2" in claims[2].text
+    )
+    assert claims[2].tests[0]["mean_b"] == 4.8 and claims[2].tests[0]["p_value"] < 0.05
+    assert (Path(spec.results_dir or "") / "baselines.parquet").exists()
+    written = json.loads((Path(spec.results_dir or "") / "claims.json").read_text())
+    assert len(written["baselines"]) == 8 and len(written["claims"]) == 6
+    assert "results/baselines.parquet" in {a.path for a in client.list_artifacts(parent_id, "results")}
 
 
 def test_failed_trial_is_recorded_and_the_study_goes_on(

@@ -1,8 +1,9 @@
-"""Statistics over seeds: means with 95 % confidence intervals and two-sample comparisons.
+"""Statistics over seeds: means with 95 % confidence intervals, two-sample and one-sample comparisons.
 
 The paper reports single runs, so its differences cannot be judged; every study here reports a
 mean with a Student-t 95 % interval over seeds and states each of the paper's claims as a one-sided
-Welch test at the 5 % level.
+Welch test at the 5 % level (:func:`greater`), and a learned policy against a deterministic baseline
+as a one-sided one-sample t-test (:func:`below`).
 """
 
 from __future__ import annotations
@@ -72,3 +73,21 @@ def greater(claim: str, a: Sequence[float], b: Sequence[float], alpha: float = 0
     else:
         p = float(_st.ttest_ind(xa, xb, equal_var=False, alternative="greater").pvalue)
     return Comparison(claim, mean_a, mean_b, p, p < alpha, int(xa.size), int(xb.size))
+
+
+def below(claim: str, values: Sequence[float], reference: float, alpha: float = 0.05) -> Comparison:
+    """Test ``mean(values) < reference`` with a one-sided one-sample t-test at level ``alpha``.
+
+    For seeds of a learned policy against a deterministic baseline: ``reference`` is one exact value,
+    not a sample, so only the seeds' spread enters. ``mean_b`` is ``reference`` and ``n_b`` is 1.
+    """
+    x = np.asarray(values, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    mean = float(np.mean(x)) if x.size else math.nan
+    if x.size < 2 or not math.isfinite(reference):
+        return Comparison(claim, mean, reference, math.nan, False, int(x.size), 1)
+    if np.std(x) == 0.0:
+        p = 0.0 if mean < reference else 1.0
+    else:
+        p = float(_st.ttest_1samp(x, reference, alternative="less").pvalue)
+    return Comparison(claim, mean, reference, p, p < alpha, int(x.size), 1)

@@ -41,6 +41,9 @@ STUDENT_KEY = "workbench.student_key"  # the student registry key a student/scra
 STUDENT_RUN_ID = "workbench.student_run_id"  # on a trial run: the (maybe shared) student run it used
 STUDENT_SHARED = "workbench.student_shared"  # on a trial run: trained (here) | reused (another trial's)
 TUNING = "workbench.tuning"  # "true" on the expert runs of a PPO tuning trial
+TARGET = "workbench.target"  # on a study's baseline run: the study's name of its target (TDC1, ...)
+CAUSAL = "workbench.causal"  # on a study's baseline run: "true" if it decides from the past only
+BASELINE_RUNS = "workbench.baseline_runs"  # on a parent run: JSON {target: {baseline: run id}}
 
 # --- Optuna attributes -------------------------------------------------------------------------------
 
@@ -71,6 +74,7 @@ CFG_HASH = "workbench.config_hash"  # hash of the resolved config (without track
 TOTAL = "workbench.total"  # the study's slot count (grid cells or TPE trials)
 PARENT_ATTR = "workbench.mlflow_parent_run_id"  # the study's MLflow parent run
 PARENT_URI_ATTR = "workbench.mlflow_uri"  # the resolved MLflow store that parent run lives in
+BASELINES_ATTR = "workbench.baselines"  # the study's baselines per target (workbench.studies.baselines)
 
 # --- factor tags -------------------------------------------------------------------------------------
 

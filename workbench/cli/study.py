@@ -209,6 +209,8 @@ def _print_summary(summary: Summary) -> None:
         rows = results.table_rows(summary, columns)
         if rows:
             emit_table(rows, title=f"{summary.name}, {what}: mean [95 % CI] over seeds")
+    if summary.baselines:
+        emit_table(results.baseline_table_rows(summary), title=f"{summary.name}, baselines: one run each")
     for v in summary.verdicts:
         console.print(f"- {v.text}", highlight=False)
     for f in summary.failed:
@@ -233,7 +235,8 @@ def summary_cmd(
     as_json: JsonOption = False,
     results_dir: ResultsOption = None,
 ) -> None:
-    """Mean and 95 % CI per condition, the paper's claims with verdicts; writes studies/results/<study>/."""
+    """Mean and 95 % CI per condition, baselines, claims with verdicts; writes studies/results/<study>/."""
+    from workbench.studies import baselines as study_baselines
     from workbench.studies import records, results
 
     spec = _spec(name, profile, storage, config, set_, study_name, results_dir=results_dir)
@@ -242,6 +245,10 @@ def summary_cmd(
     except KeyError:
         fail(f"study {spec.name!r} does not exist in this storage yet")
         return
+    parent = study.user_attrs.get(PARENT_ATTR)
+    if parent is not None and study_baselines.stored(study) is None:  # a study from before the baselines
+        err_console.print(f"{spec.name}: computing the baselines of its targets (once per study)")
+        study_baselines.ensure_baselines(spec, study, str(parent))
     summary = results.summarize_study(spec, study)
     folder = Path(spec.results_dir) if spec.results_dir else results.results_dir(spec.name)
     files = results.write_results(summary, folder)

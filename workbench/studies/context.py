@@ -9,13 +9,17 @@ import importlib
 import json
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import optuna
 
 from workbench.config import WorkbenchConfig, flatten, load_config
 from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash
 from workbench.tags import REFERENCE
+
+if TYPE_CHECKING:
+    from workbench.baselines.suite import BaselineRun
+    from workbench.cycles import Cycle
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,6 +35,9 @@ class RunSpec:
     trial_fn: str = "workbench.studies.trials:run_trial"  # "module:function" taking a TrialContext
     retry_failed: bool = False
     results_dir: str | None = None  # None: studies/results/<study name>
+    # "module:function" taking (target cycle, config) and returning the baselines' runs of that target
+    # (workbench.studies.baselines)
+    baseline_fn: str = "workbench.studies.baselines:target_baselines"
 
     @property
     def name(self) -> str:
@@ -60,9 +67,18 @@ class RunSpec:
         return definition_hash(self.definition, self.profile)
 
     def load_trial_fn(self) -> Callable[[TrialContext], TrialOutcome]:
-        module, _, func = self.trial_fn.partition(":")
-        fn: Callable[[TrialContext], TrialOutcome] = getattr(importlib.import_module(module), func)
+        fn: Callable[[TrialContext], TrialOutcome] = _load(self.trial_fn)
         return fn
+
+    def load_baseline_fn(self) -> Callable[[Cycle, WorkbenchConfig], list[BaselineRun]]:
+        fn: Callable[[Cycle, WorkbenchConfig], list[BaselineRun]] = _load(self.baseline_fn)
+        return fn
+
+
+def _load(name: str) -> Any:
+    """The object ``module:attribute`` names."""
+    module, _, attr = name.partition(":")
+    return getattr(importlib.import_module(module), attr)
 
 
 @dataclasses.dataclass(frozen=True)

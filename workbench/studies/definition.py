@@ -18,8 +18,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal, get_args, get_type_hints
 
-from workbench.config import ConfigError, EnvConfig, from_mapping, read_file
-from workbench.paths import studies_dir
+from workbench.config import ConfigError, EnvConfig, WorkbenchConfig, from_mapping, read_file
+from workbench.data import Pool, load_pool
+from workbench.paths import project_root, studies_dir
 
 STUDY_NAMES = ("source_count", "target_inclusion", "transfer_vs_scratch", "tune_ppo")
 PROFILES = ("quick", "paper")
@@ -240,6 +241,18 @@ def _check(defn: StudyDefinition, where: str) -> StudyDefinition:
                 f"design.{claim.factor}: {sorted(known)}"
             )
     return defn
+
+
+def study_pool(cfg: WorkbenchConfig) -> Pool:
+    """The pool of ``cfg.data.pool_manifest`` (a relative path is under the project root)."""
+    path = Path(cfg.data.pool_manifest)
+    return load_pool(path if path.is_absolute() else project_root() / path)
+
+
+def resolve_target(pool: Pool, name: str) -> str:
+    """``TDC1``/``TDC2`` name the pool's targets; any other name is a cycle id."""
+    aliases = {f"TDC{i + 1}": t for i, t in enumerate(pool.targets)}
+    return str(aliases.get(name, name))
 
 
 def definition_path(name: str) -> Path:

@@ -1,10 +1,22 @@
-"""Study results: mean and 95 % CI over seeds per condition, and each of the paper's claims with a verdict.
+"""Study results: mean and 95 % CI over seeds per condition, each of the paper's claims with a verdict,
+and the deterministic baselines beside them.
 
 Conditions are the design points without the seed. Metrics: the evaluated ``total_reward``,
-``fuel_l_per_100km``, ``soc_corrected_fuel_l_per_100km``, ``final_soc``, ``gap_to_dp_pct``, the
-expert's zero-shot ``expert_total_reward`` and the learning-efficiency metrics. Files under
-``studies/results/<name>/``: ``trials.csv|parquet`` (one row per recorded trial), ``summary.csv|parquet``
-(one row per condition and metric) and ``claims.json``.
+``fuel_l_per_100km``, ``soc_corrected_fuel_l_per_100km``, ``final_soc``, ``gap_to_dp_pct`` and
+``reward_gap_to_dp_pct`` (both defined in :mod:`workbench.metrics`), the expert's zero-shot
+``expert_*`` and the learning-efficiency metrics.
+
+Baselines (:mod:`workbench.studies.baselines`): per target DP (eq. (7)), ECMS (tuned on the known cycle,
+not causal), A-ECMS and the rule-based EMS in the same metrics, one deterministic run each. Two more
+claims per target (:data:`BASELINE_CLAIMS`): the learned EMS uses less fuel than A-ECMS, and than the
+rule. The learned side is the *best-mean condition* on that target: the condition with the lowest mean
+``gap_to_dp_pct`` over its seeds, chosen on the same seeds it is then tested with (which favours the
+learned EMS); its seeds' ``gap_to_dp_pct`` are tested against the baseline's one value with a one-sided
+one-sample t-test at 95 % (:func:`workbench.stats.below`).
+
+Files under ``studies/results/<name>/``: ``trials.csv|parquet`` (one row per recorded trial),
+``summary.csv|parquet`` (one row per condition and metric), ``baselines.csv|parquet`` (one row per
+target and baseline) and ``claims.json`` (everything, as ``workbench study summary --json`` prints it).
 """
 
 from __future__ import annotations
@@ -20,7 +32,8 @@ import optuna
 import polars as pl
 
 from workbench.paths import studies_dir
-from workbench.stats import greater, mean_ci95
+from workbench.stats import below, greater, mean_ci95
+from workbench.studies.baselines import BASELINE_METRICS, LABELS, baseline_rows, stored
 from workbench.studies.context import RunSpec
 from workbench.studies.definition import Claim, Design, level_str
 from workbench.studies.records import load_study, trials_table
@@ -33,8 +46,10 @@ SUMMARY_METRICS = (
     "soc_corrected_fuel_l_per_100km",
     "final_soc",
     "gap_to_dp_pct",
+    "reward_gap_to_dp_pct",
     "expert_total_reward",
     "expert_gap_to_dp_pct",
+    "expert_reward_gap_to_dp_pct",
     "jumpstart_reward",
     "final_reward",
     "episodes_to_95pct",
@@ -54,6 +69,7 @@ class Verdict:
     supported: bool | None  # None: undecidable (fewer than 2 seeds per group)
     text: str
     tests: tuple[dict[str, Any], ...]
+    condition: str = ""  # the baseline claims: the learned condition tested (its design levels)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +83,7 @@ class Summary:
     verdicts: tuple[Verdict, ...]
     failed: tuple[dict[str, Any], ...]
     best: dict[str, Any] | None = None  # tune studies: best trial vs the paper defaults
+    baselines: tuple[dict[str, Any], ...] = ()  # one row per target and baseline (baseline_rows)
 
     def claims_json(self) -> list[dict[str, Any]]:
         return [dataclasses.asdict(v) for v in self.verdicts]
@@ -77,6 +94,7 @@ class Summary:
             "optuna_study": self.name,
             "conditions": self.table.to_dicts(),
             "claims": self.claims_json(),
+            "baselines": list(self.baselines),
             "failed": list(self.failed),
             "best": self.best,
         }
@@ -169,12 +187,97 @@ def verdict(claim: Claim, done: pl.DataFrame, target: str | None) -> Verdict:
     return Verdict(claim.statement, target or "", claim.metric, supported, text, tuple(tests))
 
 
+@dataclasses.dataclass(frozen=True)
+class BaselineClaim:
+    """The learned EMS against one deterministic baseline: lower ``gap_to_dp_pct`` (module docstring)."""
+
+    statement: str
+    baseline: str
+
+
+BASELINE_CLAIMS = (
+    BaselineClaim(
+        "the learned EMS uses less fuel than A-ECMS (gap to the yardstick, the best-mean condition's "
+        "seeds vs A-ECMS's one run)",
+        "aecms",
+    ),
+    BaselineClaim(
+        "the learned EMS uses less fuel than the rule-based EMS (gap to the yardstick, the best-mean "
+        "condition's seeds vs the rule's one run)",
+        "rule",
+    ),
+)
+BASELINE_CLAIM_METRIC = "gap_to_dp_pct"
+
+
+def best_condition(
+    done: pl.DataFrame, target: str, metric: str = BASELINE_CLAIM_METRIC
+) -> tuple[str, list[float]] | None:
+    """The condition with the lowest mean ``metric`` on ``target``: its name and its seeds' values.
+
+    The name lists its design levels (``n_source=20, include_targets=true, init=expert``); None when no
+    done trial on ``target`` has a finite value.
+    """
+    if done.is_empty() or metric not in done.columns:
+        return None
+    frame = done.filter(pl.col("target") == target) if "target" in done.columns else done
+    keys = [k for k in DESIGN_KEYS if k in frame.columns and k != "target"]
+    groups = frame.partition_by(keys, as_dict=True, maintain_order=True) if keys else {(): frame}
+    best: tuple[float, str, list[float]] | None = None
+    for level, group in groups.items():
+        values = [float(v) for v in group[metric].to_list() if v is not None and math.isfinite(float(v))]
+        if not values:
+            continue
+        mean = sum(values) / len(values)
+        if best is None or mean < best[0]:
+            name = ", ".join(f"{k}={v}" for k, v in zip(keys, level, strict=True))
+            best = (mean, name, values)
+    return None if best is None else (best[1], best[2])
+
+
+def baseline_verdict(
+    claim: BaselineClaim, done: pl.DataFrame, record: dict[str, Any] | None, target: str
+) -> Verdict:
+    """Test ``claim`` on ``target``: the best-mean condition's seeds against the baseline's value."""
+    label = LABELS.get(claim.baseline, claim.baseline)
+    run = ((record or {}).get("targets", {}).get(target) or {}).get("runs", {}).get(claim.baseline)
+    value = None if run is None else run["metrics"].get(BASELINE_CLAIM_METRIC)
+    best = best_condition(done, target)
+    head = f"{claim.statement} on {target}"
+    if value is None or best is None:
+        missing = "no baseline run on this target" if value is None else "no learned result on this target"
+        return Verdict(
+            claim.statement, target, BASELINE_CLAIM_METRIC, None, f"{head}: undecidable ({missing})", ()
+        )
+    condition, values = best
+    cmp = below(f"{condition} < {claim.baseline}", values, float(value))
+    if math.isnan(cmp.p_value):
+        supported, word = None, "undecidable (needs >= 2 seeds)"
+    else:
+        supported = cmp.supported
+        word = "supported at 95 %" if supported else "not supported at 95 %"
+        word += f" (p = {cmp.p_value:.3g})"
+    text = (
+        f"{head}: {word}; best-mean condition {condition}: {cmp.mean_a:.3g} % over {cmp.n_a} seed(s), "
+        f"{label}: {float(value):.3g} %"
+    )
+    test = {
+        **dataclasses.asdict(cmp),
+        "verdict": cmp.verdict,
+        "better": "lower",
+        "baseline": claim.baseline,
+        "condition": condition,
+    }
+    return Verdict(claim.statement, target, BASELINE_CLAIM_METRIC, supported, text, (test,), condition)
+
+
 def summarize_study(spec: RunSpec, study: optuna.Study | None = None) -> Summary:
     """The summary of a study from its storage (complete or not: missing cells just lower ``n``)."""
     study = study or load_study(spec)
     trials, failed = trial_rows(study)
     defn = spec.definition
     best = None
+    rows: tuple[dict[str, Any], ...] = ()
     if defn.kind == "tune":
         table = pl.DataFrame()
         best = best_vs_defaults(study)
@@ -188,7 +291,12 @@ def summarize_study(spec: RunSpec, study: optuna.Study | None = None) -> Summary
             for c in defn.claims
             for t in defn.design.target
         )
-    return Summary(defn.name, spec.name, trials, table, verdicts, tuple(failed), best)
+        record = stored(study)
+        verdicts += tuple(
+            baseline_verdict(c, done, record, str(t)) for c in BASELINE_CLAIMS for t in defn.design.target
+        )
+        rows = tuple(baseline_rows(record))
+    return Summary(defn.name, spec.name, trials, table, verdicts, tuple(failed), best, rows)
 
 
 def best_vs_defaults(study: optuna.Study) -> dict[str, Any] | None:
@@ -221,7 +329,8 @@ def write_results(summary: Summary, folder: Path | None = None) -> dict[str, str
     folder = folder or results_dir(summary.name)
     folder.mkdir(parents=True, exist_ok=True)
     files: dict[str, str] = {}
-    for stem, frame in (("trials", summary.trials), ("summary", summary.table)):
+    baselines = pl.DataFrame(list(summary.baselines)) if summary.baselines else pl.DataFrame()
+    for stem, frame in (("trials", summary.trials), ("summary", summary.table), ("baselines", baselines)):
         if frame.is_empty():
             continue
         flat = frame.select([c for c in frame.columns if frame[c].dtype != pl.Object])
@@ -247,6 +356,7 @@ EMS_COLUMNS = {
     "soc_corrected_fuel_l_per_100km": "SOC-corr. fuel",
     "final_soc": "final SOC",
     "gap_to_dp_pct": "gap to DP %",
+    "reward_gap_to_dp_pct": "reward gap to DP %",
 }
 LEARNING_COLUMNS = {
     "expert_total_reward": "expert zero-shot",
@@ -280,3 +390,17 @@ def _fmt_ci(mean: float, low: float, high: float) -> str:
     if low is None or not math.isfinite(low):
         return f"{mean:.4g}"
     return f"{mean:.4g} [{low:.4g}, {high:.4g}]"
+
+
+def baseline_table_rows(summary: Summary) -> list[dict[str, Any]]:
+    """Rows for the printed baseline table: one per target and baseline, :data:`EMS_COLUMNS` headings."""
+    rows = []
+    for r in summary.baselines:
+        row: dict[str, Any] = {"target": r["target"], "baseline": r["label"]}
+        for metric in BASELINE_METRICS:
+            value = r.get(metric)
+            row[EMS_COLUMNS.get(metric, metric)] = (
+                "-" if value is None or not math.isfinite(value) else f"{value:.4g}"
+            )
+        rows.append(row)
+    return rows

@@ -5,8 +5,9 @@
   and opens the study's MLflow parent run. It is idempotent: running it again changes nothing.
 * :func:`worker` claims trials (see :mod:`workbench.studies.storage`) until none is left; one per
   process, ``torch.set_num_threads(1)``.
-* :func:`run` = prepare, N spawned workers (or the calling process for N = 1) with a progress bar, then
-  the summary when the study is complete. Ctrl-C or kill -9 at any moment: the same command resumes.
+* :func:`run` = prepare, N spawned workers (or the calling process for N = 1) with a progress bar, then,
+  when the study is complete, its baselines (once per target, :mod:`workbench.studies.baselines`) and
+  the summary. Ctrl-C or kill -9 at any moment: the same command resumes.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import storage as st
 from workbench.studies import students as sr
+from workbench.studies.baselines import ensure_baselines
 from workbench.studies.context import RunSpec, TrialContext, TrialOutcome
 from workbench.studies.definition import Cell, cells, level_str
 from workbench.studies.records import (
@@ -543,6 +545,7 @@ def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool 
     summary: Summary | None = None
     if complete:
         if summarize:
+            ensure_baselines(spec, study, parent)
             summary = summarize_study(spec, study)
             files = write_results(summary, Path(spec.results_dir) if spec.results_dir else None)
             mlruns.log_results(client, parent, files, summary.claims_json())

@@ -19,20 +19,18 @@ from __future__ import annotations
 import math
 import random
 import time
-from pathlib import Path
 from typing import Any
 
 from mlflow.entities import Param
 
 from workbench.agents import evaluate, evaluate_cycles, train, transfer
-from workbench.config import WorkbenchConfig
-from workbench.data import Pool, Split, dataset_hash, load_pool, make_split
+from workbench.data import Pool, Split, dataset_hash, make_split
 from workbench.metrics import learning_efficiency
-from workbench.paths import project_root
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import students as sr
 from workbench.studies.context import TrialContext, TrialOutcome
+from workbench.studies.definition import resolve_target, study_pool
 from workbench.studies.tuning import apply, suggest, to_env, to_ppo
 from workbench.tags import (
     CLAIM,
@@ -64,17 +62,6 @@ def run_trial(ctx: TrialContext) -> TrialOutcome:
     if ctx.spec.definition.kind == "tune":
         return tune_trial(ctx)
     return transfer_trial(ctx)
-
-
-def _pool(cfg: WorkbenchConfig) -> Pool:
-    path = Path(cfg.data.pool_manifest)
-    return load_pool(path if path.is_absolute() else project_root() / path)
-
-
-def resolve_target(pool: Pool, name: str) -> str:
-    """``TDC1``/``TDC2`` name the pool's targets; any other name is a cycle id."""
-    aliases = {f"TDC{i + 1}": t for i, t in enumerate(pool.targets)}
-    return str(aliases.get(name, name))
 
 
 def _finite(metrics: dict[str, Any]) -> dict[str, float]:
@@ -197,7 +184,7 @@ def transfer_trial(ctx: TrialContext) -> TrialOutcome:
     assert ctx.cell is not None, "transfer trials run grid cells"
     defn, prof, cfg = ctx.spec.definition, ctx.spec.budget, ctx.cfg
     lv, seed = ctx.cell.params, ctx.cell.seed
-    pool = _pool(cfg)
+    pool = study_pool(cfg)
     target = resolve_target(pool, str(lv["target"]))
     ctx.info["target_cycle"] = target
     split: Split | None = None
@@ -267,7 +254,7 @@ def tune_trial(ctx: TrialContext) -> TrialOutcome:
         *(Param(f"env.{k}", str(v)) for k, v in env.items()),
     ]
     client.log_batch(ctx.run_id, params=logged)
-    pool = _pool(cfg)
+    pool = study_pool(cfg)
     split = make_split(pool, tune.n_source, False, pool.targets, tune.split_seed)
     validation = validation_cycles(pool, split.source_ids, tune.n_validation, tune.split_seed)
     ctx.info.update({"split_id": split.split_id, "validation": validation})
