@@ -43,6 +43,7 @@ from workbench.studies import (
 )
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
+from workbench.studies.baselines import ensure_for_summary
 from workbench.studies.context import REFERENCE
 from workbench.studies.results import Summary, summarize_study
 
@@ -340,6 +341,35 @@ def _assert_baselines(spec: RunSpec, parent_id: str, summary: Summary, nested: l
     written = json.loads((Path(spec.results_dir or "") / "claims.json").read_text())
     assert len(written["baselines"]) == 8 and len(written["claims"]) == 6
     assert "results/baselines.parquet" in {a.path for a in client.list_artifacts(parent_id, "results")}
+
+
+def failing_baselines(cycle: Cycle, cfg: WorkbenchConfig) -> list[BaselineRun]:
+    raise RuntimeError(f"no DP on {cycle.cycle_id} (fake)")
+
+
+def test_failed_baselines_leave_a_summary_that_the_summary_command_completes(tmp_path: Path) -> None:
+    """The trials are done when the baselines fail: the study finishes, its claims against the baselines
+    are undecidable, and the summary command (:func:`ensure_for_summary`) computes them once later."""
+    spec = _spec(tmp_path, baseline_fn=f"{__name__}:failing_baselines")
+    report = run(spec, workers=1, progress=False)
+    assert report.complete and report.summary is not None
+    assert report.errors == ("the baselines failed (RuntimeError: no DP on 4108468_1_022 (fake))",)
+    assert report.summary.baselines == ()
+    assert [v.text.rsplit(": ", 1)[1] for v in report.summary.verdicts[2:]] == [
+        "undecidable (no baseline run on this target)"
+    ] * 4
+    client, _ = _client(spec)
+    assert client.get_run(report.parent_run_id).info.status == "FINISHED"
+    fixed = dataclasses.replace(spec, baseline_fn=BASELINE_FAKE)
+    assert ensure_for_summary(fixed, runner.load_study(fixed))
+    assert not ensure_for_summary(fixed, runner.load_study(fixed))  # once
+    summary = summarize_study(fixed)
+    assert len(summary.baselines) == 8 and [v.supported for v in summary.verdicts[2:]] == [
+        False,
+        False,
+        True,
+        True,
+    ]
 
 
 def test_failed_trial_is_recorded_and_the_study_goes_on(

@@ -27,9 +27,10 @@ Training: SB3 PPO with ``cfg.ppo`` (the paper's defaults: lr 0.01, gamma 0.9, K 
 clip 0.2, GAE lambda 0.92, c1 0.5, c2 0.01) on :class:`workbench.envs.BatchedHybridEnv` with
 ``cfg.ppo.n_envs`` envs, CPU, one torch thread, seeded (same seed and budget => the same parameters).
 Three options beyond the paper, off by default: ``cfg.ppo.log_std_init`` (SB3's initial log std,
-0.0), ``cfg.ppo.reward_scale`` (1.0) and ``cfg.ppo.charge_value_g_per_soc`` (0.0). Otherwise PPO
-learns from ``(reward + charge_value * dSOC) * scale`` through the ``TrainingReward`` wrapper, while
-episode metrics and evaluation stay in eq. (7)'s units. All are in ``model/model.json``'s ppo
+0.0), ``cfg.ppo.reward_scale`` (1.0) and ``cfg.ppo.charge_value_g_per_soc`` (0.0, with
+``cfg.ppo.charge_shaping``). Otherwise PPO learns from ``(reward + F) * scale`` through the
+``TrainingReward`` wrapper, ``F`` the charge credit (potential-based by default), while episode metrics
+and evaluation stay in eq. (7)'s units. All are in ``model/model.json``'s ppo
 section, so transfer (same-setup check) and evaluation reuse them; ``studies/configs/ppo_tuned.toml``
 uses them.
 A budget is ``steps`` (env steps over all envs) or ``episodes``: training stops at the start of the

@@ -245,10 +245,8 @@ def summary_cmd(
     except KeyError:
         fail(f"study {spec.name!r} does not exist in this storage yet")
         return
-    parent = study.user_attrs.get(PARENT_ATTR)
-    if parent is not None and study_baselines.stored(study) is None:  # a study from before the baselines
-        err_console.print(f"{spec.name}: computing the baselines of its targets (once per study)")
-        study_baselines.ensure_baselines(spec, study, str(parent))
+    if study_baselines.ensure_for_summary(spec, study):  # a study from before the baselines: once
+        err_console.print(f"{spec.name}: computed the baselines of its targets (once per study)")
     summary = results.summarize_study(spec, study)
     folder = Path(spec.results_dir) if spec.results_dir else results.results_dir(spec.name)
     files = results.write_results(summary, folder)

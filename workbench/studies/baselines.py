@@ -49,6 +49,7 @@ from workbench.tags import (
     BASELINES_ATTR,
     CAUSAL,
     CONFIG_FILE,
+    PARENT_ATTR,
     PARENT_RUN_ID,
     PROFILE,
     STORAGE,
@@ -181,3 +182,20 @@ def baseline_rows(record: dict[str, Any] | None) -> list[dict[str, Any]]:
                 row[m] = math.nan if value is None else float(value)
             rows.append(row)
     return rows
+
+
+def ensure_for_summary(spec: RunSpec, study: optuna.Study) -> bool:
+    """Compute a study's missing baselines for ``workbench study summary`` (a study from before them).
+
+    Only when the study's parent run is in this MLflow store (the runs nest under it); returns whether
+    it computed them.
+    """
+    parent = study.user_attrs.get(PARENT_ATTR)
+    if spec.definition.kind != "transfer" or stored(study) is not None or parent is None:
+        return False
+    cfg = spec.config()
+    client, _ = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
+    if not mlruns.run_exists(client, str(parent)):
+        return False
+    ensure_baselines(spec, study, str(parent))
+    return True

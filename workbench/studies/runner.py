@@ -545,7 +545,11 @@ def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool 
     summary: Summary | None = None
     if complete:
         if summarize:
-            ensure_baselines(spec, study, parent)
+            try:
+                ensure_baselines(spec, study, parent)
+            except Exception as exc:  # the trials are done: summarise; the claims say what is missing
+                traceback.print_exc()
+                errors.append(f"the baselines failed ({type(exc).__name__}: {exc})")
             summary = summarize_study(spec, study)
             files = write_results(summary, Path(spec.results_dir) if spec.results_dir else None)
             mlruns.log_results(client, parent, files, summary.claims_json())
