@@ -73,6 +73,10 @@ class PPOConfig:
     # SOC penalty it avoids later. For reference, workbench.metrics' SOC correction values one unit of
     # SOC at 342 g. Training only, like reward_scale: episode metrics and evaluation report eq. (7).
     charge_value_g_per_soc: float = 0.0
+    # Not in the paper: which implementation trains. "sb3": stable-baselines3's PPO, one agent per
+    # process. "vectorised": workbench.agents.vectorised, the same algorithm for many agents of one
+    # config at once (stacked parameters, one batched update); its agents are saved as SB3 PPO zips.
+    trainer: Literal["sb3", "vectorised"] = "sb3"
 
 
 @dataclasses.dataclass(frozen=True)
