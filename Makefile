@@ -84,7 +84,7 @@ bench-env: setup ## Benchmark: single and batched env steps per second
 bench-dp: setup ## Benchmark: DP on an 1800 s cycle (SOC step 0.001, 1 Nm torque step)
 	$(BIN)/python -m workbench.bench dp
 
-bench-train: data ## Benchmark: PPO training throughput, batched env vs DummyVecEnv
+bench-train: data ## Benchmark: PPO training throughput, SB3 (batched env, DummyVecEnv) vs the vectorised trainer (K = 5, 10)
 	$(BIN)/python -m workbench.bench train
 
 bench-studies: data ## Benchmark: wall-clock of the paper studies and where the time goes (PROFILE=quick|paper)
