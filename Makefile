@@ -11,7 +11,7 @@ STAMP := $(VENV)/.setup-stamp
 STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup lock test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-train bench-studies \
+.PHONY: help setup lock test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-train bench-equivalence bench-studies \
 	study-source-count study-target-inclusion study-transfer tune studies figures dashboard ui optuna-dashboard baselines
 
 help: ## List the targets
@@ -86,6 +86,9 @@ bench-dp: setup ## Benchmark: DP on an 1800 s cycle (SOC step 0.001, 1 Nm torque
 
 bench-train: data ## Benchmark: PPO training throughput, SB3 (batched env, DummyVecEnv) vs the vectorised trainer (K = 5, 10)
 	$(BIN)/python -m workbench.bench train
+
+bench-equivalence: data ## Benchmark: the vectorised trainer learns as SB3 PPO does (paired TOST over 5 seeds, paper and tuned)
+	$(BIN)/python -m workbench.bench.equivalence
 
 bench-studies: data ## Benchmark: wall-clock of the paper studies and where the time goes (PROFILE=quick|paper)
 	$(BIN)/python -m workbench.bench studies --profile $(PROFILE) --workers $(WORKERS)

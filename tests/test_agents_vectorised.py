@@ -23,6 +23,7 @@ from test_agents_train import TINY, creep_cycle, urban_cycle
 
 from workbench.agents.ppo import _env_for, build_model, probe_observations
 from workbench.agents.vectorised import VectorisedPPO, train_group
+from workbench.bench.equivalence import paired_tost
 from workbench.config import ConfigError, PPOConfig, WorkbenchConfig, load_config
 from workbench.cycles import Cycle
 from workbench.paths import project_root
@@ -158,3 +159,22 @@ def test_trainer_config_field() -> None:
     assert load_config(None, ["ppo.trainer=vectorised"]).ppo.trainer == "vectorised"
     with pytest.raises(ConfigError, match=r"ppo\.trainer"):
         load_config(None, ["ppo.trainer=jax"])
+
+
+def test_equivalence_benchmark_tost_on_known_ratios() -> None:
+    sb3 = [-10.0, -20.0, -40.0, -80.0, -160.0]
+    same = paired_tost("same", sb3, sb3, margin=1.25)
+    assert same.equivalent and same.ratio == 1.0 and same.n == 5
+    # log ratios 0.05 +- 0.01: the geometric mean ratio e^0.05 = 1.051, well inside [0.8, 1.25]
+    close = paired_tost(
+        "close",
+        [y * math.exp(0.05 + e) for y, e in zip(sb3, [-0.01, 0.0, 0.01, 0.0, 0.0], strict=True)],
+        sb3,
+        1.25,
+    )
+    assert close.equivalent and close.ratio == pytest.approx(math.exp(0.05)) and close.p_tost < 1e-6
+    # every agent 1.5x the cost: a sure difference, so no equivalence and a paired test that rejects
+    worse = paired_tost("worse", [1.5 * y * (1 + 0.01 * i) for i, y in enumerate(sb3)], sb3, 1.25)
+    assert not worse.equivalent and worse.p_paired < 1e-4
+    # a failed agent (NaN) drops its pair
+    assert paired_tost("nan", [math.nan, *sb3[1:]], sb3, 1.25).n == 4
