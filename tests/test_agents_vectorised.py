@@ -1,12 +1,14 @@
 """The vectorised PPO trainer: the same agent alone, in a group and in SB3; SB3 zips; divergence per agent.
 
-Tolerances: an agent's parameters after two updates, trained alone against in a group of 3, and
-against SB3's PPO with the same seed, agree within ``atol=1e-6, rtol=1e-5``. The first comparison
-is bit for bit on the development machine, because every batched op computes each agent's slice
-alike. The second differs in float rounding (~1e-7 here): SB3 runs ``addmm`` on one agent and this
-trainer ``baddbmm`` on stacked agents, and reductions differ in order. That rounding grows through
-Adam with the number of minibatch steps (the paper's 640 per update at lr 0.01 give ~1e-5 per
-epoch), so these tests use short rollouts.
+Tolerances: an agent's parameters after two updates agree within ``atol=1e-6, rtol=1e-5`` between
+training alone and in a group of 3, and between this trainer and SB3's PPO with the same seed. The
+first pair matched bit for bit on the development machine, also with the paper's full config,
+because every batched op computes each agent's slice alike. The output heads are a multiply-and-sum
+for that reason. The second pair differs by float rounding (~1e-7 here). SB3 runs ``addmm`` on one
+agent and this trainer ``baddbmm`` on stacked ones, and reductions sum in another order. Adam
+amplifies that rounding with every minibatch step: with the paper's config (lr 0.01, 64 minibatches
+per epoch) the parameters differ by ~1e-6 after one epoch, ~1e-5 after three and ~0.3 after ten.
+So these tests take short rollouts (the tiny networks of test_agents_train).
 """
 
 from __future__ import annotations

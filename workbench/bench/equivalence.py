@@ -24,6 +24,11 @@ an intersection-union test, so no multiplicity correction is needed. Reported ne
 paired t-test p-value of the log ratios and a Welch t-test p-value on the two samples (difference
 tests, which should not reject), and the correlation of the pairs.
 
+A rounding control shows what float rounding alone does. The vectorised trainer runs again with
+every initial parameter moved 1 ulp up and is compared with the unmoved run by the same test. Where
+that also fails, the pairs have decoupled chaotically by then, and 5 seeds cannot show equivalence
+at that budget, whatever the implementation.
+
 Negative controls show what the test can tell apart. The vectorised trainer runs again with each
 ``--control`` change (default: ``ppo.learning_rate`` divided by 10, and ``ppo.n_epochs=1``; same
 seeds), and the same test against SB3 must then reject equivalence. The last line is ``PASS`` when
@@ -41,6 +46,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import torch
 from scipy import stats as _st
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
@@ -48,7 +54,7 @@ from stable_baselines3.common.logger import Logger
 
 from workbench.agents.callbacks import DivergenceGuard, TrainingDivergedError
 from workbench.agents.ppo import TrainingReward, build_model
-from workbench.agents.vectorised import train_group
+from workbench.agents.vectorised import VectorisedPPO
 from workbench.baselines.dp import dp_reference
 from workbench.config import WorkbenchConfig, from_mapping, load_config, merge, to_dict
 from workbench.cycles import Cycle
@@ -130,11 +136,23 @@ def sb3_agent(
 
 
 def vectorised_agents(
-    cfg: WorkbenchConfig, cycles: Sequence[Cycle], seeds: Sequence[int], steps: int, dp: dict[str, float]
+    cfg: WorkbenchConfig,
+    cycles: Sequence[Cycle],
+    seeds: Sequence[int],
+    steps: int,
+    dp: dict[str, float],
+    *,
+    nudge: bool = False,
 ) -> list[Agent]:
-    """All seeds' agents in one vectorised group."""
+    """All seeds' agents in one vectorised group; ``nudge`` moves every initial parameter 1 ulp up."""
+    trainer = VectorisedPPO(cfg, [list(cycles)] * len(seeds), seeds)
+    if nudge:
+        with torch.no_grad():
+            for p in trainer.policy.params:
+                p.copy_(torch.nextafter(p, torch.full_like(p, math.inf)))
+    trainer.learn(steps)
     agents = []
-    for r in train_group(cfg, [list(cycles)] * len(seeds), seeds, steps):
+    for r in trainer.results():
         if r.model is None:
             agents.append(Agent(r.seed, "FAILED", [math.nan] * FIFTHS, math.nan))
             continue
@@ -288,6 +306,17 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(
             f"  {name}: {'indistinguishable' if passed[name] else 'NOT shown indistinguishable'} from SB3 PPO"
         )
+        nudged = vectorised_agents(cfg, cycles, seeds, args.steps, dp, nudge=True)
+        for test in compare(nudged, vec, args.margin):
+            print(test.line(args.margin, label="1 ulp up  ").replace("sb3", "vec", 1))
+        chaotic = not all(t.equivalent for t in compare(nudged, vec, args.margin))
+        note = (
+            "NOT shown equivalent either: float rounding alone decouples the pairs here, so this "
+            "budget and seed count cannot show equivalence, whatever the implementation"
+            if chaotic
+            else "equivalent"
+        )
+        print(f"  rounding control (vectorised, every initial parameter 1 ulp up, vs vectorised): {note}")
         for change in controls:
             control = vectorised_agents(_control(cfg, change), cycles, seeds, args.steps, dp)
             control_tests = compare(control, sb3, args.margin)
