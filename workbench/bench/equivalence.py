@@ -43,7 +43,6 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 import torch
@@ -106,15 +105,11 @@ def _score_curve(episodes: Sequence[tuple[int, float, str]], steps: int, dp: dic
 
 
 def _evaluate(model: PPO, cycles: Sequence[Cycle], cfg: WorkbenchConfig, dp: dict[str, float]) -> float:
-    def policy(obs: np.ndarray[Any, Any], t_s: int) -> np.ndarray[Any, Any]:
-        del t_s
-        action, _ = model.predict(obs, deterministic=True)
-        return np.asarray(action)
-
+    """The deterministic policy's eq. (7) reward on each cycle over ``|DP|``, mean over the cycles."""
     scores = []
     for cycle in cycles:
-        total = float(summarize(rollout(cycle, policy, config=cfg.env)).total_reward)
-        scores.append(total / abs(dp[cycle.cycle_id]))
+        trajectory = rollout(cycle, lambda obs, _t: model.predict(obs, deterministic=True)[0], config=cfg.env)
+        scores.append(float(summarize(trajectory).total_reward) / abs(dp[cycle.cycle_id]))
     return float(np.mean(scores))
 
 
@@ -307,15 +302,18 @@ def main(argv: Sequence[str] | None = None) -> None:
             f"  {name}: {'indistinguishable' if passed[name] else 'NOT shown indistinguishable'} from SB3 PPO"
         )
         nudged = vectorised_agents(cfg, cycles, seeds, args.steps, dp, nudge=True)
-        for test in compare(nudged, vec, args.margin):
+        nudged_tests = compare(nudged, vec, args.margin)
+        for test in nudged_tests:
             print(test.line(args.margin, label="1 ulp up  ").replace("sb3", "vec", 1))
-        chaotic = not all(t.equivalent for t in compare(nudged, vec, args.margin))
-        note = (
-            "NOT shown equivalent either: float rounding alone decouples the pairs here, so this "
-            "budget and seed count cannot show equivalence, whatever the implementation"
-            if chaotic
-            else "equivalent"
-        )
+        if any(t.n < 2 for t in nudged_tests):
+            note = "undecidable (a measure has fewer than 2 pairs: no episode ended in a fifth?)"
+        elif all(t.equivalent for t in nudged_tests):
+            note = "equivalent"
+        else:
+            note = (
+                "NOT shown equivalent either: float rounding alone decouples the pairs here, so this "
+                "budget and seed count cannot show equivalence, whatever the implementation"
+            )
         print(f"  rounding control (vectorised, every initial parameter 1 ulp up, vs vectorised): {note}")
         for change in controls:
             control = vectorised_agents(_control(cfg, change), cycles, seeds, args.steps, dp)
