@@ -23,7 +23,8 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.logger import Logger
 from test_agents_train import TINY, creep_cycle, urban_cycle
 
-from workbench.agents.ppo import _env_for, build_model, probe_observations
+from workbench.agents.ppo import build_model, probe_observations
+from workbench.agents.training import _env_for
 from workbench.agents.vectorised import VectorisedPPO, train_group
 from workbench.bench.equivalence import paired_tost
 from workbench.config import ConfigError, PPOConfig, WorkbenchConfig, load_config

@@ -164,8 +164,11 @@ def _env_for(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> VecEnv:
     ``cfg.ppo.reward_scale != 1`` or ``cfg.ppo.charge_value_g_per_soc != 0`` they are wrapped in
     :class:`TrainingReward` (training only; evaluation rolls out the bare env and reports eq. (7)).
     """
-    env = BatchedHybridEnv.from_pool(list(cycles), cfg.ppo.n_envs, cfg.env)
-    ppo = cfg.ppo
+    return with_training_reward(BatchedHybridEnv.from_pool(list(cycles), cfg.ppo.n_envs, cfg.env), cfg.ppo)
+
+
+def with_training_reward(env: BatchedHybridEnv, ppo: PPOConfig) -> VecEnv:
+    """``env`` in :class:`TrainingReward` when ``ppo`` scales or shapes the reward, else ``env`` itself."""
     if ppo.reward_scale != 1.0 or ppo.charge_value_g_per_soc != 0.0:
         return TrainingReward(
             env, ppo.reward_scale, ppo.charge_value_g_per_soc, ppo.charge_shaping, ppo.gamma

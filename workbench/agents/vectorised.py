@@ -19,7 +19,7 @@ Per agent, the algorithm is SB3's ``PPO`` with ``build_model``'s ``MlpPolicy`` (
 * rollout: ``n_steps`` per env. SB3's timeout handling: ``reward += gamma * V(terminal obs)`` when an
   info says ``TimeLimit.truncated``; the env never sets it, so in practice nothing is bootstrapped.
   GAE(lambda) advantages and returns are computed as SB3's ``RolloutBuffer`` does (float32), eq. (22).
-  The reward is :class:`~workbench.agents.ppo.TrainingReward`'s shaped and scaled one, while episode
+  The reward is :class:`~workbench.agents.training.TrainingReward`'s shaped and scaled one, while episode
   rewards are the env's eq. (7).
 * update: ``n_epochs`` passes over the agent's ``n_steps * n_envs`` samples, in minibatches of
   ``batch_size`` taken from a fresh permutation each epoch. Each minibatch normalises its
@@ -63,7 +63,8 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
 
-from workbench.agents.ppo import TrainingReward, build_model, init_from_expert
+from workbench.agents.ppo import build_model, init_from_expert
+from workbench.agents.training import with_training_reward
 from workbench.config import WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.data import load_cycle
@@ -275,9 +276,7 @@ class VectorisedPPO:
         # SB3's VecEnv.seed(seed) gives env i seed + i; here per agent, through the same attribute.
         env_seeds: list[int | None] = [int(s) + i for s in seeds for i in range(self.n_envs)]
         env._seeds = env_seeds
-        self.env: VecEnv = env
-        if p.reward_scale != 1.0 or p.charge_value_g_per_soc != 0.0:
-            self.env = TrainingReward(env, p.reward_scale, p.charge_value_g_per_soc)
+        self.env: VecEnv = with_training_reward(env, p)
         space = env.action_space
         assert isinstance(space, gym.spaces.Box)  # BatchedHybridEnv's actions are a Box
         self._action_low: FloatArray = np.asarray(space.low, dtype=np.float32)

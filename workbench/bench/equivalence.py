@@ -72,14 +72,14 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import Logger
 
 from workbench.agents.callbacks import DivergenceGuard, TrainingDivergedError
-from workbench.agents.ppo import TrainingReward, build_model
+from workbench.agents.ppo import build_model
+from workbench.agents.training import with_training_reward
 from workbench.agents.vectorised import VectorisedPPO
 from workbench.baselines.dp import dp_reference
 from workbench.config import WorkbenchConfig, from_mapping, load_config, merge, to_dict
 from workbench.cycles import Cycle
 from workbench.data import load_cycle
 from workbench.envs import BatchedHybridEnv, rollout
-from workbench.metrics import summarize
 from workbench.paths import project_root
 
 DEFAULT_CYCLES = ("4105836_2_005", "4107032_1_005", "4108468_1_006")  # the shortest pool cycles
@@ -129,7 +129,7 @@ def _evaluate(model: PPO, cycles: Sequence[Cycle], cfg: WorkbenchConfig, dp: dic
     scores = []
     for cycle in cycles:
         trajectory = rollout(cycle, lambda obs, _t: model.predict(obs, deterministic=True)[0], config=cfg.env)
-        scores.append(float(summarize(trajectory).total_reward) / abs(dp[cycle.cycle_id]))
+        scores.append(float(trajectory["reward"].sum()) / abs(dp[cycle.cycle_id]))
     return float(np.mean(scores))
 
 
@@ -138,8 +138,7 @@ def sb3_agent(
 ) -> Agent:
     """One agent by SB3's PPO on the env ``workbench.agents.train`` builds, with the divergence guard."""
     env = BatchedHybridEnv.from_pool(list(cycles), cfg.ppo.n_envs, cfg.env)
-    shaped = cfg.ppo.reward_scale != 1.0 or cfg.ppo.charge_value_g_per_soc != 0.0
-    venv = TrainingReward(env, cfg.ppo.reward_scale, cfg.ppo.charge_value_g_per_soc) if shaped else env
+    venv = with_training_reward(env, cfg.ppo)
     model = build_model(cfg.ppo, venv, seed)
     model.set_logger(Logger(folder=None, output_formats=[]))
     log = EpisodeLog()
