@@ -45,6 +45,7 @@ from workbench.paths import processed_dir
 from workbench.studies import RunSpec, load_definition, runner
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
+from workbench.tags import REGISTRY_RUN_ID
 
 SOURCE = Path(__file__).resolve().parents[1]
 KERNEL_CACHE = SOURCE / "workbench" / "powertrain" / "__pycache__"  # numba's compiled kernel
@@ -232,7 +233,7 @@ def test_two_machines_share_a_study_through_postgresql_and_an_mlflow_server(
         reg = ex.registry(st.open_storage(urls["optuna"]))
         experts = reg.get_trials(states=(TrialState.COMPLETE,))
         assert len(experts) == 3 and len({t.user_attrs[st.SLOT] for t in experts}) == 3
-        trained_by = {str(t.user_attrs[ex.RUN_ID]): int(t.user_attrs[st.PID]) for t in experts}
+        trained_by = {str(t.user_attrs[REGISTRY_RUN_ID]): int(t.user_attrs[st.PID]) for t in experts}
         trained_in = [
             (t.user_attrs[runner.INFO]["expert_run_id"], t.user_attrs[st.PID])
             for t in done
