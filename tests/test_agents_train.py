@@ -211,6 +211,7 @@ def test_tuned_config_changes_only_its_documented_fields() -> None:
         "reward_scale",
         "ent_coef",
         "charge_value_g_per_soc",
+        "charge_shaping",
     }, changed
     assert tuned.env == EnvConfig(action_map="on-off")
 
