@@ -8,14 +8,14 @@ agent on the source cycles of split ``n20-incl-s0`` (or ``--cycles``). SB3's PPO
 :class:`HybridEnergyEnv` (each in SB3's ``Monitor``, which is what gives SB3 episode statistics),
 both with the divergence guard. Then :class:`workbench.agents.vectorised.VectorisedPPO` trains
 ``--agents`` agents at once (default 5 and 10; seeds 0..K-1, each on the same cycles) for the same
-steps per agent. Everything runs on CPU with one torch thread (the project runs one process per
-core); K = 10 is also shown with two threads, for information. Printed per variant: aggregate env
-steps per wall-clock second (best of ``--repeats``), per CPU second of this process (robust when
-other jobs share the machine) and the share of time spent collecting rollouts (the rest is the
-gradient updates). Then one full ``workbench.agents.train`` run (MLflow logging into a temporary
-store included) on the batched env. Targets: SB3 with the batched env >= 2,500 steps/s; the last
-line, ``speed-up over SB3 PPO: X.XXx``, is the best 1-thread vectorised group's aggregate steps per
-wall second over SB3's with the batched env (target >= 4x).
+steps per agent. Everything runs on CPU with one torch thread, as the project runs one process per
+core; ``--two-threads`` adds the largest group on two threads, for information. Printed per
+variant: aggregate env steps per wall-clock second (best of ``--repeats``), per CPU second of this
+process (robust when other jobs share the machine) and the share of time spent collecting rollouts
+(the rest is the gradient updates). Then one full ``workbench.agents.train`` run (MLflow logging
+into a temporary store included) on the batched env. Targets: SB3 with the batched env >= 2,500
+steps/s; the last line, ``speed-up over SB3 PPO: X.XXx``, is the best 1-thread vectorised group's
+aggregate steps per wall second over SB3's with the batched env (target >= 4x).
 """
 
 from __future__ import annotations
@@ -134,6 +134,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=2, help="measurements per variant (best is shown)")
     parser.add_argument("--cycles", default=None, help="comma-separated cycle ids (default: n20-incl-s0)")
     parser.add_argument("--agents", default="5,10", help="group sizes K of the vectorised trainer")
+    parser.add_argument(
+        "--two-threads", action="store_true", help="also the largest group with two torch threads"
+    )
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     args = parser.parse_args(list(argv) if argv is not None else None)
     cfg = load_config(None, args.overrides)
@@ -174,7 +177,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         "drop when other jobs share the cores)"
     )
 
-    variants = [(k, 1) for k in group_sizes] + ([(max(group_sizes), 2)] if group_sizes else [])
+    variants = [(k, 1) for k in group_sizes]
+    if args.two_threads and group_sizes:
+        variants.append((max(group_sizes), 2))
     best_k, best = 0, (0.0, 0.0, 0.0)
     for k, threads in variants:
         runs = [measure_vectorised(cycles, cfg, args.steps, k, threads) for _ in range(args.repeats)]
