@@ -119,7 +119,7 @@ class DpSolution:
         soc_next = np.where(np.abs(soc_next - nodes[-1]) < 1e-12, nodes[-1], soc_next)
         soc_next = np.where(np.abs(soc_next - nodes[0]) < 1e-12, nodes[0], soc_next)
         future = np.interp(soc_next, nodes, self.cost_to_go[k + 1].astype(np.float64), left=BIG, right=BIG)
-        return requests, fuel_g + _penalty(self.objective, self.env, soc_next) + future
+        return requests, fuel_g + stage_penalty(self.objective, self.env, soc_next) + future
 
     def controller(self) -> Controller:
         """The DP policy: at (step, SOC) the torque minimising stage cost + interpolated cost-to-go."""
@@ -168,7 +168,7 @@ class DpResult:
     replayed_cost: float
 
 
-def _penalty(objective: Objective, env: EnvConfig, soc_next: npt.ArrayLike) -> FloatArray:
+def stage_penalty(objective: str, env: EnvConfig, soc_next: npt.ArrayLike) -> FloatArray:
     """Eq. (7)'s SOC term ``lambda min(soc_next - soc_ref, 0)^2`` (zero for the fuel objective)."""
     if objective == "fuel":
         return np.zeros_like(np.asarray(soc_next, dtype=np.float64))
@@ -322,7 +322,7 @@ def _special_tables(
     fuel = np.concatenate([fuel, r_end.fuel_rate_g_per_s], axis=-1)
     soc_next = np.concatenate([soc_next, r_end.soc_next], axis=-1)
     m, w, inside = _interp_index(soc_next, nodes, h)
-    cost = fuel + _penalty(objective, env, soc_next)
+    cost = fuel + stage_penalty(objective, env, soc_next)
     cost = np.where(np.isfinite(cost) & inside, cost, BIG)
     assert cost.shape == (n_steps, socs.size, n_torque + 2)
     return cost, m, w
@@ -348,7 +348,7 @@ def _backward_fast(
     reward = objective == "reward"
     i_ref = _on_node(nodes, env.soc_ref, h) if reward else None
     lam = env.soc_penalty_weight
-    pen_nodes = _penalty(objective, env, nodes).astype(np.float32)
+    pen_nodes = stage_penalty(objective, env, nodes).astype(np.float32)
     # Exact correction of the interpolated quadratic (module docstring): per candidate, on node columns
     # whose interval lies below soc_ref, i.e. i < i_ref - offset.
     corr = (lam * h * h * weight * (1.0 - weight)).astype(np.float32) if reward else None
@@ -385,7 +385,7 @@ def _backward_fast(
         if corr is not None:
             if i_ref is None:  # soc_ref off the grid: exact penalty on the shifted grid instead
                 soc_next = nodes[None, :] + table.delta_soc[k, sel][:, None]
-                q += (_penalty(objective, env, soc_next) - np.interp(soc_next, nodes, pen_nodes)).astype(
+                q += (stage_penalty(objective, env, soc_next) - np.interp(soc_next, nodes, pen_nodes)).astype(
                     np.float32
                 )
             else:
@@ -437,7 +437,7 @@ def _backward_general(
         r = step(pt, d, socs, requests, feasible=f)
         m, w, inside = _interp_index(r.soc_next, nodes, h)
         vn = v[k + 1].astype(np.float64)
-        q = r.fuel_rate_g_per_s + _penalty(objective, env, r.soc_next) + vn[m] + w * (vn[m + 1] - vn[m])
+        q = r.fuel_rate_g_per_s + stage_penalty(objective, env, r.soc_next) + vn[m] + w * (vn[m + 1] - vn[m])
         q = np.where(inside, q, BIG)
         v[k] = np.minimum(q.min(axis=1), BIG)
     return v

@@ -22,6 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from workbench.baselines._actions import ActionTable, Controller
+from workbench.baselines.dp import stage_penalty
 from workbench.config import EnvConfig
 from workbench.powertrain.maps import LHV_J_PER_G
 
@@ -47,19 +48,12 @@ def battery_fuel_equivalent_g_per_soc(table: ActionTable) -> float:
     return b.capacity_as * b.open_circuit_voltage_v / LHV_J_PER_G
 
 
-def _stage_penalty(objective: str, env: EnvConfig, soc_next: FloatArray) -> FloatArray:
-    if objective == "fuel":
-        return np.zeros_like(soc_next)
-    delta = np.minimum(soc_next - env.soc_ref, 0.0)  # eq. (7)
-    return np.asarray(env.soc_penalty_weight * delta * delta)
-
-
 def _choose(
     table: ActionTable, k: int, soc: float, factor: float, objective: str, env: EnvConfig, e_g: float
 ) -> tuple[float, float]:
     """(request Nm, soc_next) minimising the equivalent cost at step ``k`` from ``soc``."""
     requests, fuel, soc_next = table.evaluate(k, soc)
-    cost = fuel + _stage_penalty(objective, env, soc_next) - factor * e_g * (soc_next - soc)
+    cost = fuel + stage_penalty(objective, env, soc_next) - factor * e_g * (soc_next - soc)
     j = int(np.argmin(cost))
     return float(requests[j]), float(soc_next[j])
 
