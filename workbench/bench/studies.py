@@ -171,6 +171,15 @@ def _print_conditions(summary: Any) -> None:
         print(f"  {levels} (n={row['n']}): {values}")
 
 
+def _print_baselines(summary: Any) -> None:
+    """One line per target and baseline, in the learned cells' metrics (the yardstick's gap first)."""
+    from workbench.studies.results import baseline_table_rows
+
+    for row in baseline_table_rows(summary):
+        values = "; ".join(f"{k} {v}" for k, v in row.items() if k not in ("target", "baseline"))
+        print(f"  baseline {row['baseline']} on {row['target']}: {values}")
+
+
 def _fmt(seconds: float) -> str:
     return f"{seconds:8.1f} s" if math.isfinite(seconds) else "       -"
 
@@ -194,8 +203,12 @@ def main(argv: list[str] | None = None) -> None:
         _print_expert_report(_spec(names[0], args, root, overrides))
         return
     seeds = "" if args.seeds is None else f", seeds overridden to {args.seeds}"
-    print(f"studies benchmark: profile {args.profile}{seeds}, {args.workers} workers, stores in {root}")
-    grand = dict.fromkeys((*PARTS, "trial_s", "wall"), 0.0)
+    trainer = _spec(names[0], args, root, overrides).config().ppo.trainer if names else "-"
+    print(
+        f"studies benchmark: profile {args.profile}{seeds}, trainer {trainer}, {args.workers} workers, "
+        f"stores in {root}"
+    )
+    grand = dict.fromkeys((*PARTS, "trial_s", "wall", "baselines_s"), 0.0)
     specs = []
     for name in names:
         spec = _spec(name, args, root, overrides)
@@ -212,11 +225,17 @@ def main(argv: list[str] | None = None) -> None:
             print(f"  {part:<14}{_fmt(t[part])}  (summed over workers)")
         print(f"  {'bookkeeping':<14}{_fmt(bookkeeping)}  (MLflow/Optuna calls inside trials)")
         print(f"  {'overhead':<14}{_fmt(overhead)}  (workers x wall - trial time: start-up, idle tail)")
+        share = report.baselines_s / wall * 100 if wall > 0 else math.nan
+        print(
+            f"  {'baselines':<14}{_fmt(report.baselines_s)}  ({share:.1f} % of wall: DP, ECMS, A-ECMS, rule)"
+        )
+        grand["baselines_s"] += report.baselines_s
         for key in (*PARTS, "trial_s"):
             grand[key] += t[key]
         grand["wall"] += wall
         if report.summary is not None:
             _print_conditions(report.summary)
+            _print_baselines(report.summary)
             for v in report.summary.verdicts:
                 print(f"  - {v.text}")
     print(f"\ntotal wall-clock {grand['wall']:.1f} s ({grand['wall'] / 60:.1f} min) for {', '.join(names)}")
@@ -224,6 +243,8 @@ def main(argv: list[str] | None = None) -> None:
     for part in PARTS:
         share = grand[part] / (args.workers * grand["wall"]) * 100 if grand["wall"] else math.nan
         print(f"  {part:<14}{_fmt(grand[part])}  {share:5.1f} % of worker time")
+    base_share = grand["baselines_s"] / grand["wall"] * 100 if grand["wall"] else math.nan
+    print(f"  {'baselines':<14}{_fmt(grand['baselines_s'])}  {base_share:5.1f} % of wall-clock")
     other = args.workers * grand["wall"] - busy_total
     print(f"  {'other':<14}{_fmt(other)}  (bookkeeping + start-up + idle)")
     if specs:

@@ -111,6 +111,7 @@ class RunReport:
     wall_s: float
     summary: Summary | None = None  # when complete
     errors: tuple[str, ...] = ()  # workers that crashed (their traceback went to stderr)
+    baselines_s: float = 0.0  # wall-clock of the per-target baselines at the study's end (0: cached/none)
 
 
 def _create_or_load(spec: RunSpec, storage: optuna.storages.BaseStorage) -> tuple[optuna.Study, bool]:
@@ -513,13 +514,16 @@ def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool 
     prog = progress_of(study, spec)
     complete = prog.done >= prog.total
     summary: Summary | None = None
+    baselines_s = 0.0
     if complete:
         if summarize:
+            t_base = time.perf_counter()
             try:
                 ensure_baselines(spec, study, parent)
             except Exception as exc:  # the trials are done: summarise; the claims say what is missing
                 traceback.print_exc()
                 errors.append(f"the baselines failed ({type(exc).__name__}: {exc})")
+            baselines_s = time.perf_counter() - t_base
             summary = summarize_study(spec, study)
             files = write_results(summary, Path(spec.results_dir) if spec.results_dir else None)
             mlruns.log_results(client, parent, files, summary.claims_json())
@@ -528,7 +532,9 @@ def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool 
         client.set_tag(parent, TRIAL_STATUS, "interrupted" if interrupted else "incomplete")
         mlruns.set_status(client, parent, "KILLED")
     wall = time.perf_counter() - t0
-    return RunReport(spec.name, parent, complete, interrupted, prog, wall, summary, tuple(errors))
+    return RunReport(
+        spec.name, parent, complete, interrupted, prog, wall, summary, tuple(errors), baselines_s
+    )
 
 
 def _run_processes(spec: RunSpec, workers: int) -> list[str]:
