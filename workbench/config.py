@@ -39,9 +39,28 @@ class EnvConfig:
     # engine off (0 Nm) and a in (0, 1] maps linearly onto [engine_on_min_torque_nm, 115] Nm, so half
     # the action range stops the engine and the rest runs it where it is efficient: on the 1NZ-FXE map
     # torques below ~40 Nm are at most ~4 kW on the optimal operating line, where electric drive is
-    # cheaper (workbench.baselines.rule). DP keeps the full torque grid, a superset of both maps.
-    action_map: Literal["linear", "on-off"] = "linear"
-    engine_on_min_torque_nm: float = 40.0
+    # cheaper (workbench.baselines.rule). "power" (not in the paper): a maps linearly onto engine power
+    # along the optimal operating line, P = (a + 1) / 2 * P_max (P_max = 50.6 kW, the OOL's power at 115
+    # Nm), engine off where P < engine_on_min_power_kw, the torque then from the OOL. Why: the OOL runs
+    # near full load, so on "linear" 10-50 kW is squeezed into actions 0.57-1; on "power" it spans
+    # -0.60-0.98 (workbench.envs._kernel.PowerActionMap). DP keeps the full torque grid, a superset of
+    # all three maps.
+    action_map: Literal["linear", "on-off", "power"] = "linear"
+    engine_on_min_torque_nm: float = 40.0  # "on-off" only
+    # "power" only: below this the engine is off. 6 kW is the rule baseline's stop threshold: on the OOL
+    # of the 1NZ-FXE map the BSFC there is 250 g/kWh, 11 % above the best (225 g/kWh at 20-25 kW), and
+    # below it electric drive on charge made at the best point is cheaper (workbench.baselines.rule).
+    engine_on_min_power_kw: float = 6.0
+    # Not in the paper: how SOC enters the observation. "unit" (the paper's bounds, eq. (8)): 2 SOC - 1
+    # over [0, 1], so the band a charge-sustaining policy lives in (0.55-0.75, issue 17) is a fifth of
+    # the input range. "band": SOC mapped linearly from [soc_observation_low, soc_observation_high] onto
+    # [-1, 1], not clipped there (a SOC of 0.5 still reads deeper than 0.55: eq. (7)'s penalty grows
+    # with the depth), only at the preset's SOC bounds (eq. (9)), which fix the observation box. The
+    # paper gives no working band (eq. (7) has SOC_ref only; the paper preset's limits are [0, 1]), hence
+    # these two fields: SOC_ref 0.65 +- 0.1.
+    soc_observation: Literal["unit", "band"] = "unit"
+    soc_observation_low: float = 0.55
+    soc_observation_high: float = 0.75
 
 
 @dataclasses.dataclass(frozen=True)

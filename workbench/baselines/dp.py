@@ -505,9 +505,17 @@ def cache_dir() -> Path:
     return Path(override) if override else data_dir() / "cache" / "dp"
 
 
-# EnvConfig fields that only say how a policy's normalised action becomes a torque request: DP searches
-# the torque grid itself and replays torques in Nm, so its result does not depend on them.
-_POLICY_ONLY_ENV_FIELDS = ("action_map", "engine_on_min_torque_nm")
+# EnvConfig fields that only say how a policy's normalised action becomes a torque request or what the
+# policy observes: DP searches the torque grid itself, sees the exact SOC and replays torques in Nm, so
+# its result does not depend on them.
+_POLICY_ONLY_ENV_FIELDS = (
+    "action_map",
+    "engine_on_min_torque_nm",
+    "engine_on_min_power_kw",
+    "soc_observation",
+    "soc_observation_low",
+    "soc_observation_high",
+)
 
 
 def _dp_env(env: EnvConfig) -> dict[str, object]:

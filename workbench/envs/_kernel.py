@@ -10,8 +10,12 @@ eq. (7)'s reward, state by state). Both envs call the same :meth:`CyclePool.adva
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from collections.abc import Sequence
+from typing import get_args, get_type_hints
 
+import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
@@ -19,7 +23,7 @@ from workbench.config import EnvConfig
 from workbench.cycles import ACCEL_MAX_M_PER_S2 as ACCEL_MAX_M_PER_S2
 from workbench.cycles import SPEED_MAX_M_PER_S as SPEED_MAX_M_PER_S
 from workbench.cycles import Cycle
-from workbench.powertrain import Powertrain, cycle_demand, feasible_cache, preset
+from workbench.powertrain import Powertrain, cycle_demand, feasible_cache, load_powertrain, preset
 from workbench.powertrain import kernel as kn
 from workbench.powertrain.maps import FloatArray
 from workbench.powertrain.model import pack_feasible
@@ -34,42 +38,144 @@ def action_max_torque_nm(config: EnvConfig | None = None) -> float:
     return preset((config if config is not None else EnvConfig()).preset).engine.action_max_torque_nm
 
 
-def action_to_engine_torque_nm(action: npt.ArrayLike, config: EnvConfig | None = None) -> FloatArray:
+ACTION_MAPS: tuple[str, ...] = get_args(get_type_hints(EnvConfig)["action_map"])
+SOC_OBSERVATIONS: tuple[str, ...] = get_args(get_type_hints(EnvConfig)["soc_observation"])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PowerActionMap:
+    """The parameters of ``action_map = "power"``: the action is engine power along the OOL.
+
+    ``P(a) = (a + 1) / 2 * top_power_kw`` for ``a`` in [-1, 1]; the engine is off (torque 0) for
+    ``a < threshold_action``, the action at which ``P`` reaches ``min_power_kw``
+    (``EnvConfig.engine_on_min_power_kw``); at and above it the torque is the OOL's torque at ``P``
+    (``np.interp`` over the OOL's power table, as :mod:`workbench.baselines.rule` and the kernel's
+    battery-bound solver read it). ``top_power_kw`` is the OOL's power at the action's top torque
+    (:func:`action_max_torque_nm`), so ``a = 1`` requests the same 115 Nm as on the other maps.
+
+    Why (measured on the 1NZ-FXE map's OOL, both presets): the OOL runs near full load, so engine
+    power 10-50 kW lies between 90.5 and 115.0 Nm: actions 0.574-1.000 on ``"linear"`` (a width of
+    0.43, 21 % of the action range; 1-3 kW per Nm over 10-40 kW, 29 kW per Nm at 50 kW) and 0.674-1.000
+    on ``"on-off"`` (0.33). On ``"power"`` the same powers span actions -0.605-0.977 (a width of 1.58,
+    79 % of the range, 3.7 times the linear map's; 25.3 kW per unit action everywhere); the engine is
+    off below -0.763 (6 kW, 57.3 Nm on the OOL).
+    """
+
+    top_power_kw: float
+    min_power_kw: float
+    threshold_action: float
+    ool_power_kw: FloatArray
+    ool_torque_nm: FloatArray
+
+
+@functools.lru_cache(maxsize=16)
+def power_action_map(config: EnvConfig, powertrain: Powertrain | None = None) -> PowerActionMap:
+    """The :class:`PowerActionMap` of ``config`` on ``powertrain`` (default: the config's preset).
+
+    Raises ``ValueError`` naming ``engine_on_min_power_kw`` unless it lies in [0, top power).
+    """
+    pt = powertrain if powertrain is not None else load_powertrain(config.preset)
+    ool = pt.ool
+    top_kw = float(np.interp(action_max_torque_nm(config), ool.torque_nm, ool.power_kw))
+    min_kw = config.engine_on_min_power_kw
+    if not 0.0 <= min_kw < top_kw:
+        raise ValueError(
+            f"engine_on_min_power_kw must be in [0, {top_kw:.3f}) kW (the {config.preset!r} preset's power "
+            f"at the top of the action range), got {min_kw}"
+        )
+    return PowerActionMap(
+        top_power_kw=top_kw,
+        min_power_kw=min_kw,
+        threshold_action=min_kw / (0.5 * top_kw) - 1.0,
+        ool_power_kw=np.asarray(ool.power_kw, dtype=np.float64),
+        ool_torque_nm=np.asarray(ool.torque_nm, dtype=np.float64),
+    )
+
+
+def action_to_engine_power_kw(action: npt.ArrayLike, pmap: PowerActionMap) -> FloatArray:
+    """Action in [-1, 1] (clipped) to the engine power in [0, top] kW of the ``"power"`` map (before
+    the off threshold)."""
+    a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    return np.asarray((a + 1.0) * (0.5 * pmap.top_power_kw))
+
+
+def engine_power_to_action(power_kw: npt.ArrayLike, pmap: PowerActionMap) -> FloatArray:
+    """Inverse of :func:`action_to_engine_power_kw` (power clipped to [0, top] kW); exact up to rounding."""
+    p = np.clip(np.asarray(power_kw, dtype=np.float64), 0.0, pmap.top_power_kw)
+    return np.asarray(p / (0.5 * pmap.top_power_kw) - 1.0)
+
+
+def ool_torque_nm(power_kw: npt.ArrayLike, pmap: PowerActionMap) -> FloatArray:
+    """The engine torque on the OOL at ``power_kw`` (linear in the OOL's power table)."""
+    return np.asarray(
+        np.interp(np.asarray(power_kw, dtype=np.float64), pmap.ool_power_kw, pmap.ool_torque_nm)
+    )
+
+
+def ool_power_kw(torque_nm: npt.ArrayLike, pmap: PowerActionMap) -> FloatArray:
+    """The engine power on the OOL at ``torque_nm``: the inverse of :func:`ool_torque_nm` on its nodes."""
+    return np.asarray(
+        np.interp(np.asarray(torque_nm, dtype=np.float64), pmap.ool_torque_nm, pmap.ool_power_kw)
+    )
+
+
+def action_to_engine_torque_nm(
+    action: npt.ArrayLike, config: EnvConfig | None = None, powertrain: Powertrain | None = None
+) -> FloatArray:
     """Normalised action in [-1, 1] (clipped) to the engine torque request in [0, T_max] Nm, eq. (8).
 
     ``T_max`` = :func:`action_max_torque_nm`. ``config.action_map`` (default ``"linear"``, the paper):
     ``(a + 1) / 2 * T_max``; ``"on-off"``: 0 for ``a <= 0``, else ``T_on + a (T_max - T_on)`` with
-    ``T_on = config.engine_on_min_torque_nm``.
+    ``T_on = config.engine_on_min_torque_nm``; ``"power"``: 0 below the threshold, else the OOL torque
+    at the action's power (:class:`PowerActionMap` of ``powertrain``, default the config's preset).
     """
     a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-    top = action_max_torque_nm(config)
     if config is None or config.action_map == "linear":
-        return np.asarray((a + 1.0) * (0.5 * top))
+        return np.asarray((a + 1.0) * (0.5 * action_max_torque_nm(config)))
+    if config.action_map == "power":
+        pmap = power_action_map(config, powertrain)
+        torque = ool_torque_nm(action_to_engine_power_kw(a, pmap), pmap)
+        return np.asarray(np.where(a < pmap.threshold_action, 0.0, torque))
+    top = action_max_torque_nm(config)
     low = config.engine_on_min_torque_nm
     return np.asarray(np.where(a <= 0.0, 0.0, low + a * (top - low)))
 
 
-def engine_torque_to_action(torque_nm: npt.ArrayLike, config: EnvConfig | None = None) -> FloatArray:
+def engine_torque_to_action(
+    torque_nm: npt.ArrayLike, config: EnvConfig | None = None, powertrain: Powertrain | None = None
+) -> FloatArray:
     """Inverse of :func:`action_to_engine_torque_nm` (torque clipped to [0, T_max] Nm).
 
     Under ``"on-off"`` torque 0 gives -1 (engine off) and a torque in (0, T_on) has no action of its
-    own: it gives the smallest running request, T_on (the action just above 0).
+    own: it gives the smallest running request, T_on (the action just above 0). Under ``"power"`` the
+    same holds with the threshold: 0 gives -1, a torque below the OOL's torque at
+    ``engine_on_min_power_kw`` gives ``threshold_action``, a torque above it the action of its OOL power
+    (never below the threshold, so the map reads it as running).
     """
     top = action_max_torque_nm(config)
     t = np.clip(np.asarray(torque_nm, dtype=np.float64), 0.0, top)
     if config is None or config.action_map == "linear":
         return np.asarray(t / (0.5 * top) - 1.0)
+    if config.action_map == "power":
+        pmap = power_action_map(config, powertrain)
+        running = np.maximum(engine_power_to_action(ool_power_kw(t, pmap), pmap), pmap.threshold_action)
+        return np.asarray(np.where(t <= 0.0, -1.0, running))
     low = config.engine_on_min_torque_nm
     running = np.maximum((t - low) / (top - low), np.nextafter(0.0, 1.0))
     return np.asarray(np.where(t <= 0.0, -1.0, running))
 
 
-def engine_torque_from_action(action: float, config: EnvConfig, max_torque_nm: float) -> float:
+def engine_torque_from_action(
+    action: float, config: EnvConfig, max_torque_nm: float, powertrain: Powertrain | None = None
+) -> float:
     """:func:`action_to_engine_torque_nm` of one float, without numpy's per-call overhead (same result);
-    ``max_torque_nm`` is :func:`action_max_torque_nm` of ``config`` (looked up once by the caller)."""
+    ``max_torque_nm`` is :func:`action_max_torque_nm` of ``config`` (looked up once by the caller).
+    ``"power"`` goes through the array function (one ``np.interp``), so it is the batched env's value."""
     a = min(max(action, -1.0), 1.0)
     if config.action_map == "linear":
         return (a + 1.0) * (0.5 * max_torque_nm)
+    if config.action_map == "power":
+        return float(action_to_engine_torque_nm(a, config, powertrain))
     low = config.engine_on_min_torque_nm
     return 0.0 if a <= 0.0 else low + a * (max_torque_nm - low)
 
@@ -158,18 +264,51 @@ class CyclePool:
         return out, on, code
 
 
-def observation_soc(soc: float) -> float:
-    """The normalised SOC column of :func:`normalise_observation` for one SOC (before the float32 cast)."""
-    return min(max(soc * _OBS_SCALE_SOC + _OBS_OFFSET_SOC, -1.0), 1.0)
+@dataclasses.dataclass(frozen=True)
+class SocObservation:
+    """How SOC becomes the observation's third column: ``clip(SOC * scale + offset, low, high)``.
+
+    ``"unit"`` (the paper's bounds, eq. (8)): scale 2, offset -1, clipped to [-1, 1] (SOC over [0, 1]).
+    ``"band"``: ``[soc_observation_low, soc_observation_high]`` onto [-1, 1], clipped only at the
+    preset's SOC bounds (eq. (9)): ``low``/``high`` are those bounds' images, the observation box.
+    """
+
+    scale: float
+    offset: float
+    low: float
+    high: float
 
 
-def observation_soc_array(soc: FloatArray) -> FloatArray:
-    """:func:`observation_soc` of an array of SOCs."""
-    return np.minimum(np.maximum(soc * _OBS_SCALE_SOC + _OBS_OFFSET_SOC, -1.0), 1.0)
+UNIT_SOC_OBSERVATION = SocObservation(float(_OBS_SCALE[2]), float(_OBS_OFFSET[2]), -1.0, 1.0)
 
 
-_OBS_SCALE_SOC = float(_OBS_SCALE[2])
-_OBS_OFFSET_SOC = float(_OBS_OFFSET[2])
+def soc_observation(config: EnvConfig, pt: Powertrain) -> SocObservation:
+    """The :class:`SocObservation` of ``config.soc_observation`` for ``pt``'s SOC bounds."""
+    if config.soc_observation == "unit":
+        return UNIT_SOC_OBSERVATION
+    lo, hi = config.soc_observation_low, config.soc_observation_high
+    scale = 2.0 / (hi - lo)
+    offset = -(hi + lo) / (hi - lo)
+    b = pt.params.battery
+    return SocObservation(scale, offset, b.soc_min * scale + offset, b.soc_max * scale + offset)
+
+
+def observation_box(obs: SocObservation) -> gym.spaces.Box[np.float32]:
+    """The observation space: (v, a) in [-1, 1] (eq. (8)), SOC in [obs.low, obs.high]; float32."""
+    low = np.array([-1.0, -1.0, obs.low], dtype=np.float32)
+    high = np.array([1.0, 1.0, obs.high], dtype=np.float32)
+    return gym.spaces.Box(low, high, dtype=np.float32)
+
+
+def observation_soc(soc: float, obs: SocObservation = UNIT_SOC_OBSERVATION) -> float:
+    """The normalised SOC column for one SOC (before the float32 cast); ``"unit"`` is the column of
+    :func:`normalise_observation`."""
+    return min(max(soc * obs.scale + obs.offset, obs.low), obs.high)
+
+
+def observation_soc_array(soc: FloatArray, obs: SocObservation = UNIT_SOC_OBSERVATION) -> FloatArray:
+    """:func:`observation_soc` of an array of SOCs (the same operations elementwise)."""
+    return np.minimum(np.maximum(soc * obs.scale + obs.offset, obs.low), obs.high)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -196,6 +335,17 @@ def check_config(cfg: EnvConfig) -> None:
         raise ValueError(f"soc_penalty_weight must be >= 0, got {cfg.soc_penalty_weight}")
     if not 0.0 <= cfg.soc_ref <= 1.0:
         raise ValueError(f"soc_ref must be in [0, 1], got {cfg.soc_ref}")
+    if cfg.action_map not in ACTION_MAPS:
+        raise ValueError(f"action_map must be one of {', '.join(ACTION_MAPS)}, got {cfg.action_map!r}")
+    if cfg.soc_observation not in SOC_OBSERVATIONS:
+        raise ValueError(
+            f"soc_observation must be one of {', '.join(SOC_OBSERVATIONS)}, got {cfg.soc_observation!r}"
+        )
+    lo, hi = cfg.soc_observation_low, cfg.soc_observation_high
+    if not 0.0 <= lo < hi <= 1.0:
+        raise ValueError(
+            f"soc_observation_low and soc_observation_high must satisfy 0 <= low < high <= 1, got {lo}, {hi}"
+        )
     top = action_max_torque_nm(cfg)
     if not 0.0 <= cfg.engine_on_min_torque_nm < top:
         raise ValueError(

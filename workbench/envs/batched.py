@@ -39,7 +39,10 @@ from workbench.envs._kernel import (
     as_cycles,
     check_config,
     check_soc,
+    observation_box,
     observation_soc_array,
+    power_action_map,
+    soc_observation,
 )
 from workbench.envs.hev import step_info
 from workbench.powertrain import Powertrain, load_powertrain
@@ -82,7 +85,10 @@ class BatchedHybridEnv(VecEnv):
             self._sets.append(np.asarray(ids, dtype=np.int64))
         self.pool = CyclePool(self.powertrain, pool_cycles, self.config)
         n = len(sets)
-        observation_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        if self.config.action_map == "power":
+            power_action_map(self.config, self.powertrain)  # rejects a bad engine_on_min_power_kw now
+        self._soc_observation = soc_observation(self.config, self.powertrain)
+        observation_space = observation_box(self._soc_observation)
         action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.render_mode = None  # read by VecEnv.__init__ through get_attr
         super().__init__(n, observation_space, action_space)
@@ -139,7 +145,7 @@ class BatchedHybridEnv(VecEnv):
     def _observations(self) -> npt.NDArray[np.float32]:
         g = self._offset + np.minimum(self._t, self._length - 1)
         obs = self.pool.observation_va[g]  # a copy (fancy index); as normalise_observation
-        obs[:, 2] = observation_soc_array(self._soc)
+        obs[:, 2] = observation_soc_array(self._soc, self._soc_observation)
         return obs
 
     # ------------------------------------------------------------------ VecEnv API
@@ -160,7 +166,7 @@ class BatchedHybridEnv(VecEnv):
 
     def step_async(self, actions: npt.NDArray[Any]) -> None:
         self._actions = action_to_engine_torque_nm(
-            np.asarray(actions, dtype=np.float64).reshape(self.num_envs), self.config
+            np.asarray(actions, dtype=np.float64).reshape(self.num_envs), self.config, self.powertrain
         )
 
     def step_wait(self) -> VecEnvStepReturn:

@@ -23,7 +23,10 @@ from workbench.envs._kernel import (
     check_config,
     check_soc,
     engine_torque_from_action,
+    observation_box,
     observation_soc,
+    power_action_map,
+    soc_observation,
 )
 from workbench.powertrain import CONSTRAINT_NAMES, Powertrain, StepResult, load_powertrain
 from workbench.powertrain import kernel as kn
@@ -111,13 +114,18 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
     torque; the powertrain model (:mod:`workbench.powertrain`) gives the engine speed (on its optimal
     operating line), MG1/MG2 torques and speeds, battery power and the next SOC (eq. (5)).
 
-    ## Observation: ``Box(-1, 1, (3,), float32)``, fixed bounds of eq. (8), clipped
+    ## Observation: ``Box(low, high, (3,), float32)``, fixed bounds of eq. (8), clipped
 
     | index | quantity | unit | physical range | normalisation |
     |---|---|---|---|---|
     | 0 | speed v[k] of the current sample | m/s | [0, 45] | 2 v / 45 - 1 |
     | 1 | acceleration a[k] = v[k+1] - v[k] of the coming step | m/s^2 | [-5, 5] | a / 5 |
-    | 2 | battery SOC at the start of the step | - | [0, 1] | 2 SOC - 1 |
+    | 2 | battery SOC at the start of the step | - | [0, 1] | 2 SOC - 1 (``soc_observation``) |
+
+    ``soc_observation = "unit"`` (default, the paper's bounds): the box is [-1, 1]^3. ``"band"``: SOC
+    column ``(2 SOC - (lo + hi)) / (hi - lo)`` with lo, hi = ``soc_observation_low``/``_high`` (0.55,
+    0.75), so the band is [-1, 1]; clipped only at the preset's SOC bounds, whose images are the box's
+    SOC bounds (paper preset: [-6.5, 3.5]).
 
     ## Action: ``Box(-1, 1, (1,), float32)``
 
@@ -128,6 +136,9 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
     T_max is the preset's ``engine.action_max_torque_nm`` (115 Nm for both presets).
     ``action_map = "linear"`` (default, eq. (8)): T = (action + 1) / 2 * T_max. ``"on-off"``: T = 0 for
     action <= 0, else T_on + action (T_max - T_on) with T_on = ``engine_on_min_torque_nm`` (40 Nm).
+    ``"power"``: engine power P = (action + 1) / 2 * P_max along the optimal operating line (P_max its
+    power at T_max, 50.6 kW), off for P < ``engine_on_min_power_kw`` (6 kW, action < -0.763), else the
+    OOL's torque at P (:class:`~workbench.envs._kernel.PowerActionMap`).
     Torque 0 is engine off. The request is projected onto the feasible set (MG1/MG2 limits, battery
     power/current limits, SOC bounds; see :func:`workbench.powertrain.project_engine_torque`); ``info``
     reports the requested and applied torque and the binding constraint.
@@ -165,7 +176,8 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
 
     ## Version history
 
-    - v0: initial version (issue 4).
+    - v0: initial version (issue 4); options ``action_map = "power"`` and ``soc_observation = "band"``
+      (issue 17) leave the default env unchanged.
     """
 
     metadata = {"render_modes": []}  # noqa: RUF012 (Gymnasium declares it an instance attribute)
@@ -184,7 +196,10 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
             powertrain if powertrain is not None else load_powertrain(self.config.preset, maps_dir)
         )
         self.pool = CyclePool(self.powertrain, as_cycles(cycles), self.config)
-        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        if self.config.action_map == "power":
+            power_action_map(self.config, self.powertrain)  # rejects a bad engine_on_min_power_kw now
+        self._soc_observation = soc_observation(self.config, self.powertrain)
+        self.observation_space = observation_box(self._soc_observation)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._cycle = 0
         self._next_sequential = 0
@@ -215,7 +230,7 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
     def _observation(self) -> npt.NDArray[np.float32]:
         g = int(self.pool.offsets[self._cycle]) + min(self._t, int(self.pool.lengths[self._cycle]) - 1)
         obs: npt.NDArray[np.float32] = self.pool.observation_va[g].copy()
-        obs[2] = observation_soc(self._soc)  # as normalise_observation: clip, then float32
+        obs[2] = observation_soc(self._soc, self._soc_observation)  # clip, then float32
         return obs
 
     def reset(
@@ -259,7 +274,8 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
-        return self.step_torque(engine_torque_from_action(a, self.config, self._action_max_torque_nm))
+        torque_nm = engine_torque_from_action(a, self.config, self._action_max_torque_nm, self.powertrain)
+        return self.step_torque(torque_nm)
 
     def step_torque(
         self, engine_torque_nm: float
