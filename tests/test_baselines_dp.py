@@ -169,6 +169,58 @@ def test_env_replay_gives_the_dp_cost_at_the_default_grid(udds: Cycle, objective
         assert 0.65 - 1e-9 <= result.metrics.final_soc <= 0.65 + DpGrid().soc_step
 
 
+@pytest.mark.parametrize("action_map", ["linear", "power"])
+def test_the_dp_policy_through_an_action_map_reaches_the_dp_optimum_and_both_envs_agree(
+    udds: Cycle, action_map: str
+) -> None:
+    """The DP optimum needs no torque that a map cannot request: its policy, each torque turned into an
+    action by the map's inverse and stepped through the single env as an action, costs what the DP's own
+    torque replay costs (within the grid's tolerance), and the batched env stepped with those actions is
+    the single env bit for bit. Under ``"power"`` every running torque the DP applies at or above the
+    OOL's torque at ``engine_on_min_power_kw`` round-trips within 1e-12 Nm; those below it (too little
+    power to be worth running) become that minimum, and the cost shows they do not matter."""
+    from workbench.envs import BatchedHybridEnv, HybridEnergyEnv, engine_torque_to_action
+    from workbench.envs._kernel import action_to_engine_torque_nm, ool_torque_nm, power_action_map
+
+    cycle = Cycle.from_speed("udds-400s", udds.speed_m_per_s[:400])
+    env = EnvConfig(action_map=action_map)  # type: ignore[arg-type]
+    pt = load_powertrain(env.preset)
+    result = run_dp(cycle, env)
+    controller = result.solution.controller()
+    single = HybridEnergyEnv(cycle, config=env, powertrain=pt)
+    single.reset(seed=0)
+    actions, torques, rewards, socs = [], [], [], []
+    for k in range(cycle.duration_s):
+        torque = controller(k, single.soc)
+        action = float(engine_torque_to_action(torque, env, pt))
+        _, reward, _, _, info = single.step(np.array([action]))
+        actions.append(action)
+        torques.append(torque)
+        rewards.append(reward)
+        socs.append(info["soc_next"])
+    cost = -float(np.sum(rewards))
+    assert abs(cost / result.dp_cost - 1.0) * 100 <= GRID_TOLERANCE_PCT
+    assert abs(cost / result.replayed_cost - 1.0) * 100 <= GRID_TOLERANCE_PCT
+    requested = action_to_engine_torque_nm(np.array(actions), env, pt)
+    torques_nm = np.array(torques)
+    if action_map == "power":
+        t_on = float(ool_torque_nm(env.engine_on_min_power_kw, power_action_map(env, pt)))
+        exact = (torques_nm == 0.0) | (torques_nm >= t_on)
+        assert exact.mean() > 0.9
+        bumped = ~exact
+        np.testing.assert_allclose(requested[bumped], t_on, atol=1e-12)
+    else:
+        exact = np.ones(torques_nm.size, dtype=bool)
+    np.testing.assert_allclose(requested[exact], torques_nm[exact], rtol=0, atol=1e-12)
+    batched = BatchedHybridEnv([cycle, cycle], config=env, powertrain=pt)
+    batched.reset()
+    for k, action in enumerate(actions):
+        _, reward_b, _, _ = batched.step(np.full((2, 1), action, dtype=np.float64))
+        assert reward_b[0] == reward_b[1] == np.float32(rewards[k])
+        if k < len(actions) - 1:
+            assert float(batched.soc[0]) == socs[k]
+
+
 def test_grid_convergence_halving_the_soc_step(udds: Cycle) -> None:
     coarse = solve(udds, EnvConfig(), DpGrid(soc_step=0.001))
     fine = solve(udds, EnvConfig(), DpGrid(soc_step=0.0005))
@@ -226,6 +278,11 @@ def test_dp_reference_is_cached_by_content(tmp_path: Path, monkeypatch: pytest.M
     # How a policy's action becomes torque is no part of the DP problem: the same entry.
     on_off = dataclasses.replace(env, action_map="on-off", engine_on_min_torque_nm=30.0)
     assert dp_module.cache_key(cycle, on_off, grid, "reward") in keys
+    # Nor is the power map or what the policy observes (DP sees the exact SOC).
+    power = dataclasses.replace(env, action_map="power", engine_on_min_power_kw=5.0)
+    band = dataclasses.replace(env, soc_observation="band", soc_observation_low=0.5)
+    assert dp_module.cache_key(cycle, power, grid, "reward") in keys
+    assert dp_module.cache_key(cycle, band, grid, "reward") in keys
     assert not list(tmp_path.glob("*.tmp"))
 
 

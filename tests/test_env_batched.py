@@ -21,18 +21,29 @@ POOL = [_cycle("a", 40, 1), _cycle("b", 25, 2), _cycle("c", 33, 3)]
 
 
 @pytest.mark.parametrize(
-    ("order", "preset", "action_map"),
+    ("order", "preset", "action_map", "soc_observation"),
     [
-        ("sampled", "paper", "linear"),
-        ("sequential", "paper", "linear"),
-        ("sampled", "prius-nhw20", "linear"),
-        ("sequential", "prius-nhw20", "linear"),
-        ("sampled", "paper", "on-off"),
+        ("sampled", "paper", "linear", "unit"),
+        ("sequential", "paper", "linear", "unit"),
+        ("sampled", "prius-nhw20", "linear", "unit"),
+        ("sequential", "prius-nhw20", "linear", "unit"),
+        ("sampled", "paper", "on-off", "unit"),
+        ("sampled", "paper", "power", "unit"),
+        ("sequential", "prius-nhw20", "power", "band"),
+        ("sampled", "paper", "linear", "band"),
     ],
 )
-def test_batched_equals_single_envs_exactly(order: str, preset: str, action_map: str) -> None:
+def test_batched_equals_single_envs_exactly(
+    order: str, preset: str, action_map: str, soc_observation: str
+) -> None:
     n_envs, n_steps, seed = 5, 150, 11
-    cfg = EnvConfig(preset=preset, cycle_order=order, initial_soc=0.6, action_map=action_map)  # type: ignore[arg-type]
+    cfg = EnvConfig(
+        preset=preset,  # type: ignore[arg-type]
+        cycle_order=order,  # type: ignore[arg-type]
+        initial_soc=0.6,
+        action_map=action_map,  # type: ignore[arg-type]
+        soc_observation=soc_observation,  # type: ignore[arg-type]
+    )
     sets = [POOL, POOL[:2], [POOL[2]], POOL, POOL[::-1]]
     batched = BatchedHybridEnv(sets, config=cfg, full_info=True)
     singles = DummyVecEnv([lambda s=s: HybridEnergyEnv(s, config=cfg) for s in sets])  # type: ignore[misc]

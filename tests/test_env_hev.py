@@ -13,14 +13,22 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import workbench.envs
-from workbench.config import EnvConfig
+from workbench.config import ConfigError, EnvConfig, load_config
 from workbench.cycles import Cycle
 from workbench.envs import (
     INFO_KEYS,
+    BatchedHybridEnv,
     HybridEnergyEnv,
     action_to_engine_torque_nm,
     engine_torque_to_action,
     rollout,
+)
+from workbench.envs._kernel import (
+    action_to_engine_power_kw,
+    engine_power_to_action,
+    ool_power_kw,
+    ool_torque_nm,
+    power_action_map,
 )
 from workbench.envs.hev import action_max_torque_nm
 from workbench.powertrain import load_powertrain, params
@@ -140,6 +148,104 @@ def test_on_off_action_map_stops_the_engine_below_zero_and_runs_it_above_its_min
     assert float(engine_torque_to_action(0.0, cfg)) == -1.0
     with pytest.raises(ValueError, match="engine_on_min_torque_nm"):
         HybridEnergyEnv(CYCLES[0], config=EnvConfig(action_map="on-off", engine_on_min_torque_nm=115.0))
+
+
+def test_power_action_map_is_engine_power_on_the_ool_and_its_inverse_is_exact() -> None:
+    """``"power"``: P = (a + 1) / 2 * P_max along the OOL, off below 6 kW; the inverse round-trips."""
+    cfg = EnvConfig(action_map="power")
+    pt = load_powertrain("paper")
+    pmap = power_action_map(cfg, pt)
+    ool = pt.ool
+    assert pmap.top_power_kw == pytest.approx(float(np.interp(115.0, ool.torque_nm, ool.power_kw)))
+    assert pmap.threshold_action == pytest.approx(2 * 6.0 / pmap.top_power_kw - 1.0, abs=1e-15)
+    # power -> action -> power on a grid: exact up to rounding
+    powers = np.linspace(0.0, pmap.top_power_kw, 2001)
+    back = action_to_engine_power_kw(engine_power_to_action(powers, pmap), pmap)
+    np.testing.assert_allclose(back, powers, rtol=0, atol=1e-12)
+    # action -> torque: monotone, 0 (off) below the threshold, the OOL's torque at the power above it
+    actions = np.linspace(-1.0, 1.0, 4001)
+    torque = action_to_engine_torque_nm(actions, cfg, pt)
+    assert np.all(np.diff(torque) >= 0.0)
+    off = actions < pmap.threshold_action
+    assert np.all(torque[off] == 0.0) and np.all(torque[~off] > 0.0)
+    on_power = ool_power_kw(torque[~off], pmap)
+    np.testing.assert_allclose(on_power, (actions[~off] + 1.0) / 2.0 * pmap.top_power_kw, atol=1e-12)
+    assert float(torque[-1]) == pytest.approx(115.0, abs=1e-12)
+    t_on = float(ool_torque_nm(6.0, pmap))
+    assert t_on == pytest.approx(57.3, abs=0.05)  # 6 kW at 1000 rpm, the OOL's lowest speed
+    # torque -> action -> torque: exact for running torques, 0 is off, (0, T_on) is the smallest running
+    running = np.linspace(t_on, 115.0, 2001)
+    round_trip = action_to_engine_torque_nm(engine_torque_to_action(running, cfg, pt), cfg, pt)
+    np.testing.assert_allclose(round_trip, running, rtol=0, atol=1e-12)
+    assert np.all(np.diff(engine_torque_to_action(running, cfg, pt)) > 0.0)
+    assert float(engine_torque_to_action(0.0, cfg, pt)) == -1.0
+    assert float(engine_torque_to_action(20.0, cfg, pt)) == pmap.threshold_action
+    assert float(action_to_engine_torque_nm(pmap.threshold_action, cfg, pt)) == pytest.approx(t_on, abs=1e-12)
+    assert float(action_to_engine_torque_nm(np.nextafter(pmap.threshold_action, -1.0), cfg, pt)) == 0.0
+    # the conditioning argument of the docstring: 10-50 kW spans 0.43 of the action on "linear", 1.58 here
+    t_10_50 = ool_torque_nm(np.array([10.0, 50.0]), pmap)
+    linear = engine_torque_to_action(t_10_50, EnvConfig())
+    power = engine_torque_to_action(t_10_50, cfg, pt)
+    np.testing.assert_allclose(linear, [0.574, 1.000], atol=5e-4)
+    np.testing.assert_allclose(power, [-0.605, 0.977], atol=5e-4)
+    # the env applies the same map, single float path and array path alike
+    env = HybridEnergyEnv(CYCLES[0], config=cfg)
+    for a in (-1.0, float(pmap.threshold_action), -0.2, 0.6, 1.0):
+        env.reset(seed=0)
+        _, _, _, _, info = env.step(np.array([a]))
+        assert info["engine_torque_requested_nm"] == float(action_to_engine_torque_nm(a, cfg, pt))
+
+
+def test_band_soc_observation_spans_the_working_band_and_keeps_its_box() -> None:
+    """``"band"``: SOC 0.55-0.75 onto [-1, 1], not clipped inside the preset's SOC bounds."""
+    cycle = Cycle.from_speed("lin", [9.0, 11.5, 11.5])
+    cfg = EnvConfig(soc_observation="band")
+    env = HybridEnergyEnv(cycle, config=cfg)
+    for soc, want in ((0.55, -1.0), (0.6, -0.5), (0.65, 0.0), (0.75, 1.0), (0.5, -1.5), (0.9, 2.5)):
+        obs, _ = env.reset(seed=0, options={"initial_soc": soc})
+        assert float(obs[2]) == pytest.approx(want, abs=1e-6)
+        assert env.observation_space.contains(obs)
+        if 0.55 <= soc <= 0.75:
+            assert -1.0 <= float(obs[2]) <= 1.0
+    np.testing.assert_allclose(env.observation_space.low, [-1.0, -1.0, -6.5], rtol=1e-6)
+    np.testing.assert_allclose(env.observation_space.high, [1.0, 1.0, 3.5], rtol=1e-6)
+    for soc in (0.0, 1.0):  # the preset's bounds are the box's SOC bounds
+        obs, _ = env.reset(seed=0, options={"initial_soc": soc})
+        assert env.observation_space.contains(obs)
+    prius = HybridEnergyEnv(cycle, config=dataclasses.replace(cfg, preset="prius-nhw20"))
+    np.testing.assert_allclose(prius.observation_space.low[2], -2.5, rtol=1e-6)
+    np.testing.assert_allclose(prius.observation_space.high[2], 1.5, rtol=1e-6)
+    # the default is the paper's [0, 1] scaling, unchanged
+    unit = HybridEnergyEnv(cycle, config=EnvConfig())
+    obs, _ = unit.reset(seed=0, options={"initial_soc": 0.55})
+    assert float(obs[2]) == pytest.approx(0.1, abs=1e-6)
+    assert unit.observation_space == gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gym_check_env(env, skip_render_check=True)
+
+
+def test_unknown_or_bad_action_map_and_soc_observation_values_are_rejected() -> None:
+    with pytest.raises(
+        ConfigError, match=r"env\.action_map: 'powr' is not one of 'linear', 'on-off', 'power'"
+    ):
+        load_config(overrides=["env.action_map=powr"])
+    with pytest.raises(ConfigError, match=r"env\.soc_observation: 'bnd' is not one of 'unit', 'band'"):
+        load_config(overrides=["env.soc_observation=bnd"])
+    assert load_config(overrides=["env.action_map=power", "env.soc_observation=band"]).env == EnvConfig(
+        action_map="power", soc_observation="band"
+    )
+    cycle = CYCLES[0]
+    with pytest.raises(ValueError, match="action_map must be one of linear, on-off, power, got 'torque'"):
+        HybridEnergyEnv(cycle, config=EnvConfig(action_map="torque"))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="soc_observation must be one of unit, band, got 'window'"):
+        BatchedHybridEnv([cycle], config=EnvConfig(soc_observation="window"))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"engine_on_min_power_kw must be in \[0, 50\.580\) kW.*got 60\.0"):
+        HybridEnergyEnv(cycle, config=EnvConfig(action_map="power", engine_on_min_power_kw=60.0))
+    with pytest.raises(ValueError, match=r"engine_on_min_power_kw must be in .*got -1\.0"):
+        BatchedHybridEnv([cycle], config=EnvConfig(action_map="power", engine_on_min_power_kw=-1.0))
+    with pytest.raises(ValueError, match=r"soc_observation_low and soc_observation_high .* got 0\.7, 0\.6"):
+        HybridEnergyEnv(cycle, config=EnvConfig(soc_observation_low=0.7, soc_observation_high=0.6))
 
 
 def test_action_range_is_the_presets_action_max_torque(monkeypatch: pytest.MonkeyPatch) -> None:
