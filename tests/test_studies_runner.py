@@ -40,6 +40,7 @@ from workbench.studies import (
     parse_definition,
     run,
     runner,
+    tuning,
 )
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
@@ -217,13 +218,18 @@ def test_unknown_keys_and_bad_claims_are_errors() -> None:
 
 def test_a_tune_space_with_an_unknown_action_map_or_a_bad_charge_range_is_an_error() -> None:
     with pytest.raises(
-        ConfigError, match=r"t: tune.space.action_map \['onoff'\] must name some of: linear, on-off"
+        ConfigError, match=r"t: tune.space.action_map \['onoff'\] must name some of: linear, on-off, power$"
     ):
         parse_definition({**TUNE, "tune": {"space": {"action_map": ["onoff"]}}}, "t")
     with pytest.raises(ConfigError, match=r"tune.space.charge_value_g_per_soc \[-1.0, 10.0\]"):
         parse_definition({**TUNE, "tune": {"space": {"charge_value_g_per_soc": [-1.0, 10.0]}}}, "t")
     space = parse_definition({**TUNE, "tune": {"space": {"action_map": ["on-off"]}}}, "t").tune.space
     assert space.action_map == ("on-off",) and space.charge_value_g_per_soc == (0.0, 300.0)
+    # the power map (issue 17) is a searchable env option like the others
+    space = parse_definition({**TUNE, "tune": {"space": {"action_map": ["linear", "power"]}}}, "t").tune.space
+    assert space.action_map == ("linear", "power")
+    params = {**tuning.search_params(WorkbenchConfig()), "action_map": "power"}
+    assert tuning.apply(WorkbenchConfig(), params).env.action_map == "power"
 
 
 def test_paper_studies_default_to_the_tuned_ppo_config_and_config_overrides_it(tmp_path: Path) -> None:
