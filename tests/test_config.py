@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -184,3 +185,28 @@ def test_an_error_naming_a_credentialed_value_masks_it() -> None:
     assert result.exit_code == 2
     assert "env.preset: 'postgresql://u:***@db/x' is not one of" in result.output
     assert "s3cret" not in result.output
+
+
+def test_the_env_options_of_issue_17_default_to_the_paper_and_travel_with_the_model_spec() -> None:
+    """``action_map`` and ``soc_observation`` are recorded in model.json through ``to_dict(cfg.env)``,
+    rebuilt by ``from_mapping`` (``run_config``), and the transfer's same-setup check names them; a spec
+    saved before they existed reads as the paper's defaults."""
+    from workbench.agents.training import _check_same_setup
+    from workbench.config import EnvConfig, WorkbenchConfig, from_mapping, to_dict
+
+    cfg = load_config()
+    assert (cfg.env.action_map, cfg.env.soc_observation) == ("linear", "unit")
+    chosen = load_config(overrides=["env.action_map=power", "env.soc_observation=band"])
+    spec = {"ppo": to_dict(chosen.ppo), "env": json.loads(json.dumps(to_dict(chosen.env)))}
+    assert from_mapping(EnvConfig, spec["env"], "model.json env") == chosen.env
+    _check_same_setup(chosen, spec, "run-x")
+    with pytest.raises(
+        ValueError, match=r"env\.action_map: expert 'power', given 'linear'.*env\.soc_observation"
+    ):
+        _check_same_setup(WorkbenchConfig(), spec, "run-x")
+    old = {
+        "ppo": spec["ppo"],
+        "env": {k: v for k, v in to_dict(EnvConfig()).items() if "soc_observation" not in k},
+    }
+    old["env"].pop("engine_on_min_power_kw")
+    _check_same_setup(dataclasses.replace(chosen, env=EnvConfig()), old, "run-old")
