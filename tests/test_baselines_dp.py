@@ -180,7 +180,7 @@ def test_the_dp_policy_through_an_action_map_reaches_the_dp_optimum_and_both_env
     OOL's torque at ``engine_on_min_power_kw`` round-trips within 1e-12 Nm; those below it (too little
     power to be worth running) become that minimum, and the cost shows they do not matter."""
     from workbench.envs import BatchedHybridEnv, HybridEnergyEnv, engine_torque_to_action
-    from workbench.envs._kernel import action_to_engine_torque_nm, ool_torque_nm, power_action_map
+    from workbench.envs._kernel import action_to_engine_torque_nm, ool_torque_at_power_nm, power_action_map
 
     cycle = Cycle.from_speed("udds-400s", udds.speed_m_per_s[:400])
     env = EnvConfig(action_map=action_map)  # type: ignore[arg-type]
@@ -204,7 +204,7 @@ def test_the_dp_policy_through_an_action_map_reaches_the_dp_optimum_and_both_env
     requested = action_to_engine_torque_nm(np.array(actions), env, pt)
     torques_nm = np.array(torques)
     if action_map == "power":
-        t_on = float(ool_torque_nm(env.engine_on_min_power_kw, power_action_map(env, pt)))
+        t_on = float(ool_torque_at_power_nm(env.engine_on_min_power_kw, power_action_map(env, pt)))
         exact = (torques_nm == 0.0) | (torques_nm >= t_on)
         assert exact.mean() > 0.9
         bumped = ~exact

@@ -26,8 +26,8 @@ from workbench.envs import (
 from workbench.envs._kernel import (
     action_to_engine_power_kw,
     engine_power_to_action,
-    ool_power_kw,
-    ool_torque_nm,
+    ool_power_at_torque_kw,
+    ool_torque_at_power_nm,
     power_action_map,
 )
 from workbench.envs.hev import action_max_torque_nm
@@ -168,10 +168,10 @@ def test_power_action_map_is_engine_power_on_the_ool_and_its_inverse_is_exact() 
     assert np.all(np.diff(torque) >= 0.0)
     off = actions < pmap.threshold_action
     assert np.all(torque[off] == 0.0) and np.all(torque[~off] > 0.0)
-    on_power = ool_power_kw(torque[~off], pmap)
+    on_power = ool_power_at_torque_kw(torque[~off], pmap)
     np.testing.assert_allclose(on_power, (actions[~off] + 1.0) / 2.0 * pmap.top_power_kw, atol=1e-12)
     assert float(torque[-1]) == pytest.approx(115.0, abs=1e-12)
-    t_on = float(ool_torque_nm(6.0, pmap))
+    t_on = float(ool_torque_at_power_nm(6.0, pmap))
     assert t_on == pytest.approx(57.3, abs=0.05)  # 6 kW at 1000 rpm, the OOL's lowest speed
     # torque -> action -> torque: exact for running torques, 0 is off, (0, T_on) is the smallest running
     running = np.linspace(t_on, 115.0, 2001)
@@ -183,7 +183,7 @@ def test_power_action_map_is_engine_power_on_the_ool_and_its_inverse_is_exact() 
     assert float(action_to_engine_torque_nm(pmap.threshold_action, cfg, pt)) == pytest.approx(t_on, abs=1e-12)
     assert float(action_to_engine_torque_nm(np.nextafter(pmap.threshold_action, -1.0), cfg, pt)) == 0.0
     # the conditioning argument of the docstring: 10-50 kW spans 0.43 of the action on "linear", 1.58 here
-    t_10_50 = ool_torque_nm(np.array([10.0, 50.0]), pmap)
+    t_10_50 = ool_torque_at_power_nm(np.array([10.0, 50.0]), pmap)
     linear = engine_torque_to_action(t_10_50, EnvConfig())
     power = engine_torque_to_action(t_10_50, cfg, pt)
     np.testing.assert_allclose(linear, [0.574, 1.000], atol=5e-4)

@@ -105,15 +105,16 @@ def engine_power_to_action(power_kw: npt.ArrayLike, pmap: PowerActionMap) -> Flo
     return np.asarray(p / (0.5 * pmap.top_power_kw) - 1.0)
 
 
-def ool_torque_nm(power_kw: npt.ArrayLike, pmap: PowerActionMap) -> FloatArray:
+def ool_torque_at_power_nm(power_kw: npt.ArrayLike, pmap: PowerActionMap) -> FloatArray:
     """The engine torque on the OOL at ``power_kw`` (linear in the OOL's power table)."""
     return np.asarray(
         np.interp(np.asarray(power_kw, dtype=np.float64), pmap.ool_power_kw, pmap.ool_torque_nm)
     )
 
 
-def ool_power_kw(torque_nm: npt.ArrayLike, pmap: PowerActionMap) -> FloatArray:
-    """The engine power on the OOL at ``torque_nm``: the inverse of :func:`ool_torque_nm` on its nodes."""
+def ool_power_at_torque_kw(torque_nm: npt.ArrayLike, pmap: PowerActionMap) -> FloatArray:
+    """The engine power on the OOL at ``torque_nm``: the inverse of :func:`ool_torque_at_power_nm`
+    (the same piecewise-linear table read the other way)."""
     return np.asarray(
         np.interp(np.asarray(torque_nm, dtype=np.float64), pmap.ool_torque_nm, pmap.ool_power_kw)
     )
@@ -134,7 +135,7 @@ def action_to_engine_torque_nm(
         return np.asarray((a + 1.0) * (0.5 * action_max_torque_nm(config)))
     if config.action_map == "power":
         pmap = power_action_map(config, powertrain)
-        torque = ool_torque_nm(action_to_engine_power_kw(a, pmap), pmap)
+        torque = ool_torque_at_power_nm(action_to_engine_power_kw(a, pmap), pmap)
         return np.asarray(np.where(a < pmap.threshold_action, 0.0, torque))
     top = action_max_torque_nm(config)
     low = config.engine_on_min_torque_nm
@@ -158,7 +159,9 @@ def engine_torque_to_action(
         return np.asarray(t / (0.5 * top) - 1.0)
     if config.action_map == "power":
         pmap = power_action_map(config, powertrain)
-        running = np.maximum(engine_power_to_action(ool_power_kw(t, pmap), pmap), pmap.threshold_action)
+        running = np.maximum(
+            engine_power_to_action(ool_power_at_torque_kw(t, pmap), pmap), pmap.threshold_action
+        )
         return np.asarray(np.where(t <= 0.0, -1.0, running))
     low = config.engine_on_min_torque_nm
     running = np.maximum((t - low) / (top - low), np.nextafter(0.0, 1.0))
