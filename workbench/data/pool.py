@@ -129,7 +129,8 @@ def manifest_path(path: Path | str | None = None) -> Path:
     return project_root() / p
 
 
-def _eligible(catalog: pl.DataFrame) -> pl.DataFrame:
+def eligible(catalog: pl.DataFrame) -> pl.DataFrame:
+    """The eligible cycles of a catalog (criterion 1 of the module docstring), sorted by id."""
     return catalog.filter(
         pl.col("duration_s").is_between(MIN_DURATION_S, MAX_DURATION_S),
         pl.col("largest_gap_filled_s") <= MAX_GAP_FILLED_S,
@@ -152,7 +153,7 @@ def select_pool(
     """Choose the pool and targets from a catalog by the module's criteria; also return why per target."""
     if size < 3:
         raise DataError(f"pool size {size} is too small: it needs the two targets and at least one source")
-    elig = _eligible(catalog)
+    elig = eligible(catalog)
     if elig.height < size:
         raise DataError(
             f"only {elig.height} eligible cycles in dataset {dataset!r}, fewer than the pool size {size}"
