@@ -12,7 +12,7 @@ STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),)
 
 .DEFAULT_GOAL := help
 .PHONY: help setup lock test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-yardstick \
-	bench-train bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer tune studies \
+	bench-train bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer tune studies leaderboard \
 	figures dashboard ui optuna-dashboard baselines
 
 help: ## List the targets
@@ -110,6 +110,9 @@ tune: data ## Hyperparameter tuning of PPO with Optuna (PROFILE=quick|paper)
 	$(WB) study run tune_ppo --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
 
 studies: study-source-count study-target-inclusion study-transfer ## All three paper studies
+
+leaderboard: data ## Rank DP, ECMS, A-ECMS, the rule and the learned strategies on targets, held-out and certification cycles (PROFILE=quick|paper)
+	$(WB) leaderboard --profile $(PROFILE) --workers $(WORKERS)
 
 figures: setup ## Regenerate the paper's figures of finished studies into dashboards/ (STUDY=name)
 	$(WB) figures build $(if $(STUDY),--study $(STUDY),)

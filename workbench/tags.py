@@ -14,7 +14,7 @@ from __future__ import annotations
 # --- MLflow run tags --------------------------------------------------------------------------------
 
 # Agent runs (workbench.agents) and baseline runs (workbench.baselines.suite).
-ROLE = "workbench.role"  # expert | student | scratch | baseline | study | trial
+ROLE = "workbench.role"  # expert | student | scratch | baseline | study | trial | leaderboard
 SEED = "workbench.seed"  # the run's random seed (agents; trial runs of grid cells: the cell's seed)
 SPLIT_ID = "workbench.split_id"  # the data layer's id of the source/target split an expert trained on
 CYCLE = "workbench.cycle"  # the target cycle id of a student/scratch run or of a baseline run
@@ -44,6 +44,8 @@ TUNING = "workbench.tuning"  # "true" on the expert runs of a PPO tuning trial
 TARGET = "workbench.target"  # on a study's baseline run: the study's name of its target (TDC1, ...)
 CAUSAL = "workbench.causal"  # on a study's baseline run: "true" if it decides from the past only
 BASELINE_RUNS = "workbench.baseline_runs"  # on a parent run: JSON {target: {baseline: run id}}
+# on a leaderboard run (workbench.studies.leaderboard): JSON {strategy key: its study's parent run id}
+LEADERBOARD_STUDIES = "workbench.leaderboard_studies"
 
 # --- Optuna attributes -------------------------------------------------------------------------------
 

@@ -1,9 +1,10 @@
 """The ``workbench`` command line: one Typer app, one module per command group.
 
 Each group lives in its own module (``data``, ``env``, ``baseline``, ``agent`` for train/transfer/
-evaluate, ``study``, ``figures``, ``ui``) and registers itself with ``register(app)``. The root group
-imports a module only when one of its commands runs or a help page lists it, so ``workbench data list``
-does not pay for MLflow (``figures``) or the compiled powertrain; ``workbench --help`` loads them all.
+evaluate, ``study``, ``leaderboard``, ``figures``, ``ui``) and registers itself with ``register(app)``.
+The root group imports a module only when one of its commands runs or a help page lists it, so
+``workbench data list`` does not pay for MLflow (``figures``) or the compiled powertrain;
+``workbench --help`` loads them all.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ COMMAND_MODULES = {
     "env": "env",
     "baseline": "baseline",
     "study": "study",
+    "leaderboard": "leaderboard",
     "figures": "figures",
 }
 

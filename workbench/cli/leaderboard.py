@@ -1,0 +1,175 @@
+"""``workbench leaderboard``: train what is missing through the study runner and rank every strategy."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import types
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from workbench.cli._common import (
+    JsonOption,
+    ProgressOption,
+    SetOption,
+    console,
+    emit_json,
+    emit_table,
+    err_console,
+    fail,
+)
+from workbench.config import ConfigError
+from workbench.data.errors import DataError
+from workbench.paths import dashboards_dir
+
+if TYPE_CHECKING:
+    from workbench.studies.leaderboard import Row, Standings
+
+
+def _sigterm(signum: int, frame: types.FrameType | None) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _ci(row: Row, metric: str) -> str:
+    ci = row.stats[metric]
+    if not math.isfinite(ci.mean):
+        return "-"
+    if row.n < 2 or not math.isfinite(ci.low):
+        return f"{ci.mean:.3g}"
+    return f"{ci.mean:.3g} [{ci.low:.3g}, {ci.high:.3g}]"
+
+
+def _print(standings: Standings) -> None:
+    from workbench.figures.leaderboard_page import SET_TITLES
+    from workbench.studies.leaderboard import CYCLE_SETS
+
+    for cycle_set in CYCLE_SETS:
+        rows = [r for r in standings.rows if r.cycle_set == cycle_set]
+        if not rows:
+            continue
+        table, rank, last = [], 0, ""
+        for r in rows:
+            rank = 1 if r.cycle != last else rank + 1
+            last = r.cycle
+            table.append(
+                {
+                    "cycle": r.cycle,
+                    "rank": rank,
+                    "strategy": r.strategy,
+                    "causal": "yes" if r.causal else "no",
+                    "n": r.n,
+                    "gap to DP % (own final SOC)": _ci(r, "gap_to_dp_pct"),
+                    "reward gap to DP %": _ci(r, "reward_gap_to_dp_pct"),
+                    "final SOC": _ci(r, "final_soc"),
+                }
+            )
+        emit_table(table, title=f"{SET_TITLES[cycle_set]}: mean [95 % CI] over seeds, ranked per cycle")
+    for v in standings.verdicts:
+        console.print(f"- {v.text}", highlight=False)
+    for note in standings.notes:
+        console.print(f"note: {note}", highlight=False)
+
+
+def leaderboard_cmd(
+    profile: Annotated[
+        str, typer.Option("--profile", "-p", help="Budget profile: quick or paper.")
+    ] = "paper",
+    workers: Annotated[int, typer.Option("--workers", "-w", help="Worker processes (one per core).")] = 1,
+    storage: Annotated[
+        str | None,
+        typer.Option(
+            "--storage",
+            help="Optuna storage shared with the studies (default studies/storage/studies.journal), so "
+            "experts and students are reused.",
+        ),
+    ] = None,
+    set_: SetOption = None,
+    definition: Annotated[
+        Path | None, typer.Option("--file", help="Leaderboard definition (default studies/leaderboard.toml).")
+    ] = None,
+    page: Annotated[
+        Path | None,
+        typer.Option(
+            "--page",
+            help="Folder of the dashboard page (default dashboards/leaderboard, "
+            "dashboards/leaderboard-quick for the quick profile).",
+        ),
+    ] = None,
+    no_page: Annotated[bool, typer.Option("--no-page", help="Do not write the page.")] = False,
+    png: Annotated[bool, typer.Option("--png/--no-png", help="PNG of each figure (needs Chromium).")] = True,
+    results_dir: Annotated[
+        Path | None,
+        typer.Option("--results-dir", help="Studies' results under DIR/<study> (default studies/results/)."),
+    ] = None,
+    select_held_out: Annotated[
+        bool,
+        typer.Option(
+            "--select-held-out",
+            help="Write data/leaderboard_held_out.json by its rule (workbench.data.held_out) and exit.",
+        ),
+    ] = False,
+    progress: ProgressOption = True,
+    as_json: JsonOption = False,
+) -> None:
+    """Rank DP, ECMS, A-ECMS, the rule and the learned strategies on the targets, held-out and
+    certification cycles (training what is missing through the study runner; the same command resumes)."""
+    from workbench.studies.leaderboard import load_leaderboard, run_leaderboard
+
+    if select_held_out:
+        from workbench.data.held_out import default_held_out_path, held_out_manifest, held_out_text
+
+        path = default_held_out_path()
+        path.write_text(held_out_text(held_out_manifest()))
+        console.print(f"wrote {path}")
+        return
+    try:
+        board = load_leaderboard(definition)
+        board.profile(profile)
+    except (ConfigError, DataError) as exc:
+        fail(str(exc), code=2)
+        return
+    signal.signal(signal.SIGTERM, _sigterm)
+    cores = os.cpu_count() or 1
+    if workers > cores:
+        err_console.print(f"warning: {workers} workers on {cores} cores; one worker per core is fastest")
+    try:
+        standings = run_leaderboard(
+            board,
+            profile,
+            storage_url=storage,
+            overrides=tuple(set_ or ()),
+            workers=max(1, workers),
+            progress=progress and not as_json,
+            results_root=results_dir,
+        )
+    except (ConfigError, DataError) as exc:
+        fail(str(exc), code=2)
+        return
+    except KeyboardInterrupt:
+        err_console.print("interrupted: run the same command again to resume")
+        raise typer.Exit(130) from None
+    if not no_page:
+        from workbench.figures.leaderboard_page import write_leaderboard_page
+
+        folder = page or dashboards_dir() / (
+            "leaderboard" if profile == "paper" else f"leaderboard-{profile}"
+        )
+        index = write_leaderboard_page(standings, folder, png=png and not as_json)
+        if not as_json:
+            console.print(f"page: {index}")
+    if as_json:
+        emit_json(standings.to_json())
+    else:
+        _print(standings)
+        console.print(f"{standings.wall_s:.1f} s; MLflow leaderboard run {standings.run_id}")
+    if not standings.complete:
+        if not as_json:
+            console.print("incomplete: run the same command again to resume the missing cells")
+        raise typer.Exit(1)
+
+
+def register(root: typer.Typer) -> None:
+    root.command("leaderboard")(leaderboard_cmd)

@@ -1,0 +1,143 @@
+"""The leaderboard's page: per cycle set, bars of ``gap_to_dp_pct`` with 95 % CIs per strategy and cycle,
+the ranked table and the verdicts (``workbench leaderboard`` writes it, default
+``dashboards/leaderboard/``, ``dashboards/leaderboard-quick/`` for the quick profile).
+
+The page is drawn from :class:`~workbench.studies.leaderboard.Standings` (what the command ranked), so it
+shows exactly the printed numbers; every number's run is in MLflow under the leaderboard run, linked
+at the top. Plotly.js is bundled once per folder (:func:`workbench.figures.pages.write_figure_page`).
+"""
+
+from __future__ import annotations
+
+import html
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import plotly.graph_objects as go
+
+from workbench.figures.pages import FigurePage, write_figure_page, write_index
+from workbench.figures.study_page import DEFAULT_MLFLOW_UI_URL, _mean_ci, _table
+from workbench.studies.leaderboard import CYCLE_SETS, ROW_METRICS, Row, Standings
+
+SET_TITLES = {
+    "target": "the two targets (TDC1, TDC2)",
+    "held_out": "held-out CMAP cycles (no expert trained on them)",
+    "certification": "certification cycles",
+}
+METRIC_TITLES = {
+    "gap_to_dp_pct": "fuel gap to DP at own final SOC (%)",
+    "reward_gap_to_dp_pct": "reward gap to the eq. (7) DP (%)",
+    "final_soc": "final SOC (-)",
+}
+
+
+def _errors(rows: Sequence[Row], metric: str) -> tuple[list[float], list[float]]:
+    plus, minus = [], []
+    for r in rows:
+        ci = r.stats[metric]
+        ok = math.isfinite(ci.low) and math.isfinite(ci.high)
+        plus.append(ci.high - ci.mean if ok else 0.0)
+        minus.append(ci.mean - ci.low if ok else 0.0)
+    return plus, minus
+
+
+def set_figure(rows: Sequence[Row], cycle_set: str, metric: str = "gap_to_dp_pct") -> go.Figure:
+    """Grouped bars: one group per cycle of ``cycle_set``, one bar per strategy, 95 % CI error bars."""
+    in_set = [r for r in rows if r.cycle_set == cycle_set]
+    cycles = list(dict.fromkeys(r.cycle for r in in_set))
+    fig = go.Figure()
+    for strategy in dict.fromkeys(r.strategy for r in in_set):
+        mine = {r.cycle: r for r in in_set if r.strategy == strategy}
+        shown = [mine[c] for c in cycles if c in mine and math.isfinite(mine[c].stats[metric].mean)]
+        plus, minus = _errors(shown, metric)
+        causal = shown[0].causal if shown else True
+        fig.add_trace(
+            go.Bar(
+                name=strategy + ("" if causal else " (not causal)"),
+                x=[r.cycle for r in shown],
+                y=[r.stats[metric].mean for r in shown],
+                error_y={"type": "data", "array": plus, "arrayminus": minus, "visible": True},
+                hovertext=[f"n = {r.n}" for r in shown],
+            )
+        )
+    fig.update_layout(
+        title=f"{METRIC_TITLES.get(metric, metric)}: {SET_TITLES.get(cycle_set, cycle_set)}",
+        barmode="group",
+        xaxis_title="cycle",
+        yaxis_title=METRIC_TITLES.get(metric, metric),
+        template="plotly_white",
+        legend_title="strategy",
+    )
+    return fig
+
+
+def table_html(rows: Sequence[Row]) -> str:
+    """The ranked rows per cycle set: cycle, rank, strategy, causal, n, mean [95 % CI] per metric."""
+    out = []
+    for cycle_set in CYCLE_SETS:
+        in_set = [r for r in rows if r.cycle_set == cycle_set]
+        if not in_set:
+            continue
+        body, rank, last = [], 0, ""
+        for r in in_set:
+            rank = 1 if r.cycle != last else rank + 1
+            last = r.cycle
+            stats = [_mean_ci(r.stats[m].mean, r.stats[m].low, r.stats[m].high) for m in ROW_METRICS]
+            causal = "yes" if r.causal else "no"
+            cells = [html.escape(r.cycle), str(rank), html.escape(r.strategy), causal, str(r.n)]
+            body.append([*cells, *(html.escape(s) for s in stats)])
+        header = ["cycle", "rank", "strategy", "causal", "n", *(METRIC_TITLES[m] for m in ROW_METRICS)]
+        out.append(f"<h2>{html.escape(SET_TITLES[cycle_set])}</h2>" + _table(header, body))
+    return "".join(out)
+
+
+def verdicts_html(standings: Standings) -> str:
+    rows, css = [], []
+    for v in standings.verdicts:
+        word, cls = ("yes", "yes") if v.supported else ("no", "no")
+        if v.supported is None:
+            word, cls = "undecidable", "undecided"
+        p = "-" if v.p_value is None else f"{v.p_value:.3g}"
+        best = html.escape(v.strategy or "-")
+        rows.append([html.escape(v.claim), html.escape(v.cycle), best, p, word, html.escape(v.text)])
+        css.append(["", "", "", "num", cls, ""])
+    header = ["claim", "cycle", "best learned", "p-value", "supported", "verdict"]
+    return "<h2>Verdicts at 95 %</h2>" + _table(header, rows, css)
+
+
+def write_leaderboard_page(
+    standings: Standings,
+    folder: Path,
+    png: bool = True,
+    experiment_id: str | None = None,
+    mlflow_ui_url: str = DEFAULT_MLFLOW_UI_URL,
+) -> Path:
+    """Write the figures (one per cycle set and metric) and ``index.html``; returns the index path."""
+    pages: list[FigurePage] = []
+    sets = [s for s in CYCLE_SETS if any(r.cycle_set == s for r in standings.rows)]
+    for cycle_set in sets:
+        for metric in ("gap_to_dp_pct", "final_soc"):
+            fig = set_figure(standings.rows, cycle_set, metric)
+            caption = (
+                f"Mean and 95 % CI over seeds per strategy and cycle; the baselines are one run each. "
+                f"{METRIC_TITLES[metric]}."
+            )
+            title = f"{SET_TITLES[cycle_set]}: {METRIC_TITLES[metric]}"
+            pages.append(write_figure_page(fig, folder, f"{cycle_set}-{metric}", title, caption, png=png))
+    link = ""
+    if standings.run_id:
+        if experiment_id:
+            url = f"{mlflow_ui_url.rstrip('/')}/#/experiments/{experiment_id}/runs/{standings.run_id}"
+            link = f'<a href="{html.escape(url)}">{html.escape(standings.run_id[:12])}</a>'
+        else:
+            link = html.escape(standings.run_id[:12])
+        link = f"<p>Leaderboard run in MLflow: {link} (the strategies' studies nest under it).</p>"
+    notes = "".join(f"<p class='note'>Note: {html.escape(n)}</p>" for n in standings.notes)
+    intro = (
+        f"Profile {standings.profile}. gap_to_dp_pct: fuel above the least fuel the model reaches on the "
+        "cycle ending at the rollout's own final SOC; reward_gap_to_dp_pct: eq. (7) against the eq. (7) "
+        "DP. DP and ECMS know the whole cycle (not causal)."
+    )
+    blocks = [link, notes, verdicts_html(standings), table_html(standings.rows)]
+    return write_index(folder, standings.title, pages, intro=intro, blocks=blocks)
