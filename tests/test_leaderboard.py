@@ -1,0 +1,379 @@
+"""The leaderboard: its held-out rule, its verdicts on known numbers, and the quick profile end to end.
+
+The end-to-end test runs the committed ``studies/leaderboard.toml`` with its quick profile shrunk further
+(tiny networks, 256 expert steps, one student episode, TDC2, one held-out and one certification cycle),
+through the real study runner, PPO agents, baselines, Optuna journal and SQLite MLflow store.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import mlflow
+import polars as pl
+import pytest
+from optuna.trial import TrialState
+from typer.testing import CliRunner
+
+from workbench.cli import app
+from workbench.config import ConfigError
+from workbench.data import CERT_IDS, DataError, load_pool, make_split
+from workbench.stats import MeanCI
+from workbench.studies import runner
+from workbench.studies.leaderboard import (
+    BoardProfile,
+    BoardProfiles,
+    Row,
+    Strategy,
+    board_cycles,
+    check_sources,
+    leaderboard_path,
+    learned_row,
+    load_leaderboard,
+    parse_leaderboard,
+    strategy_spec,
+    verdicts,
+)
+
+
+def _data_ready() -> bool:
+    try:
+        from workbench.data import dataset_hash
+
+        load_pool()
+        dataset_hash("cmap")
+        dataset_hash("cert")
+    except Exception:
+        return False
+    return True
+
+
+needs_data = pytest.mark.skipif(not _data_ready(), reason="the cycles are not ingested: run `make data`")
+
+
+# --- the held-out rule ---------------------------------------------------------------------------------
+
+
+@needs_data
+def test_held_out_rule_is_deterministic_and_the_committed_list() -> None:
+    from workbench.data.held_out import check_held_out, load_held_out, select_held_out
+    from workbench.data.store import load_catalog
+
+    catalog, pool = load_catalog("cmap"), load_pool()
+    ids = select_held_out(catalog, pool)
+    assert select_held_out(catalog.sample(fraction=1.0, shuffle=True, seed=3), pool) == ids  # row order
+    assert len(ids) == 10 == len(set(ids))
+    assert tuple(ids) == load_held_out()
+    assert check_held_out() == []
+    speeds = dict(zip(catalog["cycle_id"].to_list(), catalog["mean_speed_m_per_s"].to_list(), strict=True))
+    assert [speeds[c] for c in ids] == sorted(speeds[c] for c in ids)  # one per stratum, slowest first
+
+
+@needs_data
+def test_no_evaluated_cycle_is_a_source_of_any_leaderboard_expert() -> None:
+    from workbench.data.held_out import load_held_out
+
+    board = load_leaderboard()
+    held = set(load_held_out())
+    pool = load_pool()
+    evaluated = held | set(pool.targets) | {"udds", "hwfet", "us06", "wltc3b"}
+    assert evaluated - held - set(pool.targets) <= CERT_IDS
+    for profile in ("quick", "paper"):
+        specs = [strategy_spec(board, s, profile) for s in board.strategies]
+        check_sources(board, specs, profile)  # raises when a source is evaluated
+        for spec in specs:
+            assert spec.definition.design.include_targets == (False,)
+            for seed in range(spec.budget.seeds):
+                split = make_split(pool, board.n_source, False, pool.targets, seed)
+                assert len(split.source_ids) == 20 and not evaluated & set(split.source_ids)
+    assert {c for c, s in board_cycles(board, "paper") if s == "held_out"} == held
+    assert [c for c, s in board_cycles(board, "paper") if s == "certification"] == [
+        "udds",
+        "hwfet",
+        "us06",
+        "wltc3b",
+    ]
+
+
+@needs_data
+def test_a_held_out_file_with_a_pool_cycle_is_refused(tmp_path: Path) -> None:
+    from workbench.data.held_out import load_held_out
+
+    path = tmp_path / "held.json"
+    path.write_text(json.dumps({"cycle_ids": ["4107032_1_008", load_pool().cycle_ids[3]]}))
+    with pytest.raises(DataError, match=r"held\.json.*pool cycles"):
+        load_held_out(path)
+
+
+def test_the_definition_rejects_bad_entries() -> None:
+    data = tomllib.loads(leaderboard_path().read_text())
+    assert [s.key for s in parse_leaderboard(data).strategies] == ["ppo_paper", "ppo_tuned"]
+    bad_key = {**data, "strategies": [*data["strategies"], {**data["strategies"][0], "colour": "red"}]}
+    with pytest.raises(ConfigError, match=r"strategies\[2\]: unknown key 'colour'"):
+        parse_leaderboard(bad_key)
+    dupe = {**data, "strategies": [*data["strategies"], data["strategies"][0]]}
+    with pytest.raises(ConfigError, match="duplicate keys"):
+        parse_leaderboard(dupe)
+    cert = {
+        **data,
+        "profiles": {**data["profiles"], "quick": {**data["profiles"]["quick"], "certification": ["ftp"]}},
+    }
+    with pytest.raises(ConfigError, match=r"profiles\.quick\.certification \['ftp'\]"):
+        parse_leaderboard(cert)
+    missing = {**data, "strategies": [{**data["strategies"][0], "config": "configs/nope.toml"}]}
+    with pytest.raises(ConfigError, match=r"strategies\[0\]\.config 'configs/nope\.toml' is not a file"):
+        parse_leaderboard(missing)
+
+
+# --- verdicts on known numbers ------------------------------------------------------------------------
+
+GOOD = Strategy("good", "good PPO", "configs/paper.toml")
+BAD = Strategy("bad", "bad PPO", "configs/paper.toml")
+ORACLE = Strategy("oracle", "non-causal learner", "configs/paper.toml", causal=False)
+
+
+def _baseline(key: str, cycle: str, cycle_set: str, gap: float) -> Row:
+    from workbench.studies.leaderboard import baseline_row
+
+    return baseline_row(key, cycle, cycle_set, {"gap_to_dp_pct": gap})
+
+
+def _learned(s: Strategy, cycle: str, cycle_set: str, gaps: list[float]) -> Row:
+    return learned_row(s, cycle, cycle_set, {"gap_to_dp_pct": gaps})
+
+
+def test_verdicts_on_known_numbers() -> None:
+    rows = [
+        # TDC1: the good strategy is clearly below A-ECMS (1.35) and the rule (4.2)
+        _learned(GOOD, "TDC1", "target", [0.50, 0.60, 0.55, 0.52, 0.58]),
+        _learned(BAD, "TDC1", "target", [3.0, 3.4, 3.2, 3.1, 3.3]),
+        _learned(ORACLE, "TDC1", "target", [0.01, 0.02, 0.01, 0.02, 0.01]),  # not causal: never "best"
+        _baseline("aecms", "TDC1", "target", 1.35),
+        _baseline("rule", "TDC1", "target", 4.2),
+        # TDC2: every learned strategy is clearly above both
+        _learned(GOOD, "TDC2", "target", [2.3, 2.5, 2.4, 2.2, 2.6]),
+        _learned(BAD, "TDC2", "target", [3.0, 3.1, 2.9, 3.2, 3.0]),
+        _baseline("aecms", "TDC2", "target", 0.36),
+        _baseline("rule", "TDC2", "target", 2.05),
+        # TDC3: one seed only
+        _learned(GOOD, "TDC3", "target", [0.1]),
+        _baseline("aecms", "TDC3", "target", 1.0),
+        _baseline("rule", "TDC3", "target", 3.0),
+    ]
+    # held-out: good is 1.0-1.4 points below the rule and 0.4-0.8 above A-ECMS on each of 4 cycles
+    for i, (aecms, rule) in enumerate([(1.0, 3.0), (2.0, 3.5), (0.5, 2.4), (1.5, 3.2)]):
+        c = f"h{i}"
+        rows += [
+            _learned(GOOD, c, "held_out", [aecms + 0.5 + 0.1 * i, aecms + 0.6 + 0.1 * i]),
+            _learned(BAD, c, "held_out", [rule + 2.0, rule + 2.2]),
+            _baseline("aecms", c, "held_out", aecms),
+            _baseline("rule", c, "held_out", rule),
+        ]
+    got = {(v.claim, v.cycle): v for v in verdicts(rows)}
+    assert list(got) == [
+        ("best learned < A-ECMS", "TDC1"),
+        ("best learned < rule", "TDC1"),
+        ("best learned < A-ECMS", "TDC2"),
+        ("best learned < rule", "TDC2"),
+        ("best learned < A-ECMS", "TDC3"),
+        ("best learned < rule", "TDC3"),
+        ("best learned < A-ECMS", "held_out"),
+        ("best learned < rule", "held_out"),
+    ]
+    for cycle in ("TDC1", "TDC2", "held_out"):
+        assert got["best learned < A-ECMS", cycle].strategy == "good PPO"
+    assert got["best learned < A-ECMS", "TDC1"].supported is True
+    assert got["best learned < rule", "TDC1"].supported is True
+    p_tdc1 = got["best learned < A-ECMS", "TDC1"].p_value
+    assert p_tdc1 is not None and p_tdc1 < 1e-4
+    assert got["best learned < A-ECMS", "TDC2"].supported is False
+    assert got["best learned < rule", "TDC2"].supported is False
+    p_tdc2 = got["best learned < rule", "TDC2"].p_value
+    assert p_tdc2 is not None and p_tdc2 > 0.95
+    assert got["best learned < A-ECMS", "TDC3"].to_json() == {
+        "claim": "best learned < A-ECMS",
+        "cycle": "TDC3",
+        "supported": None,
+        "p_value": None,
+    }
+    assert got["best learned < rule", "held_out"].supported is True
+    assert got["best learned < rule", "held_out"].n == 4  # paired over the four cycles
+    assert got["best learned < A-ECMS", "held_out"].supported is False
+    assert got["best learned < rule", "held_out"].learned == pytest.approx(
+        sum(a + 0.55 + 0.1 * i for i, a in enumerate([1.0, 2.0, 0.5, 1.5])) / 4
+    )
+
+
+def test_rows_carry_n_and_the_ci_of_their_seeds() -> None:
+    row = _learned(GOOD, "TDC1", "target", [1.0, 2.0, 3.0])
+    j = row.to_json()
+    assert j["n"] == 3 and j["gap_to_dp_pct"]["mean"] == pytest.approx(2.0)
+    assert j["gap_to_dp_pct"]["low"] < 2.0 < j["gap_to_dp_pct"]["high"]
+    assert j["final_soc"] == {"mean": None, "low": None, "high": None}
+    base = _baseline("rule", "TDC1", "target", 4.2).to_json()
+    assert base["n"] == 1 and base["causal"] is True and base["strategy"] == "rule"
+    assert base["gap_to_dp_pct"] == {"mean": 4.2, "low": 4.2, "high": 4.2}
+    assert _baseline("ecms", "TDC1", "target", 0.7).to_json()["causal"] is False
+    assert isinstance(row.stats["gap_to_dp_pct"], MeanCI)
+
+
+# --- the quick profile end to end ---------------------------------------------------------------------
+
+TINY = ("ppo.net_arch=8,8", "ppo.n_steps=64", "ppo.batch_size=64", "ppo.n_epochs=2", "ppo.n_envs=2")
+
+
+def _tiny_board_file(tmp_path: Path) -> Path:
+    """The committed leaderboard with its quick profile shrunk further, as a file for the CLI."""
+    data = tomllib.loads(leaderboard_path().read_text())
+    data["targets"] = ["TDC2"]
+    data["held_out_file"] = str(leaderboard_path().parent.parent / "data" / "leaderboard_held_out.json")
+    for s in data["strategies"]:
+        s["config"] = str(leaderboard_path().parent / s["config"])
+    data["profiles"]["quick"] = {
+        "seeds": 1,
+        "expert_steps": 256,
+        "student_episodes": 1,
+        "held_out": 1,
+        "certification": ["hwfet"],
+    }
+    lines = [f"title = {json.dumps(data['title'])}", f"n_source = {data['n_source']}"]
+    lines += [
+        f"targets = {json.dumps(data['targets'])}",
+        f"held_out_file = {json.dumps(data['held_out_file'])}",
+    ]
+    for s in data["strategies"]:
+        lines += ["[[strategies]]", *(f"{k} = {json.dumps(v)}" for k, v in s.items())]
+    for name, prof in data["profiles"].items():
+        lines += [f"[profiles.{name}]", *(f"{k} = {json.dumps(v)}" for k, v in prof.items())]
+    path = tmp_path / "leaderboard.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+@needs_data
+@pytest.mark.skipif(importlib.util.find_spec("workbench.agents") is None, reason="no agents")
+def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
+    board_file = _tiny_board_file(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    opts = [
+        "leaderboard",
+        "--profile",
+        "quick",
+        "--file",
+        str(board_file),
+        "--storage",
+        str(tmp_path / "journal.log"),
+        "--results-dir",
+        str(tmp_path / "results"),
+        "--page",
+        str(tmp_path / "page"),
+        "--no-png",
+        *(x for s in (*TINY, f"tracking.mlflow_uri={uri}", "tracking.experiment=lb") for x in ("--set", s)),
+    ]
+    cli = CliRunner()
+    first = cli.invoke(app, [*opts, "--json"])
+    assert first.exit_code == 0, first.output
+    payload = json.loads(first.stdout)
+    assert list(payload) == ["rows", "verdicts"]
+    strategies = ["PPO (paper settings)", "PPO (tuned)", "DP", "ECMS", "A-ECMS", "rule"]
+    cycles = {"TDC2": "target", "4107032_1_008": "held_out", "hwfet": "certification"}
+    assert len(payload["rows"]) == len(strategies) * len(cycles)
+    seen = set()
+    for row in payload["rows"]:
+        assert list(row) == [
+            "strategy",
+            "causal",
+            "cycle",
+            "cycle_set",
+            "n",
+            "gap_to_dp_pct",
+            "reward_gap_to_dp_pct",
+            "final_soc",
+        ]
+        assert row["cycle_set"] == cycles[row["cycle"]]
+        assert row["causal"] is (row["strategy"] not in ("DP", "ECMS"))
+        assert row["n"] == 1
+        for metric in ("gap_to_dp_pct", "reward_gap_to_dp_pct", "final_soc"):
+            stats = row[metric]
+            assert list(stats) == ["mean", "low", "high"]
+            assert math.isfinite(stats["mean"]), (row["strategy"], row["cycle"], metric)
+            if row["strategy"] in ("DP", "ECMS", "A-ECMS", "rule"):
+                assert stats["low"] == stats["high"] == stats["mean"]
+            else:
+                assert stats["low"] is None and stats["high"] is None  # one seed: no interval
+        assert 0.2 <= row["final_soc"]["mean"] <= 1.0
+        seen.add((row["strategy"], row["cycle"]))
+    assert seen == {(s, c) for s in strategies for c in cycles}
+    dp = [r for r in payload["rows"] if r["strategy"] == "DP"]
+    assert all(r["reward_gap_to_dp_pct"]["mean"] == pytest.approx(0.0, abs=1e-9) for r in dp)
+    for cycle in cycles:  # ranked within each cycle by gap_to_dp_pct
+        gaps = [r["gap_to_dp_pct"]["mean"] for r in payload["rows"] if r["cycle"] == cycle]
+        assert gaps == sorted(gaps)
+    assert [(v["claim"], v["cycle"]) for v in payload["verdicts"]] == [
+        ("best learned < A-ECMS", "TDC2"),
+        ("best learned < rule", "TDC2"),
+        ("best learned < A-ECMS", "held_out"),
+        ("best learned < rule", "held_out"),
+    ]
+    for v in payload["verdicts"]:
+        assert list(v) == ["claim", "cycle", "supported", "p_value"]
+        assert v["supported"] is None and v["p_value"] is None  # one seed, one held-out cycle
+
+    client = mlflow.MlflowClient(uri)
+    (exp,) = [e for e in client.search_experiments() if e.name == "lb"]
+    runs = client.search_runs([exp.experiment_id], max_results=5000)
+    assert runs and all(r.info.status == "FINISHED" for r in runs), [
+        (r.info.run_name, r.info.status) for r in runs if r.info.status != "FINISHED"
+    ]
+    roles = pl.Series([r.data.tags.get("workbench.role") for r in runs]).value_counts()
+    assert dict(zip(roles[:, 0].to_list(), roles[:, 1].to_list(), strict=True)) == {
+        "leaderboard": 1,
+        "study": 2,
+        "trial": 6,
+        "expert": 2,
+        "student": 6,
+        "baseline": 24,  # 4 per cycle and study
+    }
+    (board_run,) = [r for r in runs if r.data.tags.get("workbench.role") == "leaderboard"]
+    studies = [r for r in runs if r.data.tags.get("workbench.role") == "study"]
+    assert all(r.data.tags["mlflow.parentRunId"] == board_run.info.run_id for r in studies)
+    assert "leaderboard/ppo_tuned/TDC2/gap_to_dp_pct" in board_run.data.metrics
+    assert (tmp_path / "page" / "index.html").exists()
+    assert (tmp_path / "page" / "held_out-gap_to_dp_pct.html").exists()
+    assert "best learned &lt; A-ECMS" in (tmp_path / "page" / "index.html").read_text()
+
+    # resume: the same command trains, evaluates and logs nothing new, and ranks the same numbers
+    board = load_leaderboard(board_file)
+    trials = {
+        s.key: len(runner.load_study(strategy_spec(board, s, "quick", str(tmp_path / "journal.log"))).trials)
+        for s in board.strategies
+    }
+    again = cli.invoke(app, opts)
+    assert again.exit_code == 0, again.output
+    assert "held-out CMAP cycles" in again.stdout and "best learned < rule on held_out" in again.stdout
+    after = client.search_runs([exp.experiment_id], max_results=5000)
+    assert sorted(r.info.run_id for r in after) == sorted(r.info.run_id for r in runs)
+    assert all(r.info.status == "FINISHED" for r in after)
+    for s in board.strategies:
+        study = runner.load_study(strategy_spec(board, s, "quick", str(tmp_path / "journal.log")))
+        assert len(study.trials) == trials[s.key]
+        assert all(t.state == TrialState.COMPLETE for t in study.trials)
+    third = cli.invoke(app, [*opts, "--json"])
+    assert json.loads(third.stdout) == payload
+
+
+def test_a_profile_asking_for_more_held_out_cycles_than_listed_is_an_error(tmp_path: Path) -> None:
+    board = load_leaderboard()
+    many = dataclasses.replace(
+        board,
+        profiles=BoardProfiles(quick=BoardProfile(expert_steps=10, held_out=11), paper=board.profiles.paper),
+    )
+    with pytest.raises(ConfigError, match=r"profiles\.quick\.held_out = 11 .* lists only 10"):
+        board_cycles(many, "quick")
