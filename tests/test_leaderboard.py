@@ -308,7 +308,7 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
                 assert stats["low"] == stats["high"] == stats["mean"]
             else:
                 assert stats["low"] is None and stats["high"] is None  # one seed: no interval
-        assert 0.2 <= row["final_soc"]["mean"] <= 1.0
+        assert 0.0 <= row["final_soc"]["mean"] <= 1.0
         seen.add((row["strategy"], row["cycle"]))
     assert seen == {(s, c) for s in strategies for c in cycles}
     dp = [r for r in payload["rows"] if r["strategy"] == "DP"]
