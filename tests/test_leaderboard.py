@@ -377,3 +377,31 @@ def test_a_profile_asking_for_more_held_out_cycles_than_listed_is_an_error(tmp_p
     )
     with pytest.raises(ConfigError, match=r"profiles\.quick\.held_out = 11 .* lists only 10"):
         board_cycles(many, "quick")
+
+
+def test_the_page_draws_every_cycle_set_and_make_figures_links_it(tmp_path: Path) -> None:
+    from workbench.figures.build import build_all
+    from workbench.figures.leaderboard_page import set_figure, write_leaderboard_page
+    from workbench.studies.leaderboard import Standings, ranked
+
+    rows = ranked(
+        [
+            _learned(GOOD, "TDC1", "target", [0.5, 0.7, 0.6]),
+            _baseline("aecms", "TDC1", "target", 1.35),
+            _learned(GOOD, "h0", "held_out", [2.0, 2.4]),
+            _baseline("rule", "h0", "held_out", 3.0),
+            _learned(GOOD, "hwfet", "certification", [1.0]),
+        ]
+    )
+    standings = Standings("board", "quick", tuple(rows), tuple(verdicts(rows)), run_id="abc")
+    fig = set_figure(rows, "target")
+    bars = {trace.name: trace for trace in fig.data}
+    assert set(bars) == {"good PPO", "A-ECMS"}
+    assert bars["good PPO"].y[0] == pytest.approx(0.6)
+    assert bars["good PPO"].error_y.array[0] > 0 and bars["A-ECMS"].error_y.array[0] == 0.0
+    index = write_leaderboard_page(standings, tmp_path / "dash" / "leaderboard-quick", png=False)
+    text = index.read_text()
+    assert "best learned &lt; rule" in text and "held_out-gap_to_dp_pct.html" in text
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    build_all(client, tmp_path / "dash", dataset=False)
+    assert 'href="leaderboard-quick/index.html"' in (tmp_path / "dash" / "index.html").read_text()

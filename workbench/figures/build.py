@@ -217,6 +217,12 @@ def build_all(
             continue
         figs = ", ".join(p.title.split(":")[0] for p in pages)
         sections.append((section_folder(study, profile), f"{study} ({profile} profile)", figs))
+    for folder, profile in (("leaderboard", "paper"), ("leaderboard-quick", "quick")):
+        if (out_root / folder / "index.html").exists():  # written by `workbench leaderboard`
+            caption = (
+                "strategies ranked on targets, held-out and certification cycles (`workbench leaderboard`)"
+            )
+            sections.append((folder, f"Leaderboard ({profile} profile)", caption))
     write_top_index(out_root, sections)
     (out_root / "manifest.json").write_text(json.dumps({"sections": sections, "skipped": skipped}, indent=2))
     return BuildReport(sections, skipped, png)
