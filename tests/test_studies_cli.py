@@ -79,6 +79,9 @@ def test_best_exports_a_config_the_other_studies_accept(tmp_path: Path) -> None:
 def test_run_rejects_an_unknown_study_or_profile(tmp_path: Path) -> None:
     res = runner.invoke(app, ["study", "run", "nope", *_opts(tmp_path)])
     assert res.exit_code == 2 and "unknown study 'nope'" in res.output
+    assert "leaderboard" not in res.output.split("defined studies are:")[1]
+    res = runner.invoke(app, ["study", "run", "leaderboard", *_opts(tmp_path)])
+    assert res.exit_code == 2 and "run `workbench leaderboard`" in res.output
     opts = _opts(tmp_path)
     opts[1] = "huge"
     res = runner.invoke(app, ["study", "run", "source_count", *opts])

@@ -124,6 +124,62 @@ def _own_cycles(spec: Any) -> list[str]:
     return lines
 
 
+OLD_CHARGE_VALUE_G_PER_SOC = 8.1 * 3600.0 * 150.0 / (42_600.0 * 0.30)  # 141d062's fixed price, 342.25 g
+
+
+def old_gap_pct(fuel_g: float, initial_soc: float, final_soc: float, dp: dict[str, float]) -> float:
+    """The headline gap before the yardstick (main at 141d062): fuel SOC-corrected at a fixed 342 g per
+    unit SOC (fuel-to-battery efficiency 0.30, the paper's 8.1 Ah / 150 V battery), above the eq. (7) DP's
+    fuel corrected the same way. Kept only to re-score stores against the issue's old numbers."""
+
+    def corrected(fuel: float, soc_0: float, soc_n: float) -> float:
+        return fuel + OLD_CHARGE_VALUE_G_PER_SOC * (soc_0 - soc_n)
+
+    ref = corrected(dp["fuel_g"], dp["initial_soc"], dp["final_soc"])
+    return (corrected(fuel_g, initial_soc, final_soc) / ref - 1.0) * 100.0
+
+
+def _rescore_lines(spec: Any) -> list[str]:
+    """Per study condition and target, and per baseline: the old gap beside the yardstick's (mean [CI])."""
+    import mlflow
+
+    from workbench.baselines.dp import dp_reference
+    from workbench.data import load_cycle
+    from workbench.stats import mean_ci95
+    from workbench.studies import runner
+    from workbench.studies.baselines import GRID, stored
+    from workbench.studies.results import trial_rows
+
+    cfg = spec.config()
+    study = runner.load_study(spec)
+    record = stored(study) or {"targets": {}}
+    client = mlflow.MlflowClient(cfg.tracking.mlflow_uri)
+    trials, _failed = trial_rows(study)
+    lines: list[str] = []
+
+    def ci(values: list[float]) -> str:
+        m = mean_ci95(values)
+        return f"{m.mean:6.2f} [{m.low:6.2f}, {m.high:6.2f}]" if m.n > 1 else f"{m.mean:6.2f}"
+
+    for target, entry in record["targets"].items():
+        cycle = load_cycle(entry["cycle_id"], cfg.data.dataset)
+        dp = dp_reference(cycle, cfg, "reward", GRID)
+        done = trials.filter(trials["status"] == "done") if trials.height else trials
+        if done.height and "target" in done.columns:
+            factors = [f for f in spec.definition.factors() if f != "target" and f in done.columns]
+            for key, group in done.filter(done["target"] == target).group_by(factors, maintain_order=True):
+                levels = " ".join(f"{f}={v}" for f, v in zip(factors, key, strict=True))
+                rows = group.to_dicts()
+                old = [old_gap_pct(r["fuel_g"], r["initial_soc"], r["final_soc"], dp) for r in rows]
+                new = [float(r["gap_to_dp_pct"]) for r in rows]
+                lines.append(f"  {target} {levels} (n={len(rows)}): old {ci(old)} -> new {ci(new)}")
+        for name, run in entry["runs"].items():
+            m = client.get_run(run["run_id"]).data.metrics
+            old_b = old_gap_pct(m["fuel_g"], m["initial_soc"], m["final_soc"], dp)
+            lines.append(f"  {target} baseline {name}: old {old_b:6.2f} -> new {m['gap_to_dp_pct']:6.2f}")
+    return lines
+
+
 def _print_expert_report(spec: Any) -> None:
     """The learning curves and the own-cycle gaps to DP of every expert in the spec's storage."""
     curves = _curves(spec)
@@ -200,6 +256,10 @@ def main(argv: list[str] | None = None) -> None:
         if not (root / "studies.journal").is_file():
             raise SystemExit(f"--report {root}: no studies.journal there (a --keep run's store folder)")
         print(f"studies benchmark report on the stores in {root}")
+        print("\ngap_to_dp_pct, old (342 g/SOC, vs the eq. (7) DP) -> new (the yardstick), % mean [95 % CI]")
+        for name in names:
+            print(f"{name}:")
+            print("\n".join(_rescore_lines(_spec(name, args, root, overrides))))
         _print_expert_report(_spec(names[0], args, root, overrides))
         return
     seeds = "" if args.seeds is None else f", seeds overridden to {args.seeds}"

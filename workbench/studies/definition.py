@@ -255,6 +255,10 @@ def resolve_target(pool: Pool, name: str) -> str:
     return str(aliases.get(name, name))
 
 
+# TOML files in studies/ that are not study definitions, with what reads them instead.
+NOT_STUDIES = {"leaderboard": "it lists the leaderboard's strategies; run `workbench leaderboard`"}
+
+
 def definition_path(name: str) -> Path:
     """``studies/<name>.toml``."""
     return studies_dir() / f"{name}.toml"
@@ -264,9 +268,13 @@ def load_definition(name_or_path: str | Path) -> StudyDefinition:
     """Parse a study file (by study name or path); unknown keys and wrong types are errors."""
     path = Path(name_or_path)
     if path.suffix != ".toml":
+        if str(name_or_path) in NOT_STUDIES:
+            raise ConfigError(
+                f"studies/{name_or_path}.toml is not a study definition: {NOT_STUDIES[str(name_or_path)]}"
+            )
         path = definition_path(str(name_or_path))
         if not path.exists():
-            known = sorted(p.stem for p in studies_dir().glob("*.toml"))
+            known = sorted(p.stem for p in studies_dir().glob("*.toml") if p.stem not in NOT_STUDIES)
             raise ConfigError(f"unknown study {name_or_path!r}; defined studies are: {', '.join(known)}")
     return parse_definition(read_file(path), str(path))
 
