@@ -87,6 +87,17 @@ class PPOConfig:
     # process. "vectorised": workbench.agents.vectorised, the same algorithm for many agents of one
     # config at once (stacked parameters, one batched update); its agents are saved as SB3 PPO zips.
     trainer: Literal["sb3", "vectorised"] = "sb3"
+    # Not in the paper: with trainer "vectorised", the most agents a study worker trains as one group
+    # (workbench.studies.runner: its experts, then its students, each group at most this many). It
+    # changes no agent (an agent trained in a group is the agent trained alone), so it is left out of
+    # everything that identifies a result (RESULT_NEUTRAL).
+    group_size: int = 16
+
+
+# Fields of a section that decide no result (how work is batched, not what is learned): left out of the
+# expert and student registry keys, a study's config hash and transfer's same-setup check, so changing
+# them reuses every cached expert and student and resumes every study.
+RESULT_NEUTRAL: frozenset[str] = frozenset({"ppo.group_size"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -242,6 +253,11 @@ def to_dict(cfg: Any) -> dict[str, Any]:
         else:
             out[f.name] = value
     return out
+
+
+def result_dict(section_cfg: Any, section: str) -> dict[str, Any]:
+    """``to_dict`` of config section ``section`` without its :data:`RESULT_NEUTRAL` fields."""
+    return {k: v for k, v in to_dict(section_cfg).items() if f"{section}.{k}" not in RESULT_NEUTRAL}
 
 
 def flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:

@@ -25,6 +25,8 @@ FAILURE_REASON = "failure_reason"  # why a FAILED run failed (divergence, except
 PARENT_RUN_ID = "mlflow.parentRunId"  # MLflow's own nesting tag: the run this one is nested under
 BASELINE = "workbench.baseline"  # the baseline's name: dp | ecms | aecms | rule
 OBJECTIVE = "workbench.objective"  # the objective a baseline optimised: reward (eq. 7) | fuel
+TRAINER = "workbench.trainer"  # "vectorised" on agent runs of workbench.agents.vectorised (absent: SB3)
+GROUP_SIZE = "workbench.group_size"  # on a vectorised agent run: how many agents trained in its group
 
 # Study runs (workbench.studies): parent, trial and the agent runs nested under a trial.
 STUDY = "workbench.study"  # the study definition's name (source_count, ..., tune_ppo)
@@ -66,6 +68,9 @@ REFERENCE = "workbench.reference"  # marks a tune study's paper-defaults referen
 # Trial attributes of the expert and student registries (workbench.studies.experts).
 REGISTRY_RUN_ID = "workbench.run_id"  # the MLflow run of the computed expert or student
 REGISTRY_RESULT = "workbench.result"  # the shared result (metrics, info) stored with that run id
+GROUP_TIMING = (
+    "workbench.group_timing"  # a registry trial trained in a group: {study, phase, agents, train_s, eval_s}
+)
 
 # Study attributes.
 RETRY_BELOW = "workbench.retry_below"  # failed trials numbered below this do not count (--retry-failed)

@@ -6,6 +6,8 @@ Public API (the CLI ``workbench train|transfer|evaluate`` and the study runner c
           tags=None, run_name=None, parent_run_id=None) -> TrainResult
     transfer(cfg, from_run_id, cycle_id, *, episodes, seed, init="expert", tags=None,
              run_name=None, parent_run_id=None) -> TrainResult      # init: expert | hidden | scratch
+    train_many(cfg, runs, *, episodes=None, steps=None) -> list[TrainResult]   # one group, vectorised
+    train_run(cycle_ids, *, seed, ...) / transfer_run(cfg, from_run_id, cycle_id, *, seed, ...) -> AgentRun
     evaluate(run_id, cycle_id, *, cfg=None, log=True) -> EvalResult
     evaluate_cycles(run_id, cycle_ids, *, cfg=None, log=True) -> list[EvalResult]   # model loaded once
     load_model(run_id, cfg) -> PPO          # the trained SB3 model of a run
@@ -36,6 +38,16 @@ uses them.
 A budget is ``steps`` (env steps over all envs) or ``episodes``: training stops at the start of the
 first rollout after that many episodes ended, and the first ``episodes`` episodes are kept.
 
+Trainer: ``cfg.ppo.trainer`` = ``"sb3"`` (the default) trains each agent with SB3's PPO;
+``"vectorised"`` with :mod:`~workbench.agents.vectorised` (the same algorithm for K agents at once,
+saved as SB3 zips). ``train_many`` trains a list of :class:`AgentRun` (built with ``train_run`` and
+``transfer_run`` from the arguments of ``train`` and ``transfer``) as one vectorised group, one MLflow
+run per agent with everything an SB3 run records (below), under one budget (``episodes`` or
+``steps``; ``total_timesteps`` from the longest cycle of the group, an episode budget stops each
+agent). With ``"vectorised"``, ``train`` and ``transfer`` are a group of one. A vectorised run logs
+the per-update ``train/*`` values only for the last update (step = its timesteps), its
+``train_wall_s`` is the group's wall-clock, and it draws no progress bar.
+
 Transfer (section 3.3): a fresh, seeded agent on the target cycle; ``init="expert"`` loads every
 actor and critic tensor of the expert with ``policy.load_state_dict`` (strict), ``"hidden"`` only the
 hidden layers (``mlp_extractor``) with ``load_state_dict(strict=False)``, ``"scratch"`` nothing.
@@ -53,7 +65,8 @@ MLflow convention (store ``cfg.tracking.mlflow_uri``, experiment ``cfg.tracking.
   for transfer (overridable with ``run_name``); ``parent_run_id`` nests a run (``mlflow.parentRunId``);
 * tags ``workbench.role`` (expert | student | scratch), ``workbench.seed``, ``workbench.init``,
   ``workbench.split_id`` (when a split is given), ``workbench.cycle`` and ``workbench.expert_run_id``
-  (transfer), ``failure_reason`` (FAILED runs), plus the caller's ``tags`` (``workbench.study``,
+  (transfer), ``failure_reason`` (FAILED runs), ``workbench.trainer`` (``vectorised``; absent for SB3)
+  and ``workbench.group_size`` (vectorised runs), plus the caller's ``tags`` (``workbench.study``,
   ``factor.<name>``);
 * params: the flattened config ``cfg.*``, ``split.*``, ``data_hash``, ``cycles_hash``, ``cycle_ids``,
   ``git_sha``, ``version.*``, ``seed``, ``budget.*`` (and ``init``, ``from_run_id``); ``provenance.json``;
@@ -82,9 +95,18 @@ from workbench.agents.callbacks import TrainingDivergedError
 from workbench.agents.evaluation import EvalResult, evaluate, evaluate_cycles
 from workbench.agents.ppo import build_model, init_from_expert
 from workbench.agents.splits import SplitSpec, parse_split_spec, split_from_spec
-from workbench.agents.training import TrainResult, train, transfer
+from workbench.agents.training import (
+    AgentRun,
+    TrainResult,
+    train,
+    train_many,
+    train_run,
+    transfer,
+    transfer_run,
+)
 
 __all__ = [
+    "AgentRun",
     "EvalResult",
     "SplitSpec",
     "TrainResult",
@@ -99,5 +121,8 @@ __all__ = [
     "run_config",
     "split_from_spec",
     "train",
+    "train_many",
+    "train_run",
     "transfer",
+    "transfer_run",
 ]

@@ -22,13 +22,12 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
 from mlflow.entities import RunStatus
 from mlflow.tracking import MlflowClient
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import VecEnv
 
 from workbench.agents.artifacts import (
     MODEL_ARTIFACT,
@@ -51,14 +50,28 @@ from workbench.agents.callbacks import (
 )
 from workbench.agents.mlflow_logging import MetricBuffer, MlflowOutput
 from workbench.agents.ppo import build_model, init_from_expert
-from workbench.config import EnvConfig, PPOConfig, WorkbenchConfig, to_dict
+from workbench.agents.reward import TrainingReward as TrainingReward
+from workbench.agents.reward import with_training_reward as with_training_reward
+from workbench.agents.vectorised import AgentResult, train_group
+from workbench.config import EnvConfig, PPOConfig, WorkbenchConfig, result_dict, to_dict
 from workbench.cycles import Cycle
 from workbench.data import Split
 from workbench.envs import BatchedHybridEnv
 from workbench.metrics import learning_efficiency
 from workbench.progress import show_progress
 from workbench.redact import mask_text
-from workbench.tags import CYCLE, EXPERT_RUN_ID, FAILURE_REASON, INIT, PARENT_RUN_ID, ROLE, SEED, SPLIT_ID
+from workbench.tags import (
+    CYCLE,
+    EXPERT_RUN_ID,
+    FAILURE_REASON,
+    GROUP_SIZE,
+    INIT,
+    PARENT_RUN_ID,
+    ROLE,
+    SEED,
+    SPLIT_ID,
+    TRAINER,
+)
 from workbench.tracking import provenance, provenance_params
 
 Role = Literal["expert", "student", "scratch"]
@@ -101,62 +114,6 @@ class TrainResult:
 # --- the env PPO trains on ------------------------------------------------------------------------
 
 
-class TrainingReward(VecEnvWrapper):
-    """The reward PPO learns from: ``(r + F) * scale``; observations and infos untouched.
-
-    ``r`` is the env's eq. (7) reward and ``F`` the charge credit of ``cfg.ppo.charge_shaping``
-    (:class:`~workbench.config.PPOConfig`), with ``k = charge_value_g_per_soc``:
-
-    * ``"potential"``: ``F = gamma * Phi(s') - Phi(s)``, ``Phi(s) = k * SOC`` (Ng, Harada and Russell
-      1999). After an episode's last step ``Phi(s') = 0``: the env ends every episode at the cycle's end
-      as a termination (``TimeLimit.truncated`` is False), so SB3 does not bootstrap past it and the
-      return PPO estimates is the finite sum up to there. With ``Phi = 0`` at the end the shaped return
-      from any state ``s_t`` is eq. (7)'s minus ``Phi(s_t)`` (the sum telescopes), a term the actions
-      cannot change, so every policy ranks as under eq. (7). The last step pays ``-k * SOC_{T-1}``.
-    * ``"difference"``: ``F = k * dSOC`` (:attr:`BatchedHybridEnv.last_soc_change`): over an episode
-      ``k * (SOC_T - SOC_0)`` undiscounted, but under ``gamma < 1`` it pays about ``(1 - gamma) / gamma *
-      k * SOC`` per step for holding charge, which changes the optimum. Kept to reproduce earlier runs.
-
-    The episode infos (``episode["r"]``, fuel, final SOC) keep the env's unshaped, unscaled eq. (7), so
-    the recorded learning curves and every evaluation are in the paper's units.
-    """
-
-    def __init__(
-        self,
-        venv: BatchedHybridEnv,
-        scale: float,
-        charge_value_g_per_soc: float,
-        charge_shaping: Literal["potential", "difference"],
-        gamma: float,
-    ) -> None:
-        super().__init__(venv)
-        self.env = venv
-        self.scale = scale
-        self.charge_value_g_per_soc = charge_value_g_per_soc
-        self.charge_shaping = charge_shaping
-        self.gamma = gamma
-        self._soc = venv.soc  # SOC_t of each env's current step, for Phi(s)
-
-    def reset(self) -> Any:
-        obs = self.venv.reset()
-        self._soc = self.env.soc
-        return obs
-
-    def step_wait(self) -> Any:
-        obs, rewards, dones, infos = self.venv.step_wait()
-        k = self.charge_value_g_per_soc
-        if k != 0.0:
-            if self.charge_shaping == "difference":
-                credit = k * self.env.last_soc_change
-            else:  # after a done step the env has reset: its SOC is the next episode's initial SOC
-                next_soc = self.env.soc
-                phi_next = np.where(dones, 0.0, k * next_soc)  # Phi = 0 past the episode's end
-                credit = self.gamma * phi_next - k * self._soc
-            rewards = (rewards + credit).astype(np.float32)
-        self._soc = self.env.soc
-        return obs, rewards * np.float32(self.scale), dones, infos
-
-
 def _env_for(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> VecEnv:
     """``cfg.ppo.n_envs`` envs that each draw their episodes from all ``cycles``.
 
@@ -165,15 +122,6 @@ def _env_for(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> VecEnv:
     :class:`TrainingReward` (training only; evaluation rolls out the bare env and reports eq. (7)).
     """
     return with_training_reward(BatchedHybridEnv.from_pool(list(cycles), cfg.ppo.n_envs, cfg.env), cfg.ppo)
-
-
-def with_training_reward(env: BatchedHybridEnv, ppo: PPOConfig) -> VecEnv:
-    """``env`` in :class:`TrainingReward` when ``ppo`` scales or shapes the reward, else ``env`` itself."""
-    if ppo.reward_scale != 1.0 or ppo.charge_value_g_per_soc != 0.0:
-        return TrainingReward(
-            env, ppo.reward_scale, ppo.charge_value_g_per_soc, ppo.charge_shaping, ppo.gamma
-        )
-    return env
 
 
 def _total_timesteps(
@@ -201,21 +149,35 @@ def _total_timesteps(
 # --- the run lifecycle ----------------------------------------------------------------------------
 
 
+@dataclasses.dataclass(frozen=True)
+class EpisodeLog:
+    """The kept episodes of one agent, in the order they ended: eq. (7) reward, fuel, final SOC, end time."""
+
+    rewards: Sequence[float]
+    fuel_g: Sequence[float]
+    final_soc: Sequence[float]
+    end_wall_s: Sequence[float]
+
+    @classmethod
+    def of(cls, recorder: EpisodeRecorder) -> EpisodeLog:
+        return cls(recorder.rewards, recorder.fuel_g, recorder.final_soc, recorder.end_wall_s)
+
+
 def _final_metrics(
-    recorder: EpisodeRecorder, timesteps: int, wall_s: float, last_losses: Mapping[str, float]
+    episodes: EpisodeLog, timesteps: int, wall_s: float, last_losses: Mapping[str, float]
 ) -> dict[str, float]:
     metrics: dict[str, float] = {
-        "episodes": float(len(recorder.rewards)),
+        "episodes": float(len(episodes.rewards)),
         "timesteps": float(timesteps),
         "train_wall_s": wall_s,
         "steps_per_s": timesteps / wall_s if wall_s > 0 else math.nan,
     }
-    if recorder.rewards:
-        eff = learning_efficiency(recorder.rewards, recorder.end_wall_s)
+    if episodes.rewards:
+        eff = learning_efficiency(list(episodes.rewards), list(episodes.end_wall_s))
         for key, value in eff.to_dict().items():
             metrics[key] = math.nan if value is None else float(value)
-        metrics["last_episode_fuel_g"] = recorder.fuel_g[-1]
-        metrics["last_episode_final_soc"] = recorder.final_soc[-1]
+        metrics["last_episode_fuel_g"] = episodes.fuel_g[-1]
+        metrics["last_episode_final_soc"] = episodes.final_soc[-1]
     for key, value in last_losses.items():
         name = key.removeprefix("train/")
         if name in _UPDATE_METRICS:
@@ -248,8 +210,38 @@ def _sigterm_raises() -> Iterator[None]:
 
 
 @dataclasses.dataclass(frozen=True)
+class AgentRun:
+    """One agent's training run as :func:`train` or :func:`transfer` describe it, without the budget.
+
+    Built by :func:`train_run` and :func:`transfer_run` (the arguments, run names and tags of
+    :func:`train` and :func:`transfer`); :func:`train_many` trains a list of them as one group.
+    ``expert`` is the loaded expert for ``init`` expert or hidden, ``extra_params`` more params to log.
+    """
+
+    cycle_ids: tuple[CycleRef, ...]
+    seed: int
+    role: str
+    run_name: str
+    tags: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    parent_run_id: str | None = None
+    split: Split | None = None
+    expert: PPO | None = None
+    init: Init = "scratch"
+    extra_params: Mapping[str, str] = dataclasses.field(default_factory=dict)
+
+    def all_tags(self) -> dict[str, str]:
+        """The run's MLflow tags: role, seed, init, the caller's, split id and parent run."""
+        tags = {ROLE: self.role, SEED: str(self.seed), INIT: self.init, **dict(self.tags)}
+        if self.split is not None:
+            tags[SPLIT_ID] = self.split.split_id
+        if self.parent_run_id is not None:
+            tags[PARENT_RUN_ID] = self.parent_run_id
+        return tags
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainingRequest:
-    """One training run as :func:`_run_training` resolved it, handed to :func:`_train_in_run` in its run.
+    """One training run as resolved for its MLflow run (:class:`_RunRecord`) and its trainer.
 
     ``cycles`` are the resolved cycles, ``data`` their :func:`~workbench.agents.artifacts.data_provenance`,
     ``total_timesteps`` and ``max_episodes`` the budget in SB3's terms (see :func:`_total_timesteps`),
@@ -274,77 +266,77 @@ class TrainingRequest:
     progress_bar: bool = False
 
 
-def _run_training(
-    cfg: WorkbenchConfig,
-    refs: Sequence[CycleRef],
-    *,
-    seed: int,
-    episodes: int | None,
-    steps: int | None,
-    role: str,
-    tags: Mapping[str, str],
-    run_name: str,
-    parent_run_id: str | None,
-    split: Split | None,
-    expert: PPO | None = None,
-    init: Init = "scratch",
-    extra_params: Mapping[str, str] | None = None,
-    progress_bar: bool = False,
-) -> TrainResult:
-    """Train one PPO agent in its own MLflow run; the run always ends FINISHED, FAILED or KILLED."""
-    if not refs:
+def _resolve(cfg: WorkbenchConfig, run: AgentRun) -> tuple[list[Cycle], dict[str, str]]:
+    """The cycles of ``run`` and their data provenance."""
+    if not run.cycle_ids:
         raise ValueError("training needs at least one cycle id")
-    cycles = [resolve_cycle(r, cfg) for r in refs]
-    data = data_provenance(refs, cycles, cfg)
-    total_timesteps, max_episodes = _total_timesteps(cfg.ppo, cycles, episodes, steps)
-    client, experiment_id = client_and_experiment(cfg)
-    all_tags = {ROLE: role, SEED: str(seed), INIT: init, **dict(tags)}
-    if split is not None:
-        all_tags[SPLIT_ID] = split.split_id
-    if parent_run_id is not None:
-        all_tags[PARENT_RUN_ID] = parent_run_id
-    request = TrainingRequest(
+    cycles = [resolve_cycle(r, cfg) for r in run.cycle_ids]
+    return cycles, data_provenance(list(run.cycle_ids), cycles, cfg)
+
+
+def _request(
+    cfg: WorkbenchConfig,
+    run: AgentRun,
+    cycles: Sequence[Cycle],
+    data: Mapping[str, str],
+    budget: tuple[int | None, int | None, int, int | None],
+    progress_bar: bool = False,
+) -> TrainingRequest:
+    """``run`` resolved, with ``budget`` = (episodes, steps, total_timesteps, max_episodes)."""
+    episodes, steps, total_timesteps, max_episodes = budget
+    return TrainingRequest(
         cfg=cfg,
         cycles=tuple(cycles),
-        seed=seed,
+        seed=run.seed,
         episodes=episodes,
         steps=steps,
         total_timesteps=total_timesteps,
         max_episodes=max_episodes,
-        role=role,
-        split=split,
+        role=run.role,
+        split=run.split,
         data=data,
-        expert=expert,
-        init=init,
-        extra_params=dict(extra_params or {}),
-        run_name=run_name,
+        expert=run.expert,
+        init=run.init,
+        extra_params=dict(run.extra_params),
+        run_name=run.run_name,
         progress_bar=progress_bar,
     )
-    with _sigterm_raises():
-        run_id = client.create_run(experiment_id, run_name=run_name, tags=all_tags).info.run_id
-        return _train_in_run(request, client, run_id)
 
 
-def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -> TrainResult:
-    """The body of :func:`_run_training` inside the open run ``run_id``, which it always terminates."""
-    cfg, cycles, seed, split, init = request.cfg, request.cycles, request.seed, request.split, request.init
-    status = RunStatus.to_string(RunStatus.FAILED)
-    failure: str | None = None
-    buffer = MetricBuffer(client, run_id)
-    recorder = EpisodeRecorder(buffer, request.max_episodes)
-    model_path = Path(MODEL_ARTIFACT)
-    metrics: dict[str, float] = {}
-    try:
-        model_path = local_artifact_path(client, run_id, MODEL_ARTIFACT, download=False)
+class _RunRecord:
+    """What one training run records in its open MLflow run, whichever trainer trained it.
+
+    :meth:`log_inputs` logs the params (provenance, cycles, budget, extra) and ``provenance.json``;
+    :meth:`log_outcome` the per-run metrics and, for a FINISHED agent, ``model/model.zip`` and
+    ``model/model.json``. Inside :func:`_recorded` the run always ends FINISHED (after a
+    :meth:`log_outcome` without failure), FAILED (with tag ``failure_reason``) or KILLED.
+    """
+
+    def __init__(self, request: TrainingRequest, client: MlflowClient, run_id: str) -> None:
+        self.request = request
+        self.client = client
+        self.run_id = run_id
+        self.buffer = MetricBuffer(client, run_id)
+        self.status = RunStatus.to_string(RunStatus.FAILED)
+        self.failure: str | None = None
+        self.done = False  # log_outcome completed: the run's record is whole
+        self.model_path = Path(MODEL_ARTIFACT)
+        self.metrics: dict[str, float] = {}
+        self.episodes = EpisodeLog([], [], [], [])
+
+    def log_inputs(self) -> None:
+        request, client, run_id = self.request, self.client, self.run_id
+        cycles, split = request.cycles, request.split
+        self.model_path = local_artifact_path(client, run_id, MODEL_ARTIFACT, download=False)
         split_record = None
         if split is not None:
             split_record = {k: v for k, v in dataclasses.asdict(split).items() if not k.startswith("_")}
         record = provenance(
-            to_dict(cfg),
-            seed=seed,
+            to_dict(request.cfg),
+            seed=request.seed,
             data_hash=request.data["data_hash"],
             split=split_record,
-            extra={"cycle_ids": [c.cycle_id for c in cycles], "role": request.role, "init": init},
+            extra={"cycle_ids": [c.cycle_id for c in cycles], "role": request.role, "init": request.init},
         )
         params = provenance_params(record)
         params.update(
@@ -361,15 +353,116 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
         log_params(client, run_id, params)
         client.log_text(run_id, json.dumps(record, indent=2, default=str), "provenance.json")
 
-        env = _env_for(cycles, cfg)
-        model = build_model(cfg.ppo, env, seed)
+    def log_outcome(
+        self,
+        model: PPO | None,
+        episodes: EpisodeLog,
+        timesteps: int,
+        wall_s: float,
+        last_losses: Mapping[str, float],
+        failure: str | None,
+    ) -> None:
+        """The per-run metrics, and the model unless ``failure`` says why the agent diverged."""
+        self.failure = failure
+        self.episodes = episodes
+        self.metrics = _final_metrics(episodes, timesteps, wall_s, last_losses)
+        self.buffer.add_many(self.metrics, 0)
+        if failure is None:
+            assert model is not None, "a FINISHED agent has its model"
+            request = self.request
+            with tempfile.TemporaryDirectory(prefix="workbench-model-") as tmp:
+                zip_path = Path(tmp) / "model.zip"
+                model.save(zip_path)
+                spec_path = Path(tmp) / "model.json"
+                spec = model_spec(request.cfg, request.cycles, request.seed, model)
+                spec_path.write_text(json.dumps(spec, indent=2))
+                self.client.log_artifact(self.run_id, str(zip_path), "model")
+                self.client.log_artifact(self.run_id, str(spec_path), "model")
+            self.model_path = local_artifact_path(self.client, self.run_id, MODEL_ARTIFACT, download=True)
+            self.status = RunStatus.to_string(RunStatus.FINISHED)
+        self.done = True
+
+    def close(self) -> None:
+        """Send the queued metrics, the failure reason, and end the run with its status."""
+        try:
+            self.buffer.flush()
+            if self.failure is not None:
+                self.client.set_tag(self.run_id, FAILURE_REASON, self.failure[:5000])
+        finally:
+            self.client.set_terminated(self.run_id, self.status)
+
+    def result(self) -> TrainResult:
+        return TrainResult(
+            run_id=self.run_id,
+            model_path=self.model_path,
+            status="FINISHED" if self.failure is None else "FAILED",
+            failure_reason=self.failure,
+            metrics=self.metrics,
+            episode_rewards=list(self.episodes.rewards),
+            episode_end_wall_s=list(self.episodes.end_wall_s),
+        )
+
+
+@contextlib.contextmanager
+def _recorded(record: _RunRecord) -> Iterator[_RunRecord]:
+    """The block trains and records ``record``'s agent; whatever happens, its run is ended.
+
+    Ctrl-C or SIGTERM: KILLED; any other exception: FAILED with the masked message as reason. Both are
+    re-raised. A run whose record was already whole (another agent of its group raised later) keeps
+    its status.
+    """
+    try:
+        yield record
+    except (KeyboardInterrupt, SystemExit) as exc:
+        if not record.done:
+            record.status = RunStatus.to_string(RunStatus.KILLED)
+            record.failure = (
+                "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else f"terminated ({exc.code})"
+            )
+        raise
+    except BaseException as exc:
+        if not record.done:  # an MLflow error can carry a URI's password
+            record.failure = mask_text(f"{type(exc).__name__}: {exc}")
+        raise
+    finally:
+        record.close()
+
+
+def _run_training(
+    cfg: WorkbenchConfig,
+    run: AgentRun,
+    *,
+    episodes: int | None,
+    steps: int | None,
+    progress_bar: bool = False,
+) -> TrainResult:
+    """Train one PPO agent with SB3 in its own MLflow run; the run always ends FINISHED, FAILED or KILLED."""
+    cycles, data = _resolve(cfg, run)
+    total_timesteps, max_episodes = _total_timesteps(cfg.ppo, cycles, episodes, steps)
+    budget = (episodes, steps, total_timesteps, max_episodes)
+    request = _request(cfg, run, cycles, data, budget, progress_bar)
+    client, experiment_id = client_and_experiment(cfg)
+    with _sigterm_raises():
+        run_id = client.create_run(experiment_id, run_name=run.run_name, tags=run.all_tags()).info.run_id
+        return _train_in_run(request, client, run_id)
+
+
+def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -> TrainResult:
+    """The SB3 body of :func:`_run_training` inside the open run ``run_id``, which it always terminates."""
+    cfg, init = request.cfg, request.init
+    with _recorded(_RunRecord(request, client, run_id)) as record:
+        record.log_inputs()
+        recorder = EpisodeRecorder(record.buffer, request.max_episodes)
+        env = _env_for(request.cycles, cfg)
+        model = build_model(cfg.ppo, env, request.seed)
         if request.expert is not None and init != "scratch":
             init_from_expert(model, request.expert, init)
-        output = MlflowOutput(buffer)
+        output = MlflowOutput(record.buffer)
         model.set_logger(Logger(folder=None, output_formats=[output]))
         guard = DivergenceGuard()
         by_episodes = request.max_episodes is not None
         total = request.max_episodes if request.max_episodes is not None else request.total_timesteps
+        failure: str | None = None
         t0 = time.perf_counter()
         try:
             with show_progress(
@@ -380,7 +473,6 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
                     callbacks.append(ProgressBarCallback(bar, recorder, by_episodes))
                 model.learn(request.total_timesteps, callback=CallbackList(callbacks), log_interval=1)
             guard.check_update()
-            status = RunStatus.to_string(RunStatus.FINISHED)
         except TrainingDivergedError as exc:
             failure = f"diverged: {exc}"
         except ValueError as exc:
@@ -391,40 +483,99 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
         finally:
             model.logger.dump(step=model.num_timesteps)  # the last update's train/* values
         wall_s = time.perf_counter() - t0
-        metrics = _final_metrics(recorder, int(model.num_timesteps), wall_s, output.last_values)
-        buffer.add_many(metrics, 0)
-        if failure is None:
-            with tempfile.TemporaryDirectory(prefix="workbench-model-") as tmp:
-                zip_path = Path(tmp) / "model.zip"
-                model.save(zip_path)
-                spec_path = Path(tmp) / "model.json"
-                spec_path.write_text(json.dumps(model_spec(cfg, cycles, seed, model), indent=2))
-                client.log_artifact(run_id, str(zip_path), "model")
-                client.log_artifact(run_id, str(spec_path), "model")
-            model_path = local_artifact_path(client, run_id, MODEL_ARTIFACT, download=True)
-    except (KeyboardInterrupt, SystemExit) as exc:
-        status = RunStatus.to_string(RunStatus.KILLED)
-        failure = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else f"terminated ({exc.code})"
-        raise
-    except BaseException as exc:
-        failure = mask_text(f"{type(exc).__name__}: {exc}")  # an MLflow error can carry a URI's password
-        raise
-    finally:
-        try:
-            buffer.flush()
-            if failure is not None:
-                client.set_tag(run_id, FAILURE_REASON, failure[:5000])
-        finally:
-            client.set_terminated(run_id, status)
-    return TrainResult(
-        run_id=run_id,
-        model_path=model_path,
-        status="FINISHED" if failure is None else "FAILED",
-        failure_reason=failure,
-        metrics=metrics,
-        episode_rewards=list(recorder.rewards),
-        episode_end_wall_s=list(recorder.end_wall_s),
+        record.log_outcome(
+            model, EpisodeLog.of(recorder), int(model.num_timesteps), wall_s, output.last_values, failure
+        )
+    return record.result()
+
+
+def _log_group_agent(record: _RunRecord, agent: AgentResult, wall_s: float) -> None:
+    """What an SB3 run logs while it learns, from a vectorised agent's result, then its outcome.
+
+    Per episode (step = episode index) the names of :class:`EpisodeRecorder`; of the per-update
+    ``train/*`` values only the last update's, at step = the agent's timesteps (the trainer keeps no
+    history of them). ``train_wall_s`` is the group's wall-clock: every agent trained all of it.
+    """
+    episodes = EpisodeLog(
+        agent.episode_rewards, agent.episode_fuel_g, agent.episode_final_soc, agent.episode_end_wall_s
     )
+    names = ("episode/total_reward", "episode/fuel_g", "episode/final_soc", "episode/end_wall_s")
+    columns = (episodes.rewards, episodes.fuel_g, episodes.final_soc, episodes.end_wall_s)
+    for i, values in enumerate(zip(*columns, strict=True)):
+        record.buffer.add_many(dict(zip(names, values, strict=True)), i)
+    last = {f"train/{k}": v for k, v in agent.last_losses.items() if k in _UPDATE_METRICS}
+    record.buffer.add_many(last, agent.timesteps)
+    record.log_outcome(agent.model, episodes, agent.timesteps, wall_s, last, agent.failure_reason)
+
+
+def train_many(
+    cfg: WorkbenchConfig,
+    runs: Sequence[AgentRun],
+    *,
+    episodes: int | None = None,
+    steps: int | None = None,
+) -> list[TrainResult]:
+    """Train the agents of ``runs`` as one group with the vectorised trainer, each in its own MLflow run.
+
+    Each run records what :func:`train` or :func:`transfer` record for it with SB3 (tags, params,
+    ``provenance.json``, episode and per-run metrics, ``model/model.zip`` and ``model.json``), plus the
+    tags ``workbench.trainer`` = ``vectorised`` and ``workbench.group_size``. The group shares one
+    budget, ``episodes`` or ``steps`` (:func:`_total_timesteps` over every cycle of the group; an
+    episode budget stops each agent after its episodes). Agents may start from experts, all with the
+    same ``init`` (expert or hidden; scratch agents mix in). A diverged agent's run ends FAILED with
+    its reason while the others go on; any other error ends every run FAILED and is raised, Ctrl-C and
+    SIGTERM end them KILLED. Returns one :class:`TrainResult` per run, in order.
+    """
+    if not runs:
+        raise ValueError("train_many needs at least one run")
+    inits = sorted({r.init for r in runs if r.init != "scratch"})
+    if len(inits) > 1:
+        raise ValueError(
+            f"a group trains from experts with one init, got {inits}; train each init as its own group"
+        )
+    missing = [r.run_name for r in runs if r.init != "scratch" and r.expert is None]
+    if missing:
+        raise ValueError(f"runs {missing} have init expert or hidden but no expert model")
+    resolved = [_resolve(cfg, r) for r in runs]
+    every_cycle = [c for cycles, _ in resolved for c in cycles]
+    total_timesteps, max_episodes = _total_timesteps(cfg.ppo, every_cycle, episodes, steps)
+    budget = (episodes, steps, total_timesteps, max_episodes)
+    requests = [
+        _request(cfg, run, cycles, data, budget) for run, (cycles, data) in zip(runs, resolved, strict=True)
+    ]
+    client, experiment_id = client_and_experiment(cfg)
+    group = {TRAINER: "vectorised", GROUP_SIZE: str(len(runs))}
+    with _sigterm_raises(), contextlib.ExitStack() as stack:
+        records: list[_RunRecord] = []
+        for run, request in zip(runs, requests, strict=True):
+            tags = {**run.all_tags(), **group}
+            run_id = client.create_run(experiment_id, run_name=run.run_name, tags=tags).info.run_id
+            records.append(stack.enter_context(_recorded(_RunRecord(request, client, run_id))))
+        for record in records:
+            record.log_inputs()
+        t0 = time.perf_counter()
+        agents = train_group(
+            cfg,
+            [request.cycles for request in requests],
+            [run.seed for run in runs],
+            total_timesteps,
+            max_episodes=max_episodes,
+            experts=[run.expert if run.init != "scratch" else None for run in runs],
+            init="hidden" if inits == ["hidden"] else "expert",
+        )
+        wall_s = time.perf_counter() - t0
+        for record, agent in zip(records, agents, strict=True):
+            _log_group_agent(record, agent, wall_s)
+    return [record.result() for record in records]
+
+
+def _train_one(
+    cfg: WorkbenchConfig, run: AgentRun, episodes: int | None, steps: int | None, progress_bar: bool
+) -> TrainResult:
+    """``run`` with the trainer ``cfg.ppo.trainer`` names: SB3, or a vectorised group of one (no bar)."""
+    if cfg.ppo.trainer == "vectorised":
+        return train_many(cfg, [run], episodes=episodes, steps=steps)[0]
+    return _run_training(cfg, run, episodes=episodes, steps=steps, progress_bar=progress_bar)
 
 
 # --- public API -----------------------------------------------------------------------------------
@@ -432,6 +583,31 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
 
 def _short_label(ids: Sequence[str]) -> str:
     return "+".join(ids) if len(ids) <= 2 else f"{len(ids)}cycles"
+
+
+def train_run(
+    cycle_ids: Sequence[CycleRef],
+    *,
+    seed: int,
+    split: Split | None = None,
+    role: str = "expert",
+    tags: Mapping[str, str] | None = None,
+    run_name: str | None = None,
+    parent_run_id: str | None = None,
+) -> AgentRun:
+    """The :class:`AgentRun` of ``train(cfg, cycle_ids, ...)`` (its arguments without the budget)."""
+    refs = tuple(cycle_ids)
+    ids = [r.cycle_id if isinstance(r, Cycle) else r for r in refs]
+    label = split.split_id if split is not None else _short_label(ids)
+    return AgentRun(
+        cycle_ids=refs,
+        seed=seed,
+        role=role,
+        run_name=run_name or f"{role}-{label}-seed{seed}",
+        tags=dict(tags or {}),
+        parent_run_id=parent_run_id,
+        split=split,
+    )
 
 
 def train(
@@ -453,32 +629,28 @@ def train(
     ``split`` (optional) is recorded: its id as the ``workbench.split_id`` tag, its fields as
     ``split.*`` params. A divergence returns a FAILED result; any other error marks the run FAILED and
     is raised. ``progress_bar`` draws a bar (timesteps or episodes, steps/s, the latest episode's reward,
-    ETA) while PPO learns, when stdout is a terminal (:mod:`workbench.progress`).
+    ETA) while PPO learns, when stdout is a terminal (:mod:`workbench.progress`). With
+    ``cfg.ppo.trainer = "vectorised"`` the agent is a group of one of :func:`train_many` (no bar).
     """
-    refs = list(cycle_ids)
-    ids = [r.cycle_id if isinstance(r, Cycle) else r for r in refs]
-    label = split.split_id if split is not None else _short_label(ids)
-    return _run_training(
-        cfg,
-        refs,
+    run = train_run(
+        cycle_ids,
         seed=seed,
-        episodes=episodes,
-        steps=steps,
-        role=role,
-        tags=dict(tags or {}),
-        run_name=run_name or f"{role}-{label}-seed{seed}",
-        parent_run_id=parent_run_id,
         split=split,
-        progress_bar=progress_bar,
+        role=role,
+        tags=tags,
+        run_name=run_name,
+        parent_run_id=parent_run_id,
     )
+    return _train_one(cfg, run, episodes, steps, progress_bar)
 
 
 def _check_same_setup(cfg: WorkbenchConfig, spec: Mapping[str, Any], from_run_id: str) -> None:
-    """The paper keeps the hyperparameters (and the MDP) the same for expert and student."""
+    """The paper keeps the hyperparameters (and the MDP) the same for expert and student (the
+    :data:`~workbench.config.RESULT_NEUTRAL` fields aside)."""
     diffs = []
     for section, mine, defaults in (
-        ("ppo", to_dict(cfg.ppo), to_dict(PPOConfig())),
-        ("env", to_dict(cfg.env), to_dict(EnvConfig())),
+        ("ppo", result_dict(cfg.ppo, "ppo"), to_dict(PPOConfig())),
+        ("env", result_dict(cfg.env, "env"), to_dict(EnvConfig())),
     ):
         theirs = spec[section]
         for key, value in mine.items():
@@ -491,6 +663,47 @@ def _check_same_setup(cfg: WorkbenchConfig, spec: Mapping[str, Any], from_run_id
             + "; ".join(diffs)
             + ". Use run_config(from_run_id, cfg) (the CLI does so when no --config/--set is given)."
         )
+
+
+def transfer_run(
+    cfg: WorkbenchConfig,
+    from_run_id: str | None,
+    cycle_id: CycleRef,
+    *,
+    seed: int,
+    init: Init = "expert",
+    tags: Mapping[str, str] | None = None,
+    run_name: str | None = None,
+    parent_run_id: str | None = None,
+) -> AgentRun:
+    """The :class:`AgentRun` of ``transfer(cfg, from_run_id, cycle_id, ...)``: checks the setup, loads
+    the expert (see :func:`transfer`)."""
+    if init not in ("expert", "scratch", "hidden"):
+        raise ValueError(f"init must be 'expert', 'scratch' or 'hidden', got {init!r}")
+    expert: PPO | None = None
+    target = cycle_id.cycle_id if isinstance(cycle_id, Cycle) else cycle_id
+    all_tags = {CYCLE: target, **dict(tags or {})}
+    extra: dict[str, str] = {"init": init}
+    if init != "scratch":
+        if from_run_id is None:
+            raise ValueError(f"init={init!r} needs the expert's run id (from_run_id)")
+        _check_same_setup(cfg, load_spec(from_run_id, cfg), from_run_id)
+        expert = load_model(from_run_id, cfg)
+        all_tags[EXPERT_RUN_ID] = from_run_id
+        extra["from_run_id"] = from_run_id
+    role = "scratch" if init == "scratch" else "student"
+    return AgentRun(
+        cycle_ids=(cycle_id,),
+        seed=seed,
+        role=role,
+        run_name=run_name or f"{role}-{init}-{target}-seed{seed}",
+        tags=all_tags,
+        parent_run_id=parent_run_id,
+        split=None,
+        expert=expert,
+        init=init,
+        extra_params=extra,
+    )
 
 
 def transfer(
@@ -512,35 +725,17 @@ def transfer(
     ``student``); ``"hidden"`` only the hidden layers (role ``student``); ``"scratch"`` keeps the random
     initialisation and ignores ``from_run_id`` (role ``scratch``). With an expert, ``cfg.ppo`` and
     ``cfg.env`` must equal the expert's (a ``ValueError`` names any difference); the optimizer state
-    starts empty (see :func:`init_from_expert`). ``progress_bar`` as in :func:`train`.
+    starts empty (see :func:`init_from_expert`). ``progress_bar`` and ``cfg.ppo.trainer`` as in
+    :func:`train`.
     """
-    if init not in ("expert", "scratch", "hidden"):
-        raise ValueError(f"init must be 'expert', 'scratch' or 'hidden', got {init!r}")
-    expert: PPO | None = None
-    target = cycle_id.cycle_id if isinstance(cycle_id, Cycle) else cycle_id
-    all_tags = {CYCLE: target, **dict(tags or {})}
-    extra: dict[str, str] = {"init": init}
-    if init != "scratch":
-        if from_run_id is None:
-            raise ValueError(f"init={init!r} needs the expert's run id (from_run_id)")
-        _check_same_setup(cfg, load_spec(from_run_id, cfg), from_run_id)
-        expert = load_model(from_run_id, cfg)
-        all_tags[EXPERT_RUN_ID] = from_run_id
-        extra["from_run_id"] = from_run_id
-    role = "scratch" if init == "scratch" else "student"
-    return _run_training(
+    run = transfer_run(
         cfg,
-        [cycle_id],
+        from_run_id,
+        cycle_id,
         seed=seed,
-        episodes=episodes,
-        steps=None,
-        role=role,
-        tags=all_tags,
-        run_name=run_name or f"{role}-{init}-{target}-seed{seed}",
-        parent_run_id=parent_run_id,
-        split=None,
-        expert=expert,
         init=init,
-        extra_params=extra,
-        progress_bar=progress_bar,
+        tags=tags,
+        run_name=run_name,
+        parent_run_id=parent_run_id,
     )
+    return _train_one(cfg, run, episodes, None, progress_bar)

@@ -64,7 +64,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
 
 from workbench.agents.ppo import build_model, init_from_expert
-from workbench.agents.training import with_training_reward
+from workbench.agents.reward import with_training_reward
 from workbench.config import WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.data import load_cycle
