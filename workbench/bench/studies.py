@@ -45,7 +45,12 @@ def _parse(argv: list[str]) -> argparse.Namespace:
 
 
 def _times(spec: Any) -> dict[str, float]:
+    """Worker seconds per part, summed over the study's trials plus its group phases (the vectorised
+    trainer's grouped experts and students, :func:`workbench.studies.groups.group_times`), which also
+    count as busy time in ``trial_s``."""
     from workbench.studies import runner
+    from workbench.studies import storage as st
+    from workbench.studies.groups import group_times
 
     totals = dict.fromkeys((*PARTS, "trial_s"), 0.0)
     totals["trials"] = 0.0
@@ -56,6 +61,9 @@ def _times(spec: Any) -> dict[str, float]:
         for key in totals:
             if key != "trials":
                 totals[key] += float(row["timings"].get(key, 0.0))
+    for key, seconds in group_times(st.open_storage(spec.storage_url), spec.name).items():
+        totals[key] += seconds
+        totals["trial_s"] += seconds
     return totals
 
 

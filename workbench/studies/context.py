@@ -13,9 +13,10 @@ from typing import TYPE_CHECKING, Any
 
 import optuna
 
-from workbench.config import WorkbenchConfig, flatten, load_config
-from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash
-from workbench.tags import REFERENCE
+from workbench.config import RESULT_NEUTRAL, WorkbenchConfig, flatten, load_config
+from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash, level_str
+from workbench.studies.storage import storage_id
+from workbench.tags import CONFIG_FILE, PROFILE, REFERENCE, RUN_CELL, SEED, STORAGE, STUDY, factor_tag
 
 if TYPE_CHECKING:
     from workbench.baselines.suite import BaselineRun
@@ -60,7 +61,11 @@ class RunSpec:
         return load_config(self.config_file(), [*self.budget.overrides, *self.overrides])
 
     def config_hash(self) -> str:
-        flat = {k: v for k, v in flatten(self.config()).items() if not k.startswith("tracking.")}
+        flat = {
+            k: v
+            for k, v in flatten(self.config()).items()
+            if not k.startswith("tracking.") and k not in RESULT_NEUTRAL
+        }
         return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
     def definition_hash(self) -> str:
@@ -73,6 +78,25 @@ class RunSpec:
     def load_baseline_fn(self) -> Callable[[Cycle, WorkbenchConfig], list[BaselineRun]]:
         fn: Callable[[Cycle, WorkbenchConfig], list[BaselineRun]] = _load(self.baseline_fn)
         return fn
+
+
+def study_tags(spec: RunSpec) -> dict[str, str]:
+    """The tags of every run a study's workers create: study, profile, storage id, config file."""
+    return {
+        STUDY: spec.definition.name,
+        PROFILE: spec.profile,
+        STORAGE: storage_id(spec.storage_url),
+        CONFIG_FILE: spec.config_file() or "(defaults)",
+    }
+
+
+def cell_tags(spec: RunSpec, cell: Cell) -> dict[str, str]:
+    """The tags of a grid cell's runs: its factor levels (``factor.<name>``), seed and cell key."""
+    factors = spec.definition.factors()
+    tags = {factor_tag(name): level_str(value) for name, value in cell.levels if name in factors}
+    tags[SEED] = str(cell.seed)
+    tags[RUN_CELL] = cell.key
+    return tags
 
 
 def _load(name: str) -> Any:

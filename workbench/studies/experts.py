@@ -16,9 +16,9 @@ from collections.abc import Callable
 from typing import Any
 
 import optuna
-from optuna.trial import TrialState
+from optuna.trial import FrozenTrial, TrialState
 
-from workbench.config import WorkbenchConfig, to_dict
+from workbench.config import WorkbenchConfig, result_dict
 from workbench.studies import storage as st
 from workbench.tags import REASON, REGISTRY_RESULT, REGISTRY_RUN_ID, SLOT
 
@@ -49,12 +49,13 @@ def expert_key(
 
 
 def config_key(cfg: WorkbenchConfig, data_hash: str, tracking_uri: str, fields: dict[str, Any]) -> str:
-    """Hash of ``fields`` plus what decides any trained result: the ``ppo`` and ``env`` config, the
-    dataset and its hash, and the MLflow store (shared by the expert and the student registries)."""
+    """Hash of ``fields`` plus what decides any trained result: the ``ppo`` and ``env`` config (without
+    its :data:`~workbench.config.RESULT_NEUTRAL` fields), the dataset and its hash, and the MLflow store
+    (shared by the expert and the student registries)."""
     payload: dict[str, Any] = {
         **fields,
-        "ppo": to_dict(cfg.ppo),
-        "env": to_dict(cfg.env),
+        "ppo": result_dict(cfg.ppo, "ppo"),
+        "env": result_dict(cfg.env, "env"),
         "dataset": cfg.data.dataset,
         "data_hash": data_hash,
         "tracking": [tracking_uri, cfg.tracking.experiment],
@@ -70,6 +71,46 @@ def registry_study(storage: optuna.storages.BaseStorage, name: str) -> optuna.St
 def registry(storage: optuna.storages.BaseStorage) -> optuna.Study:
     """The expert registry study (created on first use)."""
     return registry_study(storage, REGISTRY_STUDY)
+
+
+def holders(reg: optuna.Study) -> dict[str, FrozenTrial]:
+    """The first counting trial of every key of registry ``reg``, after marking stale claims
+    ``interrupted`` (so that their keys are free to claim again)."""
+    storage = reg._storage
+    for t in reg.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if st.is_stale(t):
+            st.finish(storage, t._trial_id, TrialState.FAIL, "interrupted", "the worker stopped (stale)")
+    below = st.retry_below(reg)
+    first: dict[str, FrozenTrial] = {}
+    for t in sorted(reg.get_trials(deepcopy=False), key=lambda t: t.number):
+        slot = t.user_attrs.get(SLOT)
+        if slot is not None and st.counts(t, below):
+            first.setdefault(str(slot), t)
+    return first
+
+
+def holder(reg: optuna.Study, key: str) -> FrozenTrial | None:
+    """The trial that holds registry ``key`` (see :func:`holders`); None when the key is free."""
+    return holders(reg).get(key)
+
+
+def claim(reg: optuna.Study, key: str, describe: dict[str, str] | None = None) -> int | None:
+    """Claim free registry ``key`` for this worker: the claim's trial id, or None when another worker
+    holds it (the claim is then marked ``duplicate``); see :mod:`workbench.studies.storage`."""
+    tid = st.create_running(reg, key, dict(describe or {}))
+    if not st.within_budget(reg, tid, 1):
+        st.finish(reg._storage, tid, TrialState.FAIL, "duplicate", "another worker claimed this key")
+        return None
+    return tid
+
+
+def complete(reg: optuna.Study, tid: int, run_id: str, result: dict[str, Any] | None = None) -> None:
+    """End claim ``tid`` COMPLETE with its run id (and shared result): what every later caller gets."""
+    storage = reg._storage
+    storage.set_trial_user_attr(tid, REGISTRY_RUN_ID, run_id)
+    if result:
+        storage.set_trial_user_attr(tid, REGISTRY_RESULT, result)
+    st.finish(storage, tid, TrialState.COMPLETE, "done", value=0.0)
 
 
 def get_or_run(
@@ -89,15 +130,8 @@ def get_or_run(
     """
     storage = reg._storage
     while True:
-        below = st.retry_below(reg)
-        mine = [t for t in reg.get_trials(deepcopy=False) if t.user_attrs.get(SLOT) == key]
-        for t in mine:
-            if t.state == TrialState.RUNNING and st.is_stale(t):
-                st.finish(storage, t._trial_id, TrialState.FAIL, "interrupted", "the worker stopped (stale)")
-        mine = [t for t in reg.get_trials(deepcopy=False) if t.user_attrs.get(SLOT) == key]
-        holders = sorted((t for t in mine if st.counts(t, below)), key=lambda t: t.number)
-        if holders:
-            first = holders[0]
+        first = holder(reg, key)
+        if first is not None:
             if first.state == TrialState.COMPLETE:
                 return (
                     str(first.user_attrs[REGISTRY_RUN_ID]),
@@ -108,9 +142,8 @@ def get_or_run(
                 raise error(str(first.user_attrs.get(REASON, "the shared computation failed")))
             time.sleep(POLL_S)  # another worker computes it
             continue
-        tid = st.create_running(reg, key, dict(describe or {}))
-        if not st.within_budget(reg, tid, 1):
-            st.finish(storage, tid, TrialState.FAIL, "duplicate", "another worker claimed this key")
+        tid = claim(reg, key, describe)
+        if tid is None:
             continue
         try:
             with st.heartbeat(storage, [tid]):
@@ -123,10 +156,7 @@ def get_or_run(
             status = "failed" if failed else "interrupted"
             st.finish(storage, tid, TrialState.FAIL, status, f"{type(exc).__name__}: {exc}")
             raise
-        storage.set_trial_user_attr(tid, REGISTRY_RUN_ID, run_id)
-        if result:
-            storage.set_trial_user_attr(tid, REGISTRY_RESULT, result)
-        st.finish(storage, tid, TrialState.COMPLETE, "done", value=0.0)
+        complete(reg, tid, run_id, result)
         return run_id, result, True
 
 

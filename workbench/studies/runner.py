@@ -38,8 +38,9 @@ from workbench.studies import mlruns
 from workbench.studies import storage as st
 from workbench.studies import students as sr
 from workbench.studies.baselines import ensure_baselines
-from workbench.studies.context import RunSpec, TrialContext, TrialOutcome
-from workbench.studies.definition import Cell, cells, level_str
+from workbench.studies.context import RunSpec, TrialContext, TrialOutcome, cell_tags, study_tags
+from workbench.studies.definition import Cell, cells
+from workbench.studies.groups import run_groups
 from workbench.studies.records import (
     Progress,
     held_slots,
@@ -56,7 +57,6 @@ from workbench.tags import (
     CELL,
     CFG_HASH,
     CLAIM,
-    CONFIG_FILE,
     DEF_HASH,
     FAILURE_REASON,
     INFO,
@@ -64,22 +64,17 @@ from workbench.tags import (
     OPTUNA_STUDY,
     PARENT_ATTR,
     PARENT_URI_ATTR,
-    PROFILE,
     REASON,
     REFERENCE,
     RETRY_BELOW,
     ROLE,
-    RUN_CELL,
     RUN_ID,
-    SEED,
     SLOT,
     STORAGE,
-    STUDY,
     TIMINGS,
     TOTAL,
     TRIAL,
     TRIAL_STATUS,
-    factor_tag,
 )
 from workbench.tracking import resolve_tracking_uri
 
@@ -312,23 +307,17 @@ def _run_one(
     cell = _cell_of(frozen)
     defn = spec.definition
     tags = {
-        STUDY: defn.name,
-        PROFILE: spec.profile,
-        STORAGE: st.storage_id(spec.storage_url),
+        **study_tags(spec),
         CLAIM: mlruns.claim_tag(spec.name, frozen.number),
         TRIAL: str(frozen.number),
-        CONFIG_FILE: spec.config_file() or "(defaults)",
     }
     params: dict[str, Any] = {}
     if cell is not None:
-        for name, value in cell.levels:
+        for name, _value in cell.levels:
             levels = list(getattr(defn.design, name))
             params[name] = trial.suggest_categorical(name, levels)  # the enqueued value
-            if name in defn.factors():
-                tags[factor_tag(name)] = level_str(value)
         params["seed"] = trial.suggest_categorical("seed", list(range(spec.budget.seeds)))
-        tags[SEED] = str(cell.seed)
-        tags[RUN_CELL] = cell.key
+        tags.update(cell_tags(spec, cell))
         run_name = f"{defn.name}-{cell.key.replace(',', '-').replace('=', '')}"
     else:
         run_name = f"{defn.name}-trial{frozen.number}"
@@ -410,8 +399,12 @@ def _record(
             storage.set_trial_user_attr(tid, INFO, _jsonable(dict(ctx.info)))
 
 
-def worker(spec: RunSpec, max_trials: int | None = None) -> int:
-    """Claim and run trials of a prepared study until none is left; returns how many it ran."""
+def worker(spec: RunSpec, max_trials: int | None = None, workers: int = 1) -> int:
+    """Claim and run trials of a prepared study until none is left; returns how many it ran.
+
+    With ``ppo.trainer = "vectorised"`` a grid study's worker first trains the open cells' experts and
+    students in groups (:mod:`workbench.studies.groups`), sharing them with the other ``workers``.
+    """
     # One thread per worker process: torch reads OMP_NUM_THREADS when the agents first import it.
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ["MKL_NUM_THREADS"] = "1"
@@ -426,6 +419,7 @@ def worker(spec: RunSpec, max_trials: int | None = None) -> int:
     registry = ex.registry(storage)
     students = sr.registry(storage)
     parent = str(study.user_attrs[PARENT_ATTR])
+    run_groups(spec, study, registry, students, parent, workers)
     ran = 0
     while max_trials is None or ran < max_trials:
         tid = _claim(spec, study)
@@ -451,7 +445,7 @@ def _die_with_parent() -> None:
             raise KeyboardInterrupt("the parent process is gone")
 
 
-def _worker_process(spec: RunSpec) -> None:
+def _worker_process(spec: RunSpec, workers: int) -> None:
     """Entry point of a spawned worker: Ctrl-C, SIGTERM and the parent's death interrupt it cleanly.
 
     Both handlers are installed explicitly: a background job inherits SIGINT ignored, and the parent's
@@ -461,7 +455,7 @@ def _worker_process(spec: RunSpec) -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         _die_with_parent()
-        worker(spec)
+        worker(spec, workers=workers)
     except KeyboardInterrupt:
         os._exit(130)
 
@@ -541,7 +535,8 @@ def _run_processes(spec: RunSpec, workers: int) -> list[str]:
     """``workers`` spawned processes; Ctrl-C is passed on to them and waited for; returns crash notes."""
     ctx = multiprocessing.get_context("spawn")
     procs = [
-        ctx.Process(target=_worker_process, args=(spec,), name=f"study-worker-{i}") for i in range(workers)
+        ctx.Process(target=_worker_process, args=(spec, workers), name=f"study-worker-{i}")
+        for i in range(workers)
     ]
     for p in procs:
         p.start()

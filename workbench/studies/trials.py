@@ -16,21 +16,24 @@ over validation cycles so far is reported after every seed, for the median prune
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 import time
+from collections.abc import Mapping
 from typing import Any
 
 from mlflow.entities import Param
 
-from workbench.agents import evaluate, evaluate_cycles, train, transfer
+from workbench.agents import TrainResult, evaluate, evaluate_cycles, train, transfer
+from workbench.config import WorkbenchConfig
 from workbench.data import Pool, Split, dataset_hash, make_split
 from workbench.metrics import learning_efficiency
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import students as sr
-from workbench.studies.context import TrialContext, TrialOutcome
-from workbench.studies.definition import resolve_target, study_pool
+from workbench.studies.context import RunSpec, TrialContext, TrialOutcome
+from workbench.studies.definition import Cell, Profile, resolve_target, study_pool
 from workbench.studies.tuning import apply, suggest, to_env, to_ppo
 from workbench.tags import (
     CLAIM,
@@ -72,9 +75,8 @@ def _finite(metrics: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def _expert_key(ctx: TrialContext, split: Split, seed: int) -> str:
-    """The registry key of the expert of ``split`` and ``seed`` under this study's budget and config."""
-    cfg, prof = ctx.cfg, ctx.spec.budget
+def expert_key_of(cfg: WorkbenchConfig, prof: Profile, split: Split, seed: int) -> str:
+    """The registry key of the expert of ``split`` and ``seed`` under budget ``prof`` and ``cfg``."""
     return ex.expert_key(
         cfg,
         split.split_id,
@@ -86,22 +88,64 @@ def _expert_key(ctx: TrialContext, split: Split, seed: int) -> str:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class CellWork:
+    """The shared work a transfer cell needs: its target cycle id, its expert's split and registry key
+    (None from scratch) and its student registry key."""
+
+    cell: Cell
+    target: str
+    split: Split | None
+    expert_key: str | None
+    student_key: str
+
+    @property
+    def init(self) -> str:
+        return str(self.cell.params["init"])
+
+
+def cell_work(spec: RunSpec, cfg: WorkbenchConfig, cell: Cell, pool: Pool | None = None) -> CellWork:
+    """What transfer cell ``cell`` of ``spec`` needs (see the module docstring); ``pool`` if loaded."""
+    defn, prof = spec.definition, spec.budget
+    lv, seed = cell.params, cell.seed
+    pool = pool or study_pool(cfg)
+    target = resolve_target(pool, str(lv["target"]))
+    split: Split | None = None
+    ekey: str | None = None
+    if lv["init"] != "scratch":
+        split_seed = seed if defn.split_seed is None else defn.split_seed
+        split = make_split(pool, int(lv["n_source"]), bool(lv["include_targets"]), pool.targets, split_seed)
+        ekey = expert_key_of(cfg, prof, split, seed)
+    uri = resolve_tracking_uri(cfg.tracking.mlflow_uri)
+    key = sr.student_key(
+        cfg, ekey, target, str(lv["init"]), prof.student_episodes, seed, dataset_hash(cfg.data.dataset), uri
+    )
+    return CellWork(cell, target, split, ekey, key)
+
+
+def expert_tags(
+    base: Mapping[str, str], key: str, split: Split, seed: int, claim_number: int
+) -> dict[str, str]:
+    """The tags of the expert run trained for registry key ``key`` under registry claim ``claim_number``."""
+    return {
+        **base,
+        CLAIM: mlruns.claim_tag(ex.REGISTRY_STUDY, claim_number),
+        EXPERT_KEY: key,
+        SPLIT_ID: split.split_id,
+        SEED: str(seed),
+    }
+
+
 def expert_run(ctx: TrialContext, split: Split, seed: int, key: str | None = None) -> str:
     """The expert of ``split`` and ``seed`` under this study's budget: cached, awaited or trained here."""
     cfg, prof = ctx.cfg, ctx.spec.budget
-    key = key or _expert_key(ctx, split, seed)
+    key = key or expert_key_of(cfg, prof, split, seed)
     keep = (STUDY, PROFILE, STORAGE, CONFIG_FILE)
     base_tags = {k: v for k, v in ctx.tags.items() if k in keep}
 
     def train_it(claim_tid: int) -> str:
         number = ctx.experts._storage.get_trial(claim_tid).number
-        tags = {
-            **base_tags,
-            CLAIM: mlruns.claim_tag(ex.REGISTRY_STUDY, number),
-            EXPERT_KEY: key,
-            SPLIT_ID: split.split_id,
-            SEED: str(seed),
-        }
+        tags = expert_tags(base_tags, key, split, seed, number)
         res = train(
             cfg,
             list(split.source_ids),
@@ -126,6 +170,45 @@ def expert_run(ctx: TrialContext, split: Split, seed: int, key: str | None = Non
     return run_id
 
 
+def zero_shot_metrics(cfg: WorkbenchConfig, expert_run_id: str, target: str) -> dict[str, float]:
+    """The expert's deterministic rollout on the target, as ``expert_<metric>`` (not logged)."""
+    zero = evaluate(expert_run_id, target, cfg=cfg, log=False)
+    return {f"expert_{k}": v for k, v in _finite(zero.metrics).items()}
+
+
+def student_tags(base: Mapping[str, str], key: str, claim_number: int | None) -> dict[str, str]:
+    """The tags of the student (or scratch) run of registry key ``key`` (claim: its registry trial)."""
+    tags = {**base, STUDENT_KEY: key}
+    if claim_number is not None:
+        tags[CLAIM] = mlruns.claim_tag(sr.REGISTRY_STUDY, claim_number)
+    return tags
+
+
+def student_result(
+    cfg: WorkbenchConfig,
+    res: TrainResult,
+    target: str,
+    zero_shot: Mapping[str, float],
+    info: Mapping[str, Any],
+) -> tuple[str, dict[str, Any]]:
+    """A trained student's registry result: its evaluation on the target (logged), the zero-shot
+    ``expert_*`` metrics, the learning-efficiency metrics and ``student_train_wall_s``.
+
+    Returns the student's run id and ``{"metrics", "info"}`` (JSON-able: NaN as None); raises
+    :class:`StudentFailedError` when the student failed.
+    """
+    if res.status != "FINISHED":
+        raise sr.StudentFailedError(f"student {res.run_id} failed: {res.failure_reason}")
+    metrics = dict(zero_shot)
+    ev = evaluate(res.run_id, target, cfg=cfg, log=True)
+    metrics.update(_finite(ev.metrics))
+    eff = learning_efficiency(res.episode_rewards, res.episode_end_wall_s)
+    metrics.update({k: (math.nan if v is None else float(v)) for k, v in eff.to_dict().items()})
+    metrics["student_train_wall_s"] = float(res.metrics.get("train_wall_s", math.nan))
+    jsonable = {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
+    return res.run_id, {"metrics": jsonable, "info": dict(info)}
+
+
 def _student_cell(
     ctx: TrialContext,
     target: str,
@@ -143,17 +226,16 @@ def _student_cell(
     assert ctx.cell is not None
     prof, cfg = ctx.spec.budget, ctx.cfg
     lv, seed = ctx.cell.params, ctx.cell.seed
-    metrics: dict[str, float] = {}
+    zero: dict[str, float] = {}
     from_run: str | None = None
     if split is not None:
         from_run = expert_run(ctx, split, seed, expert_key)
         with ctx.timed("eval_s"):
-            zero = evaluate(from_run, target, cfg=cfg, log=False)
-        metrics.update({f"expert_{k}": v for k, v in _finite(zero.metrics).items()})
-    tags = {**ctx.tags, STUDENT_KEY: key}
+            zero = zero_shot_metrics(cfg, from_run, target)
+    number = None
     if claim_tid is not None and ctx.students is not None:
         number = ctx.students._storage.get_trial(claim_tid).number
-        tags[CLAIM] = mlruns.claim_tag(sr.REGISTRY_STUDY, number)
+    tags = student_tags(ctx.tags, key, number)
     with ctx.timed("student_s"):
         res = transfer(
             cfg,
@@ -166,38 +248,22 @@ def _student_cell(
             parent_run_id=ctx.run_id,
         )
     ctx.info["student_run_id"] = res.run_id
-    if res.status != "FINISHED":
-        raise sr.StudentFailedError(f"student {res.run_id} failed: {res.failure_reason}")
+    info: dict[str, Any] = {
+        k: ctx.info[k] for k in ("expert_run_id", "expert_key", "split_id") if k in ctx.info
+    }
     with ctx.timed("eval_s"):
-        ev = evaluate(res.run_id, target, cfg=cfg, log=True)
-    metrics.update(_finite(ev.metrics))
-    eff = learning_efficiency(res.episode_rewards, res.episode_end_wall_s)
-    metrics.update({k: (math.nan if v is None else float(v)) for k, v in eff.to_dict().items()})
-    metrics["student_train_wall_s"] = float(res.metrics.get("train_wall_s", math.nan))
-    info = {k: ctx.info[k] for k in ("expert_run_id", "expert_key", "split_id") if k in ctx.info}
-    jsonable = {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
-    return res.run_id, {"metrics": jsonable, "info": info}
+        return student_result(cfg, res, target, zero, info)
 
 
 def transfer_trial(ctx: TrialContext) -> TrialOutcome:
     """One cell of a paper study (see the module docstring); a cell another study shares is reused."""
     assert ctx.cell is not None, "transfer trials run grid cells"
-    defn, prof, cfg = ctx.spec.definition, ctx.spec.budget, ctx.cfg
-    lv, seed = ctx.cell.params, ctx.cell.seed
-    pool = study_pool(cfg)
-    target = resolve_target(pool, str(lv["target"]))
+    defn, cfg = ctx.spec.definition, ctx.cfg
+    work = cell_work(ctx.spec, cfg, ctx.cell)
+    target, split, ekey, key = work.target, work.split, work.expert_key, work.student_key
     ctx.info["target_cycle"] = target
-    split: Split | None = None
-    ekey: str | None = None
-    if lv["init"] != "scratch":
-        split_seed = seed if defn.split_seed is None else defn.split_seed
-        split = make_split(pool, int(lv["n_source"]), bool(lv["include_targets"]), pool.targets, split_seed)
+    if split is not None:
         ctx.info["split_id"] = split.split_id
-        ekey = _expert_key(ctx, split, seed)
-    uri = resolve_tracking_uri(cfg.tracking.mlflow_uri)
-    key = sr.student_key(
-        cfg, ekey, target, str(lv["init"]), prof.student_episodes, seed, dataset_hash(cfg.data.dataset), uri
-    )
     ctx.info["student_key"] = key
     t0 = time.perf_counter()
     try:
