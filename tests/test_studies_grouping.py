@@ -22,18 +22,20 @@ from pathlib import Path
 
 import mlflow
 import optuna
+import pytest
 import torch
 from optuna.trial import TrialState
 from test_studies_e2e import _tiny, pytestmark  # noqa: F401  (same skips and markers)
 from test_studies_runner import _assert_grid_exactly_once
 
 from workbench import agents
+from workbench.config import ConfigError
 from workbench.studies import RunSpec, run, runner
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
 from workbench.studies import students as sr
 from workbench.studies.definition import Profile, Profiles, cells
-from workbench.studies.groups import group_times
+from workbench.studies.groups import group_size, group_times, run_groups
 from workbench.studies.trials import cell_work
 from workbench.tags import GROUP_SIZE, ROLE, STUDENT_KEY, TRAINER
 
@@ -150,11 +152,13 @@ def test_kill_9_during_grouped_expert_training_resumes_every_cell_once(tmp_path:
 
 
 def _nan_expert(spec: RunSpec, like_run_id: str) -> str:
-    """A real MLflow expert run whose model.zip holds a NaN weight (a copy of ``like_run_id``'s)."""
+    """A real MLflow expert run whose model.zip holds a NaN critic weight (a copy of ``like_run_id``'s):
+    its deterministic actions, and so its zero-shot evaluation, are intact; a student it initialises
+    diverges at its first value estimate."""
     cfg = spec.config()
     model = agents.load_model(like_run_id, cfg)
     with torch.no_grad():
-        model.policy.mlp_extractor.policy_net[0].weight[0, 0] = float("nan")
+        model.policy.value_net.weight[0, 0] = float("nan")
     client = _client(spec)
     like = client.get_run(like_run_id)
     run_id = client.create_run(
@@ -198,3 +202,20 @@ def test_a_nan_expert_fails_its_cells_student_and_not_the_others_of_the_group(tm
     assert bad_student.data.tags[GROUP_SIZE] == good_student.data.tags[GROUP_SIZE] == "2"  # one group
     claims = _registry_claims(spec, sr.registry(st.open_storage(spec.storage_url)))
     assert sorted(status for _slot, status in claims) == ["done", "failed"]
+
+
+def test_the_group_size_decides_no_result_and_splits_the_free_keys(tmp_path: Path) -> None:
+    spec = _grouped(tmp_path, seeds=1)
+    other = dataclasses.replace(spec, overrides=(*spec.overrides, "ppo.group_size=3"))
+    assert other.config().ppo.group_size == 3 and spec.config().ppo.group_size == 16
+    assert other.config_hash() == spec.config_hash()  # the study resumes with another group size
+    for cell in cells(spec.definition, spec.budget):  # and reuses every cached expert and student
+        mine, theirs = cell_work(spec, spec.config(), cell), cell_work(other, other.config(), cell)
+        assert (mine.expert_key, mine.student_key) == (theirs.expert_key, theirs.student_key)
+    assert [group_size(16, free, 2) for free in (1, 2, 3, 20, 40)] == [1, 1, 2, 10, 16]
+    assert group_size(3, 20, 1) == 3
+    bad = dataclasses.replace(spec, overrides=(*spec.overrides, "ppo.group_size=0"))
+    study, parent = runner.prepare(bad)
+    storage = st.open_storage(bad.storage_url)
+    with pytest.raises(ConfigError, match=r"ppo\.group_size: must be at least 1, got 0"):
+        run_groups(bad, study, ex.registry(storage), sr.registry(storage), parent, 1)

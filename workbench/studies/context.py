@@ -92,8 +92,10 @@ def study_tags(spec: RunSpec) -> dict[str, str]:
 
 def cell_tags(spec: RunSpec, cell: Cell) -> dict[str, str]:
     """The tags of a grid cell's runs: its factor levels (``factor.<name>``), seed and cell key."""
-    factors = spec.definition.factors()
-    tags = {factor_tag(name): level_str(value) for name, value in cell.levels if name in factors}
+    tags: dict[str, str] = {}
+    for name, value in cell.levels:
+        if name in spec.definition.factors():
+            tags[factor_tag(name)] = level_str(value)
     tags[SEED] = str(cell.seed)
     tags[RUN_CELL] = cell.key
     return tags
