@@ -40,7 +40,6 @@ from workbench.studies import students as sr
 from workbench.studies.baselines import ensure_baselines
 from workbench.studies.context import RunSpec, TrialContext, TrialOutcome, cell_tags, study_tags
 from workbench.studies.definition import Cell, cells
-from workbench.studies.groups import run_groups
 from workbench.studies.records import (
     Progress,
     held_slots,
@@ -419,7 +418,11 @@ def worker(spec: RunSpec, max_trials: int | None = None, workers: int = 1) -> in
     registry = ex.registry(storage)
     students = sr.registry(storage)
     parent = str(study.user_attrs[PARENT_ATTR])
-    run_groups(spec, study, registry, students, parent, workers)
+    if spec.definition.kind != "tune" and cfg.ppo.trainer == "vectorised":
+        # imported only here: the agents (torch, SB3) are not loaded by SB3 or fake-trial workers
+        from workbench.studies.groups import run_groups
+
+        run_groups(spec, study, registry, students, parent, workers)
     ran = 0
     while max_trials is None or ran < max_trials:
         tid = _claim(spec, study)
