@@ -231,6 +231,9 @@ def _tiny_board_file(tmp_path: Path) -> Path:
     """The committed leaderboard with its quick profile shrunk further, as a file for the CLI."""
     data = tomllib.loads(leaderboard_path().read_text())
     data["targets"] = ["TDC2"]
+    # one learned strategy: a second only repeats the machinery (about 60 s more); several strategies
+    # are ranked in test_verdicts_on_known_numbers
+    data["strategies"] = [s for s in data["strategies"] if s["key"] == "ppo_tuned"]
     data["held_out_file"] = str(leaderboard_path().parent.parent / "data" / "leaderboard_held_out.json")
     for s in data["strategies"]:
         s["config"] = str(leaderboard_path().parent / s["config"])
@@ -282,7 +285,7 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
     assert first.exit_code == 0, first.output
     payload = json.loads(first.stdout)
     assert list(payload) == ["rows", "verdicts"]
-    strategies = ["PPO (paper settings)", "PPO (tuned)", "DP", "ECMS", "A-ECMS", "rule"]
+    strategies = ["PPO (tuned)", "DP", "ECMS", "A-ECMS", "rule"]
     cycles = {"TDC2": "target", "4107032_1_008": "held_out", "hwfet": "certification"}
     assert len(payload["rows"]) == len(strategies) * len(cycles)
     seen = set()
@@ -335,11 +338,11 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
     roles = pl.Series([r.data.tags.get("workbench.role") for r in runs]).value_counts()
     assert dict(zip(roles[:, 0].to_list(), roles[:, 1].to_list(), strict=True)) == {
         "leaderboard": 1,
-        "study": 2,
-        "trial": 6,
-        "expert": 2,
-        "student": 6,
-        "baseline": 24,  # 4 per cycle and study
+        "study": 1,
+        "trial": 3,
+        "expert": 1,
+        "student": 3,
+        "baseline": 12,  # 4 per cycle and study
     }
     (board_run,) = [r for r in runs if r.data.tags.get("workbench.role") == "leaderboard"]
     studies = [r for r in runs if r.data.tags.get("workbench.role") == "study"]

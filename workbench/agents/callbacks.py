@@ -18,6 +18,27 @@ from stable_baselines3.common.callbacks import BaseCallback
 from workbench.agents.mlflow_logging import MetricBuffer
 from workbench.progress import Bar
 
+# Termination signals caught while a run is open (workbench.agents.training._sigterm_raises). The handler
+# raises SystemExit at once, but Python swallows an exception raised inside a finaliser or a weakref
+# callback ("Exception ignored in ..."; seen under load while SQLAlchemy collects garbage), so the
+# signal is also kept here and raised again at the next safe point: every env step of SB3's learn
+# (TerminationCheck), every iteration of the vectorised trainer and when the run's context exits.
+PENDING_TERMINATION: list[int] = []
+
+
+def raise_if_terminated() -> None:
+    """Raise ``SystemExit(128 + signum)`` for a termination signal that arrived and was swallowed."""
+    if PENDING_TERMINATION:
+        raise SystemExit(128 + PENDING_TERMINATION[0])
+
+
+class TerminationCheck(BaseCallback):
+    """Ends ``learn`` with ``SystemExit`` once a termination signal is pending (see above)."""
+
+    def _on_step(self) -> bool:
+        raise_if_terminated()
+        return True
+
 
 class TrainingDivergedError(RuntimeError):
     """PPO produced a non-finite loss, value, action or parameter; the message says which and when."""

@@ -42,11 +42,14 @@ from workbench.agents.artifacts import (
     resolve_cycle,
 )
 from workbench.agents.callbacks import (
+    PENDING_TERMINATION,
     DivergenceGuard,
     EpisodeRecorder,
     ProgressBarCallback,
+    TerminationCheck,
     TrainingDivergedError,
     divergence_in_update,
+    raise_if_terminated,
 )
 from workbench.agents.mlflow_logging import MetricBuffer, MlflowOutput
 from workbench.agents.ppo import build_model, init_from_expert
@@ -200,11 +203,14 @@ def _sigterm_raises() -> Iterator[None]:
 
     def handler(signum: int, frame: types.FrameType | None) -> None:
         del frame
+        PENDING_TERMINATION.append(signum)  # raised again at the next safe point if this one is swallowed
         raise SystemExit(128 + signum)
 
+    PENDING_TERMINATION.clear()
     previous = signal.signal(signal.SIGTERM, handler)
     try:
         yield
+        raise_if_terminated()
     finally:
         signal.signal(signal.SIGTERM, previous)
 
@@ -468,7 +474,7 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
             with show_progress(
                 request.run_name, total, enabled=request.progress_bar, min_interval_s=_BAR_INTERVAL_S
             ) as bar:
-                callbacks = [guard, recorder]
+                callbacks = [TerminationCheck(), guard, recorder]
                 if bar.drawn:
                     callbacks.append(ProgressBarCallback(bar, recorder, by_episodes))
                 model.learn(request.total_timesteps, callback=CallbackList(callbacks), log_interval=1)

@@ -63,6 +63,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
 
+from workbench.agents.callbacks import raise_if_terminated
 from workbench.agents.ppo import build_model, init_from_expert
 from workbench.agents.reward import with_training_reward
 from workbench.config import WorkbenchConfig
@@ -650,6 +651,7 @@ class VectorisedPPO:
             raise ValueError(f"max_episodes must be positive, got {max_episodes}")
         self._max_episodes = max_episodes
         while self.num_timesteps < total_timesteps and any(self.running):
+            raise_if_terminated()  # a termination signal a finaliser swallowed (workbench.agents.callbacks)
             if max_episodes is not None:
                 for k, agent in enumerate(self._agents):
                     if agent.running and len(agent.rewards) >= max_episodes:
