@@ -298,13 +298,18 @@ def test_sigterm_ends_the_run_killed_not_running(cfg: WorkbenchConfig, trained: 
     experiment = client.get_experiment_by_name(cfg.tracking.experiment)
     assert experiment is not None
     query = "attributes.run_name = 'to-be-terminated'"
-    deadline = time.monotonic() + 60
-    while not client.search_runs([experiment.experiment_id], query) and time.monotonic() < deadline:
-        assert child.poll() is None, "the training child exited early"
-        time.sleep(0.2)
-    time.sleep(1.0)  # inside learn()
-    child.send_signal(signal.SIGTERM)
-    assert child.wait(timeout=30) == 143
+    try:
+        deadline = time.monotonic() + 300  # bounds a hang only (slow start under load)
+        while not client.search_runs([experiment.experiment_id], query) and time.monotonic() < deadline:
+            assert child.poll() is None, "the training child exited early"
+            time.sleep(0.2)
+        time.sleep(1.0)  # inside learn()
+        child.send_signal(signal.SIGTERM)
+        assert child.wait(timeout=120) == 143
+    finally:  # a failed assertion must not leave a 10M-step training running
+        if child.poll() is None:
+            child.kill()
+            child.wait()
     (run,) = client.search_runs([experiment.experiment_id], query)
     assert run.info.status == "KILLED"
     assert run.data.tags["failure_reason"] == "terminated (143)"

@@ -37,7 +37,7 @@ def test_real_study_killed_during_training_resumes_once(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ))
     uri = spec.config().tracking.mlflow_uri
     try:
-        deadline = time.time() + 120
+        deadline = time.time() + 300  # only bounds a hang
         while True:  # wait for a student (or scratch) run of the agents to be training
             assert proc.poll() is None and time.time() < deadline, "the study did not start training"
             client = mlflow.MlflowClient(uri)

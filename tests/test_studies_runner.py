@@ -471,7 +471,7 @@ def test_kill_9_mid_trial_resumes_and_completes_the_grid_once(tmp_path: Path, wo
     )
     proc = subprocess.Popen([sys.executable, "-c", code], env=env)
     try:
-        deadline = time.time() + 60
+        deadline = time.time() + 300  # bounds a hang only: seconds idle, over a minute under load
         while not flag.exists():
             assert proc.poll() is None and time.time() < deadline, "the study did not reach the hanging cell"
             time.sleep(0.1)
@@ -595,7 +595,7 @@ def test_ctrl_c_mid_trial_closes_every_run_and_resumes(tmp_path: Path) -> None:
         tests=str(Path(__file__).parent), tmp=str(tmp_path), workers=1
     )
     proc = subprocess.Popen([sys.executable, "-c", code], env=env)
-    deadline = time.time() + 60
+    deadline = time.time() + 300  # only bounds a hang (see above)
     while not flag.exists():
         assert proc.poll() is None and time.time() < deadline, "the study did not reach the hanging cell"
         time.sleep(0.1)
