@@ -37,5 +37,16 @@ def test_quick_bench_reports_times_curves_and_own_cycle_gaps(
     bench.main(["--report", str(root), "--studies", "transfer_vs_scratch", "--profile", "quick"])
     again = capsys.readouterr().out
     assert _expert_report(again) == report  # deterministic evaluation: the same numbers from the stores
+    # the re-score: per condition and target the old fixed-price gap beside the yardstick's, and per baseline
+    assert re.search(r"\n  TDC[12] init=\w+ \(n=1\): old +-?\d+\.\d+ -> new +-?\d+\.\d+", again), again
+    assert re.search(r"\n  TDC[12] baseline aecms: old +-?\d+\.\d+ -> new +-?\d+\.\d+", again), again
     with pytest.raises(SystemExit, match=r"no studies\.journal"):
         bench.main(["--report", str(tmp_path / "nowhere")])
+
+
+def test_trainer_legs_parse_and_bad_ones_are_named() -> None:
+    assert bench._legs(None) == [(None, None)]
+    assert bench._legs("sb3:5,vectorised:10") == [("sb3", 5), ("vectorised", 10)]
+    assert bench._legs("vectorised") == [("vectorised", None)]
+    with pytest.raises(SystemExit, match=r"'jax:3' is not sb3\|vectorised"):
+        bench._legs("sb3,jax:3")

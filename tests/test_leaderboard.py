@@ -112,9 +112,14 @@ def test_a_held_out_file_with_a_pool_cycle_is_refused(tmp_path: Path) -> None:
 
 def test_the_definition_rejects_bad_entries() -> None:
     data = tomllib.loads(leaderboard_path().read_text())
-    assert [s.key for s in parse_leaderboard(data).strategies] == ["ppo_paper", "ppo_tuned"]
+    assert [s.key for s in parse_leaderboard(data).strategies] == [
+        "ppo_paper",
+        "ppo_tuned",
+        "ppo_tuned_power_map",
+        "ppo_tuned_soc_band",
+    ]
     bad_key = {**data, "strategies": [*data["strategies"], {**data["strategies"][0], "colour": "red"}]}
-    with pytest.raises(ConfigError, match=r"strategies\[2\]: unknown key 'colour'"):
+    with pytest.raises(ConfigError, match=r"strategies\[4\]: unknown key 'colour'"):
         parse_leaderboard(bad_key)
     dupe = {**data, "strategies": [*data["strategies"], data["strategies"][0]]}
     with pytest.raises(ConfigError, match="duplicate keys"):

@@ -38,6 +38,11 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--studies", default=",".join(PAPER_STUDIES), help="comma-separated study names")
     ap.add_argument("--seeds", type=int, default=None, help="override the profile's seeds (a cheaper sample)")
+    ap.add_argument(
+        "--trainers",
+        default=None,
+        help="legs one after the other, e.g. sb3:5,vectorised:10 (trainer[:seeds]); default: the config's",
+    )
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     ap.add_argument("--keep", action="store_true", help="keep the temporary stores and print where")
     ap.add_argument("--report", type=Path, default=None, help="only report on the stores kept in DIR")
@@ -248,28 +253,26 @@ def _fmt(seconds: float) -> str:
     return f"{seconds:8.1f} s" if math.isfinite(seconds) else "       -"
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Run the benchmark and print the numbers."""
+def _legs(spec: str | None) -> list[tuple[str | None, int | None]]:
+    """``--trainers sb3:5,vectorised:10`` as ``[("sb3", 5), ("vectorised", 10)]``; None: one leg as
+    configured (the config's trainer, ``--seeds`` or the profile's seeds)."""
+    if not spec:
+        return [(None, None)]
+    legs: list[tuple[str | None, int | None]] = []
+    for item in spec.split(","):
+        name, _, seeds = item.strip().partition(":")
+        if name not in ("sb3", "vectorised") or (seeds and not seeds.isdigit()):
+            raise SystemExit(f"--trainers: {item!r} is not sb3|vectorised[:SEEDS]")
+        legs.append((name, int(seeds) if seeds else None))
+    return legs
+
+
+def _run_leg(
+    args: argparse.Namespace, names: list[str], root: Path, overrides: tuple[str, ...]
+) -> tuple[float, list[Any]]:
+    """Run the studies one after the other on the stores in ``root``; print them; total wall-clock."""
     from workbench.studies import run
 
-    args = _parse(list(argv or []))
-    root = args.report or Path(tempfile.mkdtemp(prefix="wb-bench-studies-"))
-    overrides = (
-        f"tracking.mlflow_uri=sqlite:///{root / 'mlflow.db'}",
-        "tracking.experiment=bench-studies",
-        *args.overrides,
-    )
-    names = [n.strip() for n in args.studies.split(",") if n.strip()]
-    if args.report is not None:
-        if not (root / "studies.journal").is_file():
-            raise SystemExit(f"--report {root}: no studies.journal there (a --keep run's store folder)")
-        print(f"studies benchmark report on the stores in {root}")
-        print("\ngap_to_dp_pct, old (342 g/SOC, vs the eq. (7) DP) -> new (the yardstick), % mean [95 % CI]")
-        for name in names:
-            print(f"{name}:")
-            print("\n".join(_rescore_lines(_spec(name, args, root, overrides))))
-        _print_expert_report(_spec(names[0], args, root, overrides))
-        return
     seeds = "" if args.seeds is None else f", seeds overridden to {args.seeds}"
     trainer = _spec(names[0], args, root, overrides).config().ppo.trainer if names else "-"
     print(
@@ -315,8 +318,52 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  {'baselines':<14}{_fmt(grand['baselines_s'])}  {base_share:5.1f} % of wall-clock")
     other = args.workers * grand["wall"] - busy_total
     print(f"  {'other':<14}{_fmt(other)}  (bookkeeping + start-up + idle)")
-    if specs:
-        _print_expert_report(specs[0])
+    return grand["wall"], specs
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the benchmark and print the numbers."""
+
+    args = _parse(list(argv or []))
+    root = args.report or Path(tempfile.mkdtemp(prefix="wb-bench-studies-"))
+    overrides = (
+        f"tracking.mlflow_uri=sqlite:///{root / 'mlflow.db'}",
+        "tracking.experiment=bench-studies",
+        *args.overrides,
+    )
+    names = [n.strip() for n in args.studies.split(",") if n.strip()]
+    if args.report is not None:
+        if not (root / "studies.journal").is_file():
+            raise SystemExit(f"--report {root}: no studies.journal there (a --keep run's store folder)")
+        print(f"studies benchmark report on the stores in {root}")
+        print("\ngap_to_dp_pct, old (342 g/SOC, vs the eq. (7) DP) -> new (the yardstick), % mean [95 % CI]")
+        for name in names:
+            print(f"{name}:")
+            print("\n".join(_rescore_lines(_spec(name, args, root, overrides))))
+        _print_expert_report(_spec(names[0], args, root, overrides))
+        return
+    legs = _legs(args.trainers)
+    walls: list[tuple[str, int | None, float]] = []
+    for trainer_name, leg_seeds in legs:
+        leg_args = args if leg_seeds is None else argparse.Namespace(**{**vars(args), "seeds": leg_seeds})
+        leg_root = root if len(legs) == 1 else root / f"{trainer_name or 'config'}-{leg_seeds or 'profile'}"
+        leg_root.mkdir(parents=True, exist_ok=True)
+        leg_overrides = (
+            f"tracking.mlflow_uri=sqlite:///{leg_root / 'mlflow.db'}",
+            *overrides[1:],
+            *((f"ppo.trainer={trainer_name}",) if trainer_name else ()),
+        )
+        wall, specs = _run_leg(leg_args, names, leg_root, leg_overrides)
+        used = str(specs[0].config().ppo.trainer) if specs else str(trainer_name)
+        walls.append((used, leg_args.seeds, wall))
+        if specs:
+            _print_expert_report(specs[0])
+    if len(walls) > 1:
+        print("\nwall-clock per trainer, same machine, one after the other:")
+        first = walls[0][2]
+        for trainer_name, leg_seeds, wall in walls:
+            seeds_text = "the profile's seeds" if leg_seeds is None else f"{leg_seeds} seeds"
+            print(f"  {trainer_name} ({seeds_text}): {wall / 60:.1f} min, {wall / first:.2f}x the first")
     if args.keep:
         print(f"\nstores kept in {root}")
     else:
