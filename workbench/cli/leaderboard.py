@@ -44,16 +44,11 @@ def _ci(row: Row, metric: str) -> str:
 
 def _print(standings: Standings) -> None:
     from workbench.figures.leaderboard_page import SET_TITLES
-    from workbench.studies.leaderboard import CYCLE_SETS
+    from workbench.studies.leaderboard import ranked_by_set
 
-    for cycle_set in CYCLE_SETS:
-        rows = [r for r in standings.rows if r.cycle_set == cycle_set]
-        if not rows:
-            continue
-        table, rank, last = [], 0, ""
-        for r in rows:
-            rank = 1 if r.cycle != last else rank + 1
-            last = r.cycle
+    for cycle_set, ranked in ranked_by_set(standings.rows):
+        table = []
+        for rank, r in ranked:
             table.append(
                 {
                     "cycle": r.cycle,

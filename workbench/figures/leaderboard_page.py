@@ -18,7 +18,7 @@ import plotly.graph_objects as go
 
 from workbench.figures.pages import FigurePage, write_figure_page, write_index
 from workbench.figures.study_page import DEFAULT_MLFLOW_UI_URL, _mean_ci, _table
-from workbench.studies.leaderboard import CYCLE_SETS, ROW_METRICS, Row, Standings
+from workbench.studies.leaderboard import CYCLE_SETS, ROW_METRICS, Row, Standings, ranked_by_set
 
 SET_TITLES = {
     "target": "the two targets (TDC1, TDC2)",
@@ -75,14 +75,9 @@ def set_figure(rows: Sequence[Row], cycle_set: str, metric: str = "gap_to_dp_pct
 def table_html(rows: Sequence[Row]) -> str:
     """The ranked rows per cycle set: cycle, rank, strategy, causal, n, mean [95 % CI] per metric."""
     out = []
-    for cycle_set in CYCLE_SETS:
-        in_set = [r for r in rows if r.cycle_set == cycle_set]
-        if not in_set:
-            continue
-        body, rank, last = [], 0, ""
-        for r in in_set:
-            rank = 1 if r.cycle != last else rank + 1
-            last = r.cycle
+    for cycle_set, ranked in ranked_by_set(rows):
+        body = []
+        for rank, r in ranked:
             stats = [_mean_ci(r.stats[m].mean, r.stats[m].low, r.stats[m].high) for m in ROW_METRICS]
             causal = "yes" if r.causal else "no"
             cells = [html.escape(r.cycle), str(rank), html.escape(r.strategy), causal, str(r.n)]

@@ -603,3 +603,21 @@ def _log(client: Any, run_id: str, board: Leaderboard, standings: Standings) -> 
     client.log_text(
         run_id, json.dumps(dataclasses.asdict(board), indent=2, default=str), "leaderboard_definition.json"
     )
+
+
+def ranked_by_set(rows: Sequence[Row]) -> list[tuple[CycleSet, list[tuple[int, Row]]]]:
+    """Per cycle set that has rows (in :data:`CYCLE_SETS` order), its rows with their rank within
+    their cycle (rows come ranked per cycle); the printed table and the page both show this."""
+    out: list[tuple[CycleSet, list[tuple[int, Row]]]] = []
+    for cycle_set in CYCLE_SETS:
+        ranked: list[tuple[int, Row]] = []
+        rank, last = 0, ""
+        for r in rows:
+            if r.cycle_set != cycle_set:
+                continue
+            rank = 1 if r.cycle != last else rank + 1
+            last = r.cycle
+            ranked.append((rank, r))
+        if ranked:
+            out.append((cycle_set, ranked))
+    return out
