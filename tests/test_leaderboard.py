@@ -32,6 +32,7 @@ from workbench.studies.leaderboard import (
     Strategy,
     board_cycles,
     check_sources,
+    collect,
     leaderboard_path,
     learned_row,
     load_leaderboard,
@@ -350,6 +351,8 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
         "baseline": 12,  # 4 per cycle and study
     }
     (board_run,) = [r for r in runs if r.data.tags.get("workbench.role") == "leaderboard"]
+    # the studies' stale-run sweep leaves the leaderboard's own run alone (it once tagged it interrupted)
+    assert "workbench.trial_status" not in board_run.data.tags
     studies = [r for r in runs if r.data.tags.get("workbench.role") == "study"]
     assert all(r.data.tags["mlflow.parentRunId"] == board_run.info.run_id for r in studies)
     assert "leaderboard/ppo_tuned/TDC2/gap_to_dp_pct" in board_run.data.metrics
@@ -375,6 +378,18 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
         assert all(t.state == TrialState.COMPLETE for t in study.trials)
     third = cli.invoke(app, [*opts, "--json"])
     assert json.loads(third.stdout) == payload
+
+
+def test_strategies_not_run_yet_rank_as_empty_rows_with_a_note(tmp_path: Path) -> None:
+    """An interrupted leaderboard's later strategies have no study yet: empty rows, named, no traceback."""
+    board = load_leaderboard()
+    storage = str(tmp_path / "journal.log")
+    specs = [strategy_spec(board, s, "quick", storage) for s in board.strategies]
+    rows, notes = collect(board, "quick", specs)
+    assert rows and all(r.n == 0 for r in rows)
+    assert {r.strategy for r in rows} == {s.name for s in board.strategies}  # no baseline rows yet
+    assert [n for n in notes if n.endswith("not run yet")] == [f"{spec.name}: not run yet" for spec in specs]
+    assert any(n.startswith("no baselines yet") for n in notes)
 
 
 def test_a_profile_asking_for_more_held_out_cycles_than_listed_is_an_error(tmp_path: Path) -> None:

@@ -485,10 +485,15 @@ def collect(board: Leaderboard, profile: str, specs: Sequence[RunSpec]) -> tuple
     notes: list[str] = []
     record: dict[str, Any] | None = None
     for strategy, spec in zip(board.strategies, specs, strict=True):
-        study = load_study(spec)
-        record = record or stored(study)
-        trials, _ = trial_rows(study)
-        done = trials.filter(pl.col("status") == "done") if not trials.is_empty() else trials
+        try:
+            study = load_study(spec)
+        except KeyError:  # this strategy's study was never started: its rows are empty (n = 0)
+            notes.append(f"{spec.name}: not run yet")
+            trials = done = pl.DataFrame()
+        else:
+            record = record or stored(study)
+            trials, _ = trial_rows(study)
+            done = trials.filter(pl.col("status") == "done") if not trials.is_empty() else trials
         for level, cycle_set in cycles:
             frame = done.filter(pl.col("target") == level) if "target" in done.columns else done.clear()
             metrics = {
@@ -559,8 +564,8 @@ def run_leaderboard(
                 notes.append(
                     f"{spec.name}: {p.done}/{p.total} cells done ({p.failed} failed); run again to resume"
                 )
-            if report.interrupted:
-                break
+            if report.interrupted:  # SIGTERM / Ctrl-C inside the runner: resumable, nothing to rank yet
+                raise KeyboardInterrupt(f"{spec.name} interrupted")
     except BaseException:
         mlruns.set_status(client, run_id, "KILLED")
         raise

@@ -154,8 +154,8 @@ def close_stale_runs(spec: RunSpec, storage: optuna.storages.BaseStorage) -> lis
     flt = f"tags.`{STORAGE}` = '{st.storage_id(spec.storage_url)}' and attributes.status = 'RUNNING'"
     ended: list[str] = []
     for run in client.search_runs([exp_id], filter_string=flt, max_results=50000):
-        if run.data.tags.get(ROLE) == "study":
-            continue  # a parent run's status is set by run() (re-opened on resume, ended at the end)
+        if run.data.tags.get(ROLE) in ("study", "leaderboard"):
+            continue  # a study's or leaderboard's own run: its owner sets its status (re-opened, ended)
         claim = run.data.tags.get(CLAIM)
         status = "KILLED" if claim is None else resolve(claim)
         if status is None:
