@@ -210,3 +210,53 @@ def test_the_env_options_of_issue_17_default_to_the_paper_and_travel_with_the_mo
     }
     old["env"].pop("engine_on_min_power_kw")
     _check_same_setup(dataclasses.replace(chosen, env=EnvConfig()), old, "run-old")
+
+
+# Keys stored by earlier versions (commit dba2733): an option added since, at its default, must leave
+# them as they were, or every stored expert, student and study would train again (OMITTED_AT_DEFAULT).
+_STORED_KEYS = {
+    None: ("1640a0edec6d4779", "1fd1c77ab21b45b9"),
+    "studies/configs/ppo_tuned.toml": ("9c9c8fdd9cf08ca9", "20f97c24fe76f419"),
+}
+_STORED_STUDY_HASHES = {
+    "ppo_paper": "5a94e1f1f896",
+    "ppo_tuned": "0887d0372929",
+    "ppo_tuned_power_map": "84262486c04d",
+    "ppo_tuned_soc_band": "200fce31df4c",
+}
+
+
+@pytest.mark.parametrize("config_file", list(_STORED_KEYS))
+def test_registry_keys_of_stored_configs_do_not_change(config_file: str | None) -> None:
+    from workbench.paths import project_root
+    from workbench.studies.experts import expert_key
+    from workbench.studies.students import student_key
+
+    path = None if config_file is None else project_root() / config_file
+    cfg = load_config(path, [])
+    data, uri = "44ae2b9776b6da2c", "sqlite:///mlflow.db"
+    expert = expert_key(cfg, "n20-excl-s0", 0, 900000, None, data, uri)
+    student = student_key(cfg, expert, "TDC1", "expert", 100, 0, data, uri)
+    assert (expert, student) == _STORED_KEYS[config_file]
+
+
+def test_study_config_hashes_of_stored_leaderboard_studies_do_not_change() -> None:
+    from workbench.studies.leaderboard import load_leaderboard, strategy_spec
+
+    board = load_leaderboard()
+    hashes = {s.key: strategy_spec(board, s, "paper").config_hash() for s in board.strategies}
+    assert {k: hashes[k] for k in _STORED_STUDY_HASHES} == _STORED_STUDY_HASHES
+
+
+def test_an_option_at_its_default_identifies_nothing_and_otherwise_does(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import workbench.config as config
+
+    monkeypatch.setattr(config, "OMITTED_AT_DEFAULT", frozenset({"env.soc_observation"}))
+    assert not config.identifies("env.soc_observation", "unit")
+    assert config.identifies("env.soc_observation", "band")
+    assert "soc_observation" not in config.result_dict(config.EnvConfig(), "env")
+    assert config.result_dict(config.EnvConfig(soc_observation="band"), "env")["soc_observation"] == "band"
+    assert not config.identifies("ppo.group_size", 3)  # RESULT_NEUTRAL at any value
+    assert config.identifies("ppo.gamma", 0.9)

@@ -118,6 +118,22 @@ class PPOConfig:
 # them reuses every cached expert and student and resumes every study.
 RESULT_NEUTRAL: frozenset[str] = frozenset({"ppo.group_size"})
 
+# Options added after results were stored whose default reproduces the earlier behaviour exactly: left
+# out of those same keys while they hold their default, so adding an option keeps every stored expert,
+# student and study resumable; set to anything else, they identify the result like any other field.
+OMITTED_AT_DEFAULT: frozenset[str] = frozenset()
+
+
+def identifies(key: str, value: Any) -> bool:
+    """Whether dotted config field ``key`` with ``value`` is part of what identifies a result."""
+    if key in RESULT_NEUTRAL:
+        return False
+    if key in OMITTED_AT_DEFAULT:
+        section, _, name = key.partition(".")
+        default = to_dict(getattr(WorkbenchConfig(), section))[name]
+        return bool(value != default)
+    return True
+
 
 @dataclasses.dataclass(frozen=True)
 class TrackingConfig:
@@ -274,9 +290,14 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return out
 
 
-def result_dict(section_cfg: Any, section: str) -> dict[str, Any]:
+def setup_dict(section_cfg: Any, section: str) -> dict[str, Any]:
     """``to_dict`` of config section ``section`` without its :data:`RESULT_NEUTRAL` fields."""
     return {k: v for k, v in to_dict(section_cfg).items() if f"{section}.{k}" not in RESULT_NEUTRAL}
+
+
+def result_dict(section_cfg: Any, section: str) -> dict[str, Any]:
+    """``to_dict`` of config section ``section`` with only the fields that :func:`identifies`."""
+    return {k: v for k, v in to_dict(section_cfg).items() if identifies(f"{section}.{k}", v)}
 
 
 def flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:

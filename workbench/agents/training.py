@@ -56,7 +56,7 @@ from workbench.agents.ppo import build_model, init_from_expert
 from workbench.agents.reward import TrainingReward as TrainingReward
 from workbench.agents.reward import with_training_reward as with_training_reward
 from workbench.agents.vectorised import AgentResult, train_group
-from workbench.config import EnvConfig, PPOConfig, WorkbenchConfig, result_dict, to_dict
+from workbench.config import EnvConfig, PPOConfig, WorkbenchConfig, setup_dict, to_dict
 from workbench.cycles import Cycle
 from workbench.data import Split
 from workbench.envs import BatchedHybridEnv
@@ -652,11 +652,11 @@ def train(
 
 def _check_same_setup(cfg: WorkbenchConfig, spec: Mapping[str, Any], from_run_id: str) -> None:
     """The paper keeps the hyperparameters (and the MDP) the same for expert and student (the
-    :data:`~workbench.config.RESULT_NEUTRAL` fields aside)."""
+    :data:`~workbench.config.RESULT_NEUTRAL` fields aside; options at their default included)."""
     diffs = []
     for section, mine, defaults in (
-        ("ppo", result_dict(cfg.ppo, "ppo"), to_dict(PPOConfig())),
-        ("env", result_dict(cfg.env, "env"), to_dict(EnvConfig())),
+        ("ppo", setup_dict(cfg.ppo, "ppo"), to_dict(PPOConfig())),
+        ("env", setup_dict(cfg.env, "env"), to_dict(EnvConfig())),
     ):
         theirs = spec[section]
         for key, value in mine.items():

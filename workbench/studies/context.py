@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import optuna
 
-from workbench.config import RESULT_NEUTRAL, WorkbenchConfig, flatten, load_config
+from workbench.config import WorkbenchConfig, flatten, identifies, load_config
 from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash, level_str
 from workbench.studies.storage import storage_id
 from workbench.tags import CONFIG_FILE, PROFILE, REFERENCE, RUN_CELL, SEED, STORAGE, STUDY, factor_tag
@@ -64,7 +64,7 @@ class RunSpec:
         flat = {
             k: v
             for k, v in flatten(self.config()).items()
-            if not k.startswith("tracking.") and k not in RESULT_NEUTRAL
+            if not k.startswith("tracking.") and identifies(k, v)
         }
         return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
