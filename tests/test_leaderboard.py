@@ -23,7 +23,7 @@ from typer.testing import CliRunner
 from workbench.cli import app
 from workbench.config import ConfigError
 from workbench.data import CERT_IDS, DataError, load_pool, make_split
-from workbench.stats import MeanCI
+from workbench.stats import MeanCI, below
 from workbench.studies import runner
 from workbench.studies.leaderboard import (
     BoardProfile,
@@ -209,10 +209,24 @@ def test_verdicts_on_known_numbers() -> None:
     }
     assert got["best learned < rule", "held_out"].supported is True
     assert got["best learned < rule", "held_out"].n == 4  # paired over the four cycles
+    # the best of two causal strategies is tested: its p-value is doubled (Bonferroni)
+    raw = below("x", [0.50, 0.60, 0.55, 0.52, 0.58], 1.35).p_value
+    assert p_tdc1 == pytest.approx(2 * raw)
     assert got["best learned < A-ECMS", "held_out"].supported is False
     assert got["best learned < rule", "held_out"].learned == pytest.approx(
         sum(a + 0.55 + 0.1 * i for i, a in enumerate([1.0, 2.0, 0.5, 1.5])) / 4
     )
+
+
+def test_choosing_the_best_of_several_strategies_is_paid_for_in_the_p_value() -> None:
+    seeds = [1.0, 1.2, 1.1, 1.3, 0.9]  # one-sided p = 0.0318 against A-ECMS at 1.28: supported alone
+    rows = [_learned(GOOD, "TDC1", "target", seeds), _baseline("aecms", "TDC1", "target", 1.28)]
+    alone = {v.claim: v for v in verdicts(rows)}["best learned < A-ECMS"]
+    assert alone.supported is True and alone.p_value == pytest.approx(0.0318, abs=1e-4)
+    rows.append(_learned(BAD, "TDC1", "target", [3.0, 3.4, 3.2, 3.1, 3.3]))
+    two = {v.claim: v for v in verdicts(rows)}["best learned < A-ECMS"]
+    assert two.strategy == "good PPO" and two.supported is False
+    assert two.p_value == pytest.approx(2 * 0.0318, abs=2e-4) and "Bonferroni" in two.test
 
 
 def test_rows_carry_n_and_the_ci_of_their_seeds() -> None:

@@ -26,7 +26,10 @@ Verdicts (:func:`verdicts`), "best learned < A-ECMS" and "best learned < rule" i
   the held-out cycles of its per-cycle seed means, paired over cycles: the differences (its seed mean
   minus the baseline, per cycle) against 0, one-sided one-sample t-test (a paired t-test).
 
-The best strategy is chosen on the numbers it is then tested with, which favours the learned side.
+The best strategy is chosen on the numbers it is then tested with, which favours the learned side: the
+p-value is therefore Bonferroni-adjusted for the choice, ``min(1, m p)`` over the ``m`` causal learned
+strategies it was chosen from, and a claim is supported when that is below 0.05. Adding strategies to
+the board makes each claim harder to support, as it should.
 Fewer than two seeds (or cycles) leave a verdict undecidable: ``supported`` and ``p_value`` null.
 """
 
@@ -78,6 +81,7 @@ BASELINE_STRATEGIES: tuple[tuple[str, str, bool], ...] = (
     ("rule", "rule", True),
 )
 VERDICT_BASELINES = ("aecms", "rule")
+ALPHA = 0.05  # level of every verdict, after the Bonferroni adjustment (module docstring)
 HELD_OUT_CYCLE = "held_out"  # the ``cycle`` of a verdict over the held-out set
 _KEY = re.compile(r"^[a-z0-9_]+$")
 
@@ -391,12 +395,15 @@ def _claim(baseline: str) -> str:
 
 
 def _decide(
-    claim: str, cycle: str, strategy: str, values: Sequence[float], reference: float, test: str
+    claim: str, cycle: str, strategy: str, values: Sequence[float], reference: float, test: str, m: int
 ) -> Verdict:
+    """``below``'s test of the best of ``m`` strategies, its p-value Bonferroni-adjusted for that choice."""
     cmp = below(claim, values, reference)
+    test = f"{test}; p Bonferroni-adjusted for the best of {m} learned strategies"
     if math.isnan(cmp.p_value):
         return Verdict(claim, cycle, None, None, strategy, cmp.mean_a, reference, cmp.n_a, test)
-    return Verdict(claim, cycle, cmp.supported, cmp.p_value, strategy, cmp.mean_a, reference, cmp.n_a, test)
+    p = min(1.0, m * cmp.p_value)
+    return Verdict(claim, cycle, p < ALPHA, p, strategy, cmp.mean_a, reference, cmp.n_a, test)
 
 
 def cycle_verdict(rows: Sequence[Row], cycle: str, baseline: str) -> Verdict:
@@ -410,7 +417,7 @@ def cycle_verdict(rows: Sequence[Row], cycle: str, baseline: str) -> Verdict:
     if not learned or not math.isfinite(ref):
         return Verdict(claim, cycle, None, None, None, math.nan, ref, 0, test)
     best = min(learned, key=lambda r: r.gap)
-    verdict = _decide(claim, cycle, best.strategy, best.values, ref, test)
+    verdict = _decide(claim, cycle, best.strategy, best.values, ref, test, len(learned))
     return dataclasses.replace(verdict, learned=best.gap)
 
 
@@ -432,7 +439,7 @@ def set_verdict(
     means = per_strategy[best]
     diffs = [means[c] - ref[c] for c in means]
     base_mean = sum(ref[c] for c in means) / len(means)
-    verdict = _decide(claim, label, best, diffs, 0.0, test)
+    verdict = _decide(claim, label, best, diffs, 0.0, test, len(per_strategy))
     return dataclasses.replace(verdict, learned=sum(means.values()) / len(means), baseline=base_mean)
 
 
