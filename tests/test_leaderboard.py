@@ -28,6 +28,7 @@ from workbench.studies import runner
 from workbench.studies.leaderboard import (
     BoardProfile,
     BoardProfiles,
+    CycleSet,
     Row,
     Strategy,
     board_cycles,
@@ -143,13 +144,13 @@ BAD = Strategy("bad", "bad PPO", "configs/paper.toml")
 ORACLE = Strategy("oracle", "non-causal learner", "configs/paper.toml", causal=False)
 
 
-def _baseline(key: str, cycle: str, cycle_set: str, gap: float) -> Row:
+def _baseline(key: str, cycle: str, cycle_set: CycleSet, gap: float) -> Row:
     from workbench.studies.leaderboard import baseline_row
 
     return baseline_row(key, cycle, cycle_set, {"gap_to_dp_pct": gap})
 
 
-def _learned(s: Strategy, cycle: str, cycle_set: str, gaps: list[float]) -> Row:
+def _learned(s: Strategy, cycle: str, cycle_set: CycleSet, gaps: list[float]) -> Row:
     return learned_row(s, cycle, cycle_set, {"gap_to_dp_pct": gaps})
 
 
