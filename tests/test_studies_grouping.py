@@ -83,7 +83,7 @@ def test_a_grouped_study_runs_every_cell_once_with_experts_and_students_in_group
         assert len(agent_runs) == 4 and all(r.info.status == "FINISHED" for r in agent_runs), role
         assert {r.data.tags[TRAINER] for r in agent_runs} == {"vectorised"}
         sizes = [int(r.data.tags[GROUP_SIZE]) for r in agent_runs]
-        assert max(sizes) > 1, (role, sizes)  # two workers split four: groups of two (or 2 + 1 + 1)
+        assert max(sizes) > 1, (role, sizes)  # two workers split four: groups of two (2 + 1 + 1 if one finishes before the other starts)
         parents = {r.data.tags["mlflow.parentRunId"] for r in agent_runs}
         assert parents == {report.parent_run_id}  # trained before any trial: under the study's run
     for t in runner.load_study(spec).get_trials(states=(TrialState.COMPLETE,)):
@@ -213,6 +213,8 @@ def test_the_group_size_decides_no_result_and_splits_the_free_keys(tmp_path: Pat
         mine, theirs = cell_work(spec, spec.config(), cell), cell_work(other, other.config(), cell)
         assert (mine.expert_key, mine.student_key) == (theirs.expert_key, theirs.student_key)
     assert [group_size(16, free, 2) for free in (1, 2, 3, 20, 40)] == [1, 1, 2, 10, 16]
+    # open keys count the ones another worker is training: 5 experts on 2 workers are split 3 + 2
+    assert group_size(16, 5, 2) == 3 and min(group_size(16, 2 + 3, 2), 2) == 2
     assert group_size(3, 20, 1) == 3
     bad = dataclasses.replace(spec, overrides=(*spec.overrides, "ppo.group_size=0"))
     study, parent = runner.prepare(bad)

@@ -78,9 +78,11 @@ def open_cells(spec: RunSpec, study: optuna.Study) -> list[Cell]:
     return [cell for cell in cells(spec.definition, spec.budget) if cell.key not in busy]
 
 
-def group_size(cap: int, free: int, workers: int) -> int:
-    """``min(cap, ceil(free / workers))``: the workers split the free keys, each group at most ``cap``."""
-    return max(1, min(cap, math.ceil(free / max(1, workers))))
+def group_size(cap: int, open_keys: int, workers: int) -> int:
+    """``min(cap, ceil(open_keys / workers))``: the workers split the open keys (free, or claimed by a
+    worker still training them), each group at most ``cap``. Counting the claimed ones keeps the split
+    even: with 5 keys and 2 workers the second worker takes the 2 left, not ceil(2 / 2) = 1."""
+    return max(1, min(cap, math.ceil(open_keys / max(1, workers))))
 
 
 @dataclasses.dataclass
@@ -199,7 +201,8 @@ def _expert_groups(phase: _Phase, works: Sequence[CellWork]) -> None:
                 return
             time.sleep(POLL_S)  # another worker trains some: its students are groupable once done
             continue
-        size = group_size(phase.cfg.ppo.group_size, len(free), phase.workers)
+        training = [k for k in needed if k in held and held[k].state == TrialState.RUNNING]
+        size = group_size(phase.cfg.ppo.group_size, len(free) + len(training), phase.workers)
         claimed = _claim_some(phase.experts, {k: _describe_expert(needed[k]) for k in free}, size)
         if claimed:
             with contextlib.suppress(Exception):  # recorded on the claims; printed by _train_experts
@@ -281,7 +284,11 @@ def _student_groups(phase: _Phase, works: Sequence[CellWork]) -> None:
         hidden = [w for w in ready if w.init == "hidden"]
         kind = [w for w in ready if w.init != "hidden"] or hidden  # one init per group (train_many)
         by_key = {w.student_key: w for w in kind}
-        size = group_size(phase.cfg.ppo.group_size, len(kind), phase.workers)
+        held = ex.holders(phase.students)
+        training = {
+            w.student_key for w in works if (t := held.get(w.student_key)) and t.state == TrialState.RUNNING
+        }
+        size = group_size(phase.cfg.ppo.group_size, len(kind) + len(training), phase.workers)
         study = phase.spec.definition.name
         describe = {k: {"cell": w.cell.key, "study": study} for k, w in by_key.items()}  # as transfer_trial
         claimed = _claim_some(phase.students, describe, size)
