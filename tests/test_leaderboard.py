@@ -360,11 +360,20 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
     assert dict(zip(roles[:, 0].to_list(), roles[:, 1].to_list(), strict=True)) == {
         "leaderboard": 1,
         "study": 1,
-        "trial": 3,
+        "trial": 2,  # TDC2 and HWFET: the held-out cycle is no study cell
         "expert": 1,
-        "student": 3,
+        "student": 2,
         "baseline": 12,  # 4 per cycle and study
     }
+    # no agent trains on the held-out cycle: its row is the expert's zero-shot rollout, logged on it
+    held = "4107032_1_008"
+    trained = [r for r in runs if r.data.tags.get("workbench.role") in ("expert", "student", "scratch")]
+    assert not [r for r in trained if r.data.tags.get("workbench.cycle") == held]
+    (expert,) = [r for r in runs if r.data.tags.get("workbench.role") == "expert"]
+    (held_row,) = [r for r in payload["rows"] if r["cycle"] == held and r["strategy"] == "PPO (tuned)"]
+    assert held_row["gap_to_dp_pct"]["mean"] == pytest.approx(
+        expert.data.metrics[f"eval/{held}/gap_to_dp_pct"]
+    )
     (board_run,) = [r for r in runs if r.data.tags.get("workbench.role") == "leaderboard"]
     # the studies' stale-run sweep leaves the leaderboard's own run alone (it once tagged it interrupted)
     assert "workbench.trial_status" not in board_run.data.tags

@@ -83,7 +83,7 @@ def test_a_grouped_study_runs_every_cell_once_with_experts_and_students_in_group
         assert len(agent_runs) == 4 and all(r.info.status == "FINISHED" for r in agent_runs), role
         assert {r.data.tags[TRAINER] for r in agent_runs} == {"vectorised"}
         sizes = [int(r.data.tags[GROUP_SIZE]) for r in agent_runs]
-        assert max(sizes) > 1, (role, sizes)  # two workers split four: groups of two (2 + 1 + 1 if one finishes before the other starts)
+        assert max(sizes) > 1, (role, sizes)  # two workers split four: 2 + 2 (2 + 1 + 1 if one ends first)
         parents = {r.data.tags["mlflow.parentRunId"] for r in agent_runs}
         assert parents == {report.parent_run_id}  # trained before any trial: under the study's run
     for t in runner.load_study(spec).get_trials(states=(TrialState.COMPLETE,)):

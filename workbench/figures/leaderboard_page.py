@@ -22,7 +22,7 @@ from workbench.studies.leaderboard import CYCLE_SETS, ROW_METRICS, Row, Standing
 
 SET_TITLES = {
     "target": "the two targets (TDC1, TDC2)",
-    "held_out": "held-out CMAP cycles (no expert trained on them)",
+    "held_out": "held-out CMAP cycles (zero-shot: the experts; no agent trained on them)",
     "certification": "certification cycles",
 }
 METRIC_TITLES = {

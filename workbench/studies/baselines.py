@@ -28,6 +28,7 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import optuna
@@ -106,21 +107,23 @@ def stored(study: optuna.Study) -> dict[str, Any] | None:
     return record if isinstance(record, dict) else None
 
 
-def ensure_baselines(spec: RunSpec, study: optuna.Study, parent_run_id: str) -> dict[str, Any] | None:
+def ensure_baselines(
+    spec: RunSpec, study: optuna.Study, parent_run_id: str, extra: Sequence[str] = ()
+) -> dict[str, Any] | None:
     """The study's baseline record, computed, logged and stored first when missing (module docstring).
 
     None for a tune study (it has no target). ``spec.baseline_fn`` computes the runs of one target.
+    ``extra`` are more cycles (levels) to compute them on beside the design's targets (the leaderboard's
+    held-out cycles, evaluated zero-shot). With a record of the same parent run, only the missing
+    targets are computed and added to it.
     """
     defn = spec.definition
     if defn.kind != "transfer":
         return None
-    targets = [str(t) for t in defn.design.target]
+    targets = list(dict.fromkeys([*(str(t) for t in defn.design.target), *extra]))
     have = stored(study)
-    if (
-        have is not None
-        and have.get("parent_run_id") == parent_run_id
-        and set(targets) <= set(have["targets"])
-    ):
+    same = have is not None and have.get("parent_run_id") == parent_run_id
+    if have is not None and same and set(targets) <= set(have["targets"]):
         return have
     cfg = spec.config()
     client, exp_id = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
@@ -134,9 +137,13 @@ def ensure_baselines(spec: RunSpec, study: optuna.Study, parent_run_id: str) -> 
         PARENT_RUN_ID: parent_run_id,
     }
     record: dict[str, Any] = {"parent_run_id": parent_run_id, "objective": OBJECTIVE, "targets": {}}
+    run_ids: dict[str, dict[str, str]] = {}
+    if same and have is not None:  # add the missing targets to the record (and the parent's run ids)
+        record["targets"] = dict(have["targets"])
+        run_ids = {t: {b: r["run_id"] for b, r in e["runs"].items()} for t, e in have["targets"].items()}
+        targets = [t for t in targets if t not in have["targets"]]
     now = int(time.time() * 1000)
     metrics: list[Metric] = []
-    run_ids: dict[str, dict[str, str]] = {}
     for target in targets:
         cycle = load_cycle(resolve_target(pool, target), cfg.data.dataset)
         runs: dict[str, Any] = {}

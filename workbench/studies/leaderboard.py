@@ -7,11 +7,19 @@ pool, :mod:`workbench.data.held_out`) and ``certification`` (UDDS, HWFET, US06, 
 
 Training goes through the study runner: each learned strategy is one transfer study
 (:func:`strategy_definition`: 20 source cycles that exclude the targets, init ``expert``, one cell per
-cycle and seed), run with :func:`workbench.studies.runner.run`, so it resumes, reuses experts and
+target or certification cycle and seed), run with :func:`workbench.studies.runner.run`, so it resumes,
+reuses experts and
 students through the registries of the storage and is tracked in MLflow (the studies' parent runs nest
 under one leaderboard run per profile and storage). The experts' sources are pool cycles; no evaluated
 cycle is among them (the targets are excluded, the held-out cycles lie outside the pool, the
 certification cycles are another dataset), which :func:`check_sources` asserts before anything runs.
+
+The held-out cycles are evaluated **zero-shot**: no agent trains on them, neither expert nor student.
+Their rows are each seed's expert (the model a transfer starts from, trained on the 20 source cycles),
+deterministically rolled out on the cycle (:func:`evaluate_held_out`, logged on the expert's run as
+``eval/<cycle>/*``, so it is done once); their baselines are added to the study's record
+(:func:`~workbench.studies.baselines.ensure_baselines` with ``extra``). Targets and certification cycles
+are transfer cells: a student per seed trains on that cycle for ``student_episodes`` episodes.
 
 Rows (:class:`Row`): per strategy and cycle, mean and 95 % CI over seeds of ``gap_to_dp_pct`` (fuel above
 the least fuel at the rollout's own final SOC), ``reward_gap_to_dp_pct`` (eq. (7) against the eq. (7)
@@ -46,6 +54,7 @@ from typing import Any, Literal
 
 import polars as pl
 from mlflow.entities import Metric, RunTag
+from optuna.trial import TrialState
 
 from workbench.baselines.dp import cache_key
 from workbench.config import ConfigError, from_mapping, read_file
@@ -56,7 +65,7 @@ from workbench.stats import MeanCI, below, mean_ci95
 from workbench.studies import mlruns
 from workbench.studies import runner as study_runner
 from workbench.studies import storage as st
-from workbench.studies.baselines import GRID, OBJECTIVE, stored
+from workbench.studies.baselines import GRID, OBJECTIVE, ensure_baselines, stored
 from workbench.studies.context import RunSpec
 from workbench.studies.definition import (
     PROFILES,
@@ -67,7 +76,17 @@ from workbench.studies.definition import (
 )
 from workbench.studies.records import load_study
 from workbench.studies.results import trial_rows
-from workbench.tags import LEADERBOARD_STUDIES, PARENT_RUN_ID, PROFILE, ROLE, STORAGE, TRIAL_STATUS
+from workbench.tags import (
+    CELL,
+    INFO,
+    LEADERBOARD_STUDIES,
+    PARENT_RUN_ID,
+    PROFILE,
+    ROLE,
+    STORAGE,
+    TRIAL_STATUS,
+    evaluated_tag,
+)
 
 CycleSet = Literal["target", "held_out", "certification"]
 CYCLE_SETS: tuple[CycleSet, ...] = ("target", "held_out", "certification")
@@ -210,8 +229,9 @@ def board_cycles(board: Leaderboard, profile: str) -> list[tuple[str, CycleSet]]
 
 
 def strategy_definition(board: Leaderboard, strategy: Strategy, profile: str) -> StudyDefinition:
-    """The transfer study of one strategy: 20 SDC excluding the targets -> each cycle of ``profile``."""
-    cycles = [level for level, _ in board_cycles(board, profile)]
+    """The transfer study of one strategy: 20 SDC excluding the targets -> each target and certification
+    cycle of ``profile`` (the held-out cycles are evaluated zero-shot, :func:`evaluate_held_out`)."""
+    cycles = [level for level, cycle_set in board_cycles(board, profile) if cycle_set != "held_out"]
 
     def budget(name: str) -> dict[str, Any]:
         prof = board.profile(name)
@@ -485,13 +505,69 @@ class Standings:
         return {"rows": [r.to_json() for r in self.rows], "verdicts": [v.to_json() for v in self.verdicts]}
 
 
+def study_experts(study: Any) -> dict[int, str]:
+    """Seed -> the MLflow run id of that seed's expert, from the study's complete cells."""
+    out: dict[int, str] = {}
+    for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        info = t.user_attrs.get(INFO) or {}
+        cell = t.user_attrs.get(CELL) or {}
+        if info.get("expert_run_id") and cell.get("seed") is not None:
+            out.setdefault(int(cell["seed"]), str(info["expert_run_id"]))
+    return dict(sorted(out.items()))
+
+
+def held_out_levels(board: Leaderboard, profile: str) -> list[str]:
+    """The held-out cycles of ``profile`` (evaluated zero-shot, never a study target)."""
+    return [level for level, cycle_set in board_cycles(board, profile) if cycle_set == "held_out"]
+
+
+def _expert_eval(client: Any, run_id: str, cycle: str) -> dict[str, float] | None:
+    """``eval/<cycle>/*`` of an expert run when it was evaluated on ``cycle``, else None."""
+    run = client.get_run(run_id)
+    if run.data.tags.get(evaluated_tag(cycle)) != "true":
+        return None
+    prefix = f"eval/{cycle}/"
+    return {k[len(prefix) :]: float(v) for k, v in run.data.metrics.items() if k.startswith(prefix)}
+
+
+def evaluate_held_out(spec: RunSpec, levels: Sequence[str]) -> int:
+    """Roll each seed's expert of ``spec``'s study out on the held-out cycles it was not evaluated on
+    yet (logged on the expert's run, so done once); returns how many rollouts ran."""
+    from workbench.agents import evaluate_cycles  # the agents stack: only when something is missing
+
+    cfg = spec.config()
+    client, _ = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
+    ran = 0
+    for run_id in study_experts(load_study(spec)).values():
+        missing = [c for c in levels if _expert_eval(client, run_id, c) is None]
+        if missing:
+            evaluate_cycles(run_id, missing, cfg=cfg, log=True)
+            ran += len(missing)
+    return ran
+
+
+def _held_out_metrics(spec: RunSpec, study: Any, level: str) -> dict[str, list[float]]:
+    """The seeds' experts' zero-shot metrics on held-out cycle ``level`` (those evaluated)."""
+    cfg = spec.config()
+    client, _ = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
+    out: dict[str, list[float]] = {m: [] for m in ROW_METRICS}
+    for run_id in study_experts(study).values():
+        got = _expert_eval(client, run_id, level)
+        for m in ROW_METRICS:
+            if got is not None and m in got and math.isfinite(got[m]):
+                out[m].append(got[m])
+    return out
+
+
 def collect(board: Leaderboard, profile: str, specs: Sequence[RunSpec]) -> tuple[list[Row], list[str]]:
-    """Rows from the strategies' study storages (done trials) and the first stored baseline record."""
+    """Rows from the strategies' study storages (done trials; the experts' zero-shot evaluations on the
+    held-out cycles) and the first stored baseline record."""
     cycles = board_cycles(board, profile)
     rows: list[Row] = []
     notes: list[str] = []
     record: dict[str, Any] | None = None
     for strategy, spec in zip(board.strategies, specs, strict=True):
+        study: Any = None
         try:
             study = load_study(spec)
         except KeyError:  # this strategy's study was never started: its rows are empty (n = 0)
@@ -502,6 +578,10 @@ def collect(board: Leaderboard, profile: str, specs: Sequence[RunSpec]) -> tuple
             trials, _ = trial_rows(study)
             done = trials.filter(pl.col("status") == "done") if not trials.is_empty() else trials
         for level, cycle_set in cycles:
+            if cycle_set == "held_out":
+                metrics = _held_out_metrics(spec, study, level) if study is not None else {}
+                rows.append(learned_row(strategy, level, cycle_set, metrics))
+                continue
             frame = done.filter(pl.col("target") == level) if "target" in done.columns else done.clear()
             metrics = {
                 m: [float(v) for v in frame[m].to_list() if v is not None] if m in frame.columns else []
@@ -560,9 +640,13 @@ def run_leaderboard(
     notes: list[str] = []
     complete = True
     try:
+        held_out = held_out_levels(board, profile)
         for strategy, spec in zip(board.strategies, specs, strict=True):
             report = study_runner.run(spec, workers=workers, progress=progress)
             client.set_tag(report.parent_run_id, PARENT_RUN_ID, run_id)
+            if report.complete and held_out:  # zero-shot: the experts and the baselines on them
+                evaluate_held_out(spec, held_out)
+                ensure_baselines(spec, load_study(spec), report.parent_run_id, extra=held_out)
             studies[strategy.key] = report.parent_run_id
             complete = complete and report.complete
             notes += [f"{spec.name}: {e}" for e in report.errors]
