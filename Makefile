@@ -95,8 +95,8 @@ bench-train: data ## Benchmark: PPO training throughput, SB3 (batched env, Dummy
 bench-equivalence: data ## Benchmark: the vectorised trainer learns as SB3 PPO does (paired TOST over 5 seeds, paper and tuned)
 	$(BIN)/python -m workbench.bench.equivalence
 
-bench-studies: data ## Benchmark: wall-clock of the paper studies per trainer, where the time goes (PROFILE, TRAINERS=sb3:5,vectorised:10)
-	$(BIN)/python -m workbench.bench studies --profile $(PROFILE) --workers $(WORKERS) --trainers $(TRAINERS)
+bench-studies: data ## Benchmark: wall-clock of the paper studies per trainer, where the time goes (PROFILE, TRAINERS=sb3:5,vectorised:10, STORES=dir to resume across sessions)
+	$(BIN)/python -m workbench.bench studies --profile $(PROFILE) --workers $(WORKERS) --trainers $(TRAINERS) $(if $(STORES),--stores $(STORES))
 
 study-source-count: data ## Study 4.1: 5/10/20 source cycles (PROFILE=quick|paper)
 	$(WB) study run source_count --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)

@@ -22,9 +22,32 @@ def test_quick_bench_reports_times_curves_and_own_cycle_gaps(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
-    bench.main(["--profile", "quick", "--studies", "transfer_vs_scratch", "--workers", "1", "--keep"])
+    stores = tmp_path / "stores"
+    args = [
+        "--profile",
+        "quick",
+        "--studies",
+        "transfer_vs_scratch",
+        "--workers",
+        "1",
+        "--stores",
+        str(stores),
+    ]
+    bench.main(args)
     out = capsys.readouterr().out
-    assert re.search(r"transfer_vs_scratch: \d+ trials, complete=True", out), out
+    first = re.search(
+        r"transfer_vs_scratch: (\d+) trials, complete=True, wall-clock (\S+) s \(summed over 1 ", out
+    )
+    assert first, out
+    # lasting stores resume: a second invocation adds no trial and its wall-clock to the first's
+    bench.main(args)
+    resumed = capsys.readouterr().out
+    second = re.search(
+        r"transfer_vs_scratch: (\d+) trials, complete=True, wall-clock (\S+) s \(summed over 2 ", resumed
+    )
+    assert second and second[1] == first[1], resumed
+    walls = bench._walls(stores, "transfer_vs_scratch")
+    assert len(walls) == 2 and float(second[2]) == pytest.approx(sum(walls), abs=0.1) and walls[1] < walls[0]
     curves = out[out.index("expert learning curves: mean episode reward per fifth of training") :]
     assert re.search(r"\n  expert [0-9a-f]{8} \(\d+ episodes", curves)
     report = _expert_report(out)
@@ -34,6 +57,7 @@ def test_quick_bench_reports_times_curves_and_own_cycle_gaps(
     assert len(ratios) == 3 and all(r > 0.0 for r in ratios)  # reward and DP are both negative
     assert report[-1].startswith("  all 20 expert-cycle pairs")
     root = Path(re.findall(r"stores kept in (\S+)", out)[-1])
+    assert root == stores
     bench.main(["--report", str(root), "--studies", "transfer_vs_scratch", "--profile", "quick"])
     again = capsys.readouterr().out
     assert _expert_report(again) == report  # deterministic evaluation: the same numbers from the stores
@@ -42,6 +66,9 @@ def test_quick_bench_reports_times_curves_and_own_cycle_gaps(
     assert re.search(r"\n  TDC[12] baseline aecms: old +-?\d+\.\d+ -> new +-?\d+\.\d+", again), again
     with pytest.raises(SystemExit, match=r"no studies\.journal"):
         bench.main(["--report", str(tmp_path / "nowhere")])
+    (stores / "walls.jsonl").write_text('{"study": "transfer_vs_scratch", "wall_s": "soon"}\n')
+    with pytest.raises(SystemExit, match=r"walls\.jsonl: line 1 is not a wall-clock record"):
+        bench._walls(stores, "transfer_vs_scratch")
 
 
 def test_trainer_legs_parse_and_bad_ones_are_named() -> None:

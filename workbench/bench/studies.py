@@ -13,12 +13,19 @@ training) to show whether the budget plateaus, and each expert is evaluated (det
 own source cycles against the DP optimum of each, to show how close the experts get.
 ``--report DIR`` prints the curves and the own-cycle table of the stores a ``--keep`` run left in DIR,
 without running anything.
+
+``--stores DIR`` runs on lasting stores in DIR instead (kept; one folder per leg with ``--trainers``), so a
+benchmark longer than a session resumes where it stopped: the studies resume as ``make studies`` does,
+and each invocation appends each study's wall-clock (also of a run stopped by SIGTERM or Ctrl-C) to
+``walls.jsonl`` in the leg's folder. The printed wall-clock of a study is the sum over the invocations,
+with their count, so a leg measured over two sessions is reported as such.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import shutil
 import tempfile
@@ -46,6 +53,9 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     ap.add_argument("--keep", action="store_true", help="keep the temporary stores and print where")
     ap.add_argument("--report", type=Path, default=None, help="only report on the stores kept in DIR")
+    ap.add_argument(
+        "--stores", type=Path, default=None, help="lasting, resumable stores in DIR (wall-clock summed)"
+    )
     return ap.parse_args(argv)
 
 
@@ -267,6 +277,32 @@ def _legs(spec: str | None) -> list[tuple[str | None, int | None]]:
     return legs
 
 
+WALLS_FILE = "walls.jsonl"
+
+
+def _append_wall(root: Path, study: str, wall_s: float) -> None:
+    """One invocation's wall-clock of ``study`` on the lasting stores in ``root`` (``--stores``)."""
+    record = {"study": study, "wall_s": round(wall_s, 3), "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    with (root / WALLS_FILE).open("a") as fh:
+        fh.write(json.dumps(record) + "\n")
+
+
+def _walls(root: Path, study: str) -> list[float]:
+    """The recorded wall-clock of every invocation of ``study`` on the stores in ``root``."""
+    path = root / WALLS_FILE
+    if not path.is_file():
+        return []
+    out: list[float] = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            record = json.loads(line)
+            if record["study"] == study:
+                out.append(float(record["wall_s"]))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise SystemExit(f"{path}: line {n} is not a wall-clock record ({exc}): {line!r}") from None
+    return out
+
+
 def _run_leg(
     args: argparse.Namespace, names: list[str], root: Path, overrides: tuple[str, ...]
 ) -> tuple[float, list[Any]]:
@@ -285,13 +321,24 @@ def _run_leg(
         spec = _spec(name, args, root, overrides)
         specs.append(spec)
         t0 = time.perf_counter()
-        report = run(spec, workers=args.workers, progress=False)
+        try:
+            report = run(spec, workers=args.workers, progress=False)
+        finally:
+            if args.stores is not None:
+                _append_wall(root, name, time.perf_counter() - t0)
         wall = time.perf_counter() - t0
+        invocations = ""
+        if args.stores is not None:
+            walls = _walls(root, name)
+            wall, invocations = sum(walls), f" (summed over {len(walls)} invocations)"
         t = _times(spec)
         busy = sum(t[p] for p in PARTS)
         bookkeeping = t["trial_s"] - busy
         overhead = args.workers * wall - t["trial_s"]
-        print(f"\n{name}: {int(t['trials'])} trials, complete={report.complete}, wall-clock {wall:.1f} s")
+        print(
+            f"\n{name}: {int(t['trials'])} trials, complete={report.complete}, wall-clock {wall:.1f} s"
+            + invocations
+        )
         for part in PARTS:
             print(f"  {part:<14}{_fmt(t[part])}  (summed over workers)")
         print(f"  {'bookkeeping':<14}{_fmt(bookkeeping)}  (MLflow/Optuna calls inside trials)")
@@ -325,7 +372,11 @@ def main(argv: list[str] | None = None) -> None:
     """Run the benchmark and print the numbers."""
 
     args = _parse(list(argv or []))
-    root = args.report or Path(tempfile.mkdtemp(prefix="wb-bench-studies-"))
+    if args.stores is not None and args.report is not None:
+        raise SystemExit("--stores and --report: give one (--report DIR only reads the stores in DIR)")
+    if args.stores is not None:
+        args.stores.mkdir(parents=True, exist_ok=True)
+    root = args.report or args.stores or Path(tempfile.mkdtemp(prefix="wb-bench-studies-"))
     overrides = (
         f"tracking.mlflow_uri=sqlite:///{root / 'mlflow.db'}",
         "tracking.experiment=bench-studies",
@@ -364,7 +415,7 @@ def main(argv: list[str] | None = None) -> None:
         for trainer_name, leg_seeds, wall in walls:
             seeds_text = "the profile's seeds" if leg_seeds is None else f"{leg_seeds} seeds"
             print(f"  {trainer_name} ({seeds_text}): {wall / 60:.1f} min, {wall / first:.2f}x the first")
-    if args.keep:
+    if args.keep or args.stores is not None:
         print(f"\nstores kept in {root}")
     else:
         shutil.rmtree(root, ignore_errors=True)
