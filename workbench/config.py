@@ -111,6 +111,16 @@ class PPOConfig:
     # changes no agent (an agent trained in a group is the agent trained alone), so it is left out of
     # everything that identifies a result (RESULT_NEUTRAL).
     group_size: int = 16
+    # Not in the paper: how an expert's weights start before PPO (workbench.agents.pretrain). "none":
+    # random (the paper). "dp-bc": behaviour cloning of the DP optimum's actions on the expert's own
+    # source cycles (policy mean by MSE, the critic on the discounted training returns of those
+    # actions), then PPO as usual. Experts only: students start from their expert, scratch runs from
+    # random. bc_epochs passes over the demonstrations in minibatches of bc_batch_size with Adam at
+    # bc_learning_rate (defaults measured on 20 source cycles: workbench.agents.pretrain).
+    pretrain: Literal["none", "dp-bc"] = "none"
+    bc_epochs: int = 10
+    bc_learning_rate: float = 0.01
+    bc_batch_size: int = 512
 
 
 # Fields of a section that decide no result (how work is batched, not what is learned): left out of the

@@ -53,6 +53,7 @@ from workbench.agents.callbacks import (
 )
 from workbench.agents.mlflow_logging import MetricBuffer, MlflowOutput
 from workbench.agents.ppo import build_model, init_from_expert
+from workbench.agents.pretrain import check_pretrain, pretrain
 from workbench.agents.reward import TrainingReward as TrainingReward
 from workbench.agents.reward import with_training_reward as with_training_reward
 from workbench.agents.vectorised import AgentResult, train_group
@@ -222,6 +223,8 @@ class AgentRun:
     Built by :func:`train_run` and :func:`transfer_run` (the arguments, run names and tags of
     :func:`train` and :func:`transfer`); :func:`train_many` trains a list of them as one group.
     ``expert`` is the loaded expert for ``init`` expert or hidden, ``extra_params`` more params to log.
+    ``pretrain``: whether ``cfg.ppo.pretrain`` applies (:func:`train_run`: yes; :func:`transfer_run`:
+    no, a student starts from its expert and a scratch run from random).
     """
 
     cycle_ids: tuple[CycleRef, ...]
@@ -234,6 +237,7 @@ class AgentRun:
     expert: PPO | None = None
     init: Init = "scratch"
     extra_params: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    pretrain: bool = False
 
     def all_tags(self) -> dict[str, str]:
         """The run's MLflow tags: role, seed, init, the caller's, split id and parent run."""
@@ -252,7 +256,9 @@ class TrainingRequest:
     ``cycles`` are the resolved cycles, ``data`` their :func:`~workbench.agents.artifacts.data_provenance`,
     ``total_timesteps`` and ``max_episodes`` the budget in SB3's terms (see :func:`_total_timesteps`),
     ``expert`` the loaded expert for ``init`` expert or hidden, ``extra_params`` more params to log;
-    ``run_name`` names the progress bar drawn with ``progress_bar`` (see :mod:`workbench.progress`).
+    ``run_name`` names the progress bar drawn with ``progress_bar`` (see :mod:`workbench.progress`);
+    ``pretrain`` the initialisation applied before PPO (``cfg.ppo.pretrain`` if the run takes it, else
+    ``"none"``).
     """
 
     cfg: WorkbenchConfig
@@ -270,6 +276,7 @@ class TrainingRequest:
     extra_params: Mapping[str, str]
     run_name: str = ""
     progress_bar: bool = False
+    pretrain: Literal["none", "dp-bc"] = "none"
 
 
 def _resolve(cfg: WorkbenchConfig, run: AgentRun) -> tuple[list[Cycle], dict[str, str]]:
@@ -290,6 +297,7 @@ def _request(
 ) -> TrainingRequest:
     """``run`` resolved, with ``budget`` = (episodes, steps, total_timesteps, max_episodes)."""
     episodes, steps, total_timesteps, max_episodes = budget
+    check_pretrain(cfg.ppo)
     return TrainingRequest(
         cfg=cfg,
         cycles=tuple(cycles),
@@ -306,6 +314,7 @@ def _request(
         extra_params=dict(run.extra_params),
         run_name=run.run_name,
         progress_bar=progress_bar,
+        pretrain=cfg.ppo.pretrain if run.pretrain else "none",
     )
 
 
@@ -342,7 +351,12 @@ class _RunRecord:
             seed=request.seed,
             data_hash=request.data["data_hash"],
             split=split_record,
-            extra={"cycle_ids": [c.cycle_id for c in cycles], "role": request.role, "init": request.init},
+            extra={
+                "cycle_ids": [c.cycle_id for c in cycles],
+                "role": request.role,
+                "init": request.init,
+                "pretrain": request.pretrain,
+            },
         )
         params = provenance_params(record)
         params.update(
@@ -353,6 +367,7 @@ class _RunRecord:
                 "budget.episodes": str(request.episodes),
                 "budget.steps": str(request.steps),
                 "budget.total_timesteps": str(request.total_timesteps),
+                "pretrain": request.pretrain,
                 **request.extra_params,
             }
         )
@@ -463,6 +478,8 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
         model = build_model(cfg.ppo, env, request.seed)
         if request.expert is not None and init != "scratch":
             init_from_expert(model, request.expert, init)
+        if request.pretrain == "dp-bc":
+            record.buffer.add_many(pretrain(model, request.cycles, cfg, request.seed).metrics(), 0)
         output = MlflowOutput(record.buffer)
         model.set_logger(Logger(folder=None, output_formats=[output]))
         guard = DivergenceGuard()
@@ -514,6 +531,15 @@ def _log_group_agent(record: _RunRecord, agent: AgentResult, wall_s: float) -> N
     record.log_outcome(agent.model, episodes, agent.timesteps, wall_s, last, agent.failure_reason)
 
 
+def _cloned(record: _RunRecord) -> PPO:
+    """The SB3 model :func:`_train_in_run` would start PPO from for ``record``'s pretrained agent (built
+    with its seed, then cloned), with the ``bc/*`` metrics logged on its run."""
+    request = record.request
+    model = build_model(request.cfg.ppo, _env_for(request.cycles, request.cfg), request.seed)
+    record.buffer.add_many(pretrain(model, request.cycles, request.cfg, request.seed).metrics(), 0)
+    return model
+
+
 def train_many(
     cfg: WorkbenchConfig,
     runs: Sequence[AgentRun],
@@ -528,7 +554,9 @@ def train_many(
     tags ``workbench.trainer`` = ``vectorised`` and ``workbench.group_size``. The group shares one
     budget, ``episodes`` or ``steps`` (:func:`_total_timesteps` over every cycle of the group; an
     episode budget stops each agent after its episodes). Agents may start from experts, all with the
-    same ``init`` (expert or hidden; scratch agents mix in). A diverged agent's run ends FAILED with
+    same ``init`` (expert or hidden; scratch agents mix in). With ``cfg.ppo.pretrain``, the runs that take
+    it (:func:`train_run`'s) start from their clone (:mod:`workbench.agents.pretrain`), loaded whole as an
+    expert's weights are; they mix with init expert, not hidden. A diverged agent's run ends FAILED with
     its reason while the others go on; any other error ends every run FAILED and is raised, Ctrl-C and
     SIGTERM end them KILLED. Returns one :class:`TrainResult` per run, in order.
     """
@@ -542,6 +570,12 @@ def train_many(
     missing = [r.run_name for r in runs if r.init != "scratch" and r.expert is None]
     if missing:
         raise ValueError(f"runs {missing} have init expert or hidden but no expert model")
+    cloned = cfg.ppo.pretrain != "none" and any(r.pretrain for r in runs)
+    if cloned and inits == ["hidden"]:
+        raise ValueError(
+            "a group starts every initialised agent alike: runs that take ppo.pretrain (their clone is "
+            "loaded whole) cannot share a group with init hidden; train them as groups of their own"
+        )
     resolved = [_resolve(cfg, r) for r in runs]
     every_cycle = [c for cycles, _ in resolved for c in cycles]
     total_timesteps, max_episodes = _total_timesteps(cfg.ppo, every_cycle, episodes, steps)
@@ -559,6 +593,10 @@ def train_many(
             records.append(stack.enter_context(_recorded(_RunRecord(request, client, run_id))))
         for record in records:
             record.log_inputs()
+        starts = [run.expert if run.init != "scratch" else None for run in runs]
+        for k, record in enumerate(records):  # a cloned agent starts from its clone, as from an expert
+            if record.request.pretrain != "none":
+                starts[k] = _cloned(record)
         t0 = time.perf_counter()
         agents = train_group(
             cfg,
@@ -566,7 +604,7 @@ def train_many(
             [run.seed for run in runs],
             total_timesteps,
             max_episodes=max_episodes,
-            experts=[run.expert if run.init != "scratch" else None for run in runs],
+            experts=starts,
             init="hidden" if inits == ["hidden"] else "expert",
         )
         wall_s = time.perf_counter() - t0
@@ -613,6 +651,7 @@ def train_run(
         tags=dict(tags or {}),
         parent_run_id=parent_run_id,
         split=split,
+        pretrain=True,
     )
 
 
@@ -637,6 +676,8 @@ def train(
     is raised. ``progress_bar`` draws a bar (timesteps or episodes, steps/s, the latest episode's reward,
     ETA) while PPO learns, when stdout is a terminal (:mod:`workbench.progress`). With
     ``cfg.ppo.trainer = "vectorised"`` the agent is a group of one of :func:`train_many` (no bar).
+    With ``cfg.ppo.pretrain = "dp-bc"`` PPO starts from a behaviour clone of the DP optimum on
+    ``cycle_ids`` (:mod:`workbench.agents.pretrain`; metrics ``bc/*`` at step 0).
     """
     run = train_run(
         cycle_ids,
@@ -732,7 +773,9 @@ def transfer(
     initialisation and ignores ``from_run_id`` (role ``scratch``). With an expert, ``cfg.ppo`` and
     ``cfg.env`` must equal the expert's (a ``ValueError`` names any difference); the optimizer state
     starts empty (see :func:`init_from_expert`). ``progress_bar`` and ``cfg.ppo.trainer`` as in
-    :func:`train`.
+    :func:`train`. ``cfg.ppo.pretrain`` is never applied here: a student starts from its expert (which
+    may itself be a clone), and ``"scratch"`` means from random, the paper's baseline, so a scratch run
+    of a ``dp-bc`` config is not cloned (its provenance records ``pretrain: none``).
     """
     run = transfer_run(
         cfg,

@@ -30,6 +30,7 @@ from workbench.cli._common import (
 if TYPE_CHECKING:
     from workbench.agents import EvalResult, TrainResult
 
+TRAIN_INITS = {"scratch": "none", "dp-bc": "dp-bc"}  # train --init -> ppo.pretrain
 SeedOption = Annotated[int, typer.Option("--seed", help="Random seed (torch, numpy, env sampling).")]
 
 
@@ -81,6 +82,15 @@ def train_cmd(
     steps: Annotated[int | None, typer.Option("--steps", help="Budget in env steps (all envs).")] = None,
     seed: SeedOption = 0,
     run_name: Annotated[str | None, typer.Option("--run-name", help="MLflow run name.")] = None,
+    init: Annotated[
+        str | None,
+        typer.Option(
+            "--init",
+            help="scratch: random initialisation (the paper); dp-bc: behaviour cloning of the DP optimum "
+            "on the source cycles, then PPO. Sets ppo.pretrain (none | dp-bc) over --config and --set; "
+            "without it ppo.pretrain decides (default none).",
+        ),
+    ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     as_json: JsonOption = False,
@@ -91,7 +101,10 @@ def train_cmd(
         fail("give exactly one of --split SPEC or --cycles IDS", code=2)
     if (episodes is None) == (steps is None):
         fail("give exactly one budget: --episodes N or --steps N", code=2)
-    cfg = resolve_config(config, set_)
+    if init is not None and init not in TRAIN_INITS:
+        fail(f"--init must be {' or '.join(TRAIN_INITS)}, got {init!r}", code=2)
+    overrides = [*(set_ or []), *([f"ppo.pretrain={TRAIN_INITS[init]}"] if init is not None else [])]
+    cfg = resolve_config(config, overrides)
     from workbench import agents
 
     try:

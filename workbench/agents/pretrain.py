@@ -1,0 +1,201 @@
+"""Behaviour cloning of the DP optimum before PPO: ``ppo.pretrain = "dp-bc"`` (not in the paper).
+
+Why (issue 17): an expert learns from scratch on long horizons, while the DP optimum of every source
+cycle is known in about a second. Starting PPO from a policy that already acts like DP, and from a critic
+that already values those actions, spends the PPO budget on refining instead of finding.
+
+What is cloned. For each source cycle the eq. (7) DP optimum (:func:`~workbench.baselines.dp.dp_trajectory`,
+objective ``reward``, from ``env.initial_soc``, cached on disk as for the yardstick) gives the engine
+torque it applied per step; the action map's inverse (:func:`~workbench.envs.engine_torque_to_action`,
+the one the DP/env identity test steps through every map) turns each into an action in the box. Those
+actions are stepped open-loop through the training env (:class:`~workbench.envs.BatchedHybridEnv`, one
+env per cycle, wrapped in :class:`~workbench.agents.reward.TrainingReward` as PPO's is), which yields the
+observations the policy will see (SOC option and normalisation included) and the training rewards
+(``reward_scale`` and the charge credit). The DP itself is non-causal (it knows the cycle ahead), so a
+causal policy of (speed, acceleration, SOC) can only learn its mean action per state: the clone's
+action RMSE does not go to 0.
+
+The loss, per minibatch: MSE of the policy's mean action (``mlp_extractor`` -> ``action_net``) to the
+DP action plus MSE of the value (``value_net``) to the discounted return under ``ppo.gamma`` of the
+training rewards (``G_t = r_t + gamma G_{t+1}``, ``G = 0`` past the cycle's end, as PPO's returns: the
+env terminates there). Actor and critic are separate networks, so the sum trains each on its own term.
+Adam at ``bc_learning_rate`` over the actor and critic weights for ``bc_epochs`` passes in minibatches of
+``bc_batch_size``; ``log_std`` is left at ``log_std_init`` (the clone's exploration is PPO's). The
+permutations come from ``numpy.random.default_rng(seed)`` and no global RNG is touched, so the clone
+depends on the agent's seed only, and PPO after it draws exactly what it would have drawn without it
+(the vectorised trainer's group = alone identity holds).
+
+Defaults, measured on the 20 source cycles of split n20-incl-s0 (ppo_tuned.toml with the power map,
+net 64x64; see the README): 30 epochs of batch 256 at 3e-3.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.policies import ActorCriticPolicy
+
+from workbench.agents.reward import with_training_reward
+from workbench.baselines.dp import dp_trajectory
+from workbench.config import ConfigError, PPOConfig, WorkbenchConfig
+from workbench.cycles import Cycle
+from workbench.envs import BatchedHybridEnv, engine_torque_to_action
+
+FloatArray = npt.NDArray[np.float32]
+
+
+def check_pretrain(ppo: PPOConfig) -> None:
+    """Reject ``bc_*`` values the cloning cannot run (a :class:`ConfigError` naming field and value)."""
+    if ppo.bc_epochs < 1:
+        raise ConfigError(f"ppo.bc_epochs: must be a positive integer, got {ppo.bc_epochs}")
+    if ppo.bc_batch_size < 1:
+        raise ConfigError(f"ppo.bc_batch_size: must be a positive integer, got {ppo.bc_batch_size}")
+    if not (math.isfinite(ppo.bc_learning_rate) and ppo.bc_learning_rate > 0.0):
+        raise ConfigError(f"ppo.bc_learning_rate: must be a finite number > 0, got {ppo.bc_learning_rate}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Demonstrations:
+    """The DP optimum stepped through the training env: one row per step of every source cycle.
+
+    ``observations`` (n, 3) as the policy sees them, ``actions`` (n, 1) the DP's in the action box,
+    ``returns`` (n,) the discounted training-reward returns under ``ppo.gamma``; ``cycle_ids`` and
+    ``lengths`` (rows per cycle, in order) say which rows are which.
+    """
+
+    observations: FloatArray
+    actions: FloatArray
+    returns: FloatArray
+    cycle_ids: tuple[str, ...]
+    lengths: tuple[int, ...]
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.actions.shape[0])
+
+
+def dp_actions(cycle: Cycle, cfg: WorkbenchConfig) -> npt.NDArray[np.float64]:
+    """The eq. (7) DP optimum's actions on ``cycle`` for ``cfg.env`` (its applied torques, inverted)."""
+    torque_nm = dp_trajectory(cycle, cfg.env, "reward")["engine_torque_nm"].to_numpy()
+    return np.asarray(engine_torque_to_action(torque_nm, cfg.env), dtype=np.float64)
+
+
+def dp_demonstrations(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> Demonstrations:
+    """The DP actions of ``cycles`` stepped through the training env of ``cfg`` (module docstring)."""
+    if not cycles:
+        raise ValueError("dp-bc needs at least one source cycle")
+    actions = [dp_actions(c, cfg) for c in cycles]
+    lengths = [a.size for a in actions]
+    env = with_training_reward(BatchedHybridEnv([[c] for c in cycles], cfg.env), cfg.ppo)
+    n, horizon = len(cycles), max(lengths)
+    obs_dim = int(np.prod(env.observation_space.shape or (1,)))
+    obs_t = np.zeros((horizon, n, obs_dim), dtype=np.float32)
+    act_t = np.full((horizon, n), -1.0)  # past a cycle's end (the env restarts it): dropped rows
+    rew_t = np.zeros((horizon, n))
+    for i, a in enumerate(actions):
+        act_t[: a.size, i] = a
+    obs = env.reset()
+    for t in range(horizon):
+        obs_t[t] = obs
+        obs, reward, _, _ = env.step(act_t[t].reshape(n, 1))
+        rew_t[t] = reward
+    gamma = cfg.ppo.gamma
+    parts: list[tuple[FloatArray, FloatArray, FloatArray]] = []
+    for i, length in enumerate(lengths):
+        ret = np.zeros(length)
+        acc = 0.0
+        for t in range(length - 1, -1, -1):
+            acc = float(rew_t[t, i]) + gamma * acc
+            ret[t] = acc
+        parts.append(
+            (
+                obs_t[:length, i],
+                act_t[:length, i, None].astype(np.float32),
+                ret.astype(np.float32),
+            )
+        )
+    return Demonstrations(
+        observations=np.concatenate([p[0] for p in parts]),
+        actions=np.concatenate([p[1] for p in parts]),
+        returns=np.concatenate([p[2] for p in parts]),
+        cycle_ids=tuple(c.cycle_id for c in cycles),
+        lengths=tuple(lengths),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class CloneStats:
+    """How the clone fits its demonstrations after cloning, before PPO: the RMSE of the mean action to
+    the DP action, the value MSE to the returns (training-reward units), the rows and the wall-clock
+    (demonstrations and fit)."""
+
+    action_rmse: float
+    value_loss: float
+    samples: int
+    wall_s: float
+
+    def metrics(self) -> dict[str, float]:
+        """The MLflow metrics of a cloned run (``bc/*``)."""
+        return {
+            "bc/action_rmse": self.action_rmse,
+            "bc/value_loss": self.value_loss,
+            "bc/samples": float(self.samples),
+            "bc/wall_s": self.wall_s,
+        }
+
+
+def _heads(policy: ActorCriticPolicy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The policy's mean action (n, 1) and value (n,) of ``obs``, as SB3's ``forward`` computes them."""
+    features = policy.extract_features(obs)
+    latent_pi, latent_vf = policy.mlp_extractor(features)
+    return policy.action_net(latent_pi), policy.value_net(latent_vf).flatten()
+
+
+def fit_errors(policy: ActorCriticPolicy, demos: Demonstrations) -> tuple[float, float]:
+    """(action RMSE, value MSE) of ``policy`` over every row of ``demos``."""
+    with torch.no_grad():
+        mean, value = _heads(policy, torch.as_tensor(demos.observations))
+        action_mse = torch.mean((mean - torch.as_tensor(demos.actions)) ** 2)
+        value_mse = torch.mean((value - torch.as_tensor(demos.returns)) ** 2)
+    return math.sqrt(float(action_mse)), float(value_mse)
+
+
+def clone(policy: ActorCriticPolicy, demos: Demonstrations, ppo: PPOConfig, seed: int) -> tuple[float, float]:
+    """Fit ``policy``'s mean action and value to ``demos`` in place (module docstring); returns
+    :func:`fit_errors` after the fit. ``log_std`` is not trained."""
+    check_pretrain(ppo)
+    params = [p for name, p in policy.named_parameters() if name != "log_std"]
+    optimizer = torch.optim.Adam(params, lr=ppo.bc_learning_rate)
+    obs = torch.as_tensor(demos.observations)
+    actions = torch.as_tensor(demos.actions)
+    returns = torch.as_tensor(demos.returns)
+    rng = np.random.default_rng(seed)
+    n, batch = demos.n_samples, ppo.bc_batch_size
+    policy.set_training_mode(True)
+    for _ in range(ppo.bc_epochs):
+        order = torch.as_tensor(rng.permutation(n))
+        for start in range(0, n, batch):
+            idx = order[start : start + batch]
+            mean, value = _heads(policy, obs[idx])
+            loss = torch.mean((mean - actions[idx]) ** 2) + torch.mean((value - returns[idx]) ** 2)
+            optimizer.zero_grad()
+            loss.backward()  # type: ignore[no-untyped-call]
+            optimizer.step()
+    policy.set_training_mode(False)
+    return fit_errors(policy, demos)
+
+
+def pretrain(model: PPO, cycles: Sequence[Cycle], cfg: WorkbenchConfig, seed: int) -> CloneStats:
+    """``cfg.ppo.pretrain = "dp-bc"`` on ``model`` (a fresh :func:`~workbench.agents.ppo.build_model`):
+    the DP demonstrations of ``cycles``, cloned into its policy with ``seed``."""
+    t0 = time.perf_counter()
+    demos = dp_demonstrations(cycles, cfg)
+    action_rmse, value_loss = clone(model.policy, demos, cfg.ppo, seed)
+    return CloneStats(action_rmse, value_loss, demos.n_samples, time.perf_counter() - t0)
