@@ -1,0 +1,166 @@
+"""``ppo.pretrain = "dp-bc"``: the behaviour clone of the DP optimum, through ``train`` and both trainers.
+
+The DP solves go to a temporary cache (``WORKBENCH_DP_CACHE``), the runs to a temporary MLflow store.
+
+Bounds of the clone on the first 400 s of UDDS (ppo_tuned.toml with the power map, 16x16 net, 100 epochs
+of batch 128; measured 0.08 and 0.9 %, the random initialisation 0.85 and 26.6 %): the RMSE of its mean
+action to the DP's below 0.15, and the SOC-corrected fuel of its deterministic rollout within 3 % of the
+yardstick (``gap_to_dp_pct``). Its eq. (7) reward is not bounded here: the clone sees no state off the
+DP's SOC trajectory, so closed loop its SOC drifts by about 0.01-0.02 below SOC_ref, and eq. (7)'s penalty
+of that (180-430 % above DP's reward on this cut, by seed and net) is what PPO is left to correct.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+from stable_baselines3 import PPO
+from test_agents_train import creep_cycle, tiny_config, urban_cycle
+
+from workbench import agents
+from workbench.agents.ppo import build_model
+from workbench.agents.pretrain import clone, dp_actions, dp_demonstrations, fit_errors
+from workbench.agents.training import _env_for
+from workbench.baselines.dp import dp_reference
+from workbench.baselines.yardstick import evaluation_metrics
+from workbench.config import ConfigError, WorkbenchConfig, load_config
+from workbench.cycles import Cycle
+from workbench.envs import rollout
+from workbench.paths import project_root
+
+TUNED = project_root() / "studies" / "configs" / "ppo_tuned.toml"
+ACTION_RMSE_BOUND = 0.15
+FUEL_GAP_BOUND_PCT = 3.0
+BC = ("ppo.pretrain=dp-bc", "ppo.bc_epochs=20", "ppo.bc_batch_size=64")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def dp_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    folder = tmp_path_factory.mktemp("dp-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("WORKBENCH_DP_CACHE", str(folder))
+        yield folder
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("pretrain")
+
+
+def _client(cfg: WorkbenchConfig) -> MlflowClient:
+    return MlflowClient(cfg.tracking.mlflow_uri)
+
+
+def test_the_clone_reproduces_the_dp_actions_on_its_source_cycle() -> None:
+    from workbench.data import load_cycle
+
+    cycle = Cycle.from_speed("udds-400s", load_cycle("udds").speed_m_per_s[:400])
+    overrides = ["env.action_map=power", "ppo.net_arch=16,16", "ppo.bc_epochs=100", "ppo.bc_batch_size=128"]
+    cfg = load_config(TUNED, overrides)
+    demos = dp_demonstrations([cycle], cfg)
+    assert demos.n_samples == cycle.duration_s and demos.lengths == (cycle.duration_s,)
+    np.testing.assert_array_equal(demos.actions[:, 0], dp_actions(cycle, cfg).astype(np.float32))
+    assert np.all(np.abs(demos.actions) <= 1.0)
+    # the demonstrations are the DP optimum through the power map: stepped through the env they cost
+    # what DP costs but for the map's one loss, running torques below its 6 kW threshold raised to it
+    # (0.51 % of eq. (7) here; the DP/env identity test of test_baselines_dp.py)
+    dp = dp_reference(cycle, cfg, "reward")
+    replay = rollout(cycle, lambda _o, t: demos.actions[t], config=cfg.env)
+    assert abs(float(replay["reward"].sum()) / dp["total_reward"] - 1.0) < 0.01
+
+    model = build_model(cfg.ppo, _env_for([cycle], cfg), 0)
+    random_rmse, _ = fit_errors(model.policy, demos)
+    log_std = model.policy.log_std.detach().clone()
+    rmse, value_loss = clone(model.policy, demos, cfg.ppo, 0)
+    assert random_rmse > 0.5 and rmse < ACTION_RMSE_BOUND, (random_rmse, rmse)
+    assert torch.equal(model.policy.log_std, log_std)  # exploration stays log_std_init
+    assert value_loss < float(np.var(demos.returns))
+    trajectory = rollout(cycle, lambda o, _t: model.predict(o, deterministic=True)[0], config=cfg.env)
+    gap = evaluation_metrics(trajectory, cycle, cfg)["gap_to_dp_pct"]
+    assert abs(gap) < FUEL_GAP_BOUND_PCT, gap
+
+
+def test_dp_bc_through_train_logs_bc_metrics_then_trains(store: Path) -> None:
+    cfg = tiny_config(store, *BC)
+    res = agents.train(cfg, [creep_cycle(), urban_cycle()], seed=0, steps=256)
+    assert res.status == "FINISHED" and res.metrics["timesteps"] == 256
+    run = _client(cfg).get_run(res.run_id)
+    metrics = run.data.metrics
+    assert metrics["bc/samples"] == 240  # two 120 s cycles
+    assert 0.0 <= metrics["bc/action_rmse"] < 0.5 and metrics["bc/value_loss"] >= 0.0
+    assert metrics["bc/wall_s"] > 0.0
+    assert run.data.params["cfg.ppo.pretrain"] == "dp-bc" and run.data.params["pretrain"] == "dp-bc"
+    assert agents.load_spec(res.run_id, cfg)["ppo"]["bc_epochs"] == 20
+    # a student of the clone transfers as from any expert and is not cloned again
+    student = agents.transfer(cfg, res.run_id, urban_cycle(), episodes=1, seed=1)
+    student_run = _client(cfg).get_run(student.run_id)
+    assert student.status == "FINISHED" and student_run.data.params["pretrain"] == "none"
+    assert not any(k.startswith("bc/") for k in student_run.data.metrics)
+
+
+def test_transfer_init_scratch_with_dp_bc_starts_from_random(store: Path) -> None:
+    """The paper's scratch baseline means "from random": a dp-bc config does not clone it, and its first
+    policy is the seed's random one."""
+    cfg = tiny_config(store, *BC)
+    res = agents.transfer(cfg, None, urban_cycle(), episodes=1, seed=4, init="scratch")
+    run = _client(cfg).get_run(res.run_id)
+    assert run.data.params["pretrain"] == "none" and not any(k.startswith("bc/") for k in run.data.metrics)
+    plain = agents.transfer(tiny_config(store), None, urban_cycle(), episodes=1, seed=4, init="scratch")
+    theirs = PPO.load(plain.model_path, device="cpu").policy.state_dict()
+    for name, tensor in PPO.load(res.model_path, device="cpu").policy.state_dict().items():
+        torch.testing.assert_close(tensor, theirs[name], atol=1e-6, rtol=1e-5, msg=name)
+
+
+def test_a_cloned_agent_in_a_vectorised_group_is_the_agent_trained_alone(store: Path) -> None:
+    """As the vectorised trainer's group = alone identity (tests/test_agents_vectorised.py, same
+    tolerance): the clone depends on the agent's seed and cycles only, and PPO after it is unchanged."""
+    cfg = tiny_config(store, *BC, "ppo.trainer=vectorised")
+    cycles = [creep_cycle(), urban_cycle()]
+    runs = [
+        agents.train_run([urban_cycle("other")], seed=7, run_name="other"),
+        agents.train_run(cycles, seed=3, run_name="in-group"),
+        agents.train_run([creep_cycle()], seed=11, run_name="third"),
+    ]
+    steps = 2 * cfg.ppo.n_steps * cfg.ppo.n_envs
+    group = agents.train_many(cfg, runs, steps=steps)
+    alone = agents.train(cfg, cycles, seed=3, steps=steps)
+    sb3 = agents.train(tiny_config(store, *BC), cycles, seed=3, steps=steps)
+    client = _client(cfg)
+    for res in (*group, alone, sb3):
+        assert res.status == "FINISHED" and "bc/action_rmse" in client.get_run(res.run_id).data.metrics
+    assert client.get_run(group[1].run_id).data.metrics["bc/action_rmse"] == pytest.approx(
+        client.get_run(alone.run_id).data.metrics["bc/action_rmse"], rel=1e-6
+    )
+    mine = PPO.load(group[1].model_path, device="cpu").policy.state_dict()
+    for other in (alone, sb3):
+        theirs = PPO.load(other.model_path, device="cpu").policy.state_dict()
+        for name, tensor in theirs.items():
+            torch.testing.assert_close(mine[name], tensor, atol=1e-6, rtol=1e-5, msg=name)
+    unrelated = PPO.load(group[0].model_path, device="cpu").policy.state_dict()
+    assert not torch.equal(unrelated["action_net.weight"], mine["action_net.weight"])
+
+
+@pytest.mark.parametrize(
+    ("override", "field"),
+    [
+        ("ppo.bc_epochs=0", "ppo.bc_epochs"),
+        ("ppo.bc_batch_size=-1", "ppo.bc_batch_size"),
+        ("ppo.bc_learning_rate=0", "ppo.bc_learning_rate"),
+        ("ppo.bc_learning_rate=nan", "ppo.bc_learning_rate"),
+    ],
+)
+def test_a_bad_bc_value_is_an_error_naming_the_field(store: Path, override: str, field: str) -> None:
+    cfg = tiny_config(store, *BC, override)
+    with pytest.raises(ConfigError, match=rf"{field}: .*got"):
+        agents.train(cfg, [creep_cycle()], seed=0, steps=64)
+
+
+def test_pretrain_is_a_choice_of_the_config() -> None:
+    with pytest.raises(ConfigError, match=r"ppo.pretrain: 'dagger' is not one of 'none', 'dp-bc'"):
+        load_config(None, ["ppo.pretrain=dagger"])
+    assert load_config(None, []).ppo.pretrain == "none"  # the paper's method stays the default
