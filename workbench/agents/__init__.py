@@ -34,7 +34,9 @@ Three options beyond the paper, off by default: ``cfg.ppo.log_std_init`` (SB3's 
 ``TrainingReward`` wrapper, ``F`` the charge credit (potential-based by default), while episode metrics
 and evaluation stay in eq. (7)'s units. All are in ``model/model.json``'s ppo
 section, so transfer (same-setup check) and evaluation reuse them; ``studies/configs/ppo_tuned.toml``
-uses them.
+uses them. ``cfg.ppo.pretrain = "dp-bc"`` (default ``"none"``) starts the runs of ``train`` from a
+behaviour clone of the DP optimum on their cycles (:mod:`~workbench.agents.pretrain`, metrics ``bc/*``,
+param ``pretrain`` = what was applied); ``transfer`` never clones.
 A budget is ``steps`` (env steps over all envs) or ``episodes``: training stops at the start of the
 first rollout after that many episodes ended, and the first ``episodes`` episodes are kept.
 

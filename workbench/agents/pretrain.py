@@ -25,8 +25,12 @@ permutations come from ``numpy.random.default_rng(seed)`` and no global RNG is t
 depends on the agent's seed only, and PPO after it draws exactly what it would have drawn without it
 (the vectorised trainer's group = alone identity holds).
 
-Defaults, measured on the 20 source cycles of split n20-incl-s0 (ppo_tuned.toml with the power map,
-net 64x64; see the README): 30 epochs of batch 256 at 3e-3.
+Defaults, measured on the 20 source cycles of split n20-incl-s0 (21,704 steps; ppo_tuned.toml with the
+power map, net 64x64, seed 0, the shared 2-core machine under load). Action RMSE of the mean to the DP
+action (random initialisation: 0.84) and fit wall-clock, by epochs / batch / learning rate:
+10 / 256 / 3e-3: 0.079, 13 s; 30 / 256 / 3e-3: 0.066, 40 s; 30 / 256 / 1e-3: 0.071, 20 s;
+20 / 1024 / 3e-3: 0.099, 6 s; 20 / 512 / 3e-3: 0.076, 12 s; 10 / 512 / 1e-2 (the defaults): 0.074, 5 s.
+Stepping the cached DP actions through the env takes 4.5 s (49 s when the 20 DP solves are not cached).
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
@@ -101,10 +106,11 @@ def dp_demonstrations(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> Demonstr
     rew_t = np.zeros((horizon, n))
     for i, a in enumerate(actions):
         act_t[: a.size, i] = a
-    obs = env.reset()
+    obs = cast(FloatArray, env.reset())  # a Box env's observations: one array
     for t in range(horizon):
         obs_t[t] = obs
-        obs, reward, _, _ = env.step(act_t[t].reshape(n, 1))
+        next_obs, reward, _, _ = env.step(act_t[t].reshape(n, 1))
+        obs = cast(FloatArray, next_obs)
         rew_t[t] = reward
     gamma = cfg.ppo.gamma
     parts: list[tuple[FloatArray, FloatArray, FloatArray]] = []
