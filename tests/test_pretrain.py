@@ -12,6 +12,7 @@ of that (180-430 % above DP's reward on this cut, by seed and net) is what PPO i
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,7 +21,8 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 from stable_baselines3 import PPO
-from test_agents_train import creep_cycle, tiny_config, urban_cycle
+from test_agents_train import TINY, creep_cycle, tiny_config, urban_cycle
+from typer.testing import CliRunner
 
 from workbench import agents
 from workbench.agents.ppo import build_model
@@ -28,6 +30,7 @@ from workbench.agents.pretrain import clone, dp_actions, dp_demonstrations, fit_
 from workbench.agents.training import _env_for
 from workbench.baselines.dp import dp_reference
 from workbench.baselines.yardstick import evaluation_metrics
+from workbench.cli import app
 from workbench.config import ConfigError, WorkbenchConfig, load_config
 from workbench.cycles import Cycle
 from workbench.envs import rollout
@@ -164,3 +167,20 @@ def test_pretrain_is_a_choice_of_the_config() -> None:
     with pytest.raises(ConfigError, match=r"ppo.pretrain: 'dagger' is not one of 'none', 'dp-bc'"):
         load_config(None, ["ppo.pretrain=dagger"])
     assert load_config(None, []).ppo.pretrain == "none"  # the paper's method stays the default
+
+
+def test_cli_train_init_sets_ppo_pretrain(store: Path) -> None:
+    uri = f"sqlite:///{store / 'mlflow.db'}"
+    base = ["train", "--cycles", "udds", "--steps", "128", "--json", f"--set=tracking.mlflow_uri={uri}"]
+    base += [f"--set={s}" for s in (*TINY, "ppo.bc_epochs=2")]
+    runner, client = CliRunner(), MlflowClient(uri)
+    out = runner.invoke(app, [*base, "--init", "dp-bc"])
+    assert out.exit_code == 0, out.output
+    run = client.get_run(json.loads(out.stdout)["run_id"])
+    assert run.data.params["pretrain"] == "dp-bc" and run.data.metrics["bc/samples"] == 1370
+    out = runner.invoke(app, [*base, "--set=ppo.pretrain=dp-bc", "--init", "scratch"])  # --init wins
+    assert out.exit_code == 0, out.output
+    run = client.get_run(json.loads(out.stdout)["run_id"])
+    assert run.data.params["cfg.ppo.pretrain"] == "none" and "bc/samples" not in run.data.metrics
+    out = runner.invoke(app, [*base, "--init", "expert"])
+    assert out.exit_code == 2 and "--init must be scratch or dp-bc, got 'expert'" in out.output
