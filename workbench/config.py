@@ -131,7 +131,9 @@ RESULT_NEUTRAL: frozenset[str] = frozenset({"ppo.group_size"})
 # Options added after results were stored whose default reproduces the earlier behaviour exactly: left
 # out of those same keys while they hold their default, so adding an option keeps every stored expert,
 # student and study resumable; set to anything else, they identify the result like any other field.
-OMITTED_AT_DEFAULT: frozenset[str] = frozenset()
+OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
+    {"ppo.pretrain", "ppo.bc_epochs", "ppo.bc_learning_rate", "ppo.bc_batch_size"}
+)
 
 
 def identifies(key: str, value: Any) -> bool:
