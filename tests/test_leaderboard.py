@@ -119,9 +119,10 @@ def test_the_definition_rejects_bad_entries() -> None:
         "ppo_tuned",
         "ppo_tuned_power_map",
         "ppo_tuned_soc_band",
+        "ppo_tuned_power_map_dp_bc",
     ]
     bad_key = {**data, "strategies": [*data["strategies"], {**data["strategies"][0], "colour": "red"}]}
-    with pytest.raises(ConfigError, match=r"strategies\[4\]: unknown key 'colour'"):
+    with pytest.raises(ConfigError, match=r"strategies\[5\]: unknown key 'colour'"):
         parse_leaderboard(bad_key)
     dupe = {**data, "strategies": [*data["strategies"], data["strategies"][0]]}
     with pytest.raises(ConfigError, match="duplicate keys"):
