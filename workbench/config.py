@@ -120,6 +120,66 @@ RESULT_NEUTRAL: frozenset[str] = frozenset({"ppo.group_size"})
 
 
 @dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """Which SB3 algorithm learns the agent; the default is the paper's PPO (section 3.2).
+
+    Not in the paper: ``"sac"`` and ``"td3"``, stable-baselines3's SAC and TD3 (issue 17: a comparison of
+    13 DRL algorithms on an HEV EMS found SAC with the best reward). They take the ``[ppo]`` fields that
+    mean the same for any actor-critic learner, so a SAC row differs from a PPO row of the same file only
+    in the algorithm: ``learning_rate``, ``gamma``, ``net_arch`` (actor and each critic), ``activation``,
+    ``n_envs``, ``reward_scale``, ``charge_value_g_per_soc`` and ``charge_shaping``
+    (:class:`~workbench.agents.reward.TrainingReward`); ``trainer`` must stay ``"sb3"``. PPO-only, unused
+    by them: ``n_steps`` (beyond the episode budget's margin), ``batch_size``, ``n_epochs``,
+    ``clip_range``, ``gae_lambda``, ``vf_coef``, ``ent_coef``, ``max_grad_norm``, ``log_std_init`` (SAC's
+    std is an output of its actor) and ``group_size``. Their own settings are ``[offpolicy]``.
+    """
+
+    algo: Literal["ppo", "sac", "td3"] = "ppo"
+
+
+@dataclasses.dataclass(frozen=True)
+class OffPolicyConfig:
+    """SAC and TD3 hyperparameters (``agent.algo`` ``"sac"`` or ``"td3"``; unused by PPO). Not in the
+    paper: the defaults are SB3's, except ``action_noise_std`` (SB3 has no default noise for TD3;
+    0.1 is rl-baselines3-zoo's usual Gaussian exploration noise)."""
+
+    buffer_size: int = 1_000_000  # replay buffer, transitions over all envs (a paper expert: 900k)
+    batch_size: int = 256  # replay minibatch per gradient step
+    tau: float = 0.005  # Polyak coefficient of the target networks
+    learning_starts: int = 100  # env steps of random actions before the first update
+    # Updates every train_freq steps of each env, gradient_steps gradient steps each (-1: as many as the
+    # env steps collected, over all envs): gradient_steps / (train_freq * n_envs) per env step.
+    train_freq: int = 1
+    gradient_steps: int = 1
+    # SAC only: "auto" learns the entropy coefficient (target entropy -1, the action's dimension) from
+    # ent_coef_value; "fixed" keeps ent_coef_value.
+    ent_coef: Literal["auto", "fixed"] = "auto"
+    ent_coef_value: float = 1.0
+    # TD3 only: actor and target updates per critic update, the target policy smoothing noise (std and
+    # clip, in action units) and the std of the Gaussian exploration noise on the actions (0: none).
+    policy_delay: int = 2
+    target_policy_noise: float = 0.2
+    target_noise_clip: float = 0.5
+    action_noise_std: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("buffer_size", "batch_size", "train_freq", "policy_delay"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be at least 1, got {getattr(self, name)}")
+        if self.learning_starts < 0:
+            raise ConfigError(f"learning_starts: must be >= 0, got {self.learning_starts}")
+        if self.gradient_steps < 1 and self.gradient_steps != -1:
+            raise ConfigError(f"gradient_steps: must be >= 1 or -1, got {self.gradient_steps}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ConfigError(f"tau: must be in (0, 1], got {self.tau}")
+        if self.ent_coef_value <= 0.0:
+            raise ConfigError(f"ent_coef_value: must be positive, got {self.ent_coef_value}")
+        for name in ("target_policy_noise", "target_noise_clip", "action_noise_std"):
+            if getattr(self, name) < 0.0:
+                raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
+
+
+@dataclasses.dataclass(frozen=True)
 class TrackingConfig:
     """Where runs are recorded (MLflow) and under which experiment.
 
@@ -153,6 +213,35 @@ class WorkbenchConfig:
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
+    offpolicy: OffPolicyConfig = dataclasses.field(default_factory=OffPolicyConfig)
+
+    def __post_init__(self) -> None:
+        if self.agent.algo != "ppo" and self.ppo.trainer != "sb3":
+            raise ConfigError(
+                f"ppo.trainer = {self.ppo.trainer!r} trains PPO only, but agent.algo = {self.agent.algo!r}; "
+                "set ppo.trainer = 'sb3' to train SAC or TD3"
+            )
+
+
+def result_sections(cfg: WorkbenchConfig) -> dict[str, dict[str, Any]]:
+    """The config sections that decide a trained result, without their :data:`RESULT_NEUTRAL` fields:
+    ``ppo`` and ``env``, and with SAC or TD3 also ``agent`` and ``offpolicy``. Under PPO both are
+    neutral (PPO reads neither), so a PPO run's registry keys are those from before they existed."""
+    sections = {"ppo": result_dict(cfg.ppo, "ppo"), "env": result_dict(cfg.env, "env")}
+    if cfg.agent.algo != "ppo":
+        sections["agent"] = to_dict(cfg.agent)
+        sections["offpolicy"] = to_dict(cfg.offpolicy)
+    return sections
+
+
+def neutral_keys(cfg: WorkbenchConfig) -> frozenset[str]:
+    """The dotted keys of ``cfg`` that decide no result: :data:`RESULT_NEUTRAL`, and under PPO every
+    ``agent.*`` and ``offpolicy.*`` key (see :func:`result_sections`)."""
+    if cfg.agent.algo != "ppo":
+        return RESULT_NEUTRAL
+    unused = {f"agent.{k}" for k in to_dict(cfg.agent)} | {f"offpolicy.{k}" for k in to_dict(cfg.offpolicy)}
+    return RESULT_NEUTRAL | unused
 
 
 # The environment layer: dotted key -> the variable that sets it (MLflow's names, so that a shell set up
@@ -257,7 +346,10 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], where: str = "config") -
             kwargs[key] = from_mapping(tp, value, f"{where}.{key}")  # type: ignore[arg-type]
         else:
             kwargs[key] = _coerce(value, tp, f"{where}.{key}")
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:  # a section's own check (__post_init__), keyed relative to the section
+        raise ConfigError(f"{where}.{exc}") from exc
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -410,4 +502,7 @@ def replace(cfg: T, **changes: Any) -> T:
         valid = ", ".join(sorted(hints))
         raise ConfigError(f"{type(cfg).__name__}: unknown key {unknown[0]!r}; valid keys are: {valid}")
     checked = {k: _coerce(v, hints[k], f"{type(cfg).__name__}.{k}") for k, v in changes.items()}
-    return dataclasses.replace(cfg, **checked)  # type: ignore[type-var]
+    try:
+        return dataclasses.replace(cfg, **checked)  # type: ignore[type-var]
+    except ConfigError as exc:  # the section's own check, as in from_mapping
+        raise ConfigError(f"{type(cfg).__name__}.{exc}") from exc

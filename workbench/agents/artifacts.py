@@ -22,10 +22,18 @@ import stable_baselines3
 import torch
 from mlflow.entities import Param
 from mlflow.tracking import MlflowClient
-from stable_baselines3 import PPO
 
+from workbench.agents.algorithms import Agent, algorithm_class
 from workbench.agents.ppo import probe_observations
-from workbench.config import EnvConfig, PPOConfig, WorkbenchConfig, from_mapping, to_dict
+from workbench.config import (
+    AgentConfig,
+    EnvConfig,
+    OffPolicyConfig,
+    PPOConfig,
+    WorkbenchConfig,
+    from_mapping,
+    to_dict,
+)
 from workbench.cycles import Cycle
 from workbench.data import dataset_hash, load_cycle
 from workbench.data.store import resolve_dataset
@@ -96,8 +104,11 @@ def data_provenance(
 # --- model artifacts ------------------------------------------------------------------------------
 
 
-def model_spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: PPO) -> dict[str, Any]:
+def model_spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: Agent) -> dict[str, Any]:
     """The JSON logged next to the model: what is needed to rebuild its env and reuse it.
+
+    ``algorithm`` is the SB3 class (``PPO``, ``SAC``, ``TD3``) that loads ``model.zip``; the ``agent``
+    and ``offpolicy`` sections are recorded for every algorithm (PPO reads neither).
 
     ``probe`` holds the deterministic actions of the in-memory model on :func:`probe_observations`, so a
     reloaded model can be checked to act identically.
@@ -105,7 +116,7 @@ def model_spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: 
     probe_actions, _ = model.predict(probe_observations(), deterministic=True)
     return {
         "format": SPEC_FORMAT,
-        "algorithm": "PPO",
+        "algorithm": type(model).__name__,
         "policy": "MlpPolicy",
         "stable_baselines3": stable_baselines3.__version__,
         "seed": seed,
@@ -113,6 +124,8 @@ def model_spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: 
         "cycle_hashes": {c.cycle_id: c.content_hash() for c in cycles},
         "ppo": to_dict(cfg.ppo),
         "env": to_dict(cfg.env),
+        "agent": to_dict(cfg.agent),
+        "offpolicy": to_dict(cfg.offpolicy),
         "observation_space": repr(model.observation_space),
         "action_space": repr(model.action_space),
         "num_timesteps": int(model.num_timesteps),
@@ -132,29 +145,39 @@ def _download_training_artifact(cfg: WorkbenchConfig, run_id: str, artifact: str
 
 
 def load_spec(run_id: str, cfg: WorkbenchConfig) -> dict[str, Any]:
-    """The ``model/model.json`` of a training run (cycle ids, ppo and env config, versions)."""
+    """The ``model/model.json`` of a training run (cycle ids, ppo and env config, versions).
+
+    A spec saved before ``agent`` and ``offpolicy`` existed is a PPO's: it gets their defaults."""
     with tempfile.TemporaryDirectory(prefix="workbench-spec-") as tmp:
         spec: dict[str, Any] = json.loads(
             _download_training_artifact(cfg, run_id, SPEC_ARTIFACT, tmp).read_text()
         )
     # a run saved before ppo.charge_shaping existed credited the per-step SOC difference
     spec.get("ppo", {}).setdefault("charge_shaping", "difference")
+    spec.setdefault("algorithm", "PPO")
+    spec.setdefault("agent", to_dict(AgentConfig()))
+    spec.setdefault("offpolicy", to_dict(OffPolicyConfig()))
     return spec
 
 
-def load_model(run_id: str, cfg: WorkbenchConfig) -> PPO:
-    """The trained SB3 PPO of a run (``model/model.zip``), on CPU, without an env attached."""
+def load_model(run_id: str, cfg: WorkbenchConfig) -> Agent:
+    """The trained SB3 model of a run (``model/model.zip``) as the class its ``model/model.json``
+    records (PPO, SAC or TD3), on CPU, without an env attached."""
+    cls = algorithm_class(str(load_spec(run_id, cfg)["algorithm"]))
     with tempfile.TemporaryDirectory(prefix="workbench-model-") as tmp:
         local = _download_training_artifact(cfg, run_id, MODEL_ARTIFACT, tmp)
         torch.set_num_threads(1)
-        return PPO.load(local, device="cpu")
+        return cls.load(local, device="cpu")
 
 
 def run_config(run_id: str, cfg: WorkbenchConfig) -> WorkbenchConfig:
-    """``cfg`` with its ``ppo`` and ``env`` sections replaced by those the run was trained with."""
+    """``cfg`` with its ``ppo``, ``env``, ``agent`` and ``offpolicy`` sections replaced by those the run
+    was trained with."""
     spec = load_spec(run_id, cfg)
     return dataclasses.replace(
         cfg,
         ppo=from_mapping(PPOConfig, spec["ppo"], f"run {run_id} ppo"),
         env=from_mapping(EnvConfig, spec["env"], f"run {run_id} env"),
+        agent=from_mapping(AgentConfig, spec["agent"], f"run {run_id} agent"),
+        offpolicy=from_mapping(OffPolicyConfig, spec["offpolicy"], f"run {run_id} offpolicy"),
     )

@@ -1,4 +1,5 @@
-"""Training and transfer of the PPO agent, each in its own MLflow run that always ends.
+"""Training and transfer of the agent (PPO, or SAC or TD3 by ``cfg.agent.algo``), each in its own MLflow
+run that always ends.
 
 :func:`train` (an expert, or any run from scratch on several cycles) and :func:`transfer` (a student on a
 target cycle, initialised from an expert or not) share :func:`_run_training`: resolve the cycles and the
@@ -29,6 +30,7 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
 
+from workbench.agents.algorithms import Agent, build_agent, init_agent_from_expert
 from workbench.agents.artifacts import (
     MODEL_ARTIFACT,
     CycleRef,
@@ -52,11 +54,18 @@ from workbench.agents.callbacks import (
     raise_if_terminated,
 )
 from workbench.agents.mlflow_logging import MetricBuffer, MlflowOutput
-from workbench.agents.ppo import build_model, init_from_expert
 from workbench.agents.reward import TrainingReward as TrainingReward
 from workbench.agents.reward import with_training_reward as with_training_reward
 from workbench.agents.vectorised import AgentResult, train_group
-from workbench.config import EnvConfig, PPOConfig, WorkbenchConfig, result_dict, to_dict
+from workbench.config import (
+    AgentConfig,
+    EnvConfig,
+    OffPolicyConfig,
+    PPOConfig,
+    WorkbenchConfig,
+    result_dict,
+    to_dict,
+)
 from workbench.cycles import Cycle
 from workbench.data import Split
 from workbench.envs import BatchedHybridEnv
@@ -90,6 +99,10 @@ _UPDATE_METRICS = (  # SB3's per-update train/* values that are also reported as
     "clip_fraction",
     "explained_variance",
     "std",
+    "actor_loss",  # SAC and TD3
+    "critic_loss",
+    "ent_coef",  # SAC
+    "ent_coef_loss",
 )
 
 
@@ -231,7 +244,7 @@ class AgentRun:
     tags: Mapping[str, str] = dataclasses.field(default_factory=dict)
     parent_run_id: str | None = None
     split: Split | None = None
-    expert: PPO | None = None
+    expert: Agent | None = None
     init: Init = "scratch"
     extra_params: Mapping[str, str] = dataclasses.field(default_factory=dict)
 
@@ -265,7 +278,7 @@ class TrainingRequest:
     role: str
     split: Split | None
     data: Mapping[str, str]
-    expert: PPO | None
+    expert: Agent | None
     init: Init
     extra_params: Mapping[str, str]
     run_name: str = ""
@@ -361,7 +374,7 @@ class _RunRecord:
 
     def log_outcome(
         self,
-        model: PPO | None,
+        model: Agent | None,
         episodes: EpisodeLog,
         timesteps: int,
         wall_s: float,
@@ -442,7 +455,8 @@ def _run_training(
     steps: int | None,
     progress_bar: bool = False,
 ) -> TrainResult:
-    """Train one PPO agent with SB3 in its own MLflow run; the run always ends FINISHED, FAILED or KILLED."""
+    """Train one agent with SB3 (``cfg.agent.algo``) in its own MLflow run; the run always ends FINISHED,
+    FAILED or KILLED."""
     cycles, data = _resolve(cfg, run)
     total_timesteps, max_episodes = _total_timesteps(cfg.ppo, cycles, episodes, steps)
     budget = (episodes, steps, total_timesteps, max_episodes)
@@ -460,9 +474,9 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
         record.log_inputs()
         recorder = EpisodeRecorder(record.buffer, request.max_episodes)
         env = _env_for(request.cycles, cfg)
-        model = build_model(cfg.ppo, env, request.seed)
+        model = build_agent(cfg, env, request.seed)
         if request.expert is not None and init != "scratch":
-            init_from_expert(model, request.expert, init)
+            init_agent_from_expert(model, request.expert, init)
         output = MlflowOutput(record.buffer)
         model.set_logger(Logger(folder=None, output_formats=[output]))
         guard = DivergenceGuard()
@@ -566,13 +580,28 @@ def train_many(
             [run.seed for run in runs],
             total_timesteps,
             max_episodes=max_episodes,
-            experts=[run.expert if run.init != "scratch" else None for run in runs],
+            experts=_ppo_experts(runs),
             init="hidden" if inits == ["hidden"] else "expert",
         )
         wall_s = time.perf_counter() - t0
         for record, agent in zip(records, agents, strict=True):
             _log_group_agent(record, agent, wall_s)
     return [record.result() for record in records]
+
+
+def _ppo_experts(runs: Sequence[AgentRun]) -> list[PPO | None]:
+    """The experts of a vectorised group (None from scratch); the trainer is PPO-only (see
+    :class:`~workbench.config.WorkbenchConfig`, which refuses ``trainer = "vectorised"`` with SAC/TD3)."""
+    experts: list[PPO | None] = []
+    for run in runs:
+        expert = run.expert if run.init != "scratch" else None
+        if expert is not None and not isinstance(expert, PPO):
+            raise ValueError(
+                f"run {run.run_name}: the vectorised trainer trains PPO only, "
+                f"its expert is a {type(expert).__name__}"
+            )
+        experts.append(expert)
+    return experts
 
 
 def _train_one(
@@ -652,20 +681,26 @@ def train(
 
 def _check_same_setup(cfg: WorkbenchConfig, spec: Mapping[str, Any], from_run_id: str) -> None:
     """The paper keeps the hyperparameters (and the MDP) the same for expert and student (the
-    :data:`~workbench.config.RESULT_NEUTRAL` fields aside)."""
+    :data:`~workbench.config.RESULT_NEUTRAL` fields aside), and so the algorithm: a PPO expert cannot
+    seed a SAC student (``agent.algo``); with SAC or TD3 the ``offpolicy`` section too."""
     diffs = []
-    for section, mine, defaults in (
+    sections = [
         ("ppo", result_dict(cfg.ppo, "ppo"), to_dict(PPOConfig())),
         ("env", result_dict(cfg.env, "env"), to_dict(EnvConfig())),
-    ):
-        theirs = spec[section]
+        ("agent", to_dict(cfg.agent), to_dict(AgentConfig())),
+    ]
+    if cfg.agent.algo != "ppo":
+        sections.append(("offpolicy", to_dict(cfg.offpolicy), to_dict(OffPolicyConfig())))
+    for section, mine, defaults in sections:
+        theirs = spec.get(section, {})
         for key, value in mine.items():
             # a key added after the expert was saved: the expert was trained with its default
             if theirs.get(key, defaults[key]) != value:
                 diffs.append(f"{section}.{key}: expert {theirs.get(key)!r}, given {value!r}")
     if diffs:
         raise ValueError(
-            f"the student must use the expert's hyperparameters and env (run {from_run_id}); differing: "
+            f"the student must use the expert's algorithm, hyperparameters and env (run {from_run_id}); "
+            "differing: "
             + "; ".join(diffs)
             + ". Use run_config(from_run_id, cfg) (the CLI does so when no --config/--set is given)."
         )
@@ -686,7 +721,7 @@ def transfer_run(
     the expert (see :func:`transfer`)."""
     if init not in ("expert", "scratch", "hidden"):
         raise ValueError(f"init must be 'expert', 'scratch' or 'hidden', got {init!r}")
-    expert: PPO | None = None
+    expert: Agent | None = None
     target = cycle_id.cycle_id if isinstance(cycle_id, Cycle) else cycle_id
     all_tags = {CYCLE: target, **dict(tags or {})}
     extra: dict[str, str] = {"init": init}

@@ -1,4 +1,4 @@
-"""``workbench train``, ``workbench transfer`` and ``workbench evaluate``: the PPO agent on the CLI.
+"""``workbench train``, ``workbench transfer`` and ``workbench evaluate``: the agent on the CLI.
 
 Thin shells over :mod:`workbench.agents` (imported inside the commands, so ``workbench --help`` stays
 fast). With ``--json`` each prints ``{"run_id": ..., "status": ..., "metrics": {...}}`` (``evaluate`` on
@@ -6,12 +6,17 @@ several cycles: a list of them, one per cycle); a FAILED (diverged) run exits wi
 bad argument with code 2. On a terminal and without ``--json`` or ``--no-progress`` each draws a progress
 bar while it works (:mod:`workbench.progress`).
 
+``--algo ppo|sac|td3`` on ``train`` and ``transfer`` is a shortcut for ``--set agent.algo=...`` (applied
+last, after the expert's config on ``transfer``, so a student of another algorithm than its expert's is
+refused); ``evaluate`` loads the model as the class its run recorded.
+
 ``--split`` takes a spec ``n<N>-<incl|excl>-s<SEED>`` (see :mod:`workbench.agents.splits`):
 ``n20-incl-s0`` is ``make_split(load_pool(), 20, True, seed=0)``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import typer
@@ -31,6 +36,24 @@ if TYPE_CHECKING:
     from workbench.agents import EvalResult, TrainResult
 
 SeedOption = Annotated[int, typer.Option("--seed", help="Random seed (torch, numpy, env sampling).")]
+AlgoOption = Annotated[
+    str | None,
+    typer.Option(
+        "--algo",
+        help="Learning algorithm: ppo (the paper), sac or td3 (stable-baselines3); "
+        "a shortcut for --set agent.algo=ALGO.",
+    ),
+]
+_ALGOS = ("ppo", "sac", "td3")
+
+
+def _algo_override(algo: str | None) -> list[str]:
+    """The ``--set`` value of ``--algo`` (none without it); exits 2 on an unknown algorithm."""
+    if algo is None:
+        return []
+    if algo not in _ALGOS:
+        fail(f"--algo must be one of {', '.join(_ALGOS)}, got {algo!r}", code=2)
+    return [f"agent.algo={algo}"]
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
@@ -81,17 +104,18 @@ def train_cmd(
     steps: Annotated[int | None, typer.Option("--steps", help="Budget in env steps (all envs).")] = None,
     seed: SeedOption = 0,
     run_name: Annotated[str | None, typer.Option("--run-name", help="MLflow run name.")] = None,
+    algo: AlgoOption = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     as_json: JsonOption = False,
     progress: ProgressOption = True,
 ) -> None:
-    """Train a PPO expert on source cycles (a split's or a list) and log it to MLflow."""
+    """Train an expert (PPO, or --algo sac|td3) on source cycles (a split's or a list), logged to MLflow."""
     if (split is None) == (cycles is None):
         fail("give exactly one of --split SPEC or --cycles IDS", code=2)
     if (episodes is None) == (steps is None):
         fail("give exactly one budget: --episodes N or --steps N", code=2)
-    cfg = resolve_config(config, set_)
+    cfg = resolve_config(config, [*(set_ or []), *_algo_override(algo)])
     from workbench import agents
 
     try:
@@ -136,6 +160,7 @@ def transfer_cmd(
     ] = "expert",
     seed: SeedOption = 0,
     run_name: Annotated[str | None, typer.Option("--run-name", help="MLflow run name.")] = None,
+    algo: AlgoOption = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     as_json: JsonOption = False,
@@ -143,8 +168,9 @@ def transfer_cmd(
 ) -> None:
     """Train a student on a target cycle from an expert (or from scratch, for the comparison).
 
-    With --from and without --config or a --set of ppo.*/env.*, the expert's ppo and env
-    configuration is used, so the hyperparameters stay the same (section 3.3).
+    With --from and without --config or a --set of ppo.*/env.*/agent.*/offpolicy.*, the expert's
+    configuration (algorithm included) is used, so the hyperparameters stay the same (section 3.3);
+    an --algo other than the expert's is refused.
     """
     if not cycle:
         fail("--cycle TDC is required", code=2)
@@ -152,13 +178,17 @@ def transfer_cmd(
         fail(f"--init must be expert, hidden or scratch, got {init!r}", code=2)
     if init != "scratch" and from_run is None:
         fail(f"--init {init} needs --from RUN_ID (the expert's run)", code=2)
-    cfg = resolve_config(config, set_)
+    algo_set = _algo_override(algo)
+    cfg = resolve_config(config, [*(set_ or []), *algo_set])
     from workbench import agents
+    from workbench.config import AgentConfig, from_mapping
 
     mode: Literal["expert", "scratch", "hidden"] = init  # type: ignore[assignment]
     try:
         if from_run is not None and config is None and not _overrides_model(set_):
             cfg = agents.run_config(from_run, cfg)
+            if algo_set:  # --algo over the expert's: the same-setup check names the difference
+                cfg = dataclasses.replace(cfg, agent=from_mapping(AgentConfig, {"algo": algo}, "--algo"))
         result = agents.transfer(
             cfg,
             from_run,
@@ -176,8 +206,9 @@ def transfer_cmd(
 
 
 def _overrides_model(overrides: list[str] | None) -> bool:
-    """Whether ``--set`` values touch the ``ppo`` or ``env`` sections."""
-    return any(o.strip().startswith(("ppo.", "env.")) for o in overrides or [])
+    """Whether ``--set`` values touch the sections a run records (``ppo``, ``env``, ``agent``,
+    ``offpolicy``)."""
+    return any(o.strip().startswith(("ppo.", "env.", "agent.", "offpolicy.")) for o in overrides or [])
 
 
 def evaluate_cmd(

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import optuna
 
-from workbench.config import RESULT_NEUTRAL, WorkbenchConfig, flatten, load_config
+from workbench.config import WorkbenchConfig, flatten, load_config, neutral_keys
 from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash, level_str
 from workbench.studies.storage import storage_id
 from workbench.tags import CONFIG_FILE, PROFILE, REFERENCE, RUN_CELL, SEED, STORAGE, STUDY, factor_tag
@@ -61,11 +61,9 @@ class RunSpec:
         return load_config(self.config_file(), [*self.budget.overrides, *self.overrides])
 
     def config_hash(self) -> str:
-        flat = {
-            k: v
-            for k, v in flatten(self.config()).items()
-            if not k.startswith("tracking.") and k not in RESULT_NEUTRAL
-        }
+        cfg = self.config()
+        neutral = neutral_keys(cfg)
+        flat = {k: v for k, v in flatten(cfg).items() if not k.startswith("tracking.") and k not in neutral}
         return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
     def definition_hash(self) -> str:

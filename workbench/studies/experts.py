@@ -2,9 +2,10 @@
 
 The registry is an Optuna study (``workbench-experts``) in the same storage as the studies, so it is
 shared by all studies in that storage and by workers on every machine that uses it. An expert's key
-hashes everything that decides it: the split id, seed, budget, the ``ppo`` and ``env`` config, the
-dataset and its hash, and the MLflow store. Claims follow :mod:`workbench.studies.storage` (budget 1 per
-key): the first worker trains it, the others wait for its run id.
+hashes everything that decides it: the split id, seed, budget, the ``ppo`` and ``env`` config (and
+``agent`` and ``offpolicy`` with SAC or TD3), the dataset and its hash, and the MLflow store. Claims
+follow :mod:`workbench.studies.storage` (budget 1 per key): the first worker trains it, the others wait
+for its run id.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
-from workbench.config import WorkbenchConfig, result_dict
+from workbench.config import WorkbenchConfig, result_sections
 from workbench.studies import storage as st
 from workbench.tags import REASON, REGISTRY_RESULT, REGISTRY_RUN_ID, SLOT
 
@@ -49,13 +50,12 @@ def expert_key(
 
 
 def config_key(cfg: WorkbenchConfig, data_hash: str, tracking_uri: str, fields: dict[str, Any]) -> str:
-    """Hash of ``fields`` plus what decides any trained result: the ``ppo`` and ``env`` config (without
-    its :data:`~workbench.config.RESULT_NEUTRAL` fields), the dataset and its hash, and the MLflow store
-    (shared by the expert and the student registries)."""
+    """Hash of ``fields`` plus what decides any trained result: the ``ppo`` and ``env`` config, with SAC
+    or TD3 also ``agent`` and ``offpolicy`` (:func:`~workbench.config.result_sections`), the dataset and
+    its hash, and the MLflow store (shared by the expert and the student registries)."""
     payload: dict[str, Any] = {
         **fields,
-        "ppo": result_dict(cfg.ppo, "ppo"),
-        "env": result_dict(cfg.env, "env"),
+        **result_sections(cfg),
         "dataset": cfg.data.dataset,
         "data_hash": data_hash,
         "tracking": [tracking_uri, cfg.tracking.experiment],

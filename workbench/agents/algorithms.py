@@ -1,0 +1,53 @@
+"""The learning algorithm of an agent, by ``cfg.agent.algo``: its SB3 class, building and expert init.
+
+One dispatch for the training path and the loaders: :func:`build_agent` and :func:`init_agent_from_expert`
+send PPO to :mod:`workbench.agents.ppo` (the paper) and SAC or TD3 to :mod:`workbench.agents.offpolicy`;
+:data:`ALGORITHM_CLASSES` maps the name ``model/model.json`` records (``"algorithm"``) to the class
+that loads its ``model.zip``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Literal
+
+from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.vec_env import VecEnv
+
+from workbench.agents.offpolicy import build_offpolicy_model, init_offpolicy_from_expert
+from workbench.agents.ppo import build_model, init_from_expert
+from workbench.config import WorkbenchConfig
+
+Agent = PPO | SAC | TD3
+
+# model.json's "algorithm" (the class name) -> the SB3 class; "agent.algo" is its lower-case name
+ALGORITHM_CLASSES: Mapping[str, type[Agent]] = {"PPO": PPO, "SAC": SAC, "TD3": TD3}
+
+
+def algorithm_class(name: str) -> type[Agent]:
+    """The SB3 class of an ``"algorithm"`` name of ``model/model.json`` (``PPO``, ``SAC``, ``TD3``)."""
+    try:
+        return ALGORITHM_CLASSES[name]
+    except KeyError:
+        known = ", ".join(ALGORITHM_CLASSES)
+        raise ValueError(f"model.json algorithm {name!r} is not one of {known}") from None
+
+
+def build_agent(cfg: WorkbenchConfig, env: VecEnv, seed: int) -> Agent:
+    """A fresh, seeded agent of ``cfg.agent.algo`` on ``env`` (see the two builders)."""
+    if cfg.agent.algo == "ppo":
+        return build_model(cfg.ppo, env, seed)
+    return build_offpolicy_model(cfg, env, seed)
+
+
+def init_agent_from_expert(student: Agent, expert: Agent, init: Literal["expert", "hidden"]) -> list[str]:
+    """Section 3.3's transfer for any algorithm: the expert's parameters into ``student`` (``init``
+    expert: all of them; hidden: the hidden layers), fresh optimizer state; returns the copied names."""
+    if isinstance(student, PPO) and isinstance(expert, PPO):
+        return init_from_expert(student, expert, init)
+    if isinstance(student, SAC | TD3) and isinstance(expert, SAC | TD3):
+        return init_offpolicy_from_expert(student, expert, init)
+    raise ValueError(
+        f"a {type(expert).__name__} expert cannot initialise a {type(student).__name__} student; "
+        "train the student with the expert's agent.algo"
+    )
