@@ -1,4 +1,5 @@
-"""The PPO energy-management agent: training, transfer learning and evaluation, tracked in MLflow.
+"""The energy-management agent (PPO, or SAC or TD3): training, transfer learning and evaluation, tracked
+in MLflow.
 
 Public API (the CLI ``workbench train|transfer|evaluate`` and the study runner call exactly this)::
 
@@ -10,16 +11,17 @@ Public API (the CLI ``workbench train|transfer|evaluate`` and the study runner c
     train_run(cycle_ids, *, seed, ...) / transfer_run(cfg, from_run_id, cycle_id, *, seed, ...) -> AgentRun
     evaluate(run_id, cycle_id, *, cfg=None, log=True) -> EvalResult
     evaluate_cycles(run_id, cycle_ids, *, cfg=None, log=True) -> list[EvalResult]   # model loaded once
-    load_model(run_id, cfg) -> PPO          # the trained SB3 model of a run
+    load_model(run_id, cfg) -> PPO | SAC | TD3   # the trained SB3 model of a run, as its model.json says
     load_spec(run_id, cfg) -> dict          # its model/model.json
-    run_config(run_id, cfg) -> WorkbenchConfig   # cfg with the run's ppo and env sections
+    run_config(run_id, cfg) -> WorkbenchConfig   # cfg with the run's ppo, env, agent, offpolicy sections
     parse_split_spec("n20-incl-s0") / split_from_spec(...)   # CLI split specs
 
 Modules: :mod:`~workbench.agents.training` (train, transfer, the run lifecycle, ``TrainingReward``),
 :mod:`~workbench.agents.evaluation` (evaluate, the gaps to DP), :mod:`~workbench.agents.artifacts`
 (MLflow plumbing, model artifacts, data provenance, the loaders), :mod:`~workbench.agents.ppo` (the SB3
 model: building, expert initialisation), :mod:`~workbench.agents.callbacks` (divergence guard, episode
-recorder) and :mod:`~workbench.agents.mlflow_logging` (batched metrics).
+recorder) and :mod:`~workbench.agents.mlflow_logging` (batched metrics); :mod:`~workbench.agents.offpolicy`
+builds and initialises SAC and TD3, :mod:`~workbench.agents.algorithms` dispatches on ``cfg.agent.algo``.
 
 ``TrainResult(run_id, model_path, status, failure_reason, metrics, episode_rewards,
 episode_end_wall_s)``; ``EvalResult(run_id, cycle_id, trajectory, metrics)``. A cycle may be given as
@@ -35,6 +37,12 @@ Three options beyond the paper, off by default: ``cfg.ppo.log_std_init`` (SB3's 
 and evaluation stay in eq. (7)'s units. All are in ``model/model.json``'s ppo
 section, so transfer (same-setup check) and evaluation reuse them; ``studies/configs/ppo_tuned.toml``
 uses them.
+Algorithm: ``cfg.agent.algo`` = ``"ppo"`` (the default, the paper), or ``"sac"`` / ``"td3"``:
+stable-baselines3's SAC and TD3 on the same env, reward wrapper, callbacks and records, with
+``cfg.offpolicy`` and the ``cfg.ppo`` fields :class:`~workbench.config.AgentConfig` lists (learning
+rate, gamma, net_arch, activation, n_envs, reward scale, charge credit). ``model/model.json`` records
+the algorithm (``"algorithm": "SAC"``) and its ``agent`` and ``offpolicy`` sections; the loaders read
+them back. The vectorised trainer is PPO-only (a ``ConfigError`` with SAC or TD3).
 A budget is ``steps`` (env steps over all envs) or ``episodes``: training stops at the start of the
 first rollout after that many episodes ended, and the first ``episodes`` episodes are kept.
 
@@ -49,9 +57,12 @@ the per-update ``train/*`` values only for the last update (step = its timesteps
 ``train_wall_s`` is the group's wall-clock, and it draws no progress bar.
 
 Transfer (section 3.3): a fresh, seeded agent on the target cycle; ``init="expert"`` loads every
-actor and critic tensor of the expert with ``policy.load_state_dict`` (strict), ``"hidden"`` only the
-hidden layers (``mlp_extractor``) with ``load_state_dict(strict=False)``, ``"scratch"`` nothing.
-The optimizer state is reset (a new, empty Adam), and the hyperparameters and env are the expert's.
+actor and critic tensor of the expert with ``policy.load_state_dict`` (strict; SAC and TD3: their
+target networks too, and SAC's learned entropy coefficient), ``"hidden"`` only the hidden layers
+(PPO's ``mlp_extractor``; the hidden layers of SAC's and TD3's actors, critics and targets) with
+``load_state_dict(strict=False)``, ``"scratch"`` nothing. The optimizer state is reset (a new, empty
+Adam; SAC/TD3 also start with an empty replay buffer), and the algorithm, hyperparameters and env are
+the expert's.
 
 Divergence guard: a NaN or inf in a loss, a parameter, a value, an action or a reward stops training;
 the run ends FAILED with tag ``failure_reason`` and ``train``/``transfer`` return status FAILED. Any
@@ -72,7 +83,8 @@ MLflow convention (store ``cfg.tracking.mlflow_uri``, experiment ``cfg.tracking.
   ``git_sha``, ``version.*``, ``seed``, ``budget.*`` (and ``init``, ``from_run_id``); ``provenance.json``;
 * metrics per update (SB3's names, step = env timesteps): ``train/policy_gradient_loss``,
   ``train/value_loss``, ``train/entropy_loss``, ``train/loss``, ``train/approx_kl``,
-  ``train/clip_fraction``, ``train/explained_variance``, ``train/std``, ``rollout/ep_rew_mean``,
+  ``train/clip_fraction``, ``train/explained_variance``, ``train/std`` (SAC/TD3: ``train/actor_loss``,
+  ``train/critic_loss``, SAC's ``train/ent_coef`` and ``train/ent_coef_loss``), ``rollout/ep_rew_mean``,
   ``time/fps``; per episode (step = episode index): ``episode/total_reward``, ``episode/fuel_g``,
   ``episode/final_soc``, ``episode/end_wall_s``; per run (step 0): ``jumpstart_reward``,
   ``final_reward``, ``episodes_to_95pct``, ``seconds_to_95pct``, ``normalized_auc``, ``episodes``,
@@ -90,6 +102,7 @@ summarised with the battery of the run's own preset.
 
 from __future__ import annotations
 
+from workbench.agents.algorithms import build_agent, init_agent_from_expert
 from workbench.agents.artifacts import load_model, load_spec, run_config
 from workbench.agents.callbacks import TrainingDivergedError
 from workbench.agents.evaluation import EvalResult, evaluate, evaluate_cycles
@@ -111,9 +124,11 @@ __all__ = [
     "SplitSpec",
     "TrainResult",
     "TrainingDivergedError",
+    "build_agent",
     "build_model",
     "evaluate",
     "evaluate_cycles",
+    "init_agent_from_expert",
     "init_from_expert",
     "load_model",
     "load_spec",
