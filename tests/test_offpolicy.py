@@ -8,6 +8,7 @@ Polyak update of the targets) runs: a student trained so still holds exactly wha
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -29,6 +30,7 @@ from workbench.agents.ppo import probe_observations
 from workbench.cli import app
 from workbench.config import ConfigError, WorkbenchConfig, load_config, neutral_keys, result_sections
 from workbench.envs import BatchedHybridEnv
+from workbench.studies import RunSpec, load_definition
 from workbench.studies.experts import config_key
 
 ALGOS = ("sac", "td3")
@@ -241,6 +243,11 @@ def test_the_algorithm_and_its_section_decide_registry_keys_but_not_under_ppo() 
     tau = load_config(None, ["agent.algo=sac", "offpolicy.tau=0.01"])
     assert config_key(tau, "h", "sqlite:///m.db", {"seed": 0}) != sac_key
     assert neutral_keys(sac) == {"ppo.group_size"}
+    # a study's config hash likewise: an off-policy setting resumes a PPO study, the algorithm does not
+    spec = RunSpec(load_definition("transfer_vs_scratch"), "quick")
+    tau_spec = dataclasses.replace(spec, overrides=("offpolicy.tau=0.01",))
+    sac_spec = dataclasses.replace(spec, overrides=("agent.algo=sac",))
+    assert tau_spec.config_hash() == spec.config_hash() != sac_spec.config_hash()
 
 
 @pytest.mark.parametrize("algo", ALGOS)
