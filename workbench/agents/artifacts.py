@@ -163,9 +163,9 @@ def load_spec(run_id: str, cfg: WorkbenchConfig) -> dict[str, Any]:
 def load_model(run_id: str, cfg: WorkbenchConfig) -> Agent:
     """The trained SB3 model of a run (``model/model.zip``) as the class its ``model/model.json``
     records (PPO, SAC or TD3), on CPU, without an env attached."""
-    cls = algorithm_class(str(load_spec(run_id, cfg)["algorithm"]))
     with tempfile.TemporaryDirectory(prefix="workbench-model-") as tmp:
         local = _download_training_artifact(cfg, run_id, MODEL_ARTIFACT, tmp)
+        cls = algorithm_class(str(load_spec(run_id, cfg)["algorithm"]))
         torch.set_num_threads(1)
         return cls.load(local, device="cpu")
 
