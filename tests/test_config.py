@@ -262,3 +262,9 @@ def test_an_option_at_its_default_identifies_nothing_and_otherwise_does(
     assert config.result_dict(config.EnvConfig(soc_observation="band"), "env")["soc_observation"] == "band"
     assert not config.identifies("ppo.group_size", 3)  # RESULT_NEUTRAL at any value
     assert config.identifies("ppo.gamma", 0.9)
+
+
+def test_dp_bc_with_an_off_policy_algorithm_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"ppo\.pretrain = 'dp-bc' clones into a PPO policy only.*'sac'"):
+        load_config(None, ["agent.algo=sac", "ppo.pretrain=dp-bc"])
+    assert load_config(None, ["agent.algo=sac"]).ppo.pretrain == "none"
