@@ -88,6 +88,33 @@ def test_the_clone_reproduces_the_dp_actions_on_its_source_cycle() -> None:
     assert abs(gap) < FUEL_GAP_BOUND_PCT, gap
 
 
+def test_demonstrations_from_several_initial_socs_start_on_both_sides_of_soc_ref(dp_cache: Path) -> None:
+    """Each initial SOC is its own DP solve (its own cache entry) stepped through an env started there,
+    so the clone sees SOC below and above SOC_ref, and what DP does there: charge towards SOC_ref from
+    below, discharge from above."""
+    socs = (0.55, 0.65, 0.75)
+    cfg = load_config(TUNED, ["env.action_map=power", "ppo.bc_initial_socs=0.55,0.65,0.75"])
+    assert cfg.ppo.bc_initial_socs == socs
+    cycle = urban_cycle()
+    demos = dp_demonstrations([cycle], cfg)
+    assert demos.initial_socs == socs and demos.cycle_ids == (cycle.cycle_id,) * 3
+    assert demos.lengths == (cycle.duration_s,) * 3 and demos.n_samples == 3 * cycle.duration_s
+    starts = np.cumsum((0, *demos.lengths[:-1]))
+    first_soc_obs = demos.observations[starts, 2]
+    np.testing.assert_allclose(first_soc_obs, [2 * s - 1 for s in socs], atol=1e-6)  # "unit": 2 SOC - 1
+    soc_ref_obs = 2 * cfg.env.soc_ref - 1
+    assert first_soc_obs[0] < soc_ref_obs < first_soc_obs[2]
+    last_soc_obs = demos.observations[starts + cycle.duration_s - 1, 2]
+    assert last_soc_obs[0] > first_soc_obs[0] and last_soc_obs[2] < first_soc_obs[2], last_soc_obs
+    # the DP's cache keys the initial SOC: three solves, three entries, three action sequences
+    entries = [json.loads(p.read_text()) for p in dp_cache.glob("*.json")]
+    cached = {e["env"]["initial_soc"] for e in entries if e["cycle_id"] == cycle.cycle_id}
+    assert set(socs) <= cached
+    actions = [dp_actions(cycle, cfg, s) for s in socs]
+    assert not np.array_equal(actions[0], actions[1]) and not np.array_equal(actions[1], actions[2])
+    np.testing.assert_array_equal(actions[1], dp_actions(cycle, cfg))  # 0.65 is env.initial_soc
+
+
 def test_dp_bc_through_train_logs_bc_metrics_then_trains(store: Path) -> None:
     cfg = tiny_config(store, *BC)
     res = agents.train(cfg, [creep_cycle(), urban_cycle()], seed=0, steps=256)
@@ -155,6 +182,9 @@ def test_a_cloned_agent_in_a_vectorised_group_is_the_agent_trained_alone(store: 
         ("ppo.bc_batch_size=-1", "ppo.bc_batch_size"),
         ("ppo.bc_learning_rate=0", "ppo.bc_learning_rate"),
         ("ppo.bc_learning_rate=nan", "ppo.bc_learning_rate"),
+        ("ppo.bc_initial_socs=0.65,1.5", "ppo.bc_initial_socs"),
+        ("ppo.bc_initial_socs=nan", "ppo.bc_initial_socs"),
+        ("ppo.bc_initial_socs=", "ppo.bc_initial_socs"),
     ],
 )
 def test_a_bad_bc_value_is_an_error_naming_the_field(store: Path, override: str, field: str) -> None:

@@ -116,11 +116,14 @@ class PPOConfig:
     # source cycles (policy mean by MSE, the critic on the discounted training returns of those
     # actions), then PPO as usual. Experts only: students start from their expert, scratch runs from
     # random. bc_epochs passes over the demonstrations in minibatches of bc_batch_size with Adam at
-    # bc_learning_rate (defaults measured on 20 source cycles: workbench.agents.pretrain).
+    # bc_learning_rate (defaults measured on 20 source cycles: workbench.agents.pretrain). The
+    # demonstrations are the DP optimum of every source cycle from each SOC of bc_initial_socs (within
+    # the preset's SOC bounds), so the clone also sees how DP returns to SOC_ref from off its own path.
     pretrain: Literal["none", "dp-bc"] = "none"
     bc_epochs: int = 10
     bc_learning_rate: float = 0.01
     bc_batch_size: int = 512
+    bc_initial_socs: tuple[float, ...] = (0.65,)
 
 
 # Fields of a section that decide no result (how work is batched, not what is learned): left out of the
@@ -132,7 +135,7 @@ RESULT_NEUTRAL: frozenset[str] = frozenset({"ppo.group_size"})
 # out of those same keys while they hold their default, so adding an option keeps every stored expert,
 # student and study resumable; set to anything else, they identify the result like any other field.
 OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
-    {"ppo.pretrain", "ppo.bc_epochs", "ppo.bc_learning_rate", "ppo.bc_batch_size"}
+    {"ppo.pretrain", "ppo.bc_epochs", "ppo.bc_learning_rate", "ppo.bc_batch_size", "ppo.bc_initial_socs"}
 )
 
 

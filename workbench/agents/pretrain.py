@@ -52,12 +52,28 @@ from workbench.baselines.dp import dp_trajectory
 from workbench.config import ConfigError, PPOConfig, WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.envs import BatchedHybridEnv, engine_torque_to_action
+from workbench.powertrain import load_powertrain
 
 FloatArray = npt.NDArray[np.float32]
 
 
-def check_pretrain(ppo: PPOConfig) -> None:
+def check_pretrain(cfg: WorkbenchConfig) -> None:
     """Reject ``bc_*`` values the cloning cannot run (a :class:`ConfigError` naming field and value)."""
+    _check_fit(cfg.ppo)
+    socs = cfg.ppo.bc_initial_socs
+    if not socs:
+        raise ConfigError("ppo.bc_initial_socs: must list at least one initial SOC, got ()")
+    b = load_powertrain(cfg.env.preset).params.battery
+    for soc in socs:
+        if not (math.isfinite(soc) and b.soc_min <= soc <= b.soc_max):
+            raise ConfigError(
+                f"ppo.bc_initial_socs: every initial SOC must lie within the {cfg.env.preset!r} preset's "
+                f"SOC bounds [{b.soc_min}, {b.soc_max}], got {soc} in {socs}"
+            )
+
+
+def _check_fit(ppo: PPOConfig) -> None:
+    """The fit's own fields (:func:`clone` needs no env)."""
     if ppo.bc_epochs < 1:
         raise ConfigError(f"ppo.bc_epochs: must be a positive integer, got {ppo.bc_epochs}")
     if ppo.bc_batch_size < 1:
@@ -68,17 +84,19 @@ def check_pretrain(ppo: PPOConfig) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class Demonstrations:
-    """The DP optimum stepped through the training env: one row per step of every source cycle.
+    """The DP optimum stepped through the training env: one row per step of every demonstration (a
+    source cycle from one initial SOC).
 
     ``observations`` (n, 3) as the policy sees them, ``actions`` (n, 1) the DP's in the action box,
-    ``returns`` (n,) the discounted training-reward returns under ``ppo.gamma``; ``cycle_ids`` and
-    ``lengths`` (rows per cycle, in order) say which rows are which.
+    ``returns`` (n,) the discounted training-reward returns under ``ppo.gamma``; ``cycle_ids``,
+    ``initial_socs`` and ``lengths`` (rows per demonstration, in order) say which rows are which.
     """
 
     observations: FloatArray
     actions: FloatArray
     returns: FloatArray
     cycle_ids: tuple[str, ...]
+    initial_socs: tuple[float, ...]
     lengths: tuple[int, ...]
 
     @property
@@ -86,19 +104,40 @@ class Demonstrations:
         return int(self.actions.shape[0])
 
 
-def dp_actions(cycle: Cycle, cfg: WorkbenchConfig) -> npt.NDArray[np.float64]:
-    """The eq. (7) DP optimum's actions on ``cycle`` for ``cfg.env`` (its applied torques, inverted)."""
-    torque_nm = dp_trajectory(cycle, cfg.env, "reward")["engine_torque_nm"].to_numpy()
+def dp_actions(
+    cycle: Cycle, cfg: WorkbenchConfig, initial_soc: float | None = None
+) -> npt.NDArray[np.float64]:
+    """The eq. (7) DP optimum's actions on ``cycle`` for ``cfg.env`` (its applied torques, inverted),
+    from ``initial_soc`` (default ``cfg.env.initial_soc``; the DP's cache key holds it)."""
+    env = cfg.env if initial_soc is None else dataclasses.replace(cfg.env, initial_soc=initial_soc)
+    torque_nm = dp_trajectory(cycle, env, "reward")["engine_torque_nm"].to_numpy()
     return np.asarray(engine_torque_to_action(torque_nm, cfg.env), dtype=np.float64)
 
 
 def dp_demonstrations(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> Demonstrations:
-    """The DP actions of ``cycles`` stepped through the training env of ``cfg`` (module docstring)."""
+    """The DP actions of ``cycles`` from each of ``cfg.ppo.bc_initial_socs``, stepped through the training
+    env of ``cfg`` started at that SOC (module docstring); SOC by SOC, cycles in order within each."""
     if not cycles:
         raise ValueError("dp-bc needs at least one source cycle")
-    actions = [dp_actions(c, cfg) for c in cycles]
+    check_pretrain(cfg)
+    parts = [_demonstrations_from(cycles, cfg, soc) for soc in cfg.ppo.bc_initial_socs]
+    return Demonstrations(
+        observations=np.concatenate([p.observations for p in parts]),
+        actions=np.concatenate([p.actions for p in parts]),
+        returns=np.concatenate([p.returns for p in parts]),
+        cycle_ids=tuple(c for p in parts for c in p.cycle_ids),
+        initial_socs=tuple(s for p in parts for s in p.initial_socs),
+        lengths=tuple(n for p in parts for n in p.lengths),
+    )
+
+
+def _demonstrations_from(cycles: Sequence[Cycle], cfg: WorkbenchConfig, initial_soc: float) -> Demonstrations:
+    """The demonstrations of ``cycles`` from ``initial_soc``: one env per cycle, all started there (the
+    env config's ``initial_soc``; SOC_ref and the rest of eq. (7) stay ``cfg.env``'s)."""
+    actions = [dp_actions(c, cfg, initial_soc) for c in cycles]
     lengths = [a.size for a in actions]
-    env = with_training_reward(BatchedHybridEnv([[c] for c in cycles], cfg.env), cfg.ppo)
+    env_cfg = dataclasses.replace(cfg.env, initial_soc=initial_soc)
+    env = with_training_reward(BatchedHybridEnv([[c] for c in cycles], env_cfg), cfg.ppo)
     n, horizon = len(cycles), max(lengths)
     obs_dim = int(np.prod(env.observation_space.shape or (1,)))
     obs_t = np.zeros((horizon, n, obs_dim), dtype=np.float32)
@@ -132,6 +171,7 @@ def dp_demonstrations(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> Demonstr
         actions=np.concatenate([p[1] for p in parts]),
         returns=np.concatenate([p[2] for p in parts]),
         cycle_ids=tuple(c.cycle_id for c in cycles),
+        initial_socs=(initial_soc,) * len(cycles),
         lengths=tuple(lengths),
     )
 
@@ -176,7 +216,7 @@ def fit_errors(policy: ActorCriticPolicy, demos: Demonstrations) -> tuple[float,
 def clone(policy: ActorCriticPolicy, demos: Demonstrations, ppo: PPOConfig, seed: int) -> tuple[float, float]:
     """Fit ``policy``'s mean action and value to ``demos`` in place (module docstring); returns
     :func:`fit_errors` after the fit. ``log_std`` is not trained."""
-    check_pretrain(ppo)
+    _check_fit(ppo)
     params = [p for name, p in policy.named_parameters() if name != "log_std"]
     optimizer = torch.optim.Adam(params, lr=ppo.bc_learning_rate)
     obs = torch.as_tensor(demos.observations)

@@ -297,7 +297,7 @@ def _request(
 ) -> TrainingRequest:
     """``run`` resolved, with ``budget`` = (episodes, steps, total_timesteps, max_episodes)."""
     episodes, steps, total_timesteps, max_episodes = budget
-    check_pretrain(cfg.ppo)
+    check_pretrain(cfg)
     return TrainingRequest(
         cfg=cfg,
         cycles=tuple(cycles),
