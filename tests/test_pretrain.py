@@ -3,11 +3,11 @@
 The DP solves go to a temporary cache (``WORKBENCH_DP_CACHE``), the runs to a temporary MLflow store.
 
 Bounds of the clone on the first 400 s of UDDS (ppo_tuned.toml with the power map, 16x16 net, 100 epochs
-of batch 128; measured 0.08 and 0.9 %, the random initialisation 0.85 and 26.6 %): the RMSE of its mean
-action to the DP's below 0.15, and the SOC-corrected fuel of its deterministic rollout within 3 % of the
-yardstick (``gap_to_dp_pct``). Its eq. (7) reward is not bounded here: the clone sees no state off the
-DP's SOC trajectory, so closed loop its SOC drifts by about 0.01-0.02 below SOC_ref, and eq. (7)'s penalty
-of that (180-430 % above DP's reward on this cut, by seed and net) is what PPO is left to correct.
+of batch 128; measured from SOC 0.65 alone, before ``ppo.bc_initial_socs``: 0.08 and 0.9 %, the random
+initialisation 0.85 and 26.6 %): the RMSE of its mean action to the DP's below 0.15, and the SOC-corrected
+fuel of its deterministic rollout within 3 % of the yardstick (``gap_to_dp_pct``); both hold unchanged
+with the default five initial SOCs. Its eq. (7) reward is not bounded here: the SOC drift that the
+several initial SOCs correct is measured on the 20 source cycles in :mod:`workbench.agents.pretrain`.
 """
 
 from __future__ import annotations
@@ -66,14 +66,17 @@ def test_the_clone_reproduces_the_dp_actions_on_its_source_cycle() -> None:
     overrides = ["env.action_map=power", "ppo.net_arch=16,16", "ppo.bc_epochs=100", "ppo.bc_batch_size=128"]
     cfg = load_config(TUNED, overrides)
     demos = dp_demonstrations([cycle], cfg)
-    assert demos.n_samples == cycle.duration_s and demos.lengths == (cycle.duration_s,)
-    np.testing.assert_array_equal(demos.actions[:, 0], dp_actions(cycle, cfg).astype(np.float32))
+    socs = cfg.ppo.bc_initial_socs  # the default: SOC_ref +- 0.1, one demonstration from each
+    assert demos.initial_socs == socs and demos.lengths == (cycle.duration_s,) * len(socs)
+    at = socs.index(cfg.env.initial_soc) * cycle.duration_s  # the demonstration from env.initial_soc
+    own = demos.actions[at : at + cycle.duration_s]
+    np.testing.assert_array_equal(own[:, 0], dp_actions(cycle, cfg).astype(np.float32))
     assert np.all(np.abs(demos.actions) <= 1.0)
     # the demonstrations are the DP optimum through the power map: stepped through the env they cost
     # what DP costs but for the map's one loss, running torques below its 6 kW threshold raised to it
     # (0.51 % of eq. (7) here; the DP/env identity test of test_baselines_dp.py)
     dp = dp_reference(cycle, cfg, "reward")
-    replay = rollout(cycle, lambda _o, t: demos.actions[t], config=cfg.env)
+    replay = rollout(cycle, lambda _o, t: own[t], config=cfg.env)
     assert abs(float(replay["reward"].sum()) / dp["total_reward"] - 1.0) < 0.01
 
     model = build_model(cfg.ppo, _env_for([cycle], cfg), 0)
@@ -121,7 +124,7 @@ def test_dp_bc_through_train_logs_bc_metrics_then_trains(store: Path) -> None:
     assert res.status == "FINISHED" and res.metrics["timesteps"] == 256
     run = _client(cfg).get_run(res.run_id)
     metrics = run.data.metrics
-    assert metrics["bc/samples"] == 240  # two 120 s cycles
+    assert metrics["bc/samples"] == 5 * 240  # two 120 s cycles from each of the 5 default initial SOCs
     assert 0.0 <= metrics["bc/action_rmse"] < 0.5 and metrics["bc/value_loss"] >= 0.0
     assert metrics["bc/wall_s"] > 0.0
     assert run.data.params["cfg.ppo.pretrain"] == "dp-bc" and run.data.params["pretrain"] == "dp-bc"
@@ -207,7 +210,7 @@ def test_cli_train_init_sets_ppo_pretrain(store: Path) -> None:
     out = runner.invoke(app, [*base, "--init", "dp-bc"])
     assert out.exit_code == 0, out.output
     run = client.get_run(json.loads(out.stdout)["run_id"])
-    assert run.data.params["pretrain"] == "dp-bc" and run.data.metrics["bc/samples"] == 1370
+    assert run.data.params["pretrain"] == "dp-bc" and run.data.metrics["bc/samples"] == 5 * 1370
     out = runner.invoke(app, [*base, "--set=ppo.pretrain=dp-bc", "--init", "scratch"])  # --init wins
     assert out.exit_code == 0, out.output
     run = client.get_run(json.loads(out.stdout)["run_id"])

@@ -118,12 +118,13 @@ class PPOConfig:
     # random. bc_epochs passes over the demonstrations in minibatches of bc_batch_size with Adam at
     # bc_learning_rate (defaults measured on 20 source cycles: workbench.agents.pretrain). The
     # demonstrations are the DP optimum of every source cycle from each SOC of bc_initial_socs (within
-    # the preset's SOC bounds), so the clone also sees how DP returns to SOC_ref from off its own path.
+    # the preset's SOC bounds), so the clone also sees how DP returns to SOC_ref from off its own path
+    # (SOC_ref +- 0.1 measured against SOC_ref alone, the earlier behaviour: workbench.agents.pretrain).
     pretrain: Literal["none", "dp-bc"] = "none"
     bc_epochs: int = 10
     bc_learning_rate: float = 0.01
     bc_batch_size: int = 512
-    bc_initial_socs: tuple[float, ...] = (0.65,)
+    bc_initial_socs: tuple[float, ...] = (0.55, 0.60, 0.65, 0.70, 0.75)
 
 
 # Fields of a section that decide no result (how work is batched, not what is learned): left out of the

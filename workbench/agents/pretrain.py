@@ -4,16 +4,44 @@ Why (issue 17): an expert learns from scratch on long horizons, while the DP opt
 cycle is known in about a second. Starting PPO from a policy that already acts like DP, and from a critic
 that already values those actions, spends the PPO budget on refining instead of finding.
 
-What is cloned. For each source cycle the eq. (7) DP optimum (:func:`~workbench.baselines.dp.dp_trajectory`,
-objective ``reward``, from ``env.initial_soc``, cached on disk as for the yardstick) gives the engine
-torque it applied per step; the action map's inverse (:func:`~workbench.envs.engine_torque_to_action`,
-the one the DP/env identity test steps through every map) turns each into an action in the box. Those
-actions are stepped open-loop through the training env (:class:`~workbench.envs.BatchedHybridEnv`, one
-env per cycle, wrapped in :class:`~workbench.agents.reward.TrainingReward` as PPO's is), which yields the
-observations the policy will see (SOC option and normalisation included) and the training rewards
-(``reward_scale`` and the charge credit). The DP itself is non-causal (it knows the cycle ahead), so a
-causal policy of (speed, acceleration, SOC) can only learn its mean action per state: the clone's
-action RMSE does not go to 0.
+What is cloned. For each source cycle and each initial SOC of ``ppo.bc_initial_socs`` the eq. (7) DP
+optimum from that SOC (:func:`~workbench.baselines.dp.dp_trajectory`, objective ``reward``, cached on disk
+as for the yardstick; the cache key holds the env config's ``initial_soc``) gives the engine torque it
+applied per step; the action map's inverse (:func:`~workbench.envs.engine_torque_to_action`, the one the
+DP/env identity test steps through every map) turns each into an action in the box. Those actions are
+stepped open-loop through the training env started at the same SOC (:class:`~workbench.envs.BatchedHybridEnv`
+over the config with that ``initial_soc``, one env per cycle, wrapped in
+:class:`~workbench.agents.reward.TrainingReward` as PPO's is; SOC_ref and the rest of eq. (7) unchanged),
+which yields the observations the policy will see (SOC option and normalisation included) and the
+training rewards (``reward_scale`` and the charge credit). The DP itself is non-causal (it knows the
+cycle ahead), so a causal policy of (speed, acceleration, SOC) can only learn its mean action per state:
+the clone's action RMSE does not go to 0.
+
+Why several initial SOCs. Demonstrations from ``env.initial_soc`` alone (0.65 = SOC_ref) stay on the DP's
+own SOC path, so closed loop the clone, once off that path, meets states it never saw: it drifted to
+SOC 0.42 on TDC1 and paid eq. (7)'s penalty. A DP started at 0.55 charges back to about SOC_ref within
+the cycle and one started at 0.75 discharges, and that recovery is what the clone learns from them.
+Measured, the clone alone (no PPO) on the 20 source cycles of the leaderboard's expert split (n_source 20,
+include_targets false, seed 0), ppo_tuned.toml with the power map, the default fit (10 epochs / 512 /
+1e-2), deterministic closed-loop rollouts from SOC 0.65; per cell the SOC-corrected fuel gap
+``gap_to_dp_pct`` / eq. (7) ``reward_gap_to_dp_pct`` / final SOC, network seeds 0 and 1 ("0.55-0.75, 5":
+0.55, 0.60, 0.65, 0.70, 0.75, the default):
+
+  SOCs                 seed RMSE  TDC1                TDC2              4113492_1_002     4108468_1_028
+  0.65 (earlier)       0    0.071 1.5 / 38,579 / 0.42 0.6 / 74 / 0.70   0.4 / 412 / 0.63  0.2 / 21,811 / 0.36
+  0.65 (earlier)       1    0.078 2.8 / 34,972 / 0.44 1.0 / 143 / 0.68  0.9 / 570 / 0.62  0.5 / 24,374 / 0.34
+  0.55, 0.65, 0.75     0    0.065 2.1 / 75 / 0.649    0.6 / 6.4 / 0.659 1.0 / 9.6 / 0.653 2.9 / 102 / 0.644
+  0.55, 0.65, 0.75     1    0.068 1.8 / 128 / 0.645   0.6 / 8.8 / 0.663 0.9 / 26 / 0.654  2.5 / 172 / 0.640
+  0.55-0.75, 5 (dflt)  0    0.062 2.2 / 48 / 0.651    0.5 / 3.4 / 0.663 1.2 / 8.2 / 0.654 3.2 / 63 / 0.648
+  0.55-0.75, 5 (dflt)  1    0.061 2.0 / 50 / 0.649    0.5 / 4.2 / 0.666 0.8 / 10 / 0.656  3.1 / 64 / 0.647
+
+(RMSE: the mean action's to the DP action over the set's own demonstrations; over the 0.65 ones alone it
+is the same within 0.004.) From 0.65 alone the clone's fuel is close to DP's but its SOC drifts, and eq.
+(7) on TDC1 is -71,200 against DP's -184; with the five SOCs every final SOC is within 0.016 of SOC_ref
+and TDC1 scores -272. The three-SOC set is as good on fuel but its eq. (7) gaps are 1.2-2.7x the
+five's. The cost: five times the rows, so demonstrations 12-18 s and fit 16-19 s instead of 3-5 s and
+3-6 s (cached DP, the shared machine under load); cold, the 80 extra DP solves took 2-12 s each.
+The TDCs are not source cycles of this split; TDC1 is of the same driver as 4108468_1_028.
 
 The loss, per minibatch: MSE of the policy's mean action (``mlp_extractor`` -> ``action_net``) to the
 DP action plus MSE of the value (``value_net``) to the discounted return under ``ppo.gamma`` of the
@@ -25,8 +53,9 @@ permutations come from ``numpy.random.default_rng(seed)`` and no global RNG is t
 depends on the agent's seed only, and PPO after it draws exactly what it would have drawn without it
 (the vectorised trainer's group = alone identity holds).
 
-Defaults, measured on the 20 source cycles of split n20-incl-s0 (21,704 steps; ppo_tuned.toml with the
-power map, net 64x64, seed 0, the shared 2-core machine under load). Action RMSE of the mean to the DP
+Fit defaults, measured before bc_initial_socs (from 0.65 only) on the 20 source cycles of split
+n20-incl-s0 (21,704 steps; ppo_tuned.toml with the power map, net 64x64, seed 0, the shared 2-core
+machine under load). Action RMSE of the mean to the DP
 action (random initialisation: 0.84) and fit wall-clock, by epochs / batch / learning rate:
 10 / 256 / 3e-3: 0.079, 13 s; 30 / 256 / 3e-3: 0.066, 40 s; 30 / 256 / 1e-3: 0.071, 20 s;
 20 / 1024 / 3e-3: 0.099, 6 s; 20 / 512 / 3e-3: 0.076, 12 s; 10 / 512 / 1e-2 (the defaults): 0.074, 5 s.
