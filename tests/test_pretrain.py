@@ -3,11 +3,11 @@
 The DP solves go to a temporary cache (``WORKBENCH_DP_CACHE``), the runs to a temporary MLflow store.
 
 Bounds of the clone on the first 400 s of UDDS (ppo_tuned.toml with the power map, 16x16 net, 100 epochs
-of batch 128; measured 0.08 and 0.9 %, the random initialisation 0.85 and 26.6 %): the RMSE of its mean
-action to the DP's below 0.15, and the SOC-corrected fuel of its deterministic rollout within 3 % of the
-yardstick (``gap_to_dp_pct``). Its eq. (7) reward is not bounded here: the clone sees no state off the
-DP's SOC trajectory, so closed loop its SOC drifts by about 0.01-0.02 below SOC_ref, and eq. (7)'s penalty
-of that (180-430 % above DP's reward on this cut, by seed and net) is what PPO is left to correct.
+of batch 128; measured from SOC 0.65 alone, before ``ppo.bc_initial_socs``: 0.08 and 0.9 %, the random
+initialisation 0.85 and 26.6 %): the RMSE of its mean action to the DP's below 0.15, and the SOC-corrected
+fuel of its deterministic rollout within 3 % of the yardstick (``gap_to_dp_pct``); both hold unchanged
+with the default five initial SOCs. Its eq. (7) reward is not bounded here: the SOC drift that the
+several initial SOCs correct is measured on the 20 source cycles in :mod:`workbench.agents.pretrain`.
 """
 
 from __future__ import annotations
@@ -66,14 +66,17 @@ def test_the_clone_reproduces_the_dp_actions_on_its_source_cycle() -> None:
     overrides = ["env.action_map=power", "ppo.net_arch=16,16", "ppo.bc_epochs=100", "ppo.bc_batch_size=128"]
     cfg = load_config(TUNED, overrides)
     demos = dp_demonstrations([cycle], cfg)
-    assert demos.n_samples == cycle.duration_s and demos.lengths == (cycle.duration_s,)
-    np.testing.assert_array_equal(demos.actions[:, 0], dp_actions(cycle, cfg).astype(np.float32))
+    socs = cfg.ppo.bc_initial_socs  # the default: SOC_ref +- 0.1, one demonstration from each
+    assert demos.initial_socs == socs and demos.lengths == (cycle.duration_s,) * len(socs)
+    at = socs.index(cfg.env.initial_soc) * cycle.duration_s  # the demonstration from env.initial_soc
+    own = demos.actions[at : at + cycle.duration_s]
+    np.testing.assert_array_equal(own[:, 0], dp_actions(cycle, cfg).astype(np.float32))
     assert np.all(np.abs(demos.actions) <= 1.0)
     # the demonstrations are the DP optimum through the power map: stepped through the env they cost
     # what DP costs but for the map's one loss, running torques below its 6 kW threshold raised to it
     # (0.51 % of eq. (7) here; the DP/env identity test of test_baselines_dp.py)
     dp = dp_reference(cycle, cfg, "reward")
-    replay = rollout(cycle, lambda _o, t: demos.actions[t], config=cfg.env)
+    replay = rollout(cycle, lambda _o, t: own[t], config=cfg.env)
     assert abs(float(replay["reward"].sum()) / dp["total_reward"] - 1.0) < 0.01
 
     model = build_model(cfg.ppo, _env_for([cycle], cfg), 0)
@@ -88,13 +91,40 @@ def test_the_clone_reproduces_the_dp_actions_on_its_source_cycle() -> None:
     assert abs(gap) < FUEL_GAP_BOUND_PCT, gap
 
 
+def test_demonstrations_from_several_initial_socs_start_on_both_sides_of_soc_ref(dp_cache: Path) -> None:
+    """Each initial SOC is its own DP solve (its own cache entry) stepped through an env started there,
+    so the clone sees SOC below and above SOC_ref, and what DP does there: charge towards SOC_ref from
+    below, discharge from above."""
+    socs = (0.55, 0.65, 0.75)
+    cfg = load_config(TUNED, ["env.action_map=power", "ppo.bc_initial_socs=0.55,0.65,0.75"])
+    assert cfg.ppo.bc_initial_socs == socs
+    cycle = urban_cycle()
+    demos = dp_demonstrations([cycle], cfg)
+    assert demos.initial_socs == socs and demos.cycle_ids == (cycle.cycle_id,) * 3
+    assert demos.lengths == (cycle.duration_s,) * 3 and demos.n_samples == 3 * cycle.duration_s
+    starts = np.cumsum((0, *demos.lengths[:-1]))
+    first_soc_obs = demos.observations[starts, 2]
+    np.testing.assert_allclose(first_soc_obs, [2 * s - 1 for s in socs], atol=1e-6)  # "unit": 2 SOC - 1
+    soc_ref_obs = 2 * cfg.env.soc_ref - 1
+    assert first_soc_obs[0] < soc_ref_obs < first_soc_obs[2]
+    last_soc_obs = demos.observations[starts + cycle.duration_s - 1, 2]
+    assert last_soc_obs[0] > first_soc_obs[0] and last_soc_obs[2] < first_soc_obs[2], last_soc_obs
+    # the DP's cache keys the initial SOC: three solves, three entries, three action sequences
+    entries = [json.loads(p.read_text()) for p in dp_cache.glob("*.json")]
+    cached = {e["env"]["initial_soc"] for e in entries if e["cycle_id"] == cycle.cycle_id}
+    assert set(socs) <= cached
+    actions = [dp_actions(cycle, cfg, s) for s in socs]
+    assert not np.array_equal(actions[0], actions[1]) and not np.array_equal(actions[1], actions[2])
+    np.testing.assert_array_equal(actions[1], dp_actions(cycle, cfg))  # 0.65 is env.initial_soc
+
+
 def test_dp_bc_through_train_logs_bc_metrics_then_trains(store: Path) -> None:
     cfg = tiny_config(store, *BC)
     res = agents.train(cfg, [creep_cycle(), urban_cycle()], seed=0, steps=256)
     assert res.status == "FINISHED" and res.metrics["timesteps"] == 256
     run = _client(cfg).get_run(res.run_id)
     metrics = run.data.metrics
-    assert metrics["bc/samples"] == 240  # two 120 s cycles
+    assert metrics["bc/samples"] == 5 * 240  # two 120 s cycles from each of the 5 default initial SOCs
     assert 0.0 <= metrics["bc/action_rmse"] < 0.5 and metrics["bc/value_loss"] >= 0.0
     assert metrics["bc/wall_s"] > 0.0
     assert run.data.params["cfg.ppo.pretrain"] == "dp-bc" and run.data.params["pretrain"] == "dp-bc"
@@ -155,6 +185,9 @@ def test_a_cloned_agent_in_a_vectorised_group_is_the_agent_trained_alone(store: 
         ("ppo.bc_batch_size=-1", "ppo.bc_batch_size"),
         ("ppo.bc_learning_rate=0", "ppo.bc_learning_rate"),
         ("ppo.bc_learning_rate=nan", "ppo.bc_learning_rate"),
+        ("ppo.bc_initial_socs=0.65,1.5", "ppo.bc_initial_socs"),
+        ("ppo.bc_initial_socs=nan", "ppo.bc_initial_socs"),
+        ("ppo.bc_initial_socs=", "ppo.bc_initial_socs"),
     ],
 )
 def test_a_bad_bc_value_is_an_error_naming_the_field(store: Path, override: str, field: str) -> None:
@@ -177,7 +210,7 @@ def test_cli_train_init_sets_ppo_pretrain(store: Path) -> None:
     out = runner.invoke(app, [*base, "--init", "dp-bc"])
     assert out.exit_code == 0, out.output
     run = client.get_run(json.loads(out.stdout)["run_id"])
-    assert run.data.params["pretrain"] == "dp-bc" and run.data.metrics["bc/samples"] == 1370
+    assert run.data.params["pretrain"] == "dp-bc" and run.data.metrics["bc/samples"] == 5 * 1370
     out = runner.invoke(app, [*base, "--set=ppo.pretrain=dp-bc", "--init", "scratch"])  # --init wins
     assert out.exit_code == 0, out.output
     run = client.get_run(json.loads(out.stdout)["run_id"])

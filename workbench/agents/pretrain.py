@@ -4,16 +4,44 @@ Why (issue 17): an expert learns from scratch on long horizons, while the DP opt
 cycle is known in about a second. Starting PPO from a policy that already acts like DP, and from a critic
 that already values those actions, spends the PPO budget on refining instead of finding.
 
-What is cloned. For each source cycle the eq. (7) DP optimum (:func:`~workbench.baselines.dp.dp_trajectory`,
-objective ``reward``, from ``env.initial_soc``, cached on disk as for the yardstick) gives the engine
-torque it applied per step; the action map's inverse (:func:`~workbench.envs.engine_torque_to_action`,
-the one the DP/env identity test steps through every map) turns each into an action in the box. Those
-actions are stepped open-loop through the training env (:class:`~workbench.envs.BatchedHybridEnv`, one
-env per cycle, wrapped in :class:`~workbench.agents.reward.TrainingReward` as PPO's is), which yields the
-observations the policy will see (SOC option and normalisation included) and the training rewards
-(``reward_scale`` and the charge credit). The DP itself is non-causal (it knows the cycle ahead), so a
-causal policy of (speed, acceleration, SOC) can only learn its mean action per state: the clone's
-action RMSE does not go to 0.
+What is cloned. For each source cycle and each initial SOC of ``ppo.bc_initial_socs`` the eq. (7) DP
+optimum from that SOC (:func:`~workbench.baselines.dp.dp_trajectory`, objective ``reward``, cached on disk
+as for the yardstick; the cache key holds the env config's ``initial_soc``) gives the engine torque it
+applied per step; the action map's inverse (:func:`~workbench.envs.engine_torque_to_action`, the one the
+DP/env identity test steps through every map) turns each into an action in the box. Those actions are
+stepped open-loop through the training env started at the same SOC (:class:`~workbench.envs.BatchedHybridEnv`
+over the config with that ``initial_soc``, one env per cycle, wrapped in
+:class:`~workbench.agents.reward.TrainingReward` as PPO's is; SOC_ref and the rest of eq. (7) unchanged),
+which yields the observations the policy will see (SOC option and normalisation included) and the
+training rewards (``reward_scale`` and the charge credit). The DP itself is non-causal (it knows the
+cycle ahead), so a causal policy of (speed, acceleration, SOC) can only learn its mean action per state:
+the clone's action RMSE does not go to 0.
+
+Why several initial SOCs. Demonstrations from ``env.initial_soc`` alone (0.65 = SOC_ref) stay on the DP's
+own SOC path, so closed loop the clone, once off that path, meets states it never saw: it drifted to
+SOC 0.42 on TDC1 and paid eq. (7)'s penalty. A DP started at 0.55 charges back to about SOC_ref within
+the cycle and one started at 0.75 discharges, and that recovery is what the clone learns from them.
+Measured, the clone alone (no PPO) on the 20 source cycles of the leaderboard's expert split (n_source 20,
+include_targets false, seed 0), ppo_tuned.toml with the power map, the default fit (10 epochs / 512 /
+1e-2), deterministic closed-loop rollouts from SOC 0.65; per cell the SOC-corrected fuel gap
+``gap_to_dp_pct`` / eq. (7) ``reward_gap_to_dp_pct`` / final SOC, network seeds 0 and 1 ("0.55-0.75, 5":
+0.55, 0.60, 0.65, 0.70, 0.75, the default):
+
+  SOCs                 seed RMSE  TDC1                TDC2              4113492_1_002     4108468_1_028
+  0.65 (earlier)       0    0.071 1.5 / 38,579 / 0.42 0.6 / 74 / 0.70   0.4 / 412 / 0.63  0.2 / 21,811 / 0.36
+  0.65 (earlier)       1    0.078 2.8 / 34,972 / 0.44 1.0 / 143 / 0.68  0.9 / 570 / 0.62  0.5 / 24,374 / 0.34
+  0.55, 0.65, 0.75     0    0.065 2.1 / 75 / 0.649    0.6 / 6.4 / 0.659 1.0 / 9.6 / 0.653 2.9 / 102 / 0.644
+  0.55, 0.65, 0.75     1    0.068 1.8 / 128 / 0.645   0.6 / 8.8 / 0.663 0.9 / 26 / 0.654  2.5 / 172 / 0.640
+  0.55-0.75, 5 (dflt)  0    0.062 2.2 / 48 / 0.651    0.5 / 3.4 / 0.663 1.2 / 8.2 / 0.654 3.2 / 63 / 0.648
+  0.55-0.75, 5 (dflt)  1    0.061 2.0 / 50 / 0.649    0.5 / 4.2 / 0.666 0.8 / 10 / 0.656  3.1 / 64 / 0.647
+
+(RMSE: the mean action's to the DP action over the set's own demonstrations; over the 0.65 ones alone it
+is the same within 0.004.) From 0.65 alone the clone's fuel is close to DP's but its SOC drifts, and eq.
+(7) on TDC1 is -71,200 against DP's -184; with the five SOCs every final SOC is within 0.016 of SOC_ref
+and TDC1 scores -272. The three-SOC set is as good on fuel but its eq. (7) gaps are 1.2-2.7x the
+five's. The cost: five times the rows, so demonstrations 12-18 s and fit 16-19 s instead of 3-5 s and
+3-6 s (cached DP, the shared machine under load); cold, the 80 extra DP solves took 2-12 s each.
+The TDCs are not source cycles of this split; TDC1 is of the same driver as 4108468_1_028.
 
 The loss, per minibatch: MSE of the policy's mean action (``mlp_extractor`` -> ``action_net``) to the
 DP action plus MSE of the value (``value_net``) to the discounted return under ``ppo.gamma`` of the
@@ -25,8 +53,9 @@ permutations come from ``numpy.random.default_rng(seed)`` and no global RNG is t
 depends on the agent's seed only, and PPO after it draws exactly what it would have drawn without it
 (the vectorised trainer's group = alone identity holds).
 
-Defaults, measured on the 20 source cycles of split n20-incl-s0 (21,704 steps; ppo_tuned.toml with the
-power map, net 64x64, seed 0, the shared 2-core machine under load). Action RMSE of the mean to the DP
+Fit defaults, measured before bc_initial_socs (from 0.65 only) on the 20 source cycles of split
+n20-incl-s0 (21,704 steps; ppo_tuned.toml with the power map, net 64x64, seed 0, the shared 2-core
+machine under load). Action RMSE of the mean to the DP
 action (random initialisation: 0.84) and fit wall-clock, by epochs / batch / learning rate:
 10 / 256 / 3e-3: 0.079, 13 s; 30 / 256 / 3e-3: 0.066, 40 s; 30 / 256 / 1e-3: 0.071, 20 s;
 20 / 1024 / 3e-3: 0.099, 6 s; 20 / 512 / 3e-3: 0.076, 12 s; 10 / 512 / 1e-2 (the defaults): 0.074, 5 s.
@@ -52,12 +81,28 @@ from workbench.baselines.dp import dp_trajectory
 from workbench.config import ConfigError, PPOConfig, WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.envs import BatchedHybridEnv, engine_torque_to_action
+from workbench.powertrain import load_powertrain
 
 FloatArray = npt.NDArray[np.float32]
 
 
-def check_pretrain(ppo: PPOConfig) -> None:
+def check_pretrain(cfg: WorkbenchConfig) -> None:
     """Reject ``bc_*`` values the cloning cannot run (a :class:`ConfigError` naming field and value)."""
+    _check_fit(cfg.ppo)
+    socs = cfg.ppo.bc_initial_socs
+    if not socs:
+        raise ConfigError("ppo.bc_initial_socs: must list at least one initial SOC, got ()")
+    b = load_powertrain(cfg.env.preset).params.battery
+    for soc in socs:
+        if not (math.isfinite(soc) and b.soc_min <= soc <= b.soc_max):
+            raise ConfigError(
+                f"ppo.bc_initial_socs: every initial SOC must lie within the {cfg.env.preset!r} preset's "
+                f"SOC bounds [{b.soc_min}, {b.soc_max}], got {soc} in {socs}"
+            )
+
+
+def _check_fit(ppo: PPOConfig) -> None:
+    """The fit's own fields (:func:`clone` needs no env)."""
     if ppo.bc_epochs < 1:
         raise ConfigError(f"ppo.bc_epochs: must be a positive integer, got {ppo.bc_epochs}")
     if ppo.bc_batch_size < 1:
@@ -68,17 +113,19 @@ def check_pretrain(ppo: PPOConfig) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class Demonstrations:
-    """The DP optimum stepped through the training env: one row per step of every source cycle.
+    """The DP optimum stepped through the training env: one row per step of every demonstration (a
+    source cycle from one initial SOC).
 
     ``observations`` (n, 3) as the policy sees them, ``actions`` (n, 1) the DP's in the action box,
-    ``returns`` (n,) the discounted training-reward returns under ``ppo.gamma``; ``cycle_ids`` and
-    ``lengths`` (rows per cycle, in order) say which rows are which.
+    ``returns`` (n,) the discounted training-reward returns under ``ppo.gamma``; ``cycle_ids``,
+    ``initial_socs`` and ``lengths`` (rows per demonstration, in order) say which rows are which.
     """
 
     observations: FloatArray
     actions: FloatArray
     returns: FloatArray
     cycle_ids: tuple[str, ...]
+    initial_socs: tuple[float, ...]
     lengths: tuple[int, ...]
 
     @property
@@ -86,19 +133,40 @@ class Demonstrations:
         return int(self.actions.shape[0])
 
 
-def dp_actions(cycle: Cycle, cfg: WorkbenchConfig) -> npt.NDArray[np.float64]:
-    """The eq. (7) DP optimum's actions on ``cycle`` for ``cfg.env`` (its applied torques, inverted)."""
-    torque_nm = dp_trajectory(cycle, cfg.env, "reward")["engine_torque_nm"].to_numpy()
+def dp_actions(
+    cycle: Cycle, cfg: WorkbenchConfig, initial_soc: float | None = None
+) -> npt.NDArray[np.float64]:
+    """The eq. (7) DP optimum's actions on ``cycle`` for ``cfg.env`` (its applied torques, inverted),
+    from ``initial_soc`` (default ``cfg.env.initial_soc``; the DP's cache key holds it)."""
+    env = cfg.env if initial_soc is None else dataclasses.replace(cfg.env, initial_soc=initial_soc)
+    torque_nm = dp_trajectory(cycle, env, "reward")["engine_torque_nm"].to_numpy()
     return np.asarray(engine_torque_to_action(torque_nm, cfg.env), dtype=np.float64)
 
 
 def dp_demonstrations(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> Demonstrations:
-    """The DP actions of ``cycles`` stepped through the training env of ``cfg`` (module docstring)."""
+    """The DP actions of ``cycles`` from each of ``cfg.ppo.bc_initial_socs``, stepped through the training
+    env of ``cfg`` started at that SOC (module docstring); SOC by SOC, cycles in order within each."""
     if not cycles:
         raise ValueError("dp-bc needs at least one source cycle")
-    actions = [dp_actions(c, cfg) for c in cycles]
+    check_pretrain(cfg)
+    parts = [_demonstrations_from(cycles, cfg, soc) for soc in cfg.ppo.bc_initial_socs]
+    return Demonstrations(
+        observations=np.concatenate([p.observations for p in parts]),
+        actions=np.concatenate([p.actions for p in parts]),
+        returns=np.concatenate([p.returns for p in parts]),
+        cycle_ids=tuple(c for p in parts for c in p.cycle_ids),
+        initial_socs=tuple(s for p in parts for s in p.initial_socs),
+        lengths=tuple(n for p in parts for n in p.lengths),
+    )
+
+
+def _demonstrations_from(cycles: Sequence[Cycle], cfg: WorkbenchConfig, initial_soc: float) -> Demonstrations:
+    """The demonstrations of ``cycles`` from ``initial_soc``: one env per cycle, all started there (the
+    env config's ``initial_soc``; SOC_ref and the rest of eq. (7) stay ``cfg.env``'s)."""
+    actions = [dp_actions(c, cfg, initial_soc) for c in cycles]
     lengths = [a.size for a in actions]
-    env = with_training_reward(BatchedHybridEnv([[c] for c in cycles], cfg.env), cfg.ppo)
+    env_cfg = dataclasses.replace(cfg.env, initial_soc=initial_soc)
+    env = with_training_reward(BatchedHybridEnv([[c] for c in cycles], env_cfg), cfg.ppo)
     n, horizon = len(cycles), max(lengths)
     obs_dim = int(np.prod(env.observation_space.shape or (1,)))
     obs_t = np.zeros((horizon, n, obs_dim), dtype=np.float32)
@@ -132,6 +200,7 @@ def dp_demonstrations(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> Demonstr
         actions=np.concatenate([p[1] for p in parts]),
         returns=np.concatenate([p[2] for p in parts]),
         cycle_ids=tuple(c.cycle_id for c in cycles),
+        initial_socs=(initial_soc,) * len(cycles),
         lengths=tuple(lengths),
     )
 
@@ -176,7 +245,7 @@ def fit_errors(policy: ActorCriticPolicy, demos: Demonstrations) -> tuple[float,
 def clone(policy: ActorCriticPolicy, demos: Demonstrations, ppo: PPOConfig, seed: int) -> tuple[float, float]:
     """Fit ``policy``'s mean action and value to ``demos`` in place (module docstring); returns
     :func:`fit_errors` after the fit. ``log_std`` is not trained."""
-    check_pretrain(ppo)
+    _check_fit(ppo)
     params = [p for name, p in policy.named_parameters() if name != "log_std"]
     optimizer = torch.optim.Adam(params, lr=ppo.bc_learning_rate)
     obs = torch.as_tensor(demos.observations)
