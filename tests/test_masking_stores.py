@@ -47,7 +47,7 @@ def test_a_training_run_failing_with_a_password_in_the_error_tags_it_masked(
     def unreachable_store(*args: object, **kwargs: object) -> None:
         raise RuntimeError(LEAKY)
 
-    monkeypatch.setattr(training, "build_model", unreachable_store)  # fails inside the open run
+    monkeypatch.setattr(training, "build_agent", unreachable_store)  # fails inside the open run
     cfg = tiny_config(tmp_path)
     with pytest.raises(RuntimeError, match=SECRET):  # the caller's own exception is left as it is
         agents.train(cfg, [creep_cycle()], seed=0, steps=64)
