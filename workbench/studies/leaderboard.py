@@ -521,13 +521,19 @@ def held_out_levels(board: Leaderboard, profile: str) -> list[str]:
     return [level for level, cycle_set in board_cycles(board, profile) if cycle_set == "held_out"]
 
 
-def _expert_eval(client: Any, run_id: str, cycle: str) -> dict[str, float] | None:
-    """``eval/<cycle>/*`` of an expert run when it was evaluated on ``cycle``, else None."""
-    run = client.get_run(run_id)
+def _expert_eval(run: Any, cycle: str) -> dict[str, float] | None:
+    """``eval/<cycle>/*`` of an expert's MLflow run when it was evaluated on ``cycle``, else None."""
     if run.data.tags.get(evaluated_tag(cycle)) != "true":
         return None
     prefix = f"eval/{cycle}/"
     return {k[len(prefix) :]: float(v) for k, v in run.data.metrics.items() if k.startswith(prefix)}
+
+
+def _expert_runs(spec: RunSpec, study: Any) -> list[Any]:
+    """The MLflow runs of the study's experts, one per seed (fetched once per strategy)."""
+    cfg = spec.config()
+    client, _ = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
+    return [client.get_run(run_id) for run_id in study_experts(study).values()]
 
 
 def evaluate_held_out(spec: RunSpec, levels: Sequence[str]) -> int:
@@ -536,25 +542,22 @@ def evaluate_held_out(spec: RunSpec, levels: Sequence[str]) -> int:
     from workbench.agents import evaluate_cycles  # the agents stack: only when something is missing
 
     cfg = spec.config()
-    client, _ = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
     ran = 0
-    for run_id in study_experts(load_study(spec)).values():
-        missing = [c for c in levels if _expert_eval(client, run_id, c) is None]
+    for run in _expert_runs(spec, load_study(spec)):
+        missing = [c for c in levels if _expert_eval(run, c) is None]
         if missing:
-            evaluate_cycles(run_id, missing, cfg=cfg, log=True)
+            evaluate_cycles(run.info.run_id, missing, cfg=cfg, log=True)
             ran += len(missing)
     return ran
 
 
-def _held_out_metrics(spec: RunSpec, study: Any, level: str) -> dict[str, list[float]]:
+def _held_out_metrics(experts: Sequence[Any], level: str) -> dict[str, list[float]]:
     """The seeds' experts' zero-shot metrics on held-out cycle ``level`` (those evaluated)."""
-    cfg = spec.config()
-    client, _ = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
     out: dict[str, list[float]] = {m: [] for m in ROW_METRICS}
-    for run_id in study_experts(study).values():
-        got = _expert_eval(client, run_id, level)
+    for run in experts:
+        got = _expert_eval(run, level) or {}
         for m in ROW_METRICS:
-            if got is not None and m in got and math.isfinite(got[m]):
+            if m in got and math.isfinite(got[m]):
                 out[m].append(got[m])
     return out
 
@@ -567,7 +570,7 @@ def collect(board: Leaderboard, profile: str, specs: Sequence[RunSpec]) -> tuple
     notes: list[str] = []
     record: dict[str, Any] | None = None
     for strategy, spec in zip(board.strategies, specs, strict=True):
-        study: Any = None
+        experts: list[Any] = []
         try:
             study = load_study(spec)
         except KeyError:  # this strategy's study was never started: its rows are empty (n = 0)
@@ -577,9 +580,11 @@ def collect(board: Leaderboard, profile: str, specs: Sequence[RunSpec]) -> tuple
             record = record or stored(study)
             trials, _ = trial_rows(study)
             done = trials.filter(pl.col("status") == "done") if not trials.is_empty() else trials
+            if any(cycle_set == "held_out" for _, cycle_set in cycles):
+                experts = _expert_runs(spec, study)
         for level, cycle_set in cycles:
             if cycle_set == "held_out":
-                metrics = _held_out_metrics(spec, study, level) if study is not None else {}
+                metrics = _held_out_metrics(experts, level)
                 rows.append(learned_row(strategy, level, cycle_set, metrics))
                 continue
             frame = done.filter(pl.col("target") == level) if "target" in done.columns else done.clear()
