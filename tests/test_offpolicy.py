@@ -98,13 +98,20 @@ def test_the_loaded_model_acts_as_the_trained_one(
     assert np.ptp(probe) > 0  # the probe tells observations apart
 
 
-def test_init_expert_copies_every_actor_critic_and_target_tensor(
+def _teacher_and_student(
     expert: tuple[str, WorkbenchConfig, agents.TrainResult],
-) -> None:
+) -> tuple[str, Agent, Agent, dict[str, torch.Tensor]]:
+    """The algorithm, the loaded expert, a fresh student of its config (seed 7) and its initial tensors."""
     algo, cfg, result = expert
     teacher = agents.load_model(result.run_id, cfg)
     student = build_agent(cfg, BatchedHybridEnv.from_pool([urban_cycle()], 2, cfg.env), seed=7)
-    fresh = _state(student)
+    return algo, teacher, student, _state(student)
+
+
+def test_init_expert_copies_every_actor_critic_and_target_tensor(
+    expert: tuple[str, WorkbenchConfig, agents.TrainResult],
+) -> None:
+    algo, teacher, student, fresh = _teacher_and_student(expert)
     copied = init_agent_from_expert(student, teacher, "expert")
     groups = {k.split(".")[0] for k in copied}
     assert groups == (
@@ -129,10 +136,7 @@ def test_init_expert_copies_every_actor_critic_and_target_tensor(
 def test_init_hidden_copies_the_hidden_layers_only(
     expert: tuple[str, WorkbenchConfig, agents.TrainResult],
 ) -> None:
-    algo, cfg, result = expert
-    teacher = agents.load_model(result.run_id, cfg)
-    student = build_agent(cfg, BatchedHybridEnv.from_pool([urban_cycle()], 2, cfg.env), seed=7)
-    fresh = _state(student)
+    algo, teacher, student, fresh = _teacher_and_student(expert)
     copied = init_agent_from_expert(student, teacher, "hidden")
     # 16x16: linear layers 0 and 2 are hidden, 4 is the head (Q, or TD3's action); SAC's actor heads
     # are actor.mu and actor.log_std beside actor.latent_pi
