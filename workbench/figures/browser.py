@@ -48,6 +48,9 @@ def load_page(
             "--enable-logging=stderr",
             "--v=0",
             f"--virtual-time-budget={wait_ms}",
+            # every compositor stage finishes before a frame is drawn, so the screenshot is a whole
+            # frame: without it a loaded machine once captured a half-painted table (a flaky page test)
+            "--run-all-compositor-stages-before-draw",
             f"--window-size={width},{height}",
             f"--screenshot={screenshot}",
             url,
