@@ -15,6 +15,7 @@ import tomllib
 from pathlib import Path
 
 import mlflow
+import optuna
 import polars as pl
 import pytest
 from optuna.trial import TrialState
@@ -41,6 +42,7 @@ from workbench.studies.leaderboard import (
     strategy_spec,
     verdicts,
 )
+from workbench.studies.storage import open_storage
 
 
 def _data_ready() -> bool:
@@ -303,6 +305,12 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
         *(x for s in (*TINY, f"tracking.mlflow_uri={uri}", "tracking.experiment=lb") for x in ("--set", s)),
     ]
     cli = CliRunner()
+    # --no-train before anything ran: read-only, every learned row empty, no baseline rows, exit 0
+    empty = cli.invoke(app, [*opts, "--no-train", "--json"])
+    assert empty.exit_code == 0, empty.output
+    assert {(r["strategy"], r["n"]) for r in json.loads(empty.stdout)["rows"]} == {("PPO (tuned)", 0)}
+    journal = str(tmp_path / "journal.log")
+    assert not optuna.get_all_study_names(open_storage(journal))  # no study was created
     first = cli.invoke(app, [*opts, "--json"])
     assert first.exit_code == 0, first.output
     payload = json.loads(first.stdout)
@@ -403,6 +411,11 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
         assert all(t.state == TrialState.COMPLETE for t in study.trials)
     third = cli.invoke(app, [*opts, "--json"])
     assert json.loads(third.stdout) == payload
+    # --no-train ranks the same numbers from the stores and logs nothing
+    looked = cli.invoke(app, [*opts, "--no-train", "--json"])
+    assert looked.exit_code == 0, looked.output
+    assert json.loads(looked.stdout) == payload
+    assert len(client.search_runs([exp.experiment_id], max_results=5000)) == len(runs)
 
 
 def test_strategies_not_run_yet_rank_as_empty_rows_with_a_note(tmp_path: Path) -> None:

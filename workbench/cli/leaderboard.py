@@ -106,12 +106,20 @@ def leaderboard_cmd(
             help="Write data/leaderboard_held_out.json by its rule (workbench.data.held_out) and exit.",
         ),
     ] = False,
+    no_train: Annotated[
+        bool,
+        typer.Option(
+            "--no-train",
+            help="Rank what the stores hold now, read-only: train, evaluate and log nothing (strategies "
+            "not run yet show as empty rows).",
+        ),
+    ] = False,
     progress: ProgressOption = True,
     as_json: JsonOption = False,
 ) -> None:
     """Rank DP, ECMS, A-ECMS, the rule and the learned strategies on the targets, held-out and
     certification cycles (training what is missing through the study runner; the same command resumes)."""
-    from workbench.studies.leaderboard import load_leaderboard, run_leaderboard
+    from workbench.studies.leaderboard import load_leaderboard, rank_stored, run_leaderboard
 
     if select_held_out:
         from workbench.data.held_out import default_held_out_path, held_out_manifest, held_out_text
@@ -131,15 +139,20 @@ def leaderboard_cmd(
     if workers > cores:
         err_console.print(f"warning: {workers} workers on {cores} cores; one worker per core is fastest")
     try:
-        standings = run_leaderboard(
-            board,
-            profile,
-            storage_url=storage,
-            overrides=tuple(set_ or ()),
-            workers=max(1, workers),
-            progress=progress and not as_json,
-            results_root=results_dir,
-        )
+        if no_train:
+            standings = rank_stored(
+                board, profile, storage_url=storage, overrides=tuple(set_ or ()), results_root=results_dir
+            )
+        else:
+            standings = run_leaderboard(
+                board,
+                profile,
+                storage_url=storage,
+                overrides=tuple(set_ or ()),
+                workers=max(1, workers),
+                progress=progress and not as_json,
+                results_root=results_dir,
+            )
     except (ConfigError, DataError) as exc:
         fail(str(exc), code=2)
         return
@@ -159,7 +172,12 @@ def leaderboard_cmd(
         emit_json(standings.to_json())
     else:
         _print(standings)
-        console.print(f"{standings.wall_s:.1f} s; MLflow leaderboard run {standings.run_id}")
+        if no_train:
+            console.print(f"{standings.wall_s:.1f} s; ranked the stored runs (nothing trained or logged)")
+        else:
+            console.print(f"{standings.wall_s:.1f} s; MLflow leaderboard run {standings.run_id}")
+    if no_train:  # a read-only look: incomplete is what the notes say, not an error
+        return
     if not standings.complete:
         if not as_json:
             console.print("incomplete: run the same command again to resume the missing cells")

@@ -686,6 +686,43 @@ def run_leaderboard(
     return standings
 
 
+def rank_stored(
+    board: Leaderboard,
+    profile: str,
+    storage_url: str | None = None,
+    overrides: Sequence[str] = (),
+    results_root: Path | None = None,
+) -> Standings:
+    """Rank what the stores hold now, read-only: nothing is trained, evaluated or logged (``leaderboard
+    --no-train``). A paper board takes hours; this shows the finished strategies while others train, or
+    after an interruption. Incomplete studies are named in the notes with their cells done."""
+    t0 = time.perf_counter()
+    specs = [strategy_spec(board, s, profile, storage_url, overrides, results_root) for s in board.strategies]
+    check_sources(board, specs, profile)
+    complete = True
+    notes: list[str] = []
+    for spec in specs:
+        try:
+            study = load_study(spec)
+        except KeyError:  # collect names it "not run yet"
+            complete = False
+            continue
+        p = study_runner.progress_of(study, spec)
+        if p.done < p.total:
+            complete = False
+            notes.append(f"{spec.name}: {p.done}/{p.total} cells done ({p.failed} failed)")
+    rows, more = collect(board, profile, specs)
+    return Standings(
+        board.title,
+        profile,
+        tuple(rows),
+        tuple(verdicts(rows)),
+        complete=complete,
+        wall_s=time.perf_counter() - t0,
+        notes=tuple(notes + more),
+    )
+
+
 def _log(client: Any, run_id: str, board: Leaderboard, standings: Standings) -> None:
     """The leaderboard JSON, one metric per row and metric, and the studies' parent runs, on its run."""
     now = int(time.time() * 1000)
