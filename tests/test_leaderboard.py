@@ -122,6 +122,7 @@ def test_the_definition_rejects_bad_entries() -> None:
         "ppo_tuned_power_map",
         "ppo_tuned_soc_band",
         "ppo_tuned_power_map_dp_bc",
+        "dp_bc_clone_only",
     ]
     bad_key = {**data, "strategies": [*data["strategies"], {**data["strategies"][0], "colour": "red"}]}
     with pytest.raises(ConfigError, match=r"strategies\[5\]: unknown key 'colour'"):
