@@ -125,7 +125,7 @@ def test_the_definition_rejects_bad_entries() -> None:
         "dp_bc_clone_only",
     ]
     bad_key = {**data, "strategies": [*data["strategies"], {**data["strategies"][0], "colour": "red"}]}
-    with pytest.raises(ConfigError, match=r"strategies\[5\]: unknown key 'colour'"):
+    with pytest.raises(ConfigError, match=rf"strategies\[{len(data['strategies'])}\]: unknown key 'colour'"):
         parse_leaderboard(bad_key)
     dupe = {**data, "strategies": [*data["strategies"], data["strategies"][0]]}
     with pytest.raises(ConfigError, match="duplicate keys"):
