@@ -603,6 +603,19 @@ def collect(board: Leaderboard, profile: str, specs: Sequence[RunSpec]) -> tuple
     return ranked(rows), notes
 
 
+def checked_specs(
+    board: Leaderboard,
+    profile: str,
+    storage_url: str | None,
+    overrides: Sequence[str],
+    results_root: Path | None,
+) -> list[RunSpec]:
+    """Every strategy's study spec, checked by :func:`check_sources` (training and ranking alike)."""
+    specs = [strategy_spec(board, s, profile, storage_url, overrides, results_root) for s in board.strategies]
+    check_sources(board, specs, profile)
+    return specs
+
+
 # --- running ---------------------------------------------------------------------------------------------
 
 
@@ -637,8 +650,7 @@ def run_leaderboard(
 ) -> Standings:
     """Train what is missing through the study runner (one study per strategy), then rank (module doc)."""
     t0 = time.perf_counter()
-    specs = [strategy_spec(board, s, profile, storage_url, overrides, results_root) for s in board.strategies]
-    check_sources(board, specs, profile)
+    specs = checked_specs(board, profile, storage_url, overrides, results_root)
     storage_key = st.storage_id(storage_url)
     client, _, run_id = _leaderboard_run(specs[0], profile, storage_key)
     studies: dict[str, str] = {}
@@ -697,8 +709,7 @@ def rank_stored(
     --no-train``). A paper board takes hours; this shows the finished strategies while others train, or
     after an interruption. Incomplete studies are named in the notes with their cells done."""
     t0 = time.perf_counter()
-    specs = [strategy_spec(board, s, profile, storage_url, overrides, results_root) for s in board.strategies]
-    check_sources(board, specs, profile)
+    specs = checked_specs(board, profile, storage_url, overrides, results_root)
     complete = True
     notes: list[str] = []
     for spec in specs:
