@@ -484,7 +484,9 @@ def test_kill_9_mid_trial_resumes_and_completes_the_grid_once(tmp_path: Path, wo
         assert len(study.get_trials(states=(TrialState.RUNNING,))) == 1
         assert [r for r in client.search_runs([exp_id]) if r.info.status == "RUNNING"]  # left by the kill
     else:  # the orphaned workers get SIGTERM from the kernel (PR_SET_PDEATHSIG) and stop
-        pids = {int(t.user_attrs[st.PID]) for t in study.get_trials() if st.PID in t.user_attrs}
+        trials = study.get_trials()
+        pids = {int(t.user_attrs[st.PID]) for t in trials if st.PID in t.user_attrs}
+        pids |= {pid for t in trials for _, pid in st.claimants(t)}  # a worker killed mid-claim
         deadline = time.time() + 120
         while alive := [p for p in pids if st._pid_alive(p)]:
             assert time.time() < deadline, f"workers {alive} outlived their killed parent"
@@ -559,6 +561,41 @@ def test_stale_detection_uses_the_pid_on_this_host(tmp_path: Path) -> None:
     assert st.is_stale(storage.get_trial(old))
     assert {t.user_attrs[st.SLOT] for t in st.fail_stale(study)} == {"slot-a", "slot-c"}
     assert st.status_of(storage.get_trial(tid)) == "interrupted" and not st.counts(storage.get_trial(tid))
+
+
+def test_a_worker_killed_mid_claim_leaves_a_stale_trial(tmp_path: Path) -> None:
+    """Killed after taking a WAITING trial but before recording its pid: stale once its claimants are dead."""
+    storage = st.open_storage(str(tmp_path / "j.log"))
+    study = optuna.create_study(storage=storage, study_name="s")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        for slot, who in [("dead", [dead.pid]), ("raced", [dead.pid, sleeper.pid]), ("mine", [os.getpid()])]:
+            study.enqueue_trial({}, user_attrs={st.SLOT: slot})
+            tid = study.get_trials(states=(TrialState.WAITING,))[-1]._trial_id
+            for pid in who:  # what claim_waiting writes before it takes the trial, then the kill
+                storage.set_trial_user_attr(tid, f"{st.CLAIMANT}{st.host()}:{pid}", time.time())
+            assert storage.set_trial_state_values(tid, TrialState.RUNNING)
+        study.enqueue_trial({}, user_attrs={st.SLOT: "elsewhere", f"{st.CLAIMANT}other-host:{dead.pid}": 0})
+        tid = study.get_trials(states=(TrialState.WAITING,))[-1]._trial_id
+        assert storage.set_trial_state_values(tid, TrialState.RUNNING)
+        running = study.get_trials(states=(TrialState.RUNNING,))
+        stale = {t.user_attrs[st.SLOT]: st.is_stale(t) for t in running}
+        # a live racer may still be the winner; our own pid is this claim; another host: heartbeat grace
+        assert stale == {"dead": True, "raced": False, "mine": False, "elsewhere": False}
+        sleeper.kill()
+        sleeper.wait()
+        assert st.is_stale(next(t for t in study.get_trials() if t.user_attrs[st.SLOT] == "raced"))
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    assert st.claim_waiting(study) is None  # nothing WAITING is left
+    study.enqueue_trial({}, user_attrs={st.SLOT: "real"})
+    tid = st.claim_waiting(study)
+    assert tid is not None
+    real = storage.get_trial(tid)
+    assert st.claimants(real) == [(st.host(), os.getpid())] and real.user_attrs[st.PID] == os.getpid()
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux procfs to see zombies")

@@ -58,6 +58,7 @@ REASON = "workbench.failure_reason"  # why a trial failed, was pruned or does no
 HEARTBEAT = "workbench.heartbeat"  # unix time of the claiming worker's last heartbeat
 HOST = "workbench.host"  # host name of the claiming worker
 PID = "workbench.pid"  # process id of the claiming worker
+CLAIMANT = "workbench.claimant:"  # + "<host>:<pid>": a worker about to claim a WAITING trial (unix time)
 
 # Trial attributes of a study's trials (workbench.studies.runner).
 METRICS = "workbench.metrics"  # the trial's metrics (JSON: NaN as null)

@@ -270,12 +270,11 @@ def _claim(spec: RunSpec, study: optuna.Study) -> int | None:
     now = progress_of(study, spec)
     if now.done + now.running >= n:
         return None
-    trial = study.ask()
-    st.mark_claimed(study._storage, trial._trial_id)
-    if not st.within_budget(study, trial._trial_id, n):
-        st.finish(study._storage, trial._trial_id, TrialState.FAIL, "duplicate", "the trial budget is used")
+    tid = st.create_running(study, None)  # a new TPE trial; the sampler runs when _run_one suggests
+    if not st.within_budget(study, tid, n):
+        st.finish(study._storage, tid, TrialState.FAIL, "duplicate", "the trial budget is used")
         return None
-    return int(trial._trial_id)
+    return tid
 
 
 def _cell_of(frozen: FrozenTrial) -> Cell | None:

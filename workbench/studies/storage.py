@@ -19,6 +19,10 @@ trial numbers increasing with creation):
   both run a slot beyond its budget, whatever the interleaving.
 * a RUNNING trial whose worker died is *stale*: same host and its pid is gone, or no heartbeat for
   ``GRACE_S``. Stale trials are marked ``interrupted`` (FAIL) and their slot is enqueued again.
+* a worker names itself on a WAITING trial (``workbench.claimant:<host>:<pid>``) *before* it takes it,
+  and records its pid only after; a worker killed between the two leaves a RUNNING trial without a pid,
+  which is stale once every claimant named on it is a dead process of this host (the winner is always
+  among them). New trials (``create_running``) carry host and pid from their creation.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from optuna.storages.journal import JournalFileBackend
 from optuna.trial import FrozenTrial, TrialState
 
 from workbench.paths import studies_dir
-from workbench.tags import HEARTBEAT, HOST, PID, REASON, RETRY_BELOW, SLOT, STATUS
+from workbench.tags import CLAIMANT, HEARTBEAT, HOST, PID, REASON, RETRY_BELOW, SLOT, STATUS
 
 HEARTBEAT_S = 10.0
 GRACE_S = 120.0  # a worker on another machine is presumed dead after this long without a heartbeat
@@ -144,6 +148,11 @@ def is_stale(trial: FrozenTrial, now: float | None = None) -> bool:
     same_host = attrs.get(HOST) == host() and PID in attrs and attrs.get(PID) != os.getpid()
     if same_host and not _pid_alive(int(attrs[PID])):
         return True
+    if PID not in attrs:  # killed between taking the trial and recording its pid
+        named = claimants(trial)
+        here = [pid for h, pid in named if h == host()]
+        if named and len(here) == len(named) and os.getpid() not in here and not any(map(_pid_alive, here)):
+            return True
     beat = attrs.get(HEARTBEAT)
     if beat is None:
         start = trial.datetime_start
@@ -178,6 +187,16 @@ def fail_stale(study: optuna.Study) -> list[FrozenTrial]:
     return stale
 
 
+def claimants(trial: FrozenTrial) -> list[tuple[str, int]]:
+    """(host, pid) of every worker that named itself on ``trial`` before trying to take it."""
+    named = []
+    for key in trial.user_attrs:
+        if key.startswith(CLAIMANT):
+            where, _, pid = key[len(CLAIMANT) :].rpartition(":")
+            named.append((where, int(pid)))
+    return named
+
+
 def mark_claimed(storage: optuna.storages.BaseStorage, trial_id: int) -> None:
     """Record who runs a trial (host, pid) and a first heartbeat."""
     storage.set_trial_user_attr(trial_id, HOST, host())
@@ -190,6 +209,7 @@ def claim_waiting(study: optuna.Study, budget: int = 1) -> int | None:
     storage = study._storage
     for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
         try:
+            storage.set_trial_user_attr(t._trial_id, f"{CLAIMANT}{host()}:{os.getpid()}", time.time())
             if not storage.set_trial_state_values(t._trial_id, TrialState.RUNNING):
                 continue
         except UpdateFinishedTrialError:
@@ -201,9 +221,11 @@ def claim_waiting(study: optuna.Study, budget: int = 1) -> int | None:
     return None
 
 
-def create_running(study: optuna.Study, slot: str, user_attrs: dict[str, Any] | None = None) -> int:
-    """Create a RUNNING trial of ``slot`` owned by this process (slot fixed at creation)."""
-    attrs = {SLOT: slot, HOST: host(), PID: os.getpid(), HEARTBEAT: time.time(), **(user_attrs or {})}
+def create_running(study: optuna.Study, slot: str | None, user_attrs: dict[str, Any] | None = None) -> int:
+    """Create a RUNNING trial of ``slot`` owned by this process (slot fixed at creation; None: no slot,
+    as a TPE trial). Owner and slot are in the one creating write, so no kill leaves it ownerless."""
+    owner = {HOST: host(), PID: os.getpid(), HEARTBEAT: time.time()}
+    attrs = {**({} if slot is None else {SLOT: slot}), **owner, **(user_attrs or {})}
     template = optuna.trial.create_trial(state=TrialState.RUNNING, user_attrs=attrs)
     return int(study._storage.create_new_trial(study._study_id, template_trial=template))
 
