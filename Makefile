@@ -10,8 +10,9 @@ WORKERS ?= 2
 TRAINERS ?= sb3,vectorised
 STAMP := $(VENV)/.setup-stamp
 TRAINER ?=
-# TRAINER=vectorised trains the studies' and the leaderboard's agents with the vectorised trainer (issue 16);
-# the trainer is part of the registry keys, so give the same TRAINER again to resume or reuse those agents
+# TRAINER=vectorised trains the studies' and the leaderboard's PPO agents with the vectorised trainer
+# (issue 16; the leaderboard's SAC/TD3 rows keep SB3, their only trainer); the trainer is part of the
+# registry keys, so give the same TRAINER again to resume or reuse those agents
 TRAINER_SET = $(if $(TRAINER),--set ppo.trainer=$(TRAINER),)
 STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),) $(TRAINER_SET)
 
@@ -117,7 +118,7 @@ tune: data ## Hyperparameter tuning of PPO with Optuna (PROFILE=quick|paper)
 studies: study-source-count study-target-inclusion study-transfer ## All three paper studies
 
 leaderboard: data ## Rank DP, ECMS, A-ECMS, the rule and the learned strategies on targets, held-out and certification cycles (PROFILE=quick|paper, TRAINER=vectorised)
-	$(WB) leaderboard --profile $(PROFILE) --workers $(WORKERS) $(TRAINER_SET)
+	$(WB) leaderboard --profile $(PROFILE) --workers $(WORKERS) $(if $(TRAINER),--trainer $(TRAINER),)
 
 figures: setup ## Regenerate the paper's figures of finished studies into dashboards/ (STUDY=name)
 	$(WB) figures build $(if $(STUDY),--study $(STUDY),)

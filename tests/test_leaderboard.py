@@ -141,6 +141,36 @@ def test_the_definition_rejects_bad_entries() -> None:
         parse_leaderboard(missing)
 
 
+def test_the_board_trainer_sets_ppo_rows_and_leaves_sac_and_td3_on_sb3() -> None:
+    """``--trainer vectorised`` serves a board with off-policy rows; ``--set`` would reach every row."""
+    board = load_leaderboard()
+    ppo = board.strategies[1]
+    off = [
+        Strategy(f"x_{a}", a, ppo.config, overrides=(*ppo.overrides, f"agent.algo={a}"))
+        for a in ("sac", "td3")
+    ]
+    board = dataclasses.replace(board, strategies=(ppo, *off))
+    specs = [strategy_spec(board, s, "quick", trainer="vectorised") for s in board.strategies]
+    assert [(s.config().agent.algo, s.config().ppo.trainer) for s in specs] == [
+        ("ppo", "vectorised"),
+        ("sac", "sb3"),
+        ("td3", "sb3"),
+    ]
+    by_set = strategy_spec(board, ppo, "quick", overrides=("ppo.trainer=vectorised",))
+    assert by_set.config() == specs[0].config() and by_set.config_hash() == specs[0].config_hash()
+    # --set is the user's last word on every row, under the trainer option too
+    assert (
+        strategy_spec(board, ppo, "quick", overrides=("ppo.trainer=sb3",), trainer="vectorised")
+        .config()
+        .ppo.trainer
+        == "sb3"
+    )
+    with pytest.raises(ConfigError, match=r"ppo\.trainer = 'vectorised'.*agent\.algo = 'sac'"):
+        strategy_spec(board, off[0], "quick", overrides=("ppo.trainer=vectorised",)).config()
+    with pytest.raises(ConfigError, match=r"ppo\.trainer"):
+        strategy_spec(board, ppo, "quick", trainer="jax").config()
+
+
 # --- verdicts on known numbers ------------------------------------------------------------------------
 
 GOOD = Strategy("good", "good PPO", "configs/paper.toml")

@@ -82,6 +82,14 @@ def leaderboard_cmd(
         ),
     ] = None,
     set_: SetOption = None,
+    trainer: Annotated[
+        str | None,
+        typer.Option(
+            "--trainer",
+            help="ppo.trainer of the PPO strategies (sb3 or vectorised; default: their configs'). SAC and "
+            "TD3 strategies train with SB3, their only trainer. Part of the keys: give it again to resume.",
+        ),
+    ] = None,
     definition: Annotated[
         Path | None, typer.Option("--file", help="Leaderboard definition (default studies/leaderboard.toml).")
     ] = None,
@@ -141,7 +149,12 @@ def leaderboard_cmd(
     try:
         if no_train:
             standings = rank_stored(
-                board, profile, storage_url=storage, overrides=tuple(set_ or ()), results_root=results_dir
+                board,
+                profile,
+                storage_url=storage,
+                overrides=tuple(set_ or ()),
+                results_root=results_dir,
+                trainer=trainer,
             )
         else:
             standings = run_leaderboard(
@@ -152,6 +165,7 @@ def leaderboard_cmd(
                 workers=max(1, workers),
                 progress=progress and not as_json,
                 results_root=results_dir,
+                trainer=trainer,
             )
     except (ConfigError, DataError) as exc:
         fail(str(exc), code=2)

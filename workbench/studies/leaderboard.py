@@ -266,17 +266,26 @@ def strategy_spec(
     storage_url: str | None = None,
     overrides: Sequence[str] = (),
     results_root: Path | None = None,
+    trainer: str | None = None,
 ) -> RunSpec:
-    """The runner's spec of one strategy's study (its overrides under the command line's ``--set``)."""
+    """The runner's spec of one strategy's study (its overrides under the command line's ``--set``).
+
+    ``trainer`` (``--trainer``) sets ``ppo.trainer`` of a strategy that trains PPO, under its overrides
+    and ``--set``; a SAC or TD3 strategy keeps SB3, their only trainer, so one board-wide choice serves
+    every row (``--set ppo.trainer=vectorised`` on a SAC row is refused by the config, naming both)."""
     defn = strategy_definition(board, strategy, profile)
     name = f"{defn.name}-{profile}"
-    return RunSpec(
+    spec = RunSpec(
         definition=defn,
         profile=profile,
         storage_url=storage_url,
         overrides=(*strategy.overrides, *overrides),
         results_dir=None if results_root is None else str(results_root / name),
     )
+    if trainer is None or spec.config().agent.algo != "ppo":
+        return spec
+    layered = (*strategy.overrides, f"ppo.trainer={trainer}", *overrides)
+    return dataclasses.replace(spec, overrides=layered)
 
 
 def check_sources(board: Leaderboard, specs: Sequence[RunSpec], profile: str) -> None:
@@ -609,9 +618,13 @@ def checked_specs(
     storage_url: str | None,
     overrides: Sequence[str],
     results_root: Path | None,
+    trainer: str | None = None,
 ) -> list[RunSpec]:
     """Every strategy's study spec, checked by :func:`check_sources` (training and ranking alike)."""
-    specs = [strategy_spec(board, s, profile, storage_url, overrides, results_root) for s in board.strategies]
+    specs = [
+        strategy_spec(board, s, profile, storage_url, overrides, results_root, trainer)
+        for s in board.strategies
+    ]
     check_sources(board, specs, profile)
     return specs
 
@@ -647,10 +660,12 @@ def run_leaderboard(
     workers: int = 1,
     progress: bool = True,
     results_root: Path | None = None,
+    trainer: str | None = None,
 ) -> Standings:
-    """Train what is missing through the study runner (one study per strategy), then rank (module doc)."""
+    """Train what is missing through the study runner (one study per strategy), then rank (module doc).
+    ``trainer``: the PPO strategies' trainer (:func:`strategy_spec`)."""
     t0 = time.perf_counter()
-    specs = checked_specs(board, profile, storage_url, overrides, results_root)
+    specs = checked_specs(board, profile, storage_url, overrides, results_root, trainer)
     storage_key = st.storage_id(storage_url)
     client, _, run_id = _leaderboard_run(specs[0], profile, storage_key)
     studies: dict[str, str] = {}
@@ -704,12 +719,14 @@ def rank_stored(
     storage_url: str | None = None,
     overrides: Sequence[str] = (),
     results_root: Path | None = None,
+    trainer: str | None = None,
 ) -> Standings:
     """Rank what the stores hold now, read-only: nothing is trained, evaluated or logged (``leaderboard
     --no-train``). A paper board takes hours; this shows the finished strategies while others train, or
-    after an interruption. Incomplete studies are named in the notes with their cells done."""
+    after an interruption. Incomplete studies are named in the notes with their cells done. ``trainer``
+    as in :func:`run_leaderboard` (it is part of the PPO studies' keys)."""
     t0 = time.perf_counter()
-    specs = checked_specs(board, profile, storage_url, overrides, results_root)
+    specs = checked_specs(board, profile, storage_url, overrides, results_root, trainer)
     complete = True
     notes: list[str] = []
     for spec in specs:
