@@ -26,7 +26,17 @@ from typer.testing import CliRunner
 
 from workbench import agents
 from workbench.agents.ppo import build_model
-from workbench.agents.pretrain import clone, dp_actions, dp_demonstrations, fit_errors
+from workbench.agents.pretrain import (
+    clone,
+    concatenate,
+    dagger_demonstrations,
+    dp_actions,
+    dp_demonstrations,
+    dp_labels,
+    dp_policies,
+    fit_errors,
+    roll_out,
+)
 from workbench.agents.training import _env_for
 from workbench.baselines.dp import dp_reference
 from workbench.baselines.yardstick import evaluation_metrics
@@ -89,6 +99,45 @@ def test_the_clone_reproduces_the_dp_actions_on_its_source_cycle() -> None:
     trajectory = rollout(cycle, lambda o, _t: model.predict(o, deterministic=True)[0], config=cfg.env)
     gap = evaluation_metrics(trajectory, cycle, cfg)["gap_to_dp_pct"]
     assert abs(gap) < FUEL_GAP_BOUND_PCT, gap
+
+
+def test_dagger_labels_are_the_dp_policy_where_the_clone_goes() -> None:
+    """On the DP's own path the labels are the DP's actions; a DAgger round then lowers the clone's action
+    error on the states its own rollout visits (the error DAgger exists to fix), at a fuel gap still
+    within the clone's bound."""
+    from workbench.data import load_cycle
+
+    cycle = Cycle.from_speed("udds-400s", load_cycle("udds").speed_m_per_s[:400])
+    overrides = ["env.action_map=power", "ppo.net_arch=16,16", "ppo.bc_epochs=100", "ppo.bc_batch_size=128"]
+    # the linear map executes every DP torque exactly, so the DP's actions replay the DP's own path; the
+    # power map raises running torques below its threshold, which leaves that path (10.8 % of the labels
+    # differ here as the SOC drifts apart)
+    linear = load_config(TUNED, [*overrides, "env.action_map=linear"])
+    own = dp_actions(cycle, linear)
+    replay = roll_out([cycle], linear, linear.env.initial_soc, lambda t, _obs: own[t : t + 1])
+    np.testing.assert_allclose(dp_labels(replay, dp_policies([cycle], linear), linear)[:, 0], own, atol=1e-9)
+
+    cfg = load_config(TUNED, overrides)
+    policies = dp_policies([cycle], cfg)
+    model = build_model(cfg.ppo, _env_for([cycle], cfg), 0)
+    clone(model.policy, dp_demonstrations([cycle], cfg), cfg.ppo, 0)
+    visited = dagger_demonstrations(model.policy, [cycle], cfg, policies)
+    assert visited.initial_socs == cfg.ppo.bc_initial_socs and visited.n_samples == 5 * cycle.duration_s
+    before, _ = fit_errors(model.policy, visited)
+    clone(model.policy, concatenate([dp_demonstrations([cycle], cfg), visited]), cfg.ppo, 0)
+    after, _ = fit_errors(model.policy, dagger_demonstrations(model.policy, [cycle], cfg, policies))
+    assert after < before, (before, after)
+    trajectory = rollout(cycle, lambda o, _t: model.predict(o, deterministic=True)[0], config=cfg.env)
+    gap = evaluation_metrics(trajectory, cycle, cfg)["gap_to_dp_pct"]
+    assert abs(gap) < FUEL_GAP_BOUND_PCT, gap
+
+
+def test_dagger_rounds_through_train_log_their_rows(store: Path) -> None:
+    cfg = tiny_config(store, *BC, "ppo.bc_dagger_rounds=2")
+    res = agents.train(cfg, [creep_cycle(), urban_cycle()], seed=0, steps=64)
+    metrics = _client(cfg).get_run(res.run_id).data.metrics
+    assert metrics["bc/dagger_rounds"] == 2 and metrics["bc/dagger_samples"] == 2 * 5 * 240
+    assert metrics["bc/samples"] == 3 * 5 * 240
 
 
 def test_demonstrations_from_several_initial_socs_start_on_both_sides_of_soc_ref(dp_cache: Path) -> None:
@@ -188,6 +237,7 @@ def test_a_cloned_agent_in_a_vectorised_group_is_the_agent_trained_alone(store: 
         ("ppo.bc_initial_socs=0.65,1.5", "ppo.bc_initial_socs"),
         ("ppo.bc_initial_socs=nan", "ppo.bc_initial_socs"),
         ("ppo.bc_initial_socs=", "ppo.bc_initial_socs"),
+        ("ppo.bc_dagger_rounds=-1", "ppo.bc_dagger_rounds"),
     ],
 )
 def test_a_bad_bc_value_is_an_error_naming_the_field(store: Path, override: str, field: str) -> None:

@@ -125,6 +125,12 @@ class PPOConfig:
     bc_learning_rate: float = 0.01
     bc_batch_size: int = 512
     bc_initial_socs: tuple[float, ...] = (0.55, 0.60, 0.65, 0.70, 0.75)
+    # Not in the paper: DAgger rounds after the clone (0: none, the earlier behaviour). Each round rolls
+    # the clone's mean action out closed loop on every source cycle from each bc_initial_socs, labels
+    # every state it visits with the action the eq. (7) DP optimum takes from that state (its
+    # cost-to-go), adds those rows to the demonstrations and fits again (bc_epochs passes): the clone
+    # learns what to do where its own errors take it, not only on DP's paths (workbench.agents.pretrain).
+    bc_dagger_rounds: int = 0
 
 
 # Fields of a section that decide no result (how work is batched, not what is learned): left out of the
@@ -136,7 +142,14 @@ RESULT_NEUTRAL: frozenset[str] = frozenset({"ppo.group_size"})
 # out of those same keys while they hold their default, so adding an option keeps every stored expert,
 # student and study resumable; set to anything else, they identify the result like any other field.
 OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
-    {"ppo.pretrain", "ppo.bc_epochs", "ppo.bc_learning_rate", "ppo.bc_batch_size", "ppo.bc_initial_socs"}
+    {
+        "ppo.pretrain",
+        "ppo.bc_epochs",
+        "ppo.bc_learning_rate",
+        "ppo.bc_batch_size",
+        "ppo.bc_initial_socs",
+        "ppo.bc_dagger_rounds",
+    }
 )
 
 

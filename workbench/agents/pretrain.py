@@ -67,7 +67,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import cast
 
 import numpy as np
@@ -77,13 +77,14 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 from workbench.agents.reward import with_training_reward
-from workbench.baselines.dp import dp_trajectory
+from workbench.baselines.dp import dp_trajectory, solve
 from workbench.config import ConfigError, PPOConfig, WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.envs import BatchedHybridEnv, engine_torque_to_action
 from workbench.powertrain import load_powertrain
 
 FloatArray = npt.NDArray[np.float32]
+Controller = Callable[[int, float], float]  # (step, SOC) -> engine torque Nm, as the baselines' policies
 
 
 def check_pretrain(cfg: WorkbenchConfig) -> None:
@@ -107,6 +108,10 @@ def _check_fit(ppo: PPOConfig) -> None:
         raise ConfigError(f"ppo.bc_epochs: must be a positive integer, got {ppo.bc_epochs}")
     if ppo.bc_batch_size < 1:
         raise ConfigError(f"ppo.bc_batch_size: must be a positive integer, got {ppo.bc_batch_size}")
+    if ppo.bc_dagger_rounds < 0:
+        raise ConfigError(
+            f"ppo.bc_dagger_rounds: must be 0 or a positive integer, got {ppo.bc_dagger_rounds}"
+        )
     if not (math.isfinite(ppo.bc_learning_rate) and ppo.bc_learning_rate > 0.0):
         raise ConfigError(f"ppo.bc_learning_rate: must be a finite number > 0, got {ppo.bc_learning_rate}")
 
@@ -149,7 +154,126 @@ def dp_demonstrations(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> Demonstr
     if not cycles:
         raise ValueError("dp-bc needs at least one source cycle")
     check_pretrain(cfg)
-    parts = [_demonstrations_from(cycles, cfg, soc) for soc in cfg.ppo.bc_initial_socs]
+    return concatenate([_demonstrations_from(cycles, cfg, soc) for soc in cfg.ppo.bc_initial_socs])
+
+
+def _demonstrations_from(cycles: Sequence[Cycle], cfg: WorkbenchConfig, initial_soc: float) -> Demonstrations:
+    """The demonstrations of ``cycles`` from ``initial_soc``: one env per cycle, all started there (the
+    env config's ``initial_soc``; SOC_ref and the rest of eq. (7) stay ``cfg.env``'s)."""
+    actions = [dp_actions(c, cfg, initial_soc) for c in cycles]
+    horizon = max(a.size for a in actions)
+    table = np.full((horizon, len(cycles)), -1.0)  # past a cycle's end (the env restarts it): dropped rows
+    for i, a in enumerate(actions):
+        table[: a.size, i] = a
+    roll = roll_out(cycles, cfg, initial_soc, lambda t, _obs: table[t])
+    return roll.demonstrations(roll.actions, cfg.ppo.gamma)
+
+
+@dataclasses.dataclass(frozen=True)
+class Rollout:
+    """Steps ``t`` x envs of one closed- or open-loop rollout (one env per cycle, from one SOC)."""
+
+    cycles: tuple[Cycle, ...]
+    initial_soc: float
+    observations: FloatArray  # (horizon, n, obs_dim), as the policy saw them
+    actions: npt.NDArray[np.float64]  # (horizon, n): applied
+    rewards: npt.NDArray[np.float64]  # (horizon, n): training rewards
+    socs: npt.NDArray[np.float64]  # (horizon, n): SOC at the start of each step
+
+    def demonstrations(self, labels: npt.NDArray[np.float64], gamma: float) -> Demonstrations:
+        """Rows ``t < cycle.duration_s`` of every env with action ``labels[t, i]`` and the discounted return
+        of the training rewards from ``t`` under ``gamma`` (0 past the cycle's end, as PPO's)."""
+        parts: list[tuple[FloatArray, FloatArray, FloatArray]] = []
+        for i, cycle in enumerate(self.cycles):
+            length = cycle.duration_s
+            ret = np.zeros(length)
+            acc = 0.0
+            for t in range(length - 1, -1, -1):
+                acc = float(self.rewards[t, i]) + gamma * acc
+                ret[t] = acc
+            parts.append(
+                (
+                    self.observations[:length, i],
+                    labels[:length, i, None].astype(np.float32),
+                    ret.astype(np.float32),
+                )
+            )
+        return Demonstrations(
+            observations=np.concatenate([p[0] for p in parts]),
+            actions=np.concatenate([p[1] for p in parts]),
+            returns=np.concatenate([p[2] for p in parts]),
+            cycle_ids=tuple(c.cycle_id for c in self.cycles),
+            initial_socs=(self.initial_soc,) * len(self.cycles),
+            lengths=tuple(c.duration_s for c in self.cycles),
+        )
+
+
+def roll_out(
+    cycles: Sequence[Cycle],
+    cfg: WorkbenchConfig,
+    initial_soc: float,
+    act: Callable[[int, FloatArray], npt.NDArray[np.float64]],
+) -> Rollout:
+    """Step the training env of ``cfg`` (one env per cycle, started at ``initial_soc``) for the longest
+    cycle's steps with actions ``act(t, observations)`` (n,) and record what it saw."""
+    env_cfg = dataclasses.replace(cfg.env, initial_soc=initial_soc)
+    base = BatchedHybridEnv([[c] for c in cycles], env_cfg)
+    env = with_training_reward(base, cfg.ppo)
+    n, horizon = len(cycles), max(c.duration_s for c in cycles)
+    obs_dim = int(np.prod(env.observation_space.shape or (1,)))
+    obs_t = np.zeros((horizon, n, obs_dim), dtype=np.float32)
+    act_t, rew_t, soc_t = np.zeros((horizon, n)), np.zeros((horizon, n)), np.zeros((horizon, n))
+    obs = cast(FloatArray, env.reset())  # a Box env's observations: one array
+    for t in range(horizon):
+        obs_t[t] = obs
+        soc_t[t] = base.soc
+        act_t[t] = act(t, obs)
+        next_obs, reward, _, _ = env.step(act_t[t].reshape(n, 1))
+        obs = cast(FloatArray, next_obs)
+        rew_t[t] = reward
+    return Rollout(tuple(cycles), initial_soc, obs_t, act_t, rew_t, soc_t)
+
+
+def dp_policies(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> list[Controller]:
+    """The eq. (7) DP optimum's policy of each cycle at any (step, SOC): the torque that minimises stage
+    cost plus cost-to-go (:meth:`~workbench.baselines.dp.DpSolution.controller`, the default grid, as
+    :func:`dp_actions`'s trajectories). The cost-to-go does not depend on the initial SOC."""
+    return [solve(c, cfg.env, objective="reward").controller() for c in cycles]
+
+
+def dagger_demonstrations(
+    policy: ActorCriticPolicy, cycles: Sequence[Cycle], cfg: WorkbenchConfig, policies: Sequence[Controller]
+) -> Demonstrations:
+    """One DAgger round: ``policy``'s mean action (clipped to the box) rolled out closed loop on
+    ``cycles`` from each of ``cfg.ppo.bc_initial_socs``; every visited (step, SOC) labelled with the
+    action of the DP policy of its cycle (``policies``, from :func:`dp_policies`) there. The returns are
+    those of ``policy``'s own rollout: the critic learns the value of the clone where it goes."""
+
+    def mean_action(_t: int, obs: FloatArray) -> npt.NDArray[np.float64]:
+        with torch.no_grad():
+            mean, _ = _heads(policy, torch.as_tensor(obs))
+        return np.clip(mean.numpy()[:, 0].astype(np.float64), -1.0, 1.0)
+
+    parts = []
+    policy.set_training_mode(False)
+    for soc in cfg.ppo.bc_initial_socs:
+        roll = roll_out(cycles, cfg, soc, mean_action)
+        parts.append(roll.demonstrations(dp_labels(roll, policies, cfg), cfg.ppo.gamma))
+    return concatenate(parts)
+
+
+def dp_labels(roll: Rollout, policies: Sequence[Controller], cfg: WorkbenchConfig) -> npt.NDArray[np.float64]:
+    """(horizon, n) actions of the DP policy of each env's cycle at the (step, SOC) the rollout visited,
+    through the action map's inverse; -1 past a cycle's end (rows :meth:`Rollout.demonstrations` drops)."""
+    labels = np.full_like(roll.actions, -1.0)
+    for i, (cycle, dp) in enumerate(zip(roll.cycles, policies, strict=True)):
+        torque_nm = np.array([dp(t, float(roll.socs[t, i])) for t in range(cycle.duration_s)])
+        labels[: cycle.duration_s, i] = engine_torque_to_action(torque_nm, cfg.env)
+    return labels
+
+
+def concatenate(parts: Sequence[Demonstrations]) -> Demonstrations:
+    """The rows of ``parts`` in order, as one set."""
     return Demonstrations(
         observations=np.concatenate([p.observations for p in parts]),
         actions=np.concatenate([p.actions for p in parts]),
@@ -157,51 +281,6 @@ def dp_demonstrations(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> Demonstr
         cycle_ids=tuple(c for p in parts for c in p.cycle_ids),
         initial_socs=tuple(s for p in parts for s in p.initial_socs),
         lengths=tuple(n for p in parts for n in p.lengths),
-    )
-
-
-def _demonstrations_from(cycles: Sequence[Cycle], cfg: WorkbenchConfig, initial_soc: float) -> Demonstrations:
-    """The demonstrations of ``cycles`` from ``initial_soc``: one env per cycle, all started there (the
-    env config's ``initial_soc``; SOC_ref and the rest of eq. (7) stay ``cfg.env``'s)."""
-    actions = [dp_actions(c, cfg, initial_soc) for c in cycles]
-    lengths = [a.size for a in actions]
-    env_cfg = dataclasses.replace(cfg.env, initial_soc=initial_soc)
-    env = with_training_reward(BatchedHybridEnv([[c] for c in cycles], env_cfg), cfg.ppo)
-    n, horizon = len(cycles), max(lengths)
-    obs_dim = int(np.prod(env.observation_space.shape or (1,)))
-    obs_t = np.zeros((horizon, n, obs_dim), dtype=np.float32)
-    act_t = np.full((horizon, n), -1.0)  # past a cycle's end (the env restarts it): dropped rows
-    rew_t = np.zeros((horizon, n))
-    for i, a in enumerate(actions):
-        act_t[: a.size, i] = a
-    obs = cast(FloatArray, env.reset())  # a Box env's observations: one array
-    for t in range(horizon):
-        obs_t[t] = obs
-        next_obs, reward, _, _ = env.step(act_t[t].reshape(n, 1))
-        obs = cast(FloatArray, next_obs)
-        rew_t[t] = reward
-    gamma = cfg.ppo.gamma
-    parts: list[tuple[FloatArray, FloatArray, FloatArray]] = []
-    for i, length in enumerate(lengths):
-        ret = np.zeros(length)
-        acc = 0.0
-        for t in range(length - 1, -1, -1):
-            acc = float(rew_t[t, i]) + gamma * acc
-            ret[t] = acc
-        parts.append(
-            (
-                obs_t[:length, i],
-                act_t[:length, i, None].astype(np.float32),
-                ret.astype(np.float32),
-            )
-        )
-    return Demonstrations(
-        observations=np.concatenate([p[0] for p in parts]),
-        actions=np.concatenate([p[1] for p in parts]),
-        returns=np.concatenate([p[2] for p in parts]),
-        cycle_ids=tuple(c.cycle_id for c in cycles),
-        initial_socs=(initial_soc,) * len(cycles),
-        lengths=tuple(lengths),
     )
 
 
@@ -215,15 +294,23 @@ class CloneStats:
     value_loss: float
     samples: int
     wall_s: float
+    dagger_rounds: int = 0
+    dagger_samples: int = 0  # of ``samples``, the rows the DAgger rounds added
 
     def metrics(self) -> dict[str, float]:
-        """The MLflow metrics of a cloned run (``bc/*``)."""
-        return {
+        """The MLflow metrics of a cloned run (``bc/*``; ``bc/dagger_*`` with DAgger rounds)."""
+        out = {
             "bc/action_rmse": self.action_rmse,
             "bc/value_loss": self.value_loss,
             "bc/samples": float(self.samples),
             "bc/wall_s": self.wall_s,
         }
+        if self.dagger_rounds:
+            out |= {
+                "bc/dagger_rounds": float(self.dagger_rounds),
+                "bc/dagger_samples": float(self.dagger_samples),
+            }
+        return out
 
 
 def _heads(policy: ActorCriticPolicy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -273,4 +360,13 @@ def pretrain(model: PPO, cycles: Sequence[Cycle], cfg: WorkbenchConfig, seed: in
     t0 = time.perf_counter()
     demos = dp_demonstrations(cycles, cfg)
     action_rmse, value_loss = clone(model.policy, demos, cfg.ppo, seed)
-    return CloneStats(action_rmse, value_loss, demos.n_samples, time.perf_counter() - t0)
+    rounds = cfg.ppo.bc_dagger_rounds
+    first = demos.n_samples
+    if rounds:
+        policies = dp_policies(cycles, cfg)
+        for _ in range(rounds):  # each round refits the aggregate from the weights the last one left
+            demos = concatenate([demos, dagger_demonstrations(model.policy, cycles, cfg, policies)])
+            action_rmse, value_loss = clone(model.policy, demos, cfg.ppo, seed)
+    return CloneStats(
+        action_rmse, value_loss, demos.n_samples, time.perf_counter() - t0, rounds, demos.n_samples - first
+    )
