@@ -7,12 +7,14 @@ WB := $(BIN)/workbench
 PROFILE ?= paper
 CONFIG ?=
 WORKERS ?= 2
-TRAINERS ?= sb3,vectorised
+# bench-studies: the earlier default (5 seeds, SB3 PPO) beside the paper profile's (10 seeds, vectorised)
+TRAINERS ?= sb3:5,vectorised:10
 STAMP := $(VENV)/.setup-stamp
 TRAINER ?=
-# TRAINER=vectorised trains the studies' and the leaderboard's PPO agents with the vectorised trainer
-# (issue 16; the leaderboard's SAC/TD3 rows keep SB3, their only trainer); the trainer is part of the
-# registry keys, so give the same TRAINER again to resume or reuse those agents
+# TRAINER=sb3|vectorised sets the trainer of the studies' and the leaderboard's PPO agents (issue 16; the
+# paper studies' paper profile says vectorised, everything else SB3; the leaderboard's SAC/TD3 rows keep
+# SB3, their only trainer); the trainer is part of the registry keys, so give the same TRAINER again to
+# resume or reuse those agents
 TRAINER_SET = $(if $(TRAINER),--set ppo.trainer=$(TRAINER),)
 STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),) $(TRAINER_SET)
 

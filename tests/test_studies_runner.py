@@ -197,10 +197,11 @@ def test_committed_definitions_load_with_both_profiles() -> None:
             assert prof.seeds >= 1
         if defn.kind == "transfer":
             assert defn.profile("paper").student_episodes == 100  # the paper's 100 episodes
-            assert defn.profile("paper").seeds == 5 and defn.profile("quick").seeds == 1
+            assert defn.profile("paper").seeds == 10 and defn.profile("quick").seeds == 1
+            assert defn.profile("paper").overrides == ("ppo.trainer=vectorised",)
             assert defn.claims
     assert load_definition("source_count").factors() == ("n_source", "target")
-    assert len(cells(load_definition("source_count"), load_definition("source_count").profile("paper"))) == 30
+    assert len(cells(load_definition("source_count"), load_definition("source_count").profile("paper"))) == 60
 
 
 def test_unknown_keys_and_bad_claims_are_errors() -> None:

@@ -43,6 +43,17 @@ five's. The cost: five times the rows, so demonstrations 12-18 s and fit 16-19 s
 3-6 s (cached DP, the shared machine under load); cold, the 80 extra DP solves took 2-12 s each.
 The TDCs are not source cycles of this split; TDC1 is of the same driver as 4108468_1_028.
 
+DAgger rounds (``ppo.bc_dagger_rounds``, default 0). The demonstrations from several SOCs still lie on
+DP paths; closed loop, the clone's own errors take it to states no DP path visits, and there it has no
+data (the drift above). DAgger (Ross, Gordon and Bagnell, 2011) asks the expert about exactly those
+states: each round rolls the clone's mean action out closed loop on every source cycle from each
+initial SOC (:func:`roll_out`), labels every visited (step, SOC) with the action the DP policy of that
+cycle takes there (:func:`dp_policies`: stage cost plus the solved cost-to-go, which is defined at every
+SOC node, so the DP is an expert one can query anywhere), adds those rows to the demonstrations and fits
+the aggregate again from the current weights. The value target of a DAgger row is the discounted return
+of the clone's own rollout. Costs per round: one closed-loop rollout per initial SOC and one DP query
+per visited step, plus the refit over the grown set; the 20 DP solves once per expert.
+
 The loss, per minibatch: MSE of the policy's mean action (``mlp_extractor`` -> ``action_net``) to the
 DP action plus MSE of the value (``value_net``) to the discounted return under ``ppo.gamma`` of the
 training rewards (``G_t = r_t + gamma G_{t+1}``, ``G = 0`` past the cycle's end, as PPO's returns: the
