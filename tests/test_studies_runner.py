@@ -47,6 +47,7 @@ from workbench.studies import storage as st
 from workbench.studies.baselines import ensure_for_summary
 from workbench.studies.context import REFERENCE
 from workbench.studies.results import Summary, summarize_study
+from workbench.tags import claimant_attr
 
 FAKE = f"{__name__}:fake_trial"
 TUNE_FAKE = f"{__name__}:fake_tune_trial"
@@ -576,9 +577,9 @@ def test_a_worker_killed_mid_claim_leaves_a_stale_trial(tmp_path: Path) -> None:
             study.enqueue_trial({}, user_attrs={st.SLOT: slot})
             tid = study.get_trials(states=(TrialState.WAITING,))[-1]._trial_id
             for pid in who:  # what claim_waiting writes before it takes the trial, then the kill
-                storage.set_trial_user_attr(tid, f"{st.CLAIMANT}{st.host()}:{pid}", time.time())
+                storage.set_trial_user_attr(tid, claimant_attr(st.host(), pid), time.time())
             assert storage.set_trial_state_values(tid, TrialState.RUNNING)
-        study.enqueue_trial({}, user_attrs={st.SLOT: "elsewhere", f"{st.CLAIMANT}other-host:{dead.pid}": 0})
+        study.enqueue_trial({}, user_attrs={st.SLOT: "elsewhere", claimant_attr("other-host", dead.pid): 0})
         tid = study.get_trials(states=(TrialState.WAITING,))[-1]._trial_id
         assert storage.set_trial_state_values(tid, TrialState.RUNNING)
         running = study.get_trials(states=(TrialState.RUNNING,))

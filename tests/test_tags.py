@@ -21,7 +21,11 @@ from workbench import tags
 
 PACKAGE = Path(workbench.__file__).parent
 REGISTRY = {name for name, value in vars(tags).items() if name.isupper() and isinstance(value, str)}
-FUNCTIONS = {"evaluated_tag": "EVALUATED_PREFIX", "factor_tag": "FACTOR_PREFIX"}  # prefix + a name
+FUNCTIONS = {
+    "evaluated_tag": "EVALUATED_PREFIX",
+    "factor_tag": "FACTOR_PREFIX",
+    "claimant_attr": "CLAIMANT",
+}  # prefix + a name
 WRITE_CALLS = {"set_tag": 1, "set_user_attr": 0, "set_trial_user_attr": 1, "RunTag": 0}  # key position
 MODULES = {p.stem for p in PACKAGE.iterdir() if p.suffix == ".py" or (p / "__init__.py").exists()}
 

@@ -94,6 +94,11 @@ def evaluated_tag(cycle_id: str) -> str:
     return f"{EVALUATED_PREFIX}{cycle_id}"
 
 
+def claimant_attr(host: str, pid: int) -> str:
+    """The trial attribute by which worker ``pid`` on ``host`` names itself before it takes a trial."""
+    return f"{CLAIMANT}{host}:{pid}"
+
+
 def factor_tag(factor: str) -> str:
     """The tag that holds a run's level of study factor ``factor`` (``factor.n_source``, ...)."""
     return f"{FACTOR_PREFIX}{factor}"

@@ -53,6 +53,12 @@ SOC node, so the DP is an expert one can query anywhere), adds those rows to the
 the aggregate again from the current weights. The value target of a DAgger row is the discounted return
 of the clone's own rollout. Costs per round: one closed-loop rollout per initial SOC and one DP query
 per visited step, plus the refit over the grown set; the 20 DP solves once per expert.
+Measured, the clone alone (no PPO), zero-shot, on the leaderboard's expert splits n20-excl-s0..s4
+(network seed = split seed, the tuned config with the power map), ``gap_to_dp_pct`` mean over the five
+seeds on TDC1 / TDC2 / the 10 held-out cycles: 0 rounds 2.09 / 0.48 / 0.44 %, 2 rounds 2.24 / 0.49 /
+0.41 % (paired per-seed differences +0.15, +0.01, -0.035, none significant at 95 %); pretraining took
+57-113 s instead of 17-26 s on the loaded 2-core machine. It does not close the gap to A-ECMS on TDC1
+(1.84 %): the clone's TDC1 deficit is not its own state distribution.
 
 The loss, per minibatch: MSE of the policy's mean action (``mlp_extractor`` -> ``action_net``) to the
 DP action plus MSE of the value (``value_net``) to the discounted return under ``ppo.gamma`` of the

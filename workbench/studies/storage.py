@@ -43,7 +43,7 @@ from optuna.storages.journal import JournalFileBackend
 from optuna.trial import FrozenTrial, TrialState
 
 from workbench.paths import studies_dir
-from workbench.tags import CLAIMANT, HEARTBEAT, HOST, PID, REASON, RETRY_BELOW, SLOT, STATUS
+from workbench.tags import CLAIMANT, HEARTBEAT, HOST, PID, REASON, RETRY_BELOW, SLOT, STATUS, claimant_attr
 
 HEARTBEAT_S = 10.0
 GRACE_S = 120.0  # a worker on another machine is presumed dead after this long without a heartbeat
@@ -209,7 +209,7 @@ def claim_waiting(study: optuna.Study, budget: int = 1) -> int | None:
     storage = study._storage
     for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
         try:
-            storage.set_trial_user_attr(t._trial_id, f"{CLAIMANT}{host()}:{os.getpid()}", time.time())
+            storage.set_trial_user_attr(t._trial_id, claimant_attr(host(), os.getpid()), time.time())
             if not storage.set_trial_state_values(t._trial_id, TrialState.RUNNING):
                 continue
         except UpdateFinishedTrialError:
