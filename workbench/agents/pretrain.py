@@ -94,6 +94,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 from workbench.agents.reward import with_training_reward
+from workbench.baselines._actions import Controller
 from workbench.baselines.dp import dp_trajectory, solve
 from workbench.config import ConfigError, PPOConfig, WorkbenchConfig
 from workbench.cycles import Cycle
@@ -101,7 +102,6 @@ from workbench.envs import BatchedHybridEnv, engine_torque_to_action
 from workbench.powertrain import load_powertrain
 
 FloatArray = npt.NDArray[np.float32]
-Controller = Callable[[int, float], float]  # (step, SOC) -> engine torque Nm, as the baselines' policies
 
 
 def check_pretrain(cfg: WorkbenchConfig) -> None:
