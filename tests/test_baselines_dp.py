@@ -283,6 +283,8 @@ def test_dp_reference_is_cached_by_content(tmp_path: Path, monkeypatch: pytest.M
     band = dataclasses.replace(env, soc_observation="band", soc_observation_low=0.5)
     assert dp_module.cache_key(cycle, power, grid, "reward") in keys
     assert dp_module.cache_key(cycle, band, grid, "reward") in keys
+    history = dataclasses.replace(env, power_history_s=60)
+    assert dp_module.cache_key(cycle, history, grid, "reward") in keys
     assert not list(tmp_path.glob("*.tmp"))
 
 

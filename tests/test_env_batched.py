@@ -21,20 +21,21 @@ POOL = [_cycle("a", 40, 1), _cycle("b", 25, 2), _cycle("c", 33, 3)]
 
 
 @pytest.mark.parametrize(
-    ("order", "preset", "action_map", "soc_observation"),
+    ("order", "preset", "action_map", "soc_observation", "power_history_s"),
     [
-        ("sampled", "paper", "linear", "unit"),
-        ("sequential", "paper", "linear", "unit"),
-        ("sampled", "prius-nhw20", "linear", "unit"),
-        ("sequential", "prius-nhw20", "linear", "unit"),
-        ("sampled", "paper", "on-off", "unit"),
-        ("sampled", "paper", "power", "unit"),
-        ("sequential", "prius-nhw20", "power", "band"),
-        ("sampled", "paper", "linear", "band"),
+        ("sampled", "paper", "linear", "unit", 0),
+        ("sequential", "paper", "linear", "unit", 0),
+        ("sampled", "prius-nhw20", "linear", "unit", 0),
+        ("sequential", "prius-nhw20", "linear", "unit", 0),
+        ("sampled", "paper", "on-off", "unit", 0),
+        ("sampled", "paper", "power", "unit", 0),
+        ("sequential", "prius-nhw20", "power", "band", 0),
+        ("sampled", "paper", "linear", "band", 0),
+        ("sampled", "paper", "power", "band", 10),
     ],
 )
 def test_batched_equals_single_envs_exactly(
-    order: str, preset: str, action_map: str, soc_observation: str
+    order: str, preset: str, action_map: str, soc_observation: str, power_history_s: int
 ) -> None:
     n_envs, n_steps, seed = 5, 150, 11
     cfg = EnvConfig(
@@ -43,6 +44,7 @@ def test_batched_equals_single_envs_exactly(
         initial_soc=0.6,
         action_map=action_map,  # type: ignore[arg-type]
         soc_observation=soc_observation,  # type: ignore[arg-type]
+        power_history_s=power_history_s,
     )
     sets = [POOL, POOL[:2], [POOL[2]], POOL, POOL[::-1]]
     batched = BatchedHybridEnv(sets, config=cfg, full_info=True)
@@ -70,6 +72,7 @@ def test_batched_equals_single_envs_exactly(
                     continue
                 assert ib[i][key] == value, (i, key)
     assert episodes >= 10  # auto-resets were exercised
+    assert batched.observation_space.shape == (3 + (power_history_s > 0),)
 
 
 def test_lightweight_infos_and_episode_stats() -> None:

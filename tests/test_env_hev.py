@@ -225,6 +225,46 @@ def test_band_soc_observation_spans_the_working_band_and_keeps_its_box() -> None
         gym_check_env(env, skip_render_check=True)
 
 
+def test_power_history_is_the_trailing_mean_of_the_wheel_power_over_the_past_only() -> None:
+    """``power_history_s = W``: column 3 is 2 P / P_top - 1 of the mean P_req over the cycle's last W
+    steps (the current one included), against the env's own per-step ``wheel_power_kw``; the first
+    three columns are those of the env without the option."""
+    cycle, window = CYCLES[0], 7
+    cfg = EnvConfig(action_map="power", power_history_s=window)
+    env, plain = (
+        HybridEnergyEnv(cycle, config=cfg),
+        HybridEnergyEnv(cycle, config=EnvConfig(action_map="power")),
+    )
+    top_kw = power_action_map(cfg, env.powertrain).top_power_kw
+    assert top_kw == pytest.approx(50.58, abs=5e-3)
+    obs, _ = env.reset(seed=0)
+    plain_obs, _ = plain.reset(seed=0)
+    assert env.observation_space.shape == (4,)
+    seen, demand_kw = [], []
+    rng = np.random.default_rng(3)
+    for _ in range(cycle.duration_s):
+        assert env.observation_space.contains(obs)
+        np.testing.assert_array_equal(obs[:3], plain_obs)
+        seen.append(float(obs[3]))
+        action = rng.uniform(-1.0, 1.0, 1).astype(np.float32)
+        obs, _, _, _, info = env.step(action)
+        plain_obs, *_ = plain.step(action)
+        demand_kw.append(info["wheel_power_kw"])  # fixed by the cycle: the step's P_req of eq. (1)
+    assert any(p > 0 for p in demand_kw) and any(p < 0 for p in demand_kw)
+    for t, got in enumerate(seen):
+        past = demand_kw[max(0, t - window + 1) : t + 1]
+        want = min(max(2.0 * (sum(past) / len(past)) / top_kw - 1.0, -1.0), 1.0)
+        assert got == pytest.approx(want, abs=1e-6), t
+    assert len(set(seen)) > 10
+    # a cycle's history starts afresh in a pool: it never reaches into the cycle packed before it
+    pool = HybridEnergyEnv([CYCLES[1], cycle], config=cfg).pool
+    np.testing.assert_array_equal(pool.observation_va[pool.offsets[1] :], env.pool.observation_va)
+    # the default is the paper's three columns
+    assert HybridEnergyEnv(cycle).observation_space.shape == (3,)
+    with pytest.raises(ValueError, match=r"power_history_s must be >= 0 steps .*got -5"):
+        HybridEnergyEnv(cycle, config=EnvConfig(power_history_s=-5))
+
+
 def test_unknown_or_bad_action_map_and_soc_observation_values_are_rejected() -> None:
     with pytest.raises(
         ConfigError, match=r"env\.action_map: 'powr' is not one of 'linear', 'on-off', 'power'"

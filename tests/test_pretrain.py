@@ -27,6 +27,7 @@ from typer.testing import CliRunner
 from workbench import agents
 from workbench.agents.ppo import build_model
 from workbench.agents.pretrain import (
+    Demonstrations,
     clone,
     concatenate,
     dagger_demonstrations,
@@ -267,3 +268,24 @@ def test_cli_train_init_sets_ppo_pretrain(store: Path) -> None:
     assert run.data.params["cfg.ppo.pretrain"] == "none" and "bc/samples" not in run.data.metrics
     out = runner.invoke(app, [*base, "--init", "expert"])
     assert out.exit_code == 2 and "--init must be scratch or dp-bc, got 'expert'" in out.output
+
+
+@pytest.mark.parametrize(("loss", "want"), [("mse", 0.7 * -1.0 + 0.3 * 0.5), ("l1", -1.0)])
+def test_the_action_loss_fits_the_mean_or_the_median_of_bimodal_labels(loss: str, want: float) -> None:
+    """One state labelled 70 % engine off (-1) and 30 % running (0.5), DP's on/off split in similar
+    states: MSE fits the mean, -0.55, a low running power no label asks for; L1 fits the median, off."""
+    cfg = load_config(TUNED, ["env.action_map=power", f"ppo.bc_action_loss={loss}", "ppo.bc_epochs=60"])
+    model = build_model(cfg.ppo, _env_for([creep_cycle()], cfg), 0)
+    n = 1000
+    actions = np.where(np.arange(n) < 0.7 * n, -1.0, 0.5).astype(np.float32)[:, None]
+    demos = Demonstrations(
+        observations=np.tile(np.array([[0.1, 0.0, 0.3]], dtype=np.float32), (n, 1)),
+        actions=actions,
+        returns=np.zeros(n, dtype=np.float32),
+        cycle_ids=("bimodal",),
+        initial_socs=(0.65,),
+        lengths=(n,),
+    )
+    clone(model.policy, demos, cfg.ppo, 0)
+    mean = float(model.predict(demos.observations[0], deterministic=True)[0][0])
+    assert mean == pytest.approx(want, abs=0.03), (loss, mean)

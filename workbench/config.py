@@ -61,6 +61,14 @@ class EnvConfig:
     soc_observation: Literal["unit", "band"] = "unit"
     soc_observation_low: float = 0.55
     soc_observation_high: float = 0.75
+    # Not in the paper: when > 0, the observation gains a fourth column, the mean wheel power demand
+    # P_req of eq. (1) over the last power_history_s steps of the cycle (the current one included; fewer
+    # at the start), as 2 P / P_top - 1 clipped to [-1, 1] with P_top the engine's OOL power at the top
+    # of the action range (50.6 kW): the "power" action map's scale. Why (issue 17): a causal controller
+    # knows the power it has recently delivered, and DP's choice between charging and electric drive
+    # depends on the trip's power level, which (v, a) of one step do not tell. Only the past: no
+    # future speed. 0 (the default) is the paper's 3-column observation.
+    power_history_s: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,6 +139,11 @@ class PPOConfig:
     # cost-to-go), adds those rows to the demonstrations and fits again (bc_epochs passes): the clone
     # learns what to do where its own errors take it, not only on DP's paths (workbench.agents.pretrain).
     bc_dagger_rounds: int = 0
+    # Not in the paper: the clone's action loss. "mse" (the earlier behaviour) fits the DP's conditional
+    # mean action per state; where DP runs the engine in some of the similar states and stops it in
+    # others, that mean is a low engine power DP never chooses. "l1" fits the conditional median, which
+    # lies on the majority's side (workbench.agents.pretrain). The critic's loss stays MSE.
+    bc_action_loss: Literal["mse", "l1"] = "mse"
 
 
 # Fields of a section that decide no result (how work is batched, not what is learned): left out of the
@@ -149,6 +162,8 @@ OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
         "ppo.bc_batch_size",
         "ppo.bc_initial_socs",
         "ppo.bc_dagger_rounds",
+        "ppo.bc_action_loss",
+        "env.power_history_s",
     }
 )
 

@@ -363,7 +363,9 @@ def clone(policy: ActorCriticPolicy, demos: Demonstrations, ppo: PPOConfig, seed
         for start in range(0, n, batch):
             idx = order[start : start + batch]
             mean, value = _heads(policy, obs[idx])
-            loss = torch.mean((mean - actions[idx]) ** 2) + torch.mean((value - returns[idx]) ** 2)
+            error = mean - actions[idx]
+            action_loss = torch.mean(error.abs() if ppo.bc_action_loss == "l1" else error**2)
+            loss = action_loss + torch.mean((value - returns[idx]) ** 2)
             optimizer.zero_grad()
             loss.backward()  # type: ignore[no-untyped-call]
             optimizer.step()

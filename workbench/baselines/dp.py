@@ -515,6 +515,7 @@ _POLICY_ONLY_ENV_FIELDS = (
     "soc_observation",
     "soc_observation_low",
     "soc_observation_high",
+    "power_history_s",
 )
 
 

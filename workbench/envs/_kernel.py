@@ -68,6 +68,32 @@ class PowerActionMap:
     ool_torque_nm: FloatArray
 
 
+def ool_top_power_kw(config: EnvConfig, pt: Powertrain) -> float:
+    """The engine power on ``pt``'s OOL at the top of the action range (:func:`action_max_torque_nm`):
+    the ``"power"`` map's full scale (50.6 kW on the 1NZ-FXE map), also the power history's scale."""
+    return float(np.interp(action_max_torque_nm(config), pt.ool.torque_nm, pt.ool.power_kw))
+
+
+def trailing_mean(values: FloatArray, lengths: npt.NDArray[np.int64], window: int) -> FloatArray:
+    """The mean of ``values`` over each step's last ``window`` steps (itself included), per cycle.
+
+    ``values`` is a pool's concatenation of cycles of ``lengths``; a cycle's first ``window - 1`` steps
+    average over the steps they have (step ``t`` over ``t + 1``), and no window reaches into the cycle
+    before: a policy sees only the past of its own trip.
+    """
+    if window < 1:
+        raise ValueError(f"window must be >= 1 step, got {window}")
+    out = np.empty_like(values, dtype=np.float64)
+    start = 0
+    for n in lengths.tolist():
+        total = np.concatenate([[0.0], np.cumsum(values[start : start + n], dtype=np.float64)])
+        t = np.arange(n)
+        first = np.maximum(t - window + 1, 0)
+        out[start : start + n] = (total[t + 1] - total[first]) / (t + 1 - first)
+        start += n
+    return out
+
+
 @functools.lru_cache(maxsize=16)
 def power_action_map(config: EnvConfig, powertrain: Powertrain | None = None) -> PowerActionMap:
     """The :class:`PowerActionMap` of ``config`` on ``powertrain`` (default: the config's preset).
@@ -76,7 +102,7 @@ def power_action_map(config: EnvConfig, powertrain: Powertrain | None = None) ->
     """
     pt = powertrain if powertrain is not None else load_powertrain(config.preset)
     ool = pt.ool
-    top_kw = float(np.interp(action_max_torque_nm(config), ool.torque_nm, ool.power_kw))
+    top_kw = ool_top_power_kw(config, pt)
     min_kw = config.engine_on_min_power_kw
     if not 0.0 <= min_kw < top_kw:
         raise ValueError(
@@ -230,7 +256,11 @@ class CyclePool:
         # The normalised observation's (v, a) columns, cycle-only (elementwise the same operations as
         # normalise_observation); the SOC column is filled per step by observation_soc().
         zeros = np.zeros_like(self.speed_m_per_s)
-        self.observation_va = normalise_observation(self.speed_m_per_s, self.accel_m_per_s2, zeros)
+        va = normalise_observation(self.speed_m_per_s, self.accel_m_per_s2, zeros)
+        if config.power_history_s > 0:  # the fourth column, cycle-only as well (EnvConfig.power_history_s)
+            history = power_history_column(demand.wheel_power_kw, lengths, config, pt)
+            va = np.concatenate([va, history[:, None].astype(np.float32)], axis=1)
+        self.observation_va = va
 
     def advance_packed(
         self, index: npt.NDArray[np.int64], soc: FloatArray, torque_nm: FloatArray
@@ -296,10 +326,22 @@ def soc_observation(config: EnvConfig, pt: Powertrain) -> SocObservation:
     return SocObservation(scale, offset, b.soc_min * scale + offset, b.soc_max * scale + offset)
 
 
-def observation_box(obs: SocObservation) -> gym.spaces.Box[np.float32]:
-    """The observation space: (v, a) in [-1, 1] (eq. (8)), SOC in [obs.low, obs.high]; float32."""
-    low = np.array([-1.0, -1.0, obs.low], dtype=np.float32)
-    high = np.array([1.0, 1.0, obs.high], dtype=np.float32)
+def power_history_column(
+    wheel_power_kw: FloatArray, lengths: npt.NDArray[np.int64], config: EnvConfig, pt: Powertrain
+) -> FloatArray:
+    """The observation's power-history column: :func:`trailing_mean` of P_req (eq. (1)) over
+    ``config.power_history_s`` steps as ``2 P / P_top - 1`` (:func:`ool_top_power_kw`), clipped to
+    [-1, 1]; a mean of 0 kW (standing, or braking as much as driving) reads -1."""
+    mean_kw = trailing_mean(wheel_power_kw, lengths, config.power_history_s)
+    return np.clip(mean_kw * (2.0 / ool_top_power_kw(config, pt)) - 1.0, -1.0, 1.0)
+
+
+def observation_box(obs: SocObservation, config: EnvConfig | None = None) -> gym.spaces.Box[np.float32]:
+    """The observation space: (v, a) in [-1, 1] (eq. (8)), SOC in [obs.low, obs.high], and with
+    ``config.power_history_s > 0`` the power history in [-1, 1]; float32."""
+    history = config is not None and config.power_history_s > 0
+    low = np.array([-1.0, -1.0, obs.low] + [-1.0] * history, dtype=np.float32)
+    high = np.array([1.0, 1.0, obs.high] + [1.0] * history, dtype=np.float32)
     return gym.spaces.Box(low, high, dtype=np.float32)
 
 
@@ -348,6 +390,10 @@ def check_config(cfg: EnvConfig) -> None:
     if not 0.0 <= lo < hi <= 1.0:
         raise ValueError(
             f"soc_observation_low and soc_observation_high must satisfy 0 <= low < high <= 1, got {lo}, {hi}"
+        )
+    if cfg.power_history_s < 0:
+        raise ValueError(
+            f"power_history_s must be >= 0 steps (0: no power history), got {cfg.power_history_s}"
         )
     top = action_max_torque_nm(cfg)
     if not 0.0 <= cfg.engine_on_min_torque_nm < top:

@@ -88,7 +88,7 @@ class BatchedHybridEnv(VecEnv):
         if self.config.action_map == "power":
             power_action_map(self.config, self.powertrain)  # rejects a bad engine_on_min_power_kw now
         self._soc_observation = soc_observation(self.config, self.powertrain)
-        observation_space = observation_box(self._soc_observation)
+        observation_space = observation_box(self._soc_observation, self.config)
         action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.render_mode = None  # read by VecEnv.__init__ through get_attr
         super().__init__(n, observation_space, action_space)

@@ -127,6 +127,10 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
     0.75), so the band is [-1, 1]; clipped only at the preset's SOC bounds, whose images are the box's
     SOC bounds (paper preset: [-6.5, 3.5]).
 
+    ``power_history_s = W > 0`` (not in the paper) adds column 3: the mean wheel power demand P_req
+    (eq. (1)) over the cycle's last W steps, the current one included (``2 P / P_top - 1``, P_top =
+    50.6 kW, clipped to [-1, 1]; see ``EnvConfig.power_history_s``); the box is then 4-dimensional.
+
     ## Action: ``Box(-1, 1, (1,), float32)``
 
     | index | quantity | unit | mapping |
@@ -177,7 +181,7 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
     ## Version history
 
     - v0: initial version (issue 4); options ``action_map = "power"`` and ``soc_observation = "band"``
-      (issue 17) leave the default env unchanged.
+      (issue 17) leave the default env unchanged, as does ``power_history_s`` (issue 17; 0 by default).
     """
 
     metadata = {"render_modes": []}  # noqa: RUF012 (Gymnasium declares it an instance attribute)
@@ -199,7 +203,7 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
         if self.config.action_map == "power":
             power_action_map(self.config, self.powertrain)  # rejects a bad engine_on_min_power_kw now
         self._soc_observation = soc_observation(self.config, self.powertrain)
-        self.observation_space = observation_box(self._soc_observation)
+        self.observation_space = observation_box(self._soc_observation, self.config)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._cycle = 0
         self._next_sequential = 0
