@@ -123,6 +123,8 @@ def test_the_definition_rejects_bad_entries() -> None:
         "ppo_tuned_soc_band",
         "ppo_tuned_power_map_dp_bc",
         "dp_bc_clone_only",
+        "dp_bc_l1_clone_only",
+        "dp_bc_l1_dagger_clone_only",
         "td3_tuned_power_map",
     ]
     bad_key = {**data, "strategies": [*data["strategies"], {**data["strategies"][0], "colour": "red"}]}
