@@ -67,7 +67,8 @@ class EnvConfig:
     # of the action range (50.6 kW): the "power" action map's scale. Why (issue 17): a causal controller
     # knows the power it has recently delivered, and DP's choice between charging and electric drive
     # depends on the trip's power level, which (v, a) of one step do not tell. Only the past: no
-    # future speed. 0 (the default) is the paper's 3-column observation.
+    # future speed. 0 (the default) is the paper's 3-column observation. Screened with the DP clone alone
+    # (workbench.agents.pretrain): 60 s and 300 s move no gap significantly (TDC1 2.09 -> 2.02 / 2.01 %).
     power_history_s: int = 0
 
 

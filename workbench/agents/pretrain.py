@@ -60,10 +60,31 @@ seeds on TDC1 / TDC2 / the 10 held-out cycles: 0 rounds 2.09 / 0.48 / 0.44 %, 2 
 57-113 s instead of 17-26 s on the loaded 2-core machine. It does not close the gap to A-ECMS on TDC1
 (1.84 %): the clone's TDC1 deficit is not its own state distribution.
 
-The loss, per minibatch: MSE of the policy's mean action (``mlp_extractor`` -> ``action_net``) to the
-DP action plus MSE of the value (``value_net``) to the discounted return under ``ppo.gamma`` of the
-training rewards (``G_t = r_t + gamma G_{t+1}``, ``G = 0`` past the cycle's end, as PPO's returns: the
-env terminates there). Actor and critic are separate networks, so the sum trains each on its own term.
+The action loss (``ppo.bc_action_loss``, default ``"mse"``). DP's actions are bimodal in the power map:
+engine off (-1) or running on the OOL, mostly at 6-15 kW on a low-power cycle. In states where DP runs
+the engine in some demonstrations and stops it in others, MSE fits their mean, a low running power that
+DP never chooses (or a late start). ``"l1"`` fits the conditional median instead, which lies on the
+majority's side. Measured with the screen above (clone alone, zero-shot, splits n20-excl-s0..s4,
+network seed = split seed), ``gap_to_dp_pct`` mean over the five seeds on TDC1 / TDC2 / held-out mean,
+with the paired per-seed difference to MSE and its two-sided p-value:
+  MSE (default)        2.09 / 0.48 / 0.44 %
+  L1                   0.69 / 0.34 / 0.22 %  (-1.40, p = 2e-6; -0.14, p = 0.064; -0.23, p = 0.005)
+  L1 + 2 DAgger rounds 2.43 / 0.34 / 0.29 %  (4 seeds: +0.35, p = 0.14; -0.13, p = 0.044; -0.14, p = 0.024)
+  MSE, power history 60 s (``env.power_history_s``)  2.02 / 0.46 / 0.42 %  (none significant)
+  MSE, power history 300 s                           2.01 / 0.48 / 0.43 %  (none significant)
+The median clone does not sustain the charge on TDC1: it ends at SOC 0.48-0.56 (MSE: 0.64-0.65;
+every other cycle 0.55-0.74). Its gap is at that same final SOC, and the depletion is no discount: A-ECMS
+steered to a lower final SOC on TDC1 is further from the yardstick, not closer (0.65: 1.84 %; 0.62, 0.59,
+0.56: 2.45, 2.63, 2.67 % under eq. (7); 1.38 % and 2.04-2.08 % under the fuel objective). eq. (7)'s
+penalty for the SOC below SOC_ref is in its ``reward_gap_to_dp_pct``. DAgger labels those low SOCs with
+DP's charging actions and so restores the charge (every final SOC >= 0.65), and TDC1 goes back to the
+MSE clone's level.
+
+The loss, per minibatch: MSE (or, with ``"l1"``, the mean absolute error) of the policy's mean action
+(``mlp_extractor`` -> ``action_net``) to the DP action plus MSE of the value (``value_net``) to the
+discounted return under ``ppo.gamma`` of the training rewards (``G_t = r_t + gamma G_{t+1}``, ``G = 0``
+past the cycle's end, as PPO's returns: the env terminates there). Actor and critic are separate
+networks, so the sum trains each on its own term.
 Adam at ``bc_learning_rate`` over the actor and critic weights for ``bc_epochs`` passes in minibatches of
 ``bc_batch_size``; ``log_std`` is left at ``log_std_init`` (the clone's exploration is PPO's). The
 permutations come from ``numpy.random.default_rng(seed)`` and no global RNG is touched, so the clone
