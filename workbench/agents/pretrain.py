@@ -69,7 +69,7 @@ network seed = split seed), ``gap_to_dp_pct`` mean over the five seeds on TDC1 /
 with the paired per-seed difference to MSE and its two-sided p-value:
   MSE (default)        2.09 / 0.48 / 0.44 %
   L1                   0.69 / 0.34 / 0.22 %  (-1.40, p = 2e-6; -0.14, p = 0.064; -0.23, p = 0.005)
-  L1 + 2 DAgger rounds 2.43 / 0.34 / 0.29 %  (4 seeds: +0.35, p = 0.14; -0.13, p = 0.044; -0.14, p = 0.024)
+  L1 + 2 DAgger rounds 2.46 / 0.36 / 0.30 %  (+0.37, p = 0.055; -0.12, p = 0.014; -0.14, p = 0.006)
   MSE, power history 60 s (``env.power_history_s``)  2.02 / 0.46 / 0.42 %  (none significant)
   MSE, power history 300 s                           2.01 / 0.48 / 0.43 %  (none significant)
 The median clone does not sustain the charge on TDC1: it ends at SOC 0.48-0.56 (MSE: 0.64-0.65;
