@@ -256,6 +256,35 @@ def test_verdicts_on_known_numbers() -> None:
     )
 
 
+def test_a_verdict_prints_the_final_soc_its_best_strategy_and_the_baseline_ended_at() -> None:
+    """gap_to_dp_pct is at each rollout's own final SOC, so a claim won by a strategy that drains the
+    battery says so in its text; the JSON keeps the issue's four keys."""
+    from workbench.studies.leaderboard import baseline_row
+
+    drains = [0.50, 0.52, 0.54]
+    rows = [
+        learned_row(GOOD, "TDC1", "target", {"gap_to_dp_pct": [0.6, 0.7, 0.65], "final_soc": drains}),
+        baseline_row("aecms", "TDC1", "target", {"gap_to_dp_pct": 1.84, "final_soc": 0.65}),
+        baseline_row("rule", "TDC1", "target", {"gap_to_dp_pct": 4.77, "final_soc": 0.652}),
+    ]
+    for i, soc in enumerate((0.60, 0.64)):
+        rows += [
+            learned_row(GOOD, f"h{i}", "held_out", {"gap_to_dp_pct": [0.2, 0.3], "final_soc": [soc, soc]}),
+            baseline_row("aecms", f"h{i}", "held_out", {"gap_to_dp_pct": 0.8, "final_soc": 0.66}),
+            baseline_row("rule", f"h{i}", "held_out", {"gap_to_dp_pct": 2.3, "final_soc": 0.65}),
+        ]
+    got = {(v.claim, v.cycle): v for v in verdicts(rows)}
+    tdc1 = got["best learned < A-ECMS", "TDC1"]
+    assert tdc1.supported is True
+    assert "good PPO: 0.65 % (final SOC 0.520) vs 1.84 % (final SOC 0.650)" in tdc1.text
+    assert list(tdc1.to_json()) == ["claim", "cycle", "supported", "p_value"]
+    held = got["best learned < rule", "held_out"]
+    assert "(final SOC 0.620) vs 2.3 % (final SOC 0.650)" in held.text
+    # rows without a final SOC (as in the test above) print the gaps alone
+    bare = verdicts([learned_row(GOOD, "TDC1", "target", {"gap_to_dp_pct": [0.6, 0.7]}), *rows[1:3]])
+    assert "final SOC" not in bare[0].text and "good PPO: 0.65 % vs 1.84 %" in bare[0].text
+
+
 def test_choosing_the_best_of_several_strategies_is_paid_for_in_the_p_value() -> None:
     seeds = [1.0, 1.2, 1.1, 1.3, 0.9]  # one-sided p = 0.0318 against A-ECMS at 1.28: supported alone
     rows = [_learned(GOOD, "TDC1", "target", seeds), _baseline("aecms", "TDC1", "target", 1.28)]

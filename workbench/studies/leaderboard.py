@@ -399,6 +399,11 @@ class Verdict:
     baseline: float  # the baseline's value (or mean over the held-out cycles)
     n: int  # seeds (per target) or cycles (held-out set)
     test: str
+    # Mean final SOC of the learned strategy and of the baseline (per target, or the mean over the set's
+    # cycles): gap_to_dp_pct is at each rollout's own final SOC, so a claim won by a strategy that does
+    # not sustain the charge is printed with the SOC it ended at (the text, not the JSON's fixed keys).
+    learned_soc: float = math.nan
+    baseline_soc: float = math.nan
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -414,7 +419,13 @@ class Verdict:
             word = "undecidable" + ("" if self.strategy else " (no learned result)")
         else:
             word = ("supported" if self.supported else "not supported") + f" at 95 % (p = {self.p_value:.3g})"
-        what = f"; {self.strategy}: {self.learned:.3g} % vs {self.baseline:.3g} %" if self.strategy else ""
+        what = ""
+        if self.strategy:
+            socs = math.isfinite(self.learned_soc) and math.isfinite(self.baseline_soc)
+            mine, theirs = (
+                f" (final SOC {x:.3f})" if socs else "" for x in (self.learned_soc, self.baseline_soc)
+            )
+            what = f"; {self.strategy}: {self.learned:.3g} %{mine} vs {self.baseline:.3g} %{theirs}"
         return f"{self.claim} on {self.cycle}: {word}{what}, n = {self.n} ({self.test})"
 
 
@@ -447,7 +458,14 @@ def cycle_verdict(rows: Sequence[Row], cycle: str, baseline: str) -> Verdict:
         return Verdict(claim, cycle, None, None, None, math.nan, ref, 0, test)
     best = min(learned, key=lambda r: r.gap)
     verdict = _decide(claim, cycle, best.strategy, best.values, ref, test, len(learned))
-    return dataclasses.replace(verdict, learned=best.gap)
+    ref_soc = next((_soc(r) for r in here if not r.learned and r.key == baseline), math.nan)
+    return dataclasses.replace(verdict, learned=best.gap, learned_soc=_soc(best), baseline_soc=ref_soc)
+
+
+def _soc(row: Row) -> float:
+    """The row's mean final SOC (NaN when it has none)."""
+    ci = row.stats.get("final_soc")
+    return math.nan if ci is None else ci.mean
 
 
 def set_verdict(
@@ -469,7 +487,14 @@ def set_verdict(
     diffs = [means[c] - ref[c] for c in means]
     base_mean = sum(ref[c] for c in means) / len(means)
     verdict = _decide(claim, label, best, diffs, 0.0, test, len(per_strategy))
-    return dataclasses.replace(verdict, learned=sum(means.values()) / len(means), baseline=base_mean)
+    socs = {(r.learned, r.strategy if r.learned else r.key, r.cycle): _soc(r) for r in in_set}
+    return dataclasses.replace(
+        verdict,
+        learned=sum(means.values()) / len(means),
+        baseline=base_mean,
+        learned_soc=sum(socs.get((True, best, c), math.nan) for c in means) / len(means),
+        baseline_soc=sum(socs.get((False, baseline, c), math.nan) for c in means) / len(means),
+    )
 
 
 def verdicts(rows: Sequence[Row]) -> list[Verdict]:
