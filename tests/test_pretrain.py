@@ -270,11 +270,20 @@ def test_cli_train_init_sets_ppo_pretrain(store: Path) -> None:
     assert out.exit_code == 2 and "--init must be scratch or dp-bc, got 'expert'" in out.output
 
 
-@pytest.mark.parametrize(("loss", "want"), [("mse", 0.7 * -1.0 + 0.3 * 0.5), ("l1", -1.0)])
-def test_the_action_loss_fits_the_mean_or_the_median_of_bimodal_labels(loss: str, want: float) -> None:
+@pytest.mark.parametrize(
+    ("loss", "want"),
+    [
+        (["ppo.bc_action_loss=mse"], 0.7 * -1.0 + 0.3 * 0.5),
+        (["ppo.bc_action_loss=l1"], -1.0),
+        (["ppo.bc_action_loss=quantile", "ppo.bc_action_quantile=0.6"], -1.0),
+        (["ppo.bc_action_loss=quantile", "ppo.bc_action_quantile=0.8"], 0.5),
+    ],
+)
+def test_the_action_loss_fits_the_mean_or_a_quantile_of_bimodal_labels(loss: list[str], want: float) -> None:
     """One state labelled 70 % engine off (-1) and 30 % running (0.5), DP's on/off split in similar
-    states: MSE fits the mean, -0.55, a low running power no label asks for; L1 fits the median, off."""
-    cfg = load_config(TUNED, ["env.action_map=power", f"ppo.bc_action_loss={loss}", "ppo.bc_epochs=60"])
+    states: MSE fits the mean, -0.55, a low running power no label asks for; L1 fits the median, off;
+    the pinball loss its quantile: off up to 0.7, running above."""
+    cfg = load_config(TUNED, ["env.action_map=power", *loss, "ppo.bc_epochs=60"])
     model = build_model(cfg.ppo, _env_for([creep_cycle()], cfg), 0)
     n = 1000
     actions = np.where(np.arange(n) < 0.7 * n, -1.0, 0.5).astype(np.float32)[:, None]
@@ -288,4 +297,16 @@ def test_the_action_loss_fits_the_mean_or_the_median_of_bimodal_labels(loss: str
     )
     clone(model.policy, demos, cfg.ppo, 0)
     mean = float(model.predict(demos.observations[0], deterministic=True)[0][0])
-    assert mean == pytest.approx(want, abs=0.03), (loss, mean)
+    # Adam at the default 1e-2 on the quantile losses' sign-like gradients leaves a jitter of a few
+    # hundredths (up to 0.07 measured at q = 0.6, where the net pull is weakest): far from the other fits
+    assert mean == pytest.approx(want, abs=0.1), (loss, mean)
+
+
+def test_a_quantile_outside_0_1_is_an_error_naming_the_field() -> None:
+    cfg = load_config(TUNED, ["ppo.bc_action_loss=quantile", "ppo.bc_action_quantile=1.0"])
+    model = build_model(cfg.ppo, _env_for([creep_cycle()], cfg), 0)
+    empty = Demonstrations(
+        np.zeros((0, 3), np.float32), np.zeros((0, 1), np.float32), np.zeros(0, np.float32), (), (), ()
+    )
+    with pytest.raises(ConfigError, match=r"ppo\.bc_action_quantile: must lie in \(0, 1\), got 1\.0"):
+        clone(model.policy, empty, cfg.ppo, 0)

@@ -143,8 +143,11 @@ class PPOConfig:
     # Not in the paper: the clone's action loss. "mse" (the earlier behaviour) fits the DP's conditional
     # mean action per state; where DP runs the engine in some of the similar states and stops it in
     # others, that mean is a low engine power DP never chooses. "l1" fits the conditional median, which
-    # lies on the majority's side (workbench.agents.pretrain). The critic's loss stays MSE.
-    bc_action_loss: Literal["mse", "l1"] = "mse"
+    # lies on the majority's side (workbench.agents.pretrain). "quantile" fits the conditional
+    # bc_action_quantile-quantile (pinball loss; 0.5 is "l1" up to a factor 2): above 0.5 it leans to the
+    # higher engine power, so to charging. The critic's loss stays MSE.
+    bc_action_loss: Literal["mse", "l1", "quantile"] = "mse"
+    bc_action_quantile: float = 0.5
 
 
 # Fields of a section that decide no result (how work is batched, not what is learned): left out of the
@@ -164,6 +167,7 @@ OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
         "ppo.bc_initial_socs",
         "ppo.bc_dagger_rounds",
         "ppo.bc_action_loss",
+        "ppo.bc_action_quantile",
         "env.power_history_s",
     }
 )

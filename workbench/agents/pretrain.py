@@ -146,6 +146,8 @@ def _check_fit(ppo: PPOConfig) -> None:
         raise ConfigError(f"ppo.bc_epochs: must be a positive integer, got {ppo.bc_epochs}")
     if ppo.bc_batch_size < 1:
         raise ConfigError(f"ppo.bc_batch_size: must be a positive integer, got {ppo.bc_batch_size}")
+    if not 0.0 < ppo.bc_action_quantile < 1.0:
+        raise ConfigError(f"ppo.bc_action_quantile: must lie in (0, 1), got {ppo.bc_action_quantile}")
     if ppo.bc_dagger_rounds < 0:
         raise ConfigError(
             f"ppo.bc_dagger_rounds: must be 0 or a positive integer, got {ppo.bc_dagger_rounds}"
@@ -367,6 +369,18 @@ def fit_errors(policy: ActorCriticPolicy, demos: Demonstrations) -> tuple[float,
     return math.sqrt(float(action_mse)), float(value_mse)
 
 
+def action_loss(mean: torch.Tensor, target: torch.Tensor, ppo: PPOConfig) -> torch.Tensor:
+    """The clone's action loss of ``ppo.bc_action_loss``: MSE, mean absolute error, or the pinball loss
+    ``mean(max(q e, (q - 1) e))`` of ``e = target - mean`` at ``q = ppo.bc_action_quantile``."""
+    error = target - mean
+    if ppo.bc_action_loss == "l1":
+        return torch.mean(error.abs())
+    if ppo.bc_action_loss == "quantile":
+        q = ppo.bc_action_quantile
+        return torch.mean(torch.maximum(q * error, (q - 1.0) * error))
+    return torch.mean(error**2)
+
+
 def clone(policy: ActorCriticPolicy, demos: Demonstrations, ppo: PPOConfig, seed: int) -> tuple[float, float]:
     """Fit ``policy``'s mean action and value to ``demos`` in place (module docstring); returns
     :func:`fit_errors` after the fit. ``log_std`` is not trained."""
@@ -384,9 +398,7 @@ def clone(policy: ActorCriticPolicy, demos: Demonstrations, ppo: PPOConfig, seed
         for start in range(0, n, batch):
             idx = order[start : start + batch]
             mean, value = _heads(policy, obs[idx])
-            error = mean - actions[idx]
-            action_loss = torch.mean(error.abs() if ppo.bc_action_loss == "l1" else error**2)
-            loss = action_loss + torch.mean((value - returns[idx]) ** 2)
+            loss = action_loss(mean, actions[idx], ppo) + torch.mean((value - returns[idx]) ** 2)
             optimizer.zero_grad()
             loss.backward()  # type: ignore[no-untyped-call]
             optimizer.step()
