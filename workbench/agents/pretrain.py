@@ -70,6 +70,8 @@ with the paired per-seed difference to MSE and its two-sided p-value:
   MSE (default)        2.09 / 0.48 / 0.44 %
   L1                   0.69 / 0.34 / 0.22 %  (-1.40, p = 2e-6; -0.14, p = 0.064; -0.23, p = 0.005)
   L1 + 2 DAgger rounds 2.46 / 0.36 / 0.30 %  (+0.37, p = 0.055; -0.12, p = 0.014; -0.14, p = 0.006)
+  quantile 0.6         0.65 / 0.38 / 0.29 %  (-1.44, p = 3e-5; -0.10, p = 0.033; -0.15, p = 0.10)
+  quantile 0.7         0.65 / 0.44 / 0.37 %  (-1.43, p = 5e-5; -0.04, p = 0.48; -0.07, p = 0.19)
   MSE, power history 60 s (``env.power_history_s``)  2.02 / 0.46 / 0.42 %  (none significant)
   MSE, power history 300 s                           2.01 / 0.48 / 0.43 %  (none significant)
 The median clone does not sustain the charge on TDC1: it ends at SOC 0.48-0.56 (MSE: 0.64-0.65;
@@ -78,7 +80,14 @@ steered to a lower final SOC on TDC1 is further from the yardstick, not closer (
 0.56: 2.45, 2.63, 2.67 % under eq. (7); 1.38 % and 2.04-2.08 % under the fuel objective). eq. (7)'s
 penalty for the SOC below SOC_ref is in its ``reward_gap_to_dp_pct``. DAgger labels those low SOCs with
 DP's charging actions and so restores the charge (every final SOC >= 0.65), and TDC1 goes back to the
-MSE clone's level.
+MSE clone's level. A quantile above the median leans to charging: at 0.6 TDC1 ends at SOC 0.56-0.62, at
+0.7 at 0.58-0.65 (its seed 2 at 0.654 and 0.84 %: a sharp clone can hold the charge and stay within 1 %
+of DP there), while TDC2 rises to 0.68-0.74. On the training side alone (each clone rolled out on its
+own 20 source cycles from SOC 0.65; mean |final SOC - 0.65| over seeds 0-4): MSE 0.019, L1 0.058,
+quantile 0.6 0.047, 0.7 0.056, 0.8 0.116; final SOCs 0.64-0.78 for MSE, 0.37-0.83 for L1, 0.48-0.87 at
+0.6. So the sharper fits trade SOC tracking for fuel, in both directions, on the cycles they learned
+from; no quantile tracks SOC_ref as the mean does. The quantiles are not leaderboard rows: they were
+screened on the evaluated cycles, and chosen by the training-side rule (0.6) they add nothing over L1.
 
 The loss, per minibatch: MSE (or, with ``"l1"``, the mean absolute error) of the policy's mean action
 (``mlp_extractor`` -> ``action_net``) to the DP action plus MSE of the value (``value_net``) to the
