@@ -310,3 +310,8 @@ def test_a_quantile_outside_0_1_is_an_error_naming_the_field() -> None:
     )
     with pytest.raises(ConfigError, match=r"ppo\.bc_action_quantile: must lie in \(0, 1\), got 1\.0"):
         clone(model.policy, empty, cfg.ppo, 0)
+    unused = load_config(TUNED, ["ppo.bc_action_loss=l1", "ppo.bc_action_quantile=0.7"])
+    with pytest.raises(
+        ConfigError, match=r"bc_action_quantile = 0\.7 applies only to .*'quantile', got 'l1'"
+    ):
+        clone(model.policy, empty, unused.ppo, 0)

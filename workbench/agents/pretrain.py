@@ -157,6 +157,11 @@ def _check_fit(ppo: PPOConfig) -> None:
         raise ConfigError(f"ppo.bc_batch_size: must be a positive integer, got {ppo.bc_batch_size}")
     if not 0.0 < ppo.bc_action_quantile < 1.0:
         raise ConfigError(f"ppo.bc_action_quantile: must lie in (0, 1), got {ppo.bc_action_quantile}")
+    if ppo.bc_action_quantile != 0.5 and ppo.bc_action_loss != "quantile":
+        raise ConfigError(
+            f"ppo.bc_action_quantile = {ppo.bc_action_quantile} applies only to ppo.bc_action_loss = "
+            f"'quantile', got {ppo.bc_action_loss!r}"
+        )
     if ppo.bc_dagger_rounds < 0:
         raise ConfigError(
             f"ppo.bc_dagger_rounds: must be 0 or a positive integer, got {ppo.bc_dagger_rounds}"
