@@ -89,10 +89,11 @@ quantile 0.6 0.047, 0.7 0.056, 0.8 0.116; final SOCs 0.64-0.78 for MSE, 0.37-0.8
 from; no quantile tracks SOC_ref as the mean does. The quantiles are not leaderboard rows: they were
 screened on the evaluated cycles, and chosen by the training-side rule (0.6) they add nothing over L1.
 
-The loss, per minibatch: MSE (or, with ``"l1"``, the mean absolute error) of the policy's mean action
-(``mlp_extractor`` -> ``action_net``) to the DP action plus MSE of the value (``value_net``) to the
-discounted return under ``ppo.gamma`` of the training rewards (``G_t = r_t + gamma G_{t+1}``, ``G = 0``
-past the cycle's end, as PPO's returns: the env terminates there). Actor and critic are separate
+The loss, per minibatch: the action loss (:func:`action_loss`: MSE, the mean absolute error or the
+pinball loss) of the policy's mean action (``mlp_extractor`` -> ``action_net``) to the DP action plus
+MSE of the value (``value_net``) to the discounted return under ``ppo.gamma`` of the training rewards
+(``G_t = r_t + gamma G_{t+1}``, ``G = 0`` past the cycle's end, as PPO's returns: the env terminates
+there). Actor and critic are separate
 networks, so the sum trains each on its own term.
 Adam at ``bc_learning_rate`` over the actor and critic weights for ``bc_epochs`` passes in minibatches of
 ``bc_batch_size``; ``log_std`` is left at ``log_std_init`` (the clone's exploration is PPO's). The

@@ -336,10 +336,10 @@ def power_history_column(
     return np.clip(mean_kw * (2.0 / ool_top_power_kw(config, pt)) - 1.0, -1.0, 1.0)
 
 
-def observation_box(obs: SocObservation, config: EnvConfig | None = None) -> gym.spaces.Box[np.float32]:
+def observation_box(obs: SocObservation, config: EnvConfig) -> gym.spaces.Box[np.float32]:
     """The observation space: (v, a) in [-1, 1] (eq. (8)), SOC in [obs.low, obs.high], and with
     ``config.power_history_s > 0`` the power history in [-1, 1]; float32."""
-    history = config is not None and config.power_history_s > 0
+    history = config.power_history_s > 0
     low = np.array([-1.0, -1.0, obs.low] + [-1.0] * history, dtype=np.float32)
     high = np.array([1.0, 1.0, obs.high] + [1.0] * history, dtype=np.float32)
     return gym.spaces.Box(low, high, dtype=np.float32)

@@ -344,6 +344,12 @@ class Row:
         ci = self.stats.get(VERDICT_METRIC)
         return math.nan if ci is None else ci.mean
 
+    @property
+    def final_soc(self) -> float:
+        """The mean final SOC over seeds (NaN when the row has none)."""
+        ci = self.stats.get("final_soc")
+        return math.nan if ci is None else ci.mean
+
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
             "strategy": self.strategy,
@@ -458,14 +464,8 @@ def cycle_verdict(rows: Sequence[Row], cycle: str, baseline: str) -> Verdict:
         return Verdict(claim, cycle, None, None, None, math.nan, ref, 0, test)
     best = min(learned, key=lambda r: r.gap)
     verdict = _decide(claim, cycle, best.strategy, best.values, ref, test, len(learned))
-    ref_soc = next((_soc(r) for r in here if not r.learned and r.key == baseline), math.nan)
-    return dataclasses.replace(verdict, learned=best.gap, learned_soc=_soc(best), baseline_soc=ref_soc)
-
-
-def _soc(row: Row) -> float:
-    """The row's mean final SOC (NaN when it has none)."""
-    ci = row.stats.get("final_soc")
-    return math.nan if ci is None else ci.mean
+    ref_soc = next((r.final_soc for r in here if not r.learned and r.key == baseline), math.nan)
+    return dataclasses.replace(verdict, learned=best.gap, learned_soc=best.final_soc, baseline_soc=ref_soc)
 
 
 def set_verdict(
@@ -487,7 +487,7 @@ def set_verdict(
     diffs = [means[c] - ref[c] for c in means]
     base_mean = sum(ref[c] for c in means) / len(means)
     verdict = _decide(claim, label, best, diffs, 0.0, test, len(per_strategy))
-    socs = {(r.learned, r.strategy if r.learned else r.key, r.cycle): _soc(r) for r in in_set}
+    socs = {(r.learned, r.strategy if r.learned else r.key, r.cycle): r.final_soc for r in in_set}
     return dataclasses.replace(
         verdict,
         learned=sum(means.values()) / len(means),
