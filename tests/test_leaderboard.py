@@ -142,6 +142,11 @@ def test_the_definition_rejects_bad_entries() -> None:
     missing = {**data, "strategies": [{**data["strategies"][0], "config": "configs/nope.toml"}]}
     with pytest.raises(ConfigError, match=r"strategies\[0\]\.config 'configs/nope\.toml' is not a file"):
         parse_leaderboard(missing)
+    assert parse_leaderboard(data).charge_tolerance_soc == 0.01
+    with pytest.raises(
+        ConfigError, match=r"charge_tolerance_soc must be a SOC difference in \[0, 1\), got -0\.02"
+    ):
+        parse_leaderboard({**data, "charge_tolerance_soc": -0.02})
 
 
 def test_the_board_trainer_sets_ppo_rows_and_leaves_sac_and_td3_on_sb3() -> None:
@@ -285,6 +290,63 @@ def test_a_verdict_prints_the_final_soc_its_best_strategy_and_the_baseline_ended
     assert "final SOC" not in bare[0].text and "good PPO: 0.65 % vs 1.84 %" in bare[0].text
 
 
+def test_charge_sustaining_verdicts_test_only_the_strategies_that_hold_the_charge() -> None:
+    """A strategy that wins by ending low is left out of the charge-sustaining claims (per target: its
+    mean final SOC; over the held-out set: on every cycle), and the factor of Bonferroni stays the number
+    of all causal learned strategies."""
+    from workbench.studies.leaderboard import ChargeRule, baseline_row
+
+    def row(s: Strategy, cycle: str, cycle_set: CycleSet, gaps: list[float], socs: list[float]) -> Row:
+        return learned_row(s, cycle, cycle_set, {"gap_to_dp_pct": gaps, "final_soc": socs})
+
+    holds = [1.0, 1.1, 1.05, 0.95, 1.02]  # below A-ECMS's 1.84 with every seed
+    rows = [
+        row(GOOD, "TDC1", "target", [0.6, 0.7, 0.65, 0.62, 0.68], [0.50, 0.52, 0.54, 0.51, 0.53]),
+        row(BAD, "TDC1", "target", holds, [0.645, 0.642, 0.65, 0.648, 0.66]),  # mean 0.649
+        baseline_row("aecms", "TDC1", "target", {"gap_to_dp_pct": 1.84, "final_soc": 0.65}),
+        baseline_row("rule", "TDC1", "target", {"gap_to_dp_pct": 4.77, "final_soc": 0.652}),
+    ]
+    for i, (good_soc, bad_soc) in enumerate([(0.66, 0.65), (0.60, 0.66), (0.65, 0.645)]):
+        c = f"h{i}"
+        rows += [
+            row(GOOD, c, "held_out", [0.2, 0.3], [good_soc, good_soc]),  # drains on h1 only
+            row(BAD, c, "held_out", [2.5 + 0.1 * i, 2.6 + 0.1 * i], [bad_soc, bad_soc]),
+            baseline_row("aecms", c, "held_out", {"gap_to_dp_pct": 0.8, "final_soc": 0.66}),
+            baseline_row("rule", c, "held_out", {"gap_to_dp_pct": 2.3, "final_soc": 0.65}),
+        ]
+    rule = ChargeRule(initial_soc=0.65, tolerance_soc=0.01)
+    got = {(v.claim, v.cycle): v for v in verdicts(rows, rule)}
+    assert list(got) == [
+        (f"best {cs}learned < {b}", cycle)
+        for cycle in ("TDC1", "held_out")
+        for cs in ("", "charge-sustaining ")
+        for b in ("A-ECMS", "rule")
+    ]
+    assert got["best learned < A-ECMS", "TDC1"].strategy == "good PPO"
+    cs = got["best charge-sustaining learned < A-ECMS", "TDC1"]
+    assert cs.strategy == "bad PPO" and cs.supported is True
+    assert cs.learned_soc == pytest.approx(0.649)
+    assert cs.p_value == pytest.approx(2 * below("x", holds, 1.84).p_value)  # chosen from both
+    assert "mean final SOC >= 0.640" in cs.text
+    # held out: good drains on h1, so bad (above the rule on every cycle) is the only candidate
+    assert got["best learned < rule", "held_out"].strategy == "good PPO"
+    held = got["best charge-sustaining learned < rule", "held_out"]
+    assert held.strategy == "bad PPO" and held.supported is False
+    # nothing holds the charge: undecidable, with the rule named
+    tight = ChargeRule(initial_soc=0.70, tolerance_soc=0.0)
+    none = {(v.claim, v.cycle): v for v in verdicts(rows, tight)}[
+        "best charge-sustaining learned < A-ECMS", "TDC1"
+    ]
+    assert none.supported is None and none.strategy is None and ">= 0.700" in none.text
+    assert none.to_json() == {
+        "claim": "best charge-sustaining learned < A-ECMS",
+        "cycle": "TDC1",
+        "supported": None,
+        "p_value": None,
+    }
+    assert len(verdicts(rows)) == 4  # without a rule: the issue's claims alone
+
+
 def test_choosing_the_best_of_several_strategies_is_paid_for_in_the_p_value() -> None:
     seeds = [1.0, 1.2, 1.1, 1.3, 0.9]  # one-sided p = 0.0318 against A-ECMS at 1.28: supported alone
     rows = [_learned(GOOD, "TDC1", "target", seeds), _baseline("aecms", "TDC1", "target", 1.28)]
@@ -413,10 +475,10 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
         gaps = [r["gap_to_dp_pct"]["mean"] for r in payload["rows"] if r["cycle"] == cycle]
         assert gaps == sorted(gaps)
     assert [(v["claim"], v["cycle"]) for v in payload["verdicts"]] == [
-        ("best learned < A-ECMS", "TDC2"),
-        ("best learned < rule", "TDC2"),
-        ("best learned < A-ECMS", "held_out"),
-        ("best learned < rule", "held_out"),
+        (f"best {cs}learned < {b}", cycle)
+        for cycle in ("TDC2", "held_out")
+        for cs in ("", "charge-sustaining ")
+        for b in ("A-ECMS", "rule")
     ]
     for v in payload["verdicts"]:
         assert list(v) == ["claim", "cycle", "supported", "p_value"]

@@ -39,6 +39,14 @@ p-value is therefore Bonferroni-adjusted for the choice, ``min(1, m p)`` over th
 strategies it was chosen from, and a claim is supported when that is below 0.05. Adding strategies to
 the board makes each claim harder to support, as it should.
 Fewer than two seeds (or cycles) leave a verdict undecidable: ``supported`` and ``p_value`` null.
+
+Charge-sustaining verdicts (:class:`ChargeRule`), "best charge-sustaining learned < A-ECMS" and "< rule":
+the same tests over only the learned rows whose mean final SOC is at least the initial SOC minus the
+board's ``charge_tolerance_soc`` (over the held-out set: on every held-out cycle). ``gap_to_dp_pct`` is
+fair to a strategy that ends low (its yardstick is the least fuel to that same final SOC), but a
+controller that drains the battery is not a charge-sustaining HEV EMS, and a claim it wins says nothing
+about one that is. The Bonferroni factor stays the number of all causal learned strategies: the choice
+ranged over all of them, the SOC filter included.
 """
 
 from __future__ import annotations
@@ -148,6 +156,9 @@ class Leaderboard:
     held_out_file: str = "data/leaderboard_held_out.json"  # relative to the project root
     profiles: BoardProfiles = dataclasses.field(default_factory=BoardProfiles)
     strategies: tuple[Strategy, ...] = ()
+    # The charge-sustaining verdicts' tolerance: a learned row sustains the charge when its mean final
+    # SOC >= the initial SOC minus this (module docstring, :class:`ChargeRule`).
+    charge_tolerance_soc: float = 0.01
 
     def profile(self, name: str) -> BoardProfile:
         if name not in PROFILES:
@@ -210,6 +221,9 @@ def parse_leaderboard(data: dict[str, Any], where: str = "leaderboard") -> Leade
             )
     if not board.targets:
         raise ConfigError(f"{where}: targets needs at least one cycle")
+    tol = board.charge_tolerance_soc
+    if not (math.isfinite(tol) and 0.0 <= tol < 1.0):
+        raise ConfigError(f"{where}: charge_tolerance_soc must be a SOC difference in [0, 1), got {tol}")
     return board
 
 
@@ -435,9 +449,31 @@ class Verdict:
         return f"{self.claim} on {self.cycle}: {word}{what}, n = {self.n} ({self.test})"
 
 
-def _claim(baseline: str) -> str:
+@dataclasses.dataclass(frozen=True)
+class ChargeRule:
+    """Which learned rows sustain the charge: mean final SOC >= ``initial_soc - tolerance_soc``."""
+
+    initial_soc: float
+    tolerance_soc: float
+
+    @property
+    def min_final_soc(self) -> float:
+        return self.initial_soc - self.tolerance_soc
+
+    def sustains(self, row: Row) -> bool:
+        return math.isfinite(row.final_soc) and row.final_soc >= self.min_final_soc - 1e-9
+
+    @property
+    def description(self) -> str:
+        return (
+            f"learned rows with mean final SOC >= {self.min_final_soc:.3f} only (initial SOC "
+            f"{self.initial_soc:g} minus charge_tolerance_soc {self.tolerance_soc:g})"
+        )
+
+
+def _claim(baseline: str, charge: ChargeRule | None = None) -> str:
     name = next(n for k, n, _ in BASELINE_STRATEGIES if k == baseline)
-    return f"best learned < {name}"
+    return f"best {'charge-sustaining ' if charge else ''}learned < {name}"
 
 
 def _decide(
@@ -452,38 +488,56 @@ def _decide(
     return Verdict(claim, cycle, p < ALPHA, p, strategy, cmp.mean_a, reference, cmp.n_a, test)
 
 
-def cycle_verdict(rows: Sequence[Row], cycle: str, baseline: str) -> Verdict:
+def _with_rule(test: str, charge: ChargeRule | None) -> str:
+    return test if charge is None else f"{test}; {charge.description}"
+
+
+def cycle_verdict(
+    rows: Sequence[Row], cycle: str, baseline: str, charge: ChargeRule | None = None
+) -> Verdict:
     """The claim "best learned < baseline" on one cycle: the best causal learned row's seeds against the
-    baseline's one value."""
-    claim = _claim(baseline)
-    test = "one-sided one-sample t-test of the seeds against the baseline's one run"
+    baseline's one value; with ``charge``, the best of the rows that sustain the charge."""
+    claim = _claim(baseline, charge)
+    test = _with_rule("one-sided one-sample t-test of the seeds against the baseline's one run", charge)
     here = [r for r in rows if r.cycle == cycle]
     ref = next((r.gap for r in here if not r.learned and r.key == baseline), math.nan)
     learned = [r for r in here if r.learned and r.causal and math.isfinite(r.gap)]
-    if not learned or not math.isfinite(ref):
+    eligible = [r for r in learned if charge is None or charge.sustains(r)]
+    if not eligible or not math.isfinite(ref):
         return Verdict(claim, cycle, None, None, None, math.nan, ref, 0, test)
-    best = min(learned, key=lambda r: r.gap)
+    best = min(eligible, key=lambda r: r.gap)
     verdict = _decide(claim, cycle, best.strategy, best.values, ref, test, len(learned))
     ref_soc = next((r.final_soc for r in here if not r.learned and r.key == baseline), math.nan)
     return dataclasses.replace(verdict, learned=best.gap, learned_soc=best.final_soc, baseline_soc=ref_soc)
 
 
 def set_verdict(
-    rows: Sequence[Row], cycle_set: CycleSet, baseline: str, label: str = HELD_OUT_CYCLE
+    rows: Sequence[Row],
+    cycle_set: CycleSet,
+    baseline: str,
+    label: str = HELD_OUT_CYCLE,
+    charge: ChargeRule | None = None,
 ) -> Verdict:
-    """The claim "best learned < baseline" over a cycle set, paired over its cycles (module docstring)."""
-    claim = _claim(baseline)
-    test = "paired over cycles: one-sided t-test of the per-cycle seed means minus the baseline"
+    """The claim "best learned < baseline" over a cycle set, paired over its cycles (module docstring);
+    with ``charge``, among the strategies that sustain the charge on every cycle of the set."""
+    claim = _claim(baseline, charge)
+    test = _with_rule(
+        "paired over cycles: one-sided t-test of the per-cycle seed means minus the baseline", charge
+    )
     in_set = [r for r in rows if r.cycle_set == cycle_set]
     ref = {r.cycle: r.gap for r in in_set if not r.learned and r.key == baseline and math.isfinite(r.gap)}
     per_strategy: dict[str, dict[str, float]] = {}
+    drains: set[str] = set()
     for r in in_set:
         if r.learned and r.causal and math.isfinite(r.gap) and r.cycle in ref:
             per_strategy.setdefault(r.strategy, {})[r.cycle] = r.gap
-    if not per_strategy:
+            if charge is not None and not charge.sustains(r):
+                drains.add(r.strategy)
+    eligible = {s: v for s, v in per_strategy.items() if s not in drains}
+    if not eligible:
         return Verdict(claim, label, None, None, None, math.nan, math.nan, 0, test)
-    best = min(per_strategy, key=lambda s: sum(per_strategy[s].values()) / len(per_strategy[s]))
-    means = per_strategy[best]
+    best = min(eligible, key=lambda s: sum(eligible[s].values()) / len(eligible[s]))
+    means = eligible[best]
     diffs = [means[c] - ref[c] for c in means]
     base_mean = sum(ref[c] for c in means) / len(means)
     verdict = _decide(claim, label, best, diffs, 0.0, test, len(per_strategy))
@@ -497,13 +551,21 @@ def set_verdict(
     )
 
 
-def verdicts(rows: Sequence[Row]) -> list[Verdict]:
-    """Per target and over the held-out set, against A-ECMS and the rule (module docstring)."""
+def verdicts(rows: Sequence[Row], charge: ChargeRule | None = None) -> list[Verdict]:
+    """Per target and over the held-out set, against A-ECMS and the rule (module docstring); with
+    ``charge``, each followed by the same claims over the charge-sustaining learned rows."""
+    rules = (None,) if charge is None else (None, charge)
     targets = list(dict.fromkeys(r.cycle for r in rows if r.cycle_set == "target"))
-    out = [cycle_verdict(rows, t, b) for t in targets for b in VERDICT_BASELINES]
+    out = [cycle_verdict(rows, t, b, c) for t in targets for c in rules for b in VERDICT_BASELINES]
     if any(r.cycle_set == "held_out" for r in rows):
-        out += [set_verdict(rows, "held_out", b) for b in VERDICT_BASELINES]
+        out += [set_verdict(rows, "held_out", b, charge=c) for c in rules for b in VERDICT_BASELINES]
     return out
+
+
+def charge_rule(board: Leaderboard, specs: Sequence[RunSpec]) -> ChargeRule:
+    """The board's :class:`ChargeRule`: the strategies' initial SOC (one for all: it is in the vehicle
+    key :func:`check_sources` compares) and ``charge_tolerance_soc``."""
+    return ChargeRule(specs[0].config().env.initial_soc, board.charge_tolerance_soc)
 
 
 def ranked(rows: Sequence[Row]) -> list[Row]:
@@ -722,7 +784,7 @@ def run_leaderboard(
         board.title,
         profile,
         tuple(rows),
-        tuple(verdicts(rows)),
+        tuple(verdicts(rows, charge_rule(board, specs))),
         run_id,
         studies,
         complete,
@@ -769,7 +831,7 @@ def rank_stored(
         board.title,
         profile,
         tuple(rows),
-        tuple(verdicts(rows)),
+        tuple(verdicts(rows, charge_rule(board, specs))),
         complete=complete,
         wall_s=time.perf_counter() - t0,
         notes=tuple(notes + more),
