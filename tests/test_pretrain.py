@@ -12,6 +12,7 @@ several initial SOCs correct is measured on the 20 source cycles in :mod:`workbe
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterator
 from pathlib import Path
@@ -166,6 +167,42 @@ def test_demonstrations_from_several_initial_socs_start_on_both_sides_of_soc_ref
     actions = [dp_actions(cycle, cfg, s) for s in socs]
     assert not np.array_equal(actions[0], actions[1]) and not np.array_equal(actions[1], actions[2])
     np.testing.assert_array_equal(actions[1], dp_actions(cycle, cfg))  # 0.65 is env.initial_soc
+
+
+def test_the_fuel_objective_clones_the_least_fuel_dp_back_to_soc_ref() -> None:
+    """``ppo.bc_dp_objective = "fuel"``: each demonstration is the least-fuel DP that ends at SOC >= SOC_ref
+    from its initial SOC (the yardstick's objective), and DAgger asks that DP's policy. Under the linear
+    map the env executes every DP torque, so the replays end where the DP does: never below SOC_ref (one
+    SOC grid step of tolerance), and from below exactly there, having charged only as much as the bound
+    asks (this 240 s cycle is too short to spend all of 0.75's charge electrically)."""
+    from workbench.baselines.dp import DpGrid, dp_record
+
+    socs = (0.55, 0.65, 0.75)
+    over = ["env.action_map=linear", "ppo.bc_initial_socs=0.55,0.65,0.75"]
+    fuel = load_config(TUNED, [*over, "ppo.bc_dp_objective=fuel"])
+    reward = load_config(TUNED, over)
+    cycle = urban_cycle()
+    step = DpGrid().soc_step
+    for soc in socs:
+        env = dataclasses.replace(fuel.env, initial_soc=soc)
+        actions = dp_actions(cycle, fuel, soc)
+        final = float(rollout(cycle, lambda _o, t, a=actions: a[t], config=env)["soc_next"][-1])
+        assert final >= fuel.env.soc_ref - step, (soc, final)
+        if soc <= fuel.env.soc_ref:
+            assert final == pytest.approx(fuel.env.soc_ref, abs=step), (soc, final)
+        record = dp_record(cycle, env, "fuel", min_final_soc=fuel.env.soc_ref)
+        assert record.metrics["final_soc"] == pytest.approx(final, abs=1e-6)
+        if soc < fuel.env.soc_ref:  # below SOC_ref eq. (7)'s penalty charges otherwise
+            assert not np.array_equal(actions, dp_actions(cycle, reward, soc))
+    # from SOC_ref the fuel demonstration is the charge-sustaining yardstick DP itself
+    sustaining = dp_record(cycle, fuel.env, "fuel")
+    assert sustaining.min_final_soc is None  # the objective's default bound, soc_N >= soc_0 = SOC_ref
+    # DAgger's expert is the same DP: on its own path its labels are its actions
+    own = dp_actions(cycle, fuel)
+    replay = roll_out([cycle], fuel, fuel.env.initial_soc, lambda t, _obs: own[t : t + 1])
+    np.testing.assert_allclose(dp_labels(replay, dp_policies([cycle], fuel), fuel)[:, 0], own, atol=1e-9)
+    with pytest.raises(ConfigError, match=r"ppo\.bc_dp_objective.*'yardstick'"):
+        load_config(TUNED, ["ppo.bc_dp_objective=yardstick"])
 
 
 def test_dp_bc_through_train_logs_bc_metrics_then_trains(store: Path) -> None:

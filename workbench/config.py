@@ -148,6 +148,12 @@ class PPOConfig:
     # higher engine power, so to charging. The critic's loss stays MSE.
     bc_action_loss: Literal["mse", "l1", "quantile"] = "mse"
     bc_action_quantile: float = 0.5
+    # Not in the paper: which DP optimum is cloned and asks the DAgger questions. "reward" (the earlier
+    # behaviour) is eq. (7)'s, whose SOC penalty makes it charge steeply from below SOC_ref; "fuel" is the
+    # least fuel that ends at SOC >= env.soc_ref from each initial SOC (the yardstick's objective, held to
+    # SOC_ref): it charges back only as much, and as late, as the cycle makes cheapest
+    # (workbench.agents.pretrain).
+    bc_dp_objective: Literal["reward", "fuel"] = "reward"
 
 
 # Fields of a section that decide no result (how work is batched, not what is learned): left out of the
@@ -168,6 +174,7 @@ OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
         "ppo.bc_dagger_rounds",
         "ppo.bc_action_loss",
         "ppo.bc_action_quantile",
+        "ppo.bc_dp_objective",
         "env.power_history_s",
     }
 )

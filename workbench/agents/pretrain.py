@@ -120,13 +120,14 @@ from typing import cast
 
 import numpy as np
 import numpy.typing as npt
+import polars as pl
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 from workbench.agents.reward import with_training_reward
 from workbench.baselines._actions import Controller
-from workbench.baselines.dp import dp_trajectory, solve
+from workbench.baselines.dp import dp_record, solve
 from workbench.config import ConfigError, PPOConfig, WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.envs import BatchedHybridEnv, engine_torque_to_action
@@ -193,13 +194,21 @@ class Demonstrations:
         return int(self.actions.shape[0])
 
 
+def _terminal_bound(cfg: WorkbenchConfig) -> float | None:
+    """The cloned DP's terminal bound: none for eq. (7)'s, ``soc_N >= soc_ref`` for the fuel objective."""
+    return cfg.env.soc_ref if cfg.ppo.bc_dp_objective == "fuel" else None
+
+
 def dp_actions(
     cycle: Cycle, cfg: WorkbenchConfig, initial_soc: float | None = None
 ) -> npt.NDArray[np.float64]:
-    """The eq. (7) DP optimum's actions on ``cycle`` for ``cfg.env`` (its applied torques, inverted),
-    from ``initial_soc`` (default ``cfg.env.initial_soc``; the DP's cache key holds it)."""
+    """The actions of the DP optimum of ``cfg.ppo.bc_dp_objective`` on ``cycle`` for ``cfg.env`` (its
+    applied torques, inverted), from ``initial_soc`` (default ``cfg.env.initial_soc``; the DP's cache
+    key holds it and the terminal bound)."""
     env = cfg.env if initial_soc is None else dataclasses.replace(cfg.env, initial_soc=initial_soc)
-    torque_nm = dp_trajectory(cycle, env, "reward")["engine_torque_nm"].to_numpy()
+    objective = cfg.ppo.bc_dp_objective
+    record = dp_record(cycle, env, objective, min_final_soc=_terminal_bound(cfg))
+    torque_nm = pl.read_parquet(record.trajectory_path)["engine_torque_nm"].to_numpy()
     return np.asarray(engine_torque_to_action(torque_nm, cfg.env), dtype=np.float64)
 
 
@@ -290,10 +299,12 @@ def roll_out(
 
 
 def dp_policies(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> list[Controller]:
-    """The eq. (7) DP optimum's policy of each cycle at any (step, SOC): the torque that minimises stage
-    cost plus cost-to-go (:meth:`~workbench.baselines.dp.DpSolution.controller`, the default grid, as
-    :func:`dp_actions`'s trajectories). The cost-to-go does not depend on the initial SOC."""
-    return [solve(c, cfg.env, objective="reward").controller() for c in cycles]
+    """The policy of the DP optimum of ``cfg.ppo.bc_dp_objective`` (and its terminal bound) on each cycle
+    at any (step, SOC): the torque that minimises stage cost plus cost-to-go
+    (:meth:`~workbench.baselines.dp.DpSolution.controller`, the default grid, as :func:`dp_actions`'s
+    trajectories). The cost-to-go does not depend on the initial SOC."""
+    objective, bound = cfg.ppo.bc_dp_objective, _terminal_bound(cfg)
+    return [solve(c, cfg.env, objective=objective, min_final_soc=bound).controller() for c in cycles]
 
 
 def dagger_demonstrations(
