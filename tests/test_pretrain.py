@@ -16,8 +16,10 @@ import dataclasses
 import json
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import polars as pl
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
@@ -29,6 +31,7 @@ from workbench import agents
 from workbench.agents.ppo import build_model
 from workbench.agents.pretrain import (
     Demonstrations,
+    check_pretrain,
     clone,
     concatenate,
     dagger_demonstrations,
@@ -43,7 +46,7 @@ from workbench.agents.training import _env_for
 from workbench.baselines.dp import dp_reference
 from workbench.baselines.yardstick import evaluation_metrics
 from workbench.cli import app
-from workbench.config import ConfigError, WorkbenchConfig, load_config
+from workbench.config import ConfigError, EnvConfig, WorkbenchConfig, load_config
 from workbench.cycles import Cycle
 from workbench.envs import rollout
 from workbench.paths import project_root
@@ -169,6 +172,11 @@ def test_demonstrations_from_several_initial_socs_start_on_both_sides_of_soc_ref
     np.testing.assert_array_equal(actions[1], dp_actions(cycle, cfg))  # 0.65 is env.initial_soc
 
 
+def _replayed_final_soc(cycle: Cycle, actions: np.ndarray[Any, Any], env: EnvConfig) -> float:
+    """The final SOC of ``actions`` stepped open loop through the env of ``env`` on ``cycle``."""
+    return float(rollout(cycle, lambda _o, t: actions[t], config=env)["soc_next"][-1])
+
+
 def test_the_fuel_objective_clones_the_least_fuel_dp_back_to_soc_ref() -> None:
     """``ppo.bc_dp_objective = "fuel"``: each demonstration is the least-fuel DP that ends at SOC >= SOC_ref
     from its initial SOC (the yardstick's objective), and DAgger asks that DP's policy. Under the linear
@@ -186,7 +194,7 @@ def test_the_fuel_objective_clones_the_least_fuel_dp_back_to_soc_ref() -> None:
     for soc in socs:
         env = dataclasses.replace(fuel.env, initial_soc=soc)
         actions = dp_actions(cycle, fuel, soc)
-        final = float(rollout(cycle, lambda _o, t, a=actions: a[t], config=env)["soc_next"][-1])
+        final = _replayed_final_soc(cycle, actions, env)
         assert final >= fuel.env.soc_ref - step, (soc, final)
         if soc <= fuel.env.soc_ref:
             assert final == pytest.approx(fuel.env.soc_ref, abs=step), (soc, final)
@@ -203,6 +211,43 @@ def test_the_fuel_objective_clones_the_least_fuel_dp_back_to_soc_ref() -> None:
     np.testing.assert_allclose(dp_labels(replay, dp_policies([cycle], fuel), fuel)[:, 0], own, atol=1e-9)
     with pytest.raises(ConfigError, match=r"ppo\.bc_dp_objective.*'yardstick'"):
         load_config(TUNED, ["ppo.bc_dp_objective=yardstick"])
+
+
+def test_a_scaled_soc_penalty_clones_the_dp_of_that_lambda() -> None:
+    """``ppo.bc_dp_soc_penalty_scale``: the cloned DP and DAgger's expert solve eq. (7) with lambda times
+    the scale (the env's reward keeps its lambda); from below SOC_ref a smaller lambda charges less."""
+    from workbench.baselines.dp import dp_record
+    from workbench.envs import engine_torque_to_action
+
+    over = ["env.action_map=linear"]
+    cfg = load_config(TUNED, [*over, "ppo.bc_dp_soc_penalty_scale=0.01"])
+    assert cfg.env.soc_penalty_weight == 1000.0
+    cycle = urban_cycle()
+    low = dataclasses.replace(cfg.env, initial_soc=0.55)
+    scaled = dataclasses.replace(low, soc_penalty_weight=10.0)
+    torque_nm = pl.read_parquet(dp_record(cycle, scaled, "reward").trajectory_path)["engine_torque_nm"]
+    np.testing.assert_array_equal(dp_actions(cycle, cfg, 0.55), engine_torque_to_action(torque_nm, cfg.env))
+    full = load_config(TUNED, over)
+    finals = []
+    for c in (cfg, full):
+        actions = dp_actions(cycle, c, 0.55)
+        finals.append(_replayed_final_soc(cycle, actions, low))
+    assert finals[0] < finals[1], finals
+    own = dp_actions(cycle, cfg)
+    replay = roll_out([cycle], cfg, cfg.env.initial_soc, lambda t, _obs: own[t : t + 1])
+    np.testing.assert_allclose(dp_labels(replay, dp_policies([cycle], cfg), cfg)[:, 0], own, atol=1e-9)
+    for bad, match in [
+        (
+            ["ppo.bc_dp_soc_penalty_scale=-1"],
+            r"bc_dp_soc_penalty_scale: must be a finite number >= 0, got -1",
+        ),
+        (
+            ["ppo.bc_dp_soc_penalty_scale=0.1", "ppo.bc_dp_objective=fuel"],
+            r"bc_dp_soc_penalty_scale = 0\.1 applies only to ppo\.bc_dp_objective = 'reward'",
+        ),
+    ]:
+        with pytest.raises(ConfigError, match=match):
+            check_pretrain(load_config(TUNED, [*over, *bad]))
 
 
 def test_dp_bc_through_train_logs_bc_metrics_then_trains(store: Path) -> None:

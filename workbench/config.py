@@ -154,6 +154,11 @@ class PPOConfig:
     # SOC_ref): it charges back only as much, and as late, as the cycle makes cheapest
     # (workbench.agents.pretrain).
     bc_dp_objective: Literal["reward", "fuel"] = "reward"
+    # Not in the paper: the cloned eq. (7) DP's SOC penalty weight as a multiple of env.soc_penalty_weight
+    # (objective "reward" only; 1: the env's lambda, the earlier behaviour). Below 1 the DP still pulls
+    # SOC back to SOC_ref at every step, a time-independent pull a causal clone can learn, but less
+    # steeply than eq. (7)'s lambda = 1000 (workbench.agents.pretrain). The env's reward is unchanged.
+    bc_dp_soc_penalty_scale: float = 1.0
 
 
 # Fields of a section that decide no result (how work is batched, not what is learned): left out of the
@@ -175,6 +180,7 @@ OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
         "ppo.bc_action_loss",
         "ppo.bc_action_quantile",
         "ppo.bc_dp_objective",
+        "ppo.bc_dp_soc_penalty_scale",
         "env.power_history_s",
     }
 )

@@ -128,7 +128,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from workbench.agents.reward import with_training_reward
 from workbench.baselines._actions import Controller
 from workbench.baselines.dp import dp_record, solve
-from workbench.config import ConfigError, PPOConfig, WorkbenchConfig
+from workbench.config import ConfigError, EnvConfig, PPOConfig, WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.envs import BatchedHybridEnv, engine_torque_to_action
 from workbench.powertrain import load_powertrain
@@ -163,6 +163,14 @@ def _check_fit(ppo: PPOConfig) -> None:
         raise ConfigError(
             f"ppo.bc_action_quantile = {ppo.bc_action_quantile} applies only to ppo.bc_action_loss = "
             f"'quantile', got {ppo.bc_action_loss!r}"
+        )
+    scale = ppo.bc_dp_soc_penalty_scale
+    if not (math.isfinite(scale) and scale >= 0.0):
+        raise ConfigError(f"ppo.bc_dp_soc_penalty_scale: must be a finite number >= 0, got {scale}")
+    if scale != 1.0 and ppo.bc_dp_objective != "reward":
+        raise ConfigError(
+            f"ppo.bc_dp_soc_penalty_scale = {scale} applies only to ppo.bc_dp_objective = 'reward' (the "
+            f"fuel objective has no SOC penalty), got {ppo.bc_dp_objective!r}"
         )
     if ppo.bc_dagger_rounds < 0:
         raise ConfigError(
@@ -199,6 +207,15 @@ def _terminal_bound(cfg: WorkbenchConfig) -> float | None:
     return cfg.env.soc_ref if cfg.ppo.bc_dp_objective == "fuel" else None
 
 
+def _labeller_env(env: EnvConfig, cfg: WorkbenchConfig) -> EnvConfig:
+    """The env config the cloned DP solves: ``env`` with eq. (7)'s lambda scaled by
+    ``ppo.bc_dp_soc_penalty_scale`` (the same config when the scale is 1)."""
+    scale = cfg.ppo.bc_dp_soc_penalty_scale
+    if scale == 1.0:
+        return env
+    return dataclasses.replace(env, soc_penalty_weight=env.soc_penalty_weight * scale)
+
+
 def dp_actions(
     cycle: Cycle, cfg: WorkbenchConfig, initial_soc: float | None = None
 ) -> npt.NDArray[np.float64]:
@@ -207,7 +224,7 @@ def dp_actions(
     key holds it and the terminal bound)."""
     env = cfg.env if initial_soc is None else dataclasses.replace(cfg.env, initial_soc=initial_soc)
     objective = cfg.ppo.bc_dp_objective
-    record = dp_record(cycle, env, objective, min_final_soc=_terminal_bound(cfg))
+    record = dp_record(cycle, _labeller_env(env, cfg), objective, min_final_soc=_terminal_bound(cfg))
     torque_nm = pl.read_parquet(record.trajectory_path)["engine_torque_nm"].to_numpy()
     return np.asarray(engine_torque_to_action(torque_nm, cfg.env), dtype=np.float64)
 
@@ -303,8 +320,8 @@ def dp_policies(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> list[Controlle
     at any (step, SOC): the torque that minimises stage cost plus cost-to-go
     (:meth:`~workbench.baselines.dp.DpSolution.controller`, the default grid, as :func:`dp_actions`'s
     trajectories). The cost-to-go does not depend on the initial SOC."""
-    objective, bound = cfg.ppo.bc_dp_objective, _terminal_bound(cfg)
-    return [solve(c, cfg.env, objective=objective, min_final_soc=bound).controller() for c in cycles]
+    objective, bound, env = cfg.ppo.bc_dp_objective, _terminal_bound(cfg), _labeller_env(cfg.env, cfg)
+    return [solve(c, env, objective=objective, min_final_soc=bound).controller() for c in cycles]
 
 
 def dagger_demonstrations(
