@@ -126,6 +126,8 @@ def test_the_definition_rejects_bad_entries() -> None:
         "dp_bc_l1_clone_only",
         "dp_bc_l1_dagger_clone_only",
         "td3_tuned_power_map",
+        "dp_bc_l1_fuel_dagger_clone_only",
+        "dp_bc_l1_soft_dagger_clone_only",
     ]
     bad_key = {**data, "strategies": [*data["strategies"], {**data["strategies"][0], "colour": "red"}]}
     with pytest.raises(ConfigError, match=rf"strategies\[{len(data['strategies'])}\]: unknown key 'colour'"):
