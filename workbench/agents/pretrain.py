@@ -89,6 +89,32 @@ quantile 0.6 0.047, 0.7 0.056, 0.8 0.116; final SOCs 0.64-0.78 for MSE, 0.37-0.8
 from; no quantile tracks SOC_ref as the mean does. The quantiles are not leaderboard rows: they were
 screened on the evaluated cycles, and chosen by the training-side rule (0.6) they add nothing over L1.
 
+Which DP is cloned (``ppo.bc_dp_objective``, ``ppo.bc_dp_soc_penalty_scale``). DAgger's labels come
+from the cloned DP's policy, and eq. (7)'s DP, asked at a low SOC, charges steeply: its penalty
+``lambda min(soc - soc_ref, 0)^2`` at lambda = 1000 costs every second below SOC_ref. That is why the
+median clone's DAgger rounds restore the charge and lose TDC1's fuel. ``"fuel"`` clones the least-fuel DP
+that ends at SOC >= SOC_ref from each initial SOC (the yardstick's objective; from SOC_ref it is the
+charge-sustaining yardstick DP itself) and asks its policy; a scale below 1 keeps eq. (7)'s DP with
+lambda times the scale, so the DP still pulls SOC back at every step, a time-independent pull a causal
+clone can learn, but less steeply. Measured with the screen above (:mod:`workbench.agents.clone_screen`,
+the median loss, 2 DAgger rounds, splits n20-excl-s0..s4), ``gap_to_dp_pct`` TDC1 / TDC2 / held-out mean,
+mean final SOC on TDC1 [range over seeds], training-side mean ``|final SOC - 0.65|`` on the source cycles:
+  eq. (7), lambda 1000 (the default)  2.46 / 0.36 / 0.30 %  0.654               (session 6)
+  lambda x 0.1 (100)                  1.61 / 0.34 / 0.26 %  0.647 [0.646, 0.649] 0.027
+  lambda x 0.01 (10)                  1.10 / 0.28 / 0.16 %  0.615 [0.606, 0.619] 0.029
+  "fuel"                              0.26 / 0.15 / 0.06 %  0.490 [0.481, 0.498] 0.041
+  "fuel", no DAgger                   0.70 / 0.34 / 0.24 %  0.321 [0.303, 0.348] 0.082
+  (no DAgger, eq. (7): the median clone 0.685 / 0.341 / 0.216 %, SOC 0.523, tracking 0.051)
+So the labeller sets a trade-off between fuel at equal final SOC and holding the charge, and the DAgger
+rounds are what make a clone of the fuel DP good: without them it drifts to SOC 0.32 on TDC1. The fuel
+DP's policy says "charge later" at a low SOC, and a causal clone does not know when later comes. At
+lambda x 0.1 every final SOC on the targets and the held-out cycles is >= 0.644 and TDC1 is below
+A-ECMS's 1.84 % with every seed (1.54-1.69 %), the first clone that holds the charge there and beats it;
+"fuel" is within 0.3 % of the yardstick on both targets and its held-out gaps are 0.06 % on average,
+some per seed down to -0.09 % (a rollout can beat the DP's grid by up to its error,
+:data:`~workbench.baselines.dp.GRID_TOLERANCE_PCT`). Screens took 88-733 s for the five seeds on
+both cores (the longer ones solving their DPs cold).
+
 The loss, per minibatch: the action loss (:func:`action_loss`: MSE, the mean absolute error or the
 pinball loss) of the policy's mean action (``mlp_extractor`` -> ``action_net``) to the DP action plus
 MSE of the value (``value_net``) to the discounted return under ``ppo.gamma`` of the training rewards
