@@ -108,8 +108,10 @@ def summary(results: Sequence[SeedResult], cycle_sets: Mapping[str, str]) -> dic
     return out
 
 
-def _held_out_gap(r: dict[str, Any], held: Sequence[str]) -> float:
-    return statistics.fmean(r["metrics"][c]["gap_to_dp_pct"] for c in held)
+def _gap(r: dict[str, Any], label: str, held: Sequence[str]) -> float:
+    """One seed's ``gap_to_dp_pct`` on cycle ``label``, or its mean over ``held`` for ``"held_out"``."""
+    cycles = held if label == "held_out" else [label]
+    return statistics.fmean(r["metrics"][c]["gap_to_dp_pct"] for c in cycles)
 
 
 def paired(mine: dict[str, Any], other: dict[str, Any]) -> list[str]:
@@ -121,13 +123,7 @@ def paired(mine: dict[str, Any], other: dict[str, Any]) -> list[str]:
     held = [c for c, s in mine["cycle_sets"].items() if s == "held_out"]
     targets = [c for c, s in mine["cycle_sets"].items() if s == "target"]
     for label in [*targets, "held_out"]:
-        if label == "held_out":
-            d = [_held_out_gap(a[s], held) - _held_out_gap(b[s], held) for s in seeds]
-        else:
-            d = [
-                a[s]["metrics"][label]["gap_to_dp_pct"] - b[s]["metrics"][label]["gap_to_dp_pct"]
-                for s in seeds
-            ]
+        d = [_gap(a[s], label, held) - _gap(b[s], label, held) for s in seeds]
         p = float(sps.ttest_1samp(d, 0.0).pvalue) if len(d) > 1 else math.nan
         lines.append(
             f"{label}: paired difference {statistics.fmean(d):+.3f} points over {len(d)} seeds, p = {p:.2g}"

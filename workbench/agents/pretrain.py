@@ -149,14 +149,13 @@ from typing import cast
 
 import numpy as np
 import numpy.typing as npt
-import polars as pl
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 from workbench.agents.reward import with_training_reward
 from workbench.baselines._actions import Controller
-from workbench.baselines.dp import dp_record, solve
+from workbench.baselines.dp import dp_trajectory, solve
 from workbench.config import ConfigError, EnvConfig, PPOConfig, WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.envs import BatchedHybridEnv, engine_torque_to_action
@@ -238,11 +237,10 @@ def _terminal_bound(cfg: WorkbenchConfig) -> float | None:
 
 def _labeller_env(env: EnvConfig, cfg: WorkbenchConfig) -> EnvConfig:
     """The env config the cloned DP solves: ``env`` with eq. (7)'s lambda scaled by
-    ``ppo.bc_dp_soc_penalty_scale`` (the same config when the scale is 1)."""
-    scale = cfg.ppo.bc_dp_soc_penalty_scale
-    if scale == 1.0:
-        return env
-    return dataclasses.replace(env, soc_penalty_weight=env.soc_penalty_weight * scale)
+    ``ppo.bc_dp_soc_penalty_scale`` (an equal config, so the same DP cache entry, at scale 1)."""
+    return dataclasses.replace(
+        env, soc_penalty_weight=env.soc_penalty_weight * cfg.ppo.bc_dp_soc_penalty_scale
+    )
 
 
 def dp_actions(
@@ -252,9 +250,9 @@ def dp_actions(
     applied torques, inverted), from ``initial_soc`` (default ``cfg.env.initial_soc``; the DP's cache
     key holds it and the terminal bound)."""
     env = cfg.env if initial_soc is None else dataclasses.replace(cfg.env, initial_soc=initial_soc)
-    objective = cfg.ppo.bc_dp_objective
-    record = dp_record(cycle, _labeller_env(env, cfg), objective, min_final_soc=_terminal_bound(cfg))
-    torque_nm = pl.read_parquet(record.trajectory_path)["engine_torque_nm"].to_numpy()
+    labeller = _labeller_env(env, cfg)
+    trajectory = dp_trajectory(cycle, labeller, cfg.ppo.bc_dp_objective, min_final_soc=_terminal_bound(cfg))
+    torque_nm = trajectory["engine_torque_nm"].to_numpy()
     return np.asarray(engine_torque_to_action(torque_nm, cfg.env), dtype=np.float64)
 
 

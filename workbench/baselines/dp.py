@@ -649,6 +649,8 @@ def dp_trajectory(
     cfg: WorkbenchConfig | EnvConfig,
     objective: str = "reward",
     grid: DpGrid | None = None,
+    min_final_soc: float | None = None,
 ) -> pl.DataFrame:
-    """The DP optimum's per-second env trajectory on a cycle (cached like :func:`dp_reference`)."""
-    return pl.read_parquet(dp_record(cycle_or_id, cfg, objective, grid).trajectory_path)
+    """The DP optimum's per-second env trajectory on a cycle (cached like :func:`dp_reference`), with
+    terminal bound ``min_final_soc`` (:func:`solve`; default: the objective's)."""
+    return pl.read_parquet(dp_record(cycle_or_id, cfg, objective, grid, min_final_soc).trajectory_path)
