@@ -344,10 +344,14 @@ def test_cli_train_init_sets_ppo_pretrain(store: Path) -> None:
     assert out.exit_code == 0, out.output
     run = client.get_run(json.loads(out.stdout)["run_id"])
     assert run.data.params["pretrain"] == "dp-bc" and run.data.metrics["bc/samples"] == 5 * 1370
-    out = runner.invoke(app, [*base, "--set=ppo.pretrain=dp-bc", "--init", "scratch"])  # --init wins
+    scratch = [a for a in base if a != "--set=ppo.bc_epochs=2"]
+    out = runner.invoke(app, [*scratch, "--set=ppo.pretrain=dp-bc", "--init", "scratch"])  # --init wins
     assert out.exit_code == 0, out.output
     run = client.get_run(json.loads(out.stdout)["run_id"])
     assert run.data.params["cfg.ppo.pretrain"] == "none" and "bc/samples" not in run.data.metrics
+    # a bc_* value no one reads would only split the scratch run's keys: refused, naming it
+    out = runner.invoke(app, [*base, "--init", "scratch"])
+    assert out.exit_code != 0 and "ppo.bc_epochs = 2 applies only to ppo.pretrain = 'dp-bc'" in out.output
     out = runner.invoke(app, [*base, "--init", "expert"])
     assert out.exit_code == 2 and "--init must be scratch or dp-bc, got 'expert'" in out.output
 

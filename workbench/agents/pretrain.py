@@ -165,7 +165,19 @@ FloatArray = npt.NDArray[np.float32]
 
 
 def check_pretrain(cfg: WorkbenchConfig) -> None:
-    """Reject ``bc_*`` values the cloning cannot run (a :class:`ConfigError` naming field and value)."""
+    """Reject ``bc_*`` values the cloning cannot run, and any ``bc_*`` value off its default when
+    ``ppo.pretrain = "none"``: nothing would read it, yet it would be part of the result's keys, so the
+    same scratch run would be stored twice (a :class:`ConfigError` naming field and value)."""
+    if cfg.ppo.pretrain == "none":
+        default = PPOConfig()
+        for field in dataclasses.fields(PPOConfig):
+            value = getattr(cfg.ppo, field.name)
+            if field.name.startswith("bc_") and value != getattr(default, field.name):
+                raise ConfigError(
+                    f"ppo.{field.name} = {value!r} applies only to ppo.pretrain = 'dp-bc', got "
+                    "ppo.pretrain = 'none' (nothing reads it there; leave it at its default)"
+                )
+        return
     _check_fit(cfg.ppo)
     socs = cfg.ppo.bc_initial_socs
     if not socs:
