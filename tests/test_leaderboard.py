@@ -591,6 +591,37 @@ def test_the_page_draws_every_cycle_set_and_make_figures_links_it(tmp_path: Path
     index = write_leaderboard_page(standings, tmp_path / "dash" / "leaderboard-quick", png=False)
     text = index.read_text()
     assert "best learned &lt; rule" in text and "held_out-gap_to_dp_pct.html" in text
+    assert "zoomed" not in text  # no bar above 1.25 x the rule's gap: nothing to zoom
     client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     build_all(client, tmp_path / "dash", dataset=False)
     assert 'href="leaderboard-quick/index.html"' in (tmp_path / "dash" / "index.html").read_text()
+
+
+def test_the_zoomed_figure_cuts_the_bars_far_above_the_rule_and_labels_them(tmp_path: Path) -> None:
+    """One row at 30 % beside the rule at 4 % and DP's neighbours below 1 %: the zoomed figure ends at
+    1.25 x 4 = 5 %, draws the 30 % bar hatched at 5 without its error bar and writes its value on it;
+    the bars below keep their values and error bars; the held-out set, with nothing above, is not zoomed."""
+    from workbench.figures.leaderboard_page import set_figure, write_leaderboard_page, zoom_ceiling
+    from workbench.studies.leaderboard import Standings, ranked
+
+    rows = ranked(
+        [
+            _learned(GOOD, "TDC1", "target", [0.5, 0.7, 0.6]),
+            _learned(BAD, "TDC1", "target", [28.0, 32.0, 30.0]),
+            _baseline("rule", "TDC1", "target", 4.0),
+            _learned(GOOD, "h0", "held_out", [2.0, 2.4]),
+            _baseline("rule", "h0", "held_out", 3.0),
+        ]
+    )
+    assert zoom_ceiling(rows, "target") == pytest.approx(5.0)
+    assert zoom_ceiling(rows, "held_out") is None
+    bars = {trace.name: trace for trace in set_figure(rows, "target", ceiling=5.0).data}
+    bad, good = bars["bad PPO"], bars["good PPO"]
+    assert bad.y[0] == pytest.approx(5.0) and bad.error_y.array[0] == 0.0 and bad.text[0] == "30 (cut)"
+    assert bad.marker.pattern.shape[0] == "/" and "mean 30" in bad.hovertext[0]
+    assert good.y[0] == pytest.approx(0.6) and good.error_y.array[0] > 0 and good.text[0] == ""
+    standings = Standings("board", "quick", tuple(rows), tuple(verdicts(rows)))
+    folder = tmp_path / "leaderboard-quick"
+    text = write_leaderboard_page(standings, folder, png=False).read_text()
+    assert "target-gap_to_dp_pct-zoomed.html" in text and "held_out-gap_to_dp_pct-zoomed" not in text
+    assert (folder / "target-gap_to_dp_pct-zoomed.html").exists()

@@ -42,8 +42,19 @@ def _errors(rows: Sequence[Row], metric: str) -> tuple[list[float], list[float]]
     return plus, minus
 
 
-def set_figure(rows: Sequence[Row], cycle_set: str, metric: str = "gap_to_dp_pct") -> go.Figure:
-    """Grouped bars: one group per cycle of ``cycle_set``, one bar per strategy, 95 % CI error bars."""
+# The zoomed figure's ceiling: this many times the rule's largest mean gap in the set. The rule is the
+# weakest causal baseline, so every bar cut there loses to it; without the zoom one such row (SAC at
+# 30-40 %) flattens the rows that matter (DP's neighbours at 0-2 %) to the axis.
+ZOOM_OVER_RULE = 1.25
+
+
+def set_figure(
+    rows: Sequence[Row], cycle_set: str, metric: str = "gap_to_dp_pct", ceiling: float | None = None
+) -> go.Figure:
+    """Grouped bars: one group per cycle of ``cycle_set``, one bar per strategy, 95 % CI error bars.
+
+    ``ceiling``: the y axis ends there; a bar above it is drawn cut at the ceiling, hatched, without its
+    error bar and with its value written on it (and in its hover text), so no number is hidden."""
     in_set = [r for r in rows if r.cycle_set == cycle_set]
     cycles = list(dict.fromkeys(r.cycle for r in in_set))
     fig = go.Figure()
@@ -51,18 +62,32 @@ def set_figure(rows: Sequence[Row], cycle_set: str, metric: str = "gap_to_dp_pct
         mine = {r.cycle: r for r in in_set if r.strategy == strategy}
         shown = [mine[c] for c in cycles if c in mine and math.isfinite(mine[c].stats[metric].mean)]
         plus, minus = _errors(shown, metric)
+        means = [r.stats[metric].mean for r in shown]
+        cut = [ceiling is not None and m > ceiling for m in means]
         causal = shown[0].causal if shown else True
         fig.add_trace(
             go.Bar(
                 name=strategy + ("" if causal else " (not causal)"),
                 x=[r.cycle for r in shown],
-                y=[r.stats[metric].mean for r in shown],
-                error_y={"type": "data", "array": plus, "arrayminus": minus, "visible": True},
-                hovertext=[f"n = {r.n}" for r in shown],
+                y=[ceiling if c else m for m, c in zip(means, cut, strict=True)],
+                error_y={
+                    "type": "data",
+                    "array": [0.0 if c else e for e, c in zip(plus, cut, strict=True)],
+                    "arrayminus": [0.0 if c else e for e, c in zip(minus, cut, strict=True)],
+                    "visible": True,
+                },
+                text=[f"{m:.3g} (cut)" if c else "" for m, c in zip(means, cut, strict=True)],
+                textposition="inside",
+                marker_pattern_shape=["/" if c else "" for c in cut],
+                hovertext=[f"n = {r.n}, mean {m:.4g}" for r, m in zip(shown, means, strict=True)],
             )
         )
+    title = f"{METRIC_TITLES.get(metric, metric)}: {SET_TITLES.get(cycle_set, cycle_set)}"
+    if ceiling is not None:
+        title += f" (axis cut at {ceiling:.3g}; hatched bars are above it)"
+        fig.update_yaxes(range=[min(0.0, *(_lows(in_set, metric))), ceiling])
     fig.update_layout(
-        title=f"{METRIC_TITLES.get(metric, metric)}: {SET_TITLES.get(cycle_set, cycle_set)}",
+        title=title,
         barmode="group",
         xaxis_title="cycle",
         yaxis_title=METRIC_TITLES.get(metric, metric),
@@ -70,6 +95,21 @@ def set_figure(rows: Sequence[Row], cycle_set: str, metric: str = "gap_to_dp_pct
         legend_title="strategy",
     )
     return fig
+
+
+def _lows(rows: Sequence[Row], metric: str) -> list[float]:
+    return [r.stats[metric].low for r in rows if math.isfinite(r.stats[metric].low)]
+
+
+def zoom_ceiling(rows: Sequence[Row], cycle_set: str) -> float | None:
+    """The zoomed gap figure's ceiling for ``cycle_set`` (:data:`ZOOM_OVER_RULE` x the rule's largest
+    mean gap there), or None when the set has no rule row or no bar above it (nothing to zoom)."""
+    in_set = [r for r in rows if r.cycle_set == cycle_set and math.isfinite(r.gap)]
+    rule = [r.gap for r in in_set if not r.learned and r.key == "rule"]
+    if not rule or max(rule) <= 0.0:
+        return None
+    ceiling = ZOOM_OVER_RULE * max(rule)
+    return ceiling if any(r.gap > ceiling for r in in_set) else None
 
 
 def table_html(rows: Sequence[Row]) -> str:
@@ -120,6 +160,16 @@ def write_leaderboard_page(
             )
             title = f"{SET_TITLES[cycle_set]}: {METRIC_TITLES[metric]}"
             pages.append(write_figure_page(fig, folder, f"{cycle_set}-{metric}", title, caption, png=png))
+            ceiling = zoom_ceiling(standings.rows, cycle_set) if metric == "gap_to_dp_pct" else None
+            if ceiling is not None:
+                fig = set_figure(standings.rows, cycle_set, metric, ceiling)
+                caption = (
+                    f"The same bars with the axis cut at {ZOOM_OVER_RULE} x the rule's largest gap "
+                    f"({ceiling:.3g} %): the bars above it (every one loses to the rule) are hatched, cut "
+                    "and labelled with their value, so the rows near DP can be told apart."
+                )
+                name = f"{cycle_set}-{metric}-zoomed"
+                pages.append(write_figure_page(fig, folder, name, f"{title}, zoomed", caption, png=png))
     link = ""
     if standings.run_id:
         if experiment_id:
