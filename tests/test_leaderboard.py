@@ -128,6 +128,7 @@ def test_the_definition_rejects_bad_entries() -> None:
         "td3_tuned_power_map",
         "dp_bc_l1_fuel_dagger_clone_only",
         "dp_bc_l1_soft_dagger_clone_only",
+        "dp_bc_l1_soft003_dagger4_clone_only",
         "sac_tuned_power_map",
     ]
     bad_key = {**data, "strategies": [*data["strategies"], {**data["strategies"][0], "colour": "red"}]}
