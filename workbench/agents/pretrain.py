@@ -101,7 +101,9 @@ the median loss, 2 DAgger rounds, splits n20-excl-s0..s4), ``gap_to_dp_pct`` TDC
 mean final SOC on TDC1 [range over seeds], training-side mean ``|final SOC - 0.65|`` on the source cycles:
   eq. (7), lambda 1000 (the default)  2.46 / 0.36 / 0.30 %  0.654               (session 6)
   lambda x 0.1 (100)                  1.61 / 0.34 / 0.26 %  0.647 [0.646, 0.649] 0.027
+  lambda x 0.05 (50)                  1.34 / 0.29 / 0.21 %  0.644 [0.642, 0.649] 0.030
   lambda x 0.03 (30)                  1.05 / 0.32 / 0.25 %  0.638 [0.636, 0.641] 0.025
+  lambda x 0.03, 4 DAgger rounds      1.09 / 0.26 / 0.24 %  0.646 [0.643, 0.648] 0.018
   lambda x 0.01 (10)                  1.10 / 0.28 / 0.16 %  0.615 [0.606, 0.619] 0.029
   "fuel"                              0.26 / 0.15 / 0.06 %  0.490 [0.481, 0.498] 0.041
   "fuel", no DAgger                   0.70 / 0.34 / 0.24 %  0.321 [0.303, 0.348] 0.082
@@ -112,11 +114,14 @@ DP's policy says "charge later" at a low SOC, and a causal clone does not know w
 lambda x 0.1 every final SOC on the targets and the held-out cycles is >= 0.644 and TDC1 is below
 A-ECMS's 1.84 % with every seed (1.54-1.69 %), the first clone that holds the charge there and beats it
 (x 0.03 comes closest to 1 % of DP, 1.05 %, but ends 0.012 below SOC_ref: outside the leaderboard's
-charge-sustaining tolerance of 0.01, inside SAE J1711's 0.018 for TDC1; not a row);
+charge-sustaining tolerance of 0.01, inside SAE J1711's 0.018 for TDC1; not a row). Two more DAgger
+rounds at x 0.03 bring TDC1 back to 0.646 at 1.09 % (seeds 1.00-1.19 %) and give the tightest tracking
+on the source cycles of every screen (0.018), a choice the training side makes by itself: a row;
 "fuel" is within 0.3 % of the yardstick on both targets and its held-out gaps are 0.06 % on average,
 some per seed down to -0.09 % (a rollout can beat the DP's grid by up to its error,
 :data:`~workbench.baselines.dp.GRID_TOLERANCE_PCT`). Screens took 88-733 s for the five seeds on
-both cores (the longer ones solving their DPs cold).
+both cores (the longer ones solving their DPs cold); x 0.05 751 s and x 0.03 with 4 rounds 1,019 s on one
+worker beside a leaderboard on both cores.
 
 The loss, per minibatch: the action loss (:func:`action_loss`: MSE, the mean absolute error or the
 pinball loss) of the policy's mean action (``mlp_extractor`` -> ``action_net``) to the DP action plus
