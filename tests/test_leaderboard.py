@@ -351,6 +351,46 @@ def test_charge_sustaining_verdicts_test_only_the_strategies_that_hold_the_charg
     assert len(verdicts(rows)) == 4  # without a rule: the issue's claims alone
 
 
+def test_goal_verdicts_test_the_best_rows_seeds_against_the_goal() -> None:
+    """Issue 17's "within 1 % of DP": the best row's seeds against 1.0, Bonferroni over all causal
+    learned rows; charge-sustaining, the best of the rows that hold the charge. A mean at 0.98 on noisy
+    seeds is below the goal as a point estimate but not at 95 %."""
+    from workbench.studies.leaderboard import ChargeRule, baseline_row, parse_leaderboard
+
+    def row(s: Strategy, gaps: list[float], socs: list[float]) -> Row:
+        return learned_row(s, "TDC1", "target", {"gap_to_dp_pct": gaps, "final_soc": socs})
+
+    drains = [0.6, 0.7, 0.65, 0.62, 0.68]
+    holds = [0.8, 1.2, 0.9, 1.1, 0.9]  # mean 0.98
+    rows = [
+        row(GOOD, drains, [0.50, 0.52, 0.54, 0.51, 0.53]),
+        row(BAD, holds, [0.645, 0.642, 0.65, 0.648, 0.66]),
+        baseline_row("aecms", "TDC1", "target", {"gap_to_dp_pct": 1.84, "final_soc": 0.65}),
+        baseline_row("rule", "TDC1", "target", {"gap_to_dp_pct": 4.77, "final_soc": 0.652}),
+    ]
+    rule = ChargeRule(initial_soc=0.65, tolerance_soc=0.01)
+    got = {(v.claim, v.cycle): v for v in verdicts(rows, rule, goal_pct=1.0)}
+    assert list(got)[4:] == [
+        ("best learned < 1 % above DP", "TDC1"),
+        ("best charge-sustaining learned < 1 % above DP", "TDC1"),
+    ]
+    plain = got["best learned < 1 % above DP", "TDC1"]
+    assert plain.strategy == "good PPO" and plain.supported is True
+    assert plain.p_value == pytest.approx(2 * below("x", drains, 1.0).p_value)
+    assert plain.baseline == 1.0 and "against 1 %" in plain.test
+    held = got["best charge-sustaining learned < 1 % above DP", "TDC1"]
+    assert held.strategy == "bad PPO" and held.learned == pytest.approx(0.98) and held.supported is False
+    assert held.p_value == pytest.approx(min(1.0, 2 * below("x", holds, 1.0).p_value))
+    assert len(verdicts(rows, rule)) == 4  # no goal given: none of its claims
+    half = {(v.claim, v.cycle): v for v in verdicts(rows, goal_pct=0.5)}
+    assert half["best learned < 0.5 % above DP", "TDC1"].supported is False
+    board = tomllib.loads(leaderboard_path().read_text())
+    assert parse_leaderboard(board).goal_gap_pct == 1.0
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(ConfigError, match=rf"goal_gap_pct must be a positive percentage, got {bad}"):
+            parse_leaderboard({**board, "goal_gap_pct": bad})
+
+
 def test_choosing_the_best_of_several_strategies_is_paid_for_in_the_p_value() -> None:
     seeds = [1.0, 1.2, 1.1, 1.3, 0.9]  # one-sided p = 0.0318 against A-ECMS at 1.28: supported alone
     rows = [_learned(GOOD, "TDC1", "target", seeds), _baseline("aecms", "TDC1", "target", 1.28)]
@@ -483,7 +523,7 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
         for cycle in ("TDC2", "held_out")
         for cs in ("", "charge-sustaining ")
         for b in ("A-ECMS", "rule")
-    ]
+    ] + [(f"best {cs}learned < 1 % above DP", "TDC2") for cs in ("", "charge-sustaining ")]
     for v in payload["verdicts"]:
         assert list(v) == ["claim", "cycle", "supported", "p_value"]
         assert v["supported"] is None and v["p_value"] is None  # one seed, one held-out cycle

@@ -47,6 +47,11 @@ fair to a strategy that ends low (its yardstick is the least fuel to that same f
 controller that drains the battery is not a charge-sustaining HEV EMS, and a claim it wins says nothing
 about one that is. The Bonferroni factor stays the number of all causal learned strategies: the choice
 ranged over all of them, the SOC filter included.
+
+Goal verdicts (issue 17's goal: "within 1 % of DP" on each target), "best learned < 1 % above DP" and
+"best charge-sustaining learned < 1 % above DP" per target, with the board's ``goal_gap_pct``: the same
+best row's seeds against that number, one-sided one-sample t-test, Bonferroni as above. Supported means
+the mean is below it at 95 %, not only the point estimate, so a row at 0.99 % on 5 seeds may not be.
 """
 
 from __future__ import annotations
@@ -159,6 +164,8 @@ class Leaderboard:
     # The charge-sustaining verdicts' tolerance: a learned row sustains the charge when its mean final
     # SOC >= the initial SOC minus this (module docstring, :class:`ChargeRule`).
     charge_tolerance_soc: float = 0.01
+    # The goal verdicts' threshold in gap_to_dp_pct (module docstring): issue 17's "within 1 % of DP".
+    goal_gap_pct: float = 1.0
 
     def profile(self, name: str) -> BoardProfile:
         if name not in PROFILES:
@@ -224,6 +231,9 @@ def parse_leaderboard(data: dict[str, Any], where: str = "leaderboard") -> Leade
     tol = board.charge_tolerance_soc
     if not (math.isfinite(tol) and 0.0 <= tol < 1.0):
         raise ConfigError(f"{where}: charge_tolerance_soc must be a SOC difference in [0, 1), got {tol}")
+    goal = board.goal_gap_pct
+    if not (math.isfinite(goal) and goal > 0.0):
+        raise ConfigError(f"{where}: goal_gap_pct must be a positive percentage, got {goal}")
     return board
 
 
@@ -476,6 +486,10 @@ def _claim(baseline: str, charge: ChargeRule | None = None) -> str:
     return f"best {'charge-sustaining ' if charge else ''}learned < {name}"
 
 
+def _goal_claim(goal_pct: float, charge: ChargeRule | None = None) -> str:
+    return f"best {'charge-sustaining ' if charge else ''}learned < {goal_pct:g} % above DP"
+
+
 def _decide(
     claim: str, cycle: str, strategy: str, values: Sequence[float], reference: float, test: str, m: int
 ) -> Verdict:
@@ -501,13 +515,37 @@ def cycle_verdict(
     test = _with_rule("one-sided one-sample t-test of the seeds against the baseline's one run", charge)
     here = [r for r in rows if r.cycle == cycle]
     ref = next((r.gap for r in here if not r.learned and r.key == baseline), math.nan)
+    ref_soc = next((r.final_soc for r in here if not r.learned and r.key == baseline), math.nan)
+    return _best_below(here, claim, cycle, ref, test, charge, ref_soc)
+
+
+def goal_verdict(
+    rows: Sequence[Row], cycle: str, goal_pct: float, charge: ChargeRule | None = None
+) -> Verdict:
+    """The claim "best learned < ``goal_pct`` % above DP" on one cycle: the best causal learned row's
+    seeds against ``goal_pct``; with ``charge``, the best of the rows that sustain the charge."""
+    claim = _goal_claim(goal_pct, charge)
+    test = _with_rule(f"one-sided one-sample t-test of the seeds against {goal_pct:g} %", charge)
+    return _best_below([r for r in rows if r.cycle == cycle], claim, cycle, goal_pct, test, charge)
+
+
+def _best_below(
+    here: Sequence[Row],
+    claim: str,
+    cycle: str,
+    ref: float,
+    test: str,
+    charge: ChargeRule | None,
+    ref_soc: float = math.nan,
+) -> Verdict:
+    """The best causal learned row of ``here`` (one cycle; with ``charge``, of those that sustain it),
+    its seeds against ``ref`` (:func:`_decide`, Bonferroni over every causal learned row)."""
     learned = [r for r in here if r.learned and r.causal and math.isfinite(r.gap)]
     eligible = [r for r in learned if charge is None or charge.sustains(r)]
     if not eligible or not math.isfinite(ref):
         return Verdict(claim, cycle, None, None, None, math.nan, ref, 0, test)
     best = min(eligible, key=lambda r: r.gap)
     verdict = _decide(claim, cycle, best.strategy, best.values, ref, test, len(learned))
-    ref_soc = next((r.final_soc for r in here if not r.learned and r.key == baseline), math.nan)
     return dataclasses.replace(verdict, learned=best.gap, learned_soc=best.final_soc, baseline_soc=ref_soc)
 
 
@@ -551,14 +589,19 @@ def set_verdict(
     )
 
 
-def verdicts(rows: Sequence[Row], charge: ChargeRule | None = None) -> list[Verdict]:
+def verdicts(
+    rows: Sequence[Row], charge: ChargeRule | None = None, goal_pct: float | None = None
+) -> list[Verdict]:
     """Per target and over the held-out set, against A-ECMS and the rule (module docstring); with
-    ``charge``, each followed by the same claims over the charge-sustaining learned rows."""
+    ``charge``, each followed by the same claims over the charge-sustaining learned rows; with
+    ``goal_pct``, then per target the goal claims (plain, then charge-sustaining with ``charge``)."""
     rules = (None,) if charge is None else (None, charge)
     targets = list(dict.fromkeys(r.cycle for r in rows if r.cycle_set == "target"))
     out = [cycle_verdict(rows, t, b, c) for t in targets for c in rules for b in VERDICT_BASELINES]
     if any(r.cycle_set == "held_out" for r in rows):
         out += [set_verdict(rows, "held_out", b, charge=c) for c in rules for b in VERDICT_BASELINES]
+    if goal_pct is not None:
+        out += [goal_verdict(rows, t, goal_pct, c) for t in targets for c in rules]
     return out
 
 
@@ -784,7 +827,7 @@ def run_leaderboard(
         board.title,
         profile,
         tuple(rows),
-        tuple(verdicts(rows, charge_rule(board, specs))),
+        tuple(verdicts(rows, charge_rule(board, specs), board.goal_gap_pct)),
         run_id,
         studies,
         complete,
@@ -831,7 +874,7 @@ def rank_stored(
         board.title,
         profile,
         tuple(rows),
-        tuple(verdicts(rows, charge_rule(board, specs))),
+        tuple(verdicts(rows, charge_rule(board, specs), board.goal_gap_pct)),
         complete=complete,
         wall_s=time.perf_counter() - t0,
         notes=tuple(notes + more),
