@@ -169,9 +169,9 @@ from workbench.powertrain import load_powertrain
 FloatArray = npt.NDArray[np.float32]
 
 
-def check_pretrain(cfg: WorkbenchConfig) -> None:
-    """Reject ``bc_*`` values the cloning cannot run, and any ``bc_*`` value off its default when
-    ``ppo.pretrain = "none"``: nothing would read it, yet it would be part of the result's keys, so the
+def check_training_pretrain(cfg: WorkbenchConfig) -> None:
+    """A training run's check (:func:`check_pretrain`), and any ``bc_*`` value off its default refused
+    when ``ppo.pretrain = "none"``: nothing would read it, yet it would be part of the run's keys, so the
     same scratch run would be stored twice (a :class:`ConfigError` naming field and value)."""
     if cfg.ppo.pretrain == "none":
         default = PPOConfig()
@@ -182,7 +182,11 @@ def check_pretrain(cfg: WorkbenchConfig) -> None:
                     f"ppo.{field.name} = {value!r} applies only to ppo.pretrain = 'dp-bc', got "
                     "ppo.pretrain = 'none' (nothing reads it there; leave it at its default)"
                 )
-        return
+    check_pretrain(cfg)
+
+
+def check_pretrain(cfg: WorkbenchConfig) -> None:
+    """Reject ``bc_*`` values the cloning cannot run (a :class:`ConfigError` naming field and value)."""
     _check_fit(cfg.ppo)
     socs = cfg.ppo.bc_initial_socs
     if not socs:

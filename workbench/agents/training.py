@@ -55,7 +55,7 @@ from workbench.agents.callbacks import (
 )
 from workbench.agents.mlflow_logging import MetricBuffer, MlflowOutput
 from workbench.agents.ppo import build_model
-from workbench.agents.pretrain import check_pretrain, pretrain
+from workbench.agents.pretrain import check_training_pretrain, pretrain
 from workbench.agents.reward import TrainingReward as TrainingReward
 from workbench.agents.reward import with_training_reward as with_training_reward
 from workbench.agents.vectorised import AgentResult, train_group
@@ -311,7 +311,7 @@ def _request(
 ) -> TrainingRequest:
     """``run`` resolved, with ``budget`` = (episodes, steps, total_timesteps, max_episodes)."""
     episodes, steps, total_timesteps, max_episodes = budget
-    check_pretrain(cfg)
+    check_training_pretrain(cfg)
     return TrainingRequest(
         cfg=cfg,
         cycles=tuple(cycles),
