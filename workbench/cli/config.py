@@ -6,6 +6,7 @@ import typer
 
 from workbench.cli._common import ConfigOption, JsonOption, SetOption, emit_json, resolve_config_sources
 from workbench.config import flatten, to_dict
+from workbench.config_fields import field_doc
 from workbench.redact import mask_values
 
 app = typer.Typer(
@@ -20,16 +21,25 @@ def show(
     set_: SetOption = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Print the resolved configuration and where each value came from (default, env VARIABLE, the
-    config file, --set); fails naming any unknown key or mistyped value. Credentials are masked.
+    """Print the resolved configuration, where each value came from (default, env VARIABLE, the config
+    file, --set) and each field's status (paper, recommended, research, infrastructure: a
+    ``# status: ...`` line above each run of fields that share one); fails naming any unknown key or
+    mistyped value. Credentials are masked.
 
-    ``--json`` prints the sections as nested objects plus ``sources``: dotted key -> where from.
+    ``--json`` prints the sections as nested objects plus ``sources`` and ``status``: dotted key -> where
+    from, and dotted key -> status.
     """
     resolved = resolve_config_sources(config, set_)
+    flat = flatten(resolved.config)
+    status = {key: field_doc(key).status for key in flat}
     if as_json:
-        emit_json({**to_dict(resolved.config), "sources": dict(resolved.sources)})
+        emit_json({**to_dict(resolved.config), "sources": dict(resolved.sources), "status": status})
         return
-    for key, value in flatten(resolved.config).items():
+    shown = None
+    for key, value in flat.items():
+        if status[key] != shown:
+            shown = status[key]
+            typer.echo(f"# status: {shown}")
         typer.echo(f"{key} = {mask_values(value)!r}  # {resolved.sources[key]}")
 
 
