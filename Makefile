@@ -137,3 +137,15 @@ optuna-dashboard: setup ## Start Optuna's dashboard on 127.0.0.1 for a study sto
 clean: ## Remove caches, the venv and generated files (keeps data/raw)
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis build dist *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+
+# The documentation site (mkdocs-material, from requirements.lock): docs/reference/ is generated from the
+# code, then the site is built with --strict (a broken link or a page missing from the nav fails).
+DOCS_PORT ?= 8000
+.PHONY: docs docs-serve
+
+docs: setup ## Regenerate docs/reference/ from the code, then build the site strictly into site/
+	$(WB) docs reference
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
+
+docs-serve: setup ## Serve the docs site on 127.0.0.1 with live reload (DOCS_PORT=8000)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs serve --dev-addr 127.0.0.1:$(DOCS_PORT)

@@ -26,6 +26,14 @@ from workbench.config import WorkbenchConfig, flatten
 Status = Literal["paper", "recommended", "research", "infrastructure"]
 STATUSES: tuple[str, ...] = get_args(Status)
 
+# One line per status, in STATUSES order (the module docstring says the same at more length).
+STATUS_MEANINGS: Mapping[str, str] = {
+    "paper": "the paper's value or setting, or where it gives none the library default its method runs with",
+    "recommended": "not in the paper; a departure the evidence supports (the tuned configuration sets it)",
+    "research": "a knob for experiments; its default leaves the paper's method as it is",
+    "infrastructure": "where data and runs live and how work is spread; it decides no result",
+}
+
 
 @dataclasses.dataclass(frozen=True)
 class FieldDoc:
@@ -206,6 +214,8 @@ def problems() -> list[str]:
     schema = list(flatten(WorkbenchConfig()))
     found = [f"{key}: no entry in FIELDS" for key in schema if key not in FIELDS]
     found += [f"{key}: in FIELDS but not a field of the schema" for key in FIELDS if key not in schema]
+    if tuple(STATUS_MEANINGS) != STATUSES:
+        found.append(f"STATUS_MEANINGS: keys {list(STATUS_MEANINGS)} are not the statuses {list(STATUSES)}")
     for key, doc in FIELDS.items():
         if doc.status not in STATUSES:
             found.append(f"{key}: status {doc.status!r} is not one of {', '.join(STATUSES)}")
