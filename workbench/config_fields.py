@@ -209,14 +209,15 @@ def field_doc(key: str) -> FieldDoc:
         raise KeyError(f"{key}: no entry in workbench.config_fields.FIELDS") from None
 
 
-def problems() -> list[str]:
-    """Every way :data:`FIELDS` disagrees with the schema (empty when every field has all of it)."""
+def problems(fields: Mapping[str, FieldDoc] = FIELDS) -> list[str]:
+    """Every way ``fields`` (:data:`FIELDS`) disagrees with the schema (empty when every field has all
+    of it)."""
     schema = list(flatten(WorkbenchConfig()))
-    found = [f"{key}: no entry in FIELDS" for key in schema if key not in FIELDS]
-    found += [f"{key}: in FIELDS but not a field of the schema" for key in FIELDS if key not in schema]
+    found = [f"{key}: no entry in FIELDS" for key in schema if key not in fields]
+    found += [f"{key}: in FIELDS but not a field of the schema" for key in fields if key not in schema]
     if tuple(STATUS_MEANINGS) != STATUSES:
         found.append(f"STATUS_MEANINGS: keys {list(STATUS_MEANINGS)} are not the statuses {list(STATUSES)}")
-    for key, doc in FIELDS.items():
+    for key, doc in fields.items():
         if doc.status not in STATUSES:
             found.append(f"{key}: status {doc.status!r} is not one of {', '.join(STATUSES)}")
         if not doc.meaning.strip() or "\n" in doc.meaning:
