@@ -7,11 +7,11 @@ WB := $(BIN)/workbench
 PROFILE ?= paper
 CONFIG ?=
 WORKERS ?= 2
-# bench-studies: the earlier default (5 seeds, SB3 PPO) beside the paper profile's (10 seeds, vectorised)
+# bench-studies: 5 seeds with SB3 PPO beside the paper profile's 10 seeds with the vectorised trainer
 TRAINERS ?= sb3:5,vectorised:10
 STAMP := $(VENV)/.setup-stamp
 TRAINER ?=
-# TRAINER=sb3|vectorised sets the trainer of the studies' and the leaderboard's PPO agents (issue 16; the
+# TRAINER=sb3|vectorised sets the trainer of the studies' and the leaderboard's PPO agents (the
 # paper studies' paper profile says vectorised, everything else SB3; the leaderboard's SAC/TD3 rows keep
 # SB3, their only trainer); the trainer is part of the registry keys, so give the same TRAINER again to
 # resume or reuse those agents

@@ -419,7 +419,7 @@ def test_potential_shaping_returns_are_eq7_returns_minus_the_potential(store: Pa
 
     One 120 s episode of random actions, the default ``charge_shaping`` ("potential"), the tuned gamma
     0.98: the shaped return from the start state is eq. (7)'s return minus ``k SOC_0`` (and from any
-    later state minus ``k SOC_t``), because ``Phi`` is 0 past the last step. The old "difference" credit
+    later state minus ``k SOC_t``), because ``Phi`` is 0 past the last step. The "difference" credit
     on the same actions is off by much more than rounding.
     """
     from workbench.agents.training import TrainingReward, _env_for

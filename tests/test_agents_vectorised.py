@@ -2,7 +2,7 @@
 
 Tolerances: an agent's parameters after two updates agree within ``atol=1e-6, rtol=1e-5`` between
 training alone and in a group of 3, and between this trainer and SB3's PPO with the same seed. The
-first pair matched bit for bit on the development machine, also with the paper's full config,
+first pair can match bit for bit, also with the paper's full config,
 because every batched op computes each agent's slice alike. The output heads are a multiply-and-sum
 for that reason. The second pair differs by float rounding (~1e-7 here). SB3 runs ``addmm`` on one
 agent and this trainer ``baddbmm`` on stacked ones, and reductions sum in another order. Adam

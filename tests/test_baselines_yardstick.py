@@ -107,8 +107,8 @@ def test_the_charge_value_is_the_slope_of_the_equal_soc_frontier(udds_300: Cycle
 
 
 def test_hwfet_eq7_and_charge_sustaining_dp_both_lie_on_the_yardstick() -> None:
-    """Issue 15: the eq. (7) DP (ends at SOC 0.68) looked 0.6 % better than the charge-sustaining DP when
-    charge was priced at a fixed 342 g/SOC. Each at its own final SOC, both are optima (default grid)."""
+    """The eq. (7) DP (ends at SOC 0.68) looks 0.6 % better than the charge-sustaining DP when charge is
+    priced at a fixed 342 g/SOC. Each at its own final SOC, both are optima (default grid)."""
     from workbench.data import load_cycle
 
     hwfet, env = load_cycle("hwfet"), EnvConfig()
@@ -118,7 +118,7 @@ def test_hwfet_eq7_and_charge_sustaining_dp_both_lie_on_the_yardstick() -> None:
     assert abs(m_eq7["gap_to_dp_pct"]) <= GRID_TOLERANCE_PCT
     assert m_cs["yardstick_final_soc"] == pytest.approx(0.65)  # the same cache entry: the gap is 0
     assert abs(m_cs["gap_to_dp_pct"]) <= SAME_PROBLEM_TOLERANCE_PCT
-    # Corrected at the model's own value of charge, the two no longer rank: within 0.1 %, not 0.6 %.
+    # Corrected at the model's own value of charge, the two do not rank: within 0.1 %, not 0.6 %.
     ratio = m_eq7["soc_corrected_fuel_l_per_100km"] / m_cs["soc_corrected_fuel_l_per_100km"]
     assert abs(ratio - 1.0) < 0.001
 

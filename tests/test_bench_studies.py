@@ -61,7 +61,8 @@ def test_quick_bench_reports_times_curves_and_own_cycle_gaps(
     bench.main(["--report", str(root), "--studies", "transfer_vs_scratch", "--profile", "quick"])
     again = capsys.readouterr().out
     assert _expert_report(again) == report  # deterministic evaluation: the same numbers from the stores
-    # the re-score: per condition and target the old fixed-price gap beside the yardstick's, and per baseline
+    # the re-score: per condition and target the fixed-price gap ("old") beside the yardstick's, and per
+    # baseline
     assert re.search(r"\n  TDC[12] init=\w+ \(n=1\): old +-?\d+\.\d+ -> new +-?\d+\.\d+", again), again
     assert re.search(r"\n  TDC[12] baseline aecms: old +-?\d+\.\d+ -> new +-?\d+\.\d+", again), again
     with pytest.raises(SystemExit, match=r"no studies\.journal"):

@@ -189,7 +189,7 @@ def test_an_error_naming_a_credentialed_value_masks_it() -> None:
     assert "s3cret" not in result.output
 
 
-def test_the_env_options_of_issue_17_default_to_the_paper_and_travel_with_the_model_spec() -> None:
+def test_the_env_options_default_to_the_paper_and_travel_with_the_model_spec() -> None:
     """``action_map`` and ``soc_observation`` are recorded in model.json through ``to_dict(cfg.env)``,
     rebuilt by ``from_mapping`` (``run_config``), and the transfer's same-setup check names them; a spec
     saved before they existed reads as the paper's defaults."""
@@ -214,8 +214,8 @@ def test_the_env_options_of_issue_17_default_to_the_paper_and_travel_with_the_mo
     _check_same_setup(dataclasses.replace(chosen, env=EnvConfig()), old, "run-old")
 
 
-# Keys stored by earlier versions (commit dba2733): an option added since, at its default, must leave
-# them as they were, or every stored expert, student and study would train again (OMITTED_AT_DEFAULT).
+# Keys of stored experts, students and studies: an option at its default must leave
+# them as they are, or every stored expert, student and study would train again (OMITTED_AT_DEFAULT).
 _STORED_KEYS = {
     None: ("1640a0edec6d4779", "1fd1c77ab21b45b9"),
     "studies/configs/ppo_tuned.toml": ("9c9c8fdd9cf08ca9", "20f97c24fe76f419"),

@@ -267,7 +267,7 @@ def test_verdicts_on_known_numbers() -> None:
 
 def test_a_verdict_prints_the_final_soc_its_best_strategy_and_the_baseline_ended_at() -> None:
     """gap_to_dp_pct is at each rollout's own final SOC, so a claim won by a strategy that drains the
-    battery says so in its text; the JSON keeps the issue's four keys."""
+    battery says so in its text; the JSON keeps its four keys."""
     from workbench.studies.leaderboard import baseline_row
 
     drains = [0.50, 0.52, 0.54]
@@ -348,11 +348,11 @@ def test_charge_sustaining_verdicts_test_only_the_strategies_that_hold_the_charg
         "supported": None,
         "p_value": None,
     }
-    assert len(verdicts(rows)) == 4  # without a rule: the issue's claims alone
+    assert len(verdicts(rows)) == 4  # without a charge rule: the plain claims alone
 
 
 def test_goal_verdicts_test_the_best_rows_seeds_against_the_goal() -> None:
-    """Issue 17's "within 1 % of DP": the best row's seeds against 1.0, Bonferroni over all causal
+    """The goal "within 1 % of DP": the best row's seeds against 1.0, Bonferroni over all causal
     learned rows; charge-sustaining, the best of the rows that hold the charge. A mean at 0.98 on noisy
     seeds is below the goal as a point estimate but not at 95 %."""
     from workbench.studies.leaderboard import ChargeRule, baseline_row, parse_leaderboard

@@ -233,7 +233,7 @@ def test_offpolicy_settings_are_checked_and_named(tmp_path: Path) -> None:
 
 
 def test_the_algorithm_and_its_section_decide_registry_keys_but_not_under_ppo() -> None:
-    """Under PPO the new sections change no key (every cached PPO expert and study stays valid); under
+    """Under PPO the off-policy sections change no key (every cached PPO expert and study stays valid); under
     SAC or TD3 the algorithm and every off-policy setting do."""
     ppo = load_config()
     key = config_key(ppo, "h", "sqlite:///m.db", {"seed": 0})

@@ -1,11 +1,11 @@
-"""Regression: the model's outputs on UDDS pinned before the performance work (issue 4).
+"""Regression: the model's outputs on UDDS, pinned to 1e-12 relative.
 
-Fingerprints (sum, sum of |x|, index-weighted sum, count of finite values) of every numeric ``info``
-column of full single-env episodes (random, constant -0.3 and constant -1 actions, both presets) and of
-every :class:`Feasible` and :class:`StepResult` field on a DP-like grid (all UDDS steps x 9 SOCs incl.
-the bounds and points just inside them x 24 torques). They were computed with the model as of commit
-8b4f856 (before the speed-ups); the model must keep producing them to 1e-12 relative (the sums are
-compared with a tolerance of 1e-12 times the sum of |x|).
+Fingerprints (sum, sum of |x|, index-weighted sum, count of finite values) of every numeric ``info`` column of
+full single-env episodes (random, constant -0.3 and constant -1 actions, both presets) and of every
+:class:`Feasible` and :class:`StepResult` field on a DP-like grid (all UDDS steps x 9 SOCs incl. the bounds
+and points just inside them x 24 torques). They are fingerprints of the model in its pure-numpy form; the
+compiled kernel must keep producing them to 1e-12 relative (the sums are compared with a tolerance of 1e-12
+times the sum of |x|).
 """
 
 from __future__ import annotations

@@ -3,11 +3,11 @@
 The DP solves go to a temporary cache (``WORKBENCH_DP_CACHE``), the runs to a temporary MLflow store.
 
 Bounds of the clone on the first 400 s of UDDS (ppo_tuned.toml with the power map, 16x16 net, 100 epochs
-of batch 128; measured from SOC 0.65 alone, before ``ppo.bc_initial_socs``: 0.08 and 0.9 %, the random
-initialisation 0.85 and 26.6 %): the RMSE of its mean action to the DP's below 0.15, and the SOC-corrected
-fuel of its deterministic rollout within 3 % of the yardstick (``gap_to_dp_pct``); both hold unchanged
-with the default five initial SOCs. Its eq. (7) reward is not bounded here: the SOC drift that the
-several initial SOCs correct is measured on the 20 source cycles in :mod:`workbench.agents.pretrain`.
+of batch 128; from SOC 0.65 alone 0.08 and 0.9 %, the random initialisation 0.85 and 26.6 %): the RMSE
+of its mean action to the DP's below 0.15, and the SOC-corrected fuel of its deterministic rollout within
+3 % of the yardstick (``gap_to_dp_pct``); both hold with the default five initial SOCs. Its eq. (7)
+reward is not bounded here: the SOC drift that several initial SOCs correct is measured on the 20 source
+cycles (docs/evidence/dp-cloning-screens.md).
 """
 
 from __future__ import annotations

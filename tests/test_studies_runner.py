@@ -227,7 +227,7 @@ def test_a_tune_space_with_an_unknown_action_map_or_a_bad_charge_range_is_an_err
         parse_definition({**TUNE, "tune": {"space": {"charge_value_g_per_soc": [-1.0, 10.0]}}}, "t")
     space = parse_definition({**TUNE, "tune": {"space": {"action_map": ["on-off"]}}}, "t").tune.space
     assert space.action_map == ("on-off",) and space.charge_value_g_per_soc == (0.0, 300.0)
-    # the power map (issue 17) is a searchable env option like the others
+    # the power map is a searchable env option like the others
     space = parse_definition({**TUNE, "tune": {"space": {"action_map": ["linear", "power"]}}}, "t").tune.space
     assert space.action_map == ("linear", "power")
     params = {**tuning.search_params(WorkbenchConfig()), "action_map": "power"}

@@ -16,12 +16,13 @@ Public API (the CLI ``workbench train|transfer|evaluate`` and the study runner c
     run_config(run_id, cfg) -> WorkbenchConfig   # cfg with the run's ppo, env, agent, offpolicy sections
     parse_split_spec("n20-incl-s0") / split_from_spec(...)   # CLI split specs
 
-Modules: :mod:`~workbench.agents.training` (train, transfer, the run lifecycle, ``TrainingReward``),
-:mod:`~workbench.agents.evaluation` (evaluate, the gaps to DP), :mod:`~workbench.agents.artifacts`
-(MLflow plumbing, model artifacts, data provenance, the loaders), :mod:`~workbench.agents.ppo` (the SB3
-model: building, expert initialisation), :mod:`~workbench.agents.callbacks` (divergence guard, episode
-recorder) and :mod:`~workbench.agents.mlflow_logging` (batched metrics); :mod:`~workbench.agents.offpolicy`
-builds and initialises SAC and TD3, :mod:`~workbench.agents.algorithms` dispatches on ``cfg.agent.algo``.
+Modules: :mod:`~workbench.agents.training` (train, transfer, the run lifecycle),
+:mod:`~workbench.agents.reward` (``TrainingReward``), :mod:`~workbench.agents.evaluation` (evaluate, the gaps
+to DP), :mod:`~workbench.agents.artifacts` (MLflow plumbing, model artifacts, data provenance, the loaders),
+:mod:`~workbench.agents.ppo` (the SB3 model: building, expert initialisation),
+:mod:`~workbench.agents.callbacks` (divergence guard, episode recorder) and
+:mod:`~workbench.agents.mlflow_logging` (batched metrics); :mod:`~workbench.agents.offpolicy` builds and
+initialises SAC and TD3, :mod:`~workbench.agents.algorithms` dispatches on ``cfg.agent.algo``.
 
 ``TrainResult(run_id, model_path, status, failure_reason, metrics, episode_rewards,
 episode_end_wall_s)``; ``EvalResult(run_id, cycle_id, trajectory, metrics)``. A cycle may be given as

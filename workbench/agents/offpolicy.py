@@ -1,6 +1,6 @@
 """The SB3 SAC and TD3 models of the energy-management agent: built from ``cfg``, initialised from an expert.
 
-Not in the paper (issue 17): the off-policy learners beside its PPO (:mod:`workbench.agents.ppo`).
+Not in the paper: the off-policy learners beside its PPO (:mod:`workbench.agents.ppo`).
 :func:`build_offpolicy_model` makes the seeded SAC or TD3 with ``cfg.offpolicy`` and the ``cfg.ppo``
 fields that mean the same for them (:class:`~workbench.config.AgentConfig` lists which);
 :func:`init_offpolicy_from_expert` is section 3.3's transfer for them, through SB3's own

@@ -29,7 +29,7 @@ class TrainingReward(VecEnvWrapper):
       cannot change, so every policy ranks as under eq. (7). The last step pays ``-k * SOC_{T-1}``.
     * ``"difference"``: ``F = k * dSOC`` (:attr:`BatchedHybridEnv.last_soc_change`): over an episode
       ``k * (SOC_T - SOC_0)`` undiscounted, but under ``gamma < 1`` it pays about ``(1 - gamma) / gamma *
-      k * SOC`` per step for holding charge, which changes the optimum. Kept to reproduce earlier runs.
+      k * SOC`` per step for holding charge, which changes the optimum. Kept to reproduce runs stored with it.
 
     The episode infos (``episode["r"]``, fuel, final SOC) keep the env's unshaped, unscaled eq. (7), so
     the recorded learning curves and every evaluation are in the paper's units.

@@ -19,7 +19,7 @@ Per agent, the algorithm is SB3's ``PPO`` with ``build_model``'s ``MlpPolicy`` (
 * rollout: ``n_steps`` per env. SB3's timeout handling: ``reward += gamma * V(terminal obs)`` when an
   info says ``TimeLimit.truncated``; the env never sets it, so in practice nothing is bootstrapped.
   GAE(lambda) advantages and returns are computed as SB3's ``RolloutBuffer`` does (float32), eq. (22).
-  The reward is :class:`~workbench.agents.training.TrainingReward`'s shaped and scaled one, while episode
+  The reward is :class:`~workbench.agents.reward.TrainingReward`'s shaped and scaled one, while episode
   rewards are the env's eq. (7).
 * update: ``n_epochs`` passes over the agent's ``n_steps * n_envs`` samples, in minibatches of
   ``batch_size`` taken from a fresh permutation each epoch. Each minibatch normalises its

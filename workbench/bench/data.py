@@ -2,7 +2,7 @@
 
 Prints one line per repetition and a summary (best and median seconds, rows per second). The store is
 written to a temporary folder, so the benchmark never replaces the ``data/processed/cmap`` that other
-processes may be reading. Target: under 5 s on the 2-core machine.
+processes may be reading. Target: under 5 s on 2 CPU cores.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """``python -m workbench.bench env``: single-env steps/s and batched env-steps/s, random actions.
 
-Targets (issue 4): single env >= 20,000 steps/s, batched env >= 1,000,000 env-steps/s at N = 256, on
-the 2-core machine. Runs on UDDS when the data layer has it, else on a synthetic 1370 s cycle.
+Targets: single env >= 20,000 steps/s, batched env >= 1,000,000 env-steps/s at N = 256, on 2 CPU
+cores. Runs on UDDS when the data layer has it, else on a synthetic 1370 s cycle.
 """
 
 from __future__ import annotations

@@ -34,25 +34,8 @@ Negative controls show what the test can tell apart. The vectorised trainer runs
 seeds), and the same test against SB3 must then reject equivalence. The last line is ``PASS`` when
 every config is indistinguishable and every control is rejected.
 
-Measured (defaults, 50k steps, 5 seeds, commit fa2e421 plus the rounding control at 65b29bd; the
-2-core machine at load 6-12, 41 min: SB3 1063 + 677 s, each vectorised group 135-171 s). The
-scores are costs in units of |DP|:
-
-* tuned: indistinguishable. Every measure has ratio 1.000, 90 % CI within [0.999, 1.001]. Each seed
-  is the same agent to 3-4 digits (final evaluation -146.70 / -146.75, ..., -167.05 / -167.05).
-* paper: NOT shown. Fifths 1-2 are equivalent (ratio 1.000 and 0.990 [0.958, 1.023]). Fifths 3-5
-  and the final evaluation are not: ratios 0.92, 0.68 [0.53, 0.87], 0.35 and 0.59 [0.03, 12.7].
-  The rounding control fails the same way: 1 ulp gives 0.91, 1.24, 3.9 and 1.48 [0.07, 32.5]. The
-  paper config is chaotic at lr 0.01. Some seeds fall into a battery attractor (final evaluation
-  -158 or -559 against -2 to -6): the 1-ulp run's seed 4 ends at -558.68, the value of SB3's
-  seed 0. So this budget and 5 seeds cannot decide the paper config. Difference tests do not
-  reject: final paired p = 0.73, Welch p = 0.52, and the smallest of 12 p-values is 0.027
-  (fifth 4, uncorrected).
-* negative controls, paper: lr / 10 and n_epochs = 1 are rejected with 90 % CIs above 1 from
-  fifth 3 on (ratios 1.8-3.4 and 2.2-8.2). Tuned: lr / 10 is rejected only on the width of its
-  final-evaluation CI [0.91, 1.63], and n_epochs = 1 is NOT rejected. In 50k steps the tuned agents
-  barely learn (-119 to -180 |DP| from fifth 1 to 5; its experts train for 900k), so at this budget
-  the test cannot tell apart even a 10-fold cut of the gradient steps for the tuned config.
+The measured results (tuned config indistinguishable per seed; the paper config chaotic at lr 0.01,
+so 5 seeds at 50k steps cannot decide it), with command, date and sha: docs/evidence/performance.md.
 """
 
 from __future__ import annotations

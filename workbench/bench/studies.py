@@ -14,11 +14,11 @@ own source cycles against the DP optimum of each, to show how close the experts 
 ``--report DIR`` prints the curves and the own-cycle table of the stores a ``--keep`` run left in DIR,
 without running anything.
 
-``--stores DIR`` runs on lasting stores in DIR instead (kept; one folder per leg with ``--trainers``), so a
-benchmark longer than a session resumes where it stopped: the studies resume as ``make studies`` does,
+``--stores DIR`` runs on lasting stores in DIR instead (kept; one folder per leg with ``--trainers``), so an
+interrupted benchmark resumes where it stopped: the studies resume as ``make studies`` does,
 and each invocation appends each study's wall-clock (also of a run stopped by SIGTERM or Ctrl-C) to
 ``walls.jsonl`` in the leg's folder. The printed wall-clock of a study is the sum over the invocations,
-with their count, so a leg measured over two sessions is reported as such.
+with their count, so a leg measured over several invocations is reported as such.
 """
 
 from __future__ import annotations
@@ -147,13 +147,13 @@ def _own_cycles(spec: Any) -> list[str]:
     return lines
 
 
-OLD_CHARGE_VALUE_G_PER_SOC = 8.1 * 3600.0 * 150.0 / (42_600.0 * 0.30)  # 141d062's fixed price, 342.25 g
+OLD_CHARGE_VALUE_G_PER_SOC = 8.1 * 3600.0 * 150.0 / (42_600.0 * 0.30)  # the fixed price, 342.25 g
 
 
 def old_gap_pct(fuel_g: float, initial_soc: float, final_soc: float, dp: dict[str, float]) -> float:
-    """The headline gap before the yardstick (main at 141d062): fuel SOC-corrected at a fixed 342 g per
+    """The fixed-price gap, scored without the yardstick: fuel SOC-corrected at a fixed 342 g per
     unit SOC (fuel-to-battery efficiency 0.30, the paper's 8.1 Ah / 150 V battery), above the eq. (7) DP's
-    fuel corrected the same way. Kept only to re-score stores against the issue's old numbers."""
+    fuel corrected the same way. Kept to re-score stores against numbers recorded with this gap."""
 
     def corrected(fuel: float, soc_0: float, soc_n: float) -> float:
         return fuel + OLD_CHARGE_VALUE_G_PER_SOC * (soc_0 - soc_n)

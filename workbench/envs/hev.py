@@ -180,8 +180,8 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
 
     ## Version history
 
-    - v0: initial version (issue 4); options ``action_map = "power"`` and ``soc_observation = "band"``
-      (issue 17) leave the default env unchanged, as does ``power_history_s`` (issue 17; 0 by default).
+    - v0: the only version; the options ``action_map = "power"``, ``soc_observation = "band"`` and
+      ``power_history_s`` (0 by default) leave the default env unchanged.
     """
 
     metadata = {"render_modes": []}  # noqa: RUF012 (Gymnasium declares it an instance attribute)

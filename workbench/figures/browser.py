@@ -1,7 +1,7 @@
 """Headless Chromium checks of generated pages: console errors and a screenshot.
 
-Used by the page tests and by ``workbench figures check``. Chromium runs with the flags this machine
-needs (no sandbox as root, no background networking on a closed network) and a throw-away profile.
+Used by the page tests. Chromium runs with the flags a root account on a closed network needs (no
+sandbox as root, no background networking) and a throw-away profile.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def load_page(
             "--v=0",
             f"--virtual-time-budget={wait_ms}",
             # every compositor stage finishes before a frame is drawn, so the screenshot is a whole
-            # frame: without it a loaded machine once captured a half-painted table (a flaky page test)
+            # frame: without it a loaded machine can capture a half-painted table
             "--run-all-compositor-stages-before-draw",
             f"--window-size={width},{height}",
             f"--screenshot={screenshot}",

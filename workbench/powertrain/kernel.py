@@ -9,11 +9,11 @@ stepped together equal N single envs bit for bit, and the DP sees exactly what t
 
 Why compiled: the vectorised numpy form of the same chain made about 60 numpy calls per step, whose
 per-call overhead bounded the single env at ~10k steps/s, and the secant solve of the battery-limited
-bound cost the batched env half its time (issue 4). One scalar loop does it in a few microseconds.
+bound cost the batched env half its time. One scalar loop does it in a few microseconds.
 
 Only +, -, *, /, sqrt, comparisons and numpy's own linear interpolation rule are used, in the order of
-the numpy expressions they replaced (no fast-math, so no reassociation or fused multiply-add), and the
-outputs reproduced the earlier numpy model's pinned values (``tests/test_powertrain_regression.py``).
+the model's pure-numpy expressions (no fast-math, so no reassociation or fused multiply-add), and the
+outputs reproduce that form's pinned values (``tests/test_powertrain_regression.py``).
 
 Packing (see :func:`kernel_tables`): the powertrain's scalars in one float64 vector (indices ``S_*``),
 its 1-D tables as arrays, and a cycle's demand as a float64 matrix, a row per step with columns ``D_*``

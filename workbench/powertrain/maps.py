@@ -36,7 +36,7 @@ import numpy.typing as npt
 FloatArray = npt.NDArray[np.float64]
 
 RPM_TO_RAD_PER_S = math.pi / 30.0
-LHV_J_PER_G = 42_600.0  # lower heating value of gasoline, 42.6 MJ/kg (issue 4)
+LHV_J_PER_G = 42_600.0  # lower heating value of gasoline, 42.6 MJ/kg
 
 ENGINE_FUEL_MAP_FILE = "engine_fuel_map.csv"
 ENGINE_FULL_LOAD_FILE = "engine_full_load.csv"
@@ -54,7 +54,7 @@ ENGINE_ANCHORS = {
     "peak_torque_speed_rpm": 4200.0,
     "peak_power_kw": 57.0,  # at 5000 rpm, paper section 2.1
     "peak_power_speed_rpm": 5000.0,
-    "min_bsfc_g_per_kwh": 225.0,  # 1NZ-FXE, about 225 g/kWh near 1500-2500 rpm at high load (issue 4)
+    "min_bsfc_g_per_kwh": 225.0,  # 1NZ-FXE, about 225 g/kWh near 1500-2500 rpm at high load
 }
 
 
@@ -176,7 +176,7 @@ MG2_GENERATOR_ARGS: dict[str, float | None] = {
     "iron_kw": 4.43,  # 1.4e-4 kW at omega^1.5 in (rad/s)^1.5
     "windage_kw": 1.0,
 }
-# MG1 (generator): about 76 Nm up to 10000 rpm (issue 4; no power rating is published, so the
+# MG1 (generator): about 76 Nm up to 10000 rpm (no power rating is published, so the
 # envelope is the constant torque); loss shape with an assumed 3800 rpm base speed, peak eff. ~0.95.
 MG1_GENERATOR_ARGS: dict[str, float | None] = {
     "peak_torque_nm": 76.0,

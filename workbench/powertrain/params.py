@@ -124,7 +124,7 @@ PAPER = PresetParams(
         frontal_area_m2=2.16,  # paper Table 1
         drag_coeff=0.26,  # paper Table 1
         wheel_radius_m=0.287,  # NHW20 (185/65 R15 dynamic radius); the paper gives none
-        final_drive_ratio=3.93,  # Prius literature value named by issue 4; the paper gives none
+        final_drive_ratio=3.93,  # Prius literature value; the paper gives none
     ),
     gear=_PRIUS_GEAR,
     engine=EngineParams(

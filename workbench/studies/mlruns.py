@@ -4,7 +4,7 @@ Runs are created with :class:`mlflow.MlflowClient` (never the fluent "active run
 own runs can nest under a trial run from the same process. Every run made for a study carries
 ``workbench.study``, ``workbench.storage`` (the Optuna storage id) and ``workbench.claim``
 (``<optuna study>#<trial number>``, the Optuna trial that owns it); on resume,
-:func:`workbench.studies.runner.close_stale_runs` ends RUNNING runs whose owning trial is no longer
+:func:`workbench.studies.runner.close_stale_runs` ends RUNNING runs whose owning trial is not
 RUNNING (FINISHED if it completed, else KILLED), so no run is left RUNNING by a killed worker.
 """
 
