@@ -16,9 +16,11 @@ import pytest
 
 from workbench.paths import project_root
 
-# Where dates, shas and history belong, and files whose hex strings are data (hashes, ids).
-SKIPPED_PREFIXES = ("docs/evidence/", "data/")
-SKIPPED_FILES = frozenset({"requirements.lock", "docs/changelog.md"})
+# Where dates, shas and history belong, and files whose hex strings are data (hashes, ids): the lock and
+# the data files (data/pool.json, data/maps/*.csv, ...; their provenance notes are scanned).
+SKIPPED_PREFIXES = ("docs/evidence/",)
+# This file is skipped too: its self-test quotes the very phrases it forbids.
+SKIPPED_FILES = frozenset({"requirements.lock", "docs/changelog.md", "tests/test_repo_words.py"})
 SKIPPED_SUFFIXES = (".csv", ".json", ".parquet", ".png", ".lock")
 
 # One entry per kind of history text. Each is narrow enough for the words' ordinary senses: "session"
