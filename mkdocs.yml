@@ -74,6 +74,13 @@ nav:
       - reference/tags.md
       - reference/make.md
       - reference/env.md
-  - Evidence: evidence/index.md
+  - Evidence:
+      - evidence/index.md
+      - evidence/ppo-tuning.md
+      - evidence/dp-cloning-screens.md
+      - evidence/paper-studies.md
+      - evidence/paper-board.md
+      - evidence/charge-sustaining.md
+      - evidence/performance.md
   - Contributing: contributing.md
   - Changelog: changelog.md
