@@ -137,3 +137,7 @@ optuna-dashboard: setup ## Start Optuna's dashboard on 127.0.0.1 for a study sto
 clean: ## Remove caches, the venv and generated files (keeps data/raw)
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis build dist *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+
+.PHONY: report
+report: setup ## Render studies/published/*.json into docs/results/ and the README's results table (CHECK=1: only check)
+	$(WB) report $(if $(CHECK),--check,)

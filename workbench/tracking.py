@@ -7,8 +7,8 @@ the project root, no server needed) with artifacts under ``mlartifacts/``. Tags:
 ``factor.<name>`` tag per study factor level, and for study runs ``workbench.cell`` (the grid cell),
 ``workbench.trial``, ``workbench.claim`` (the Optuna trial owning the run) and ``workbench.storage``
 (see :mod:`workbench.agents` and :mod:`workbench.studies.mlruns` for the full convention). Params
-hold the flattened config, the split's cycle ids and hash, the data hash, the git sha, package versions
-and the seed (see :func:`provenance`).
+hold the flattened config, the split's cycle ids and hash, the data hash, the git sha, package versions,
+the CPU model and core count of the machine that ran it, and the seed (see :func:`provenance`).
 
 The store is ``$MLFLOW_TRACKING_URI`` when set, unless a config file or ``--set tracking.mlflow_uri=...``
 names another (:mod:`workbench.config`). Credentials never reach it: every string of a provenance record
@@ -53,6 +53,24 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def cpu_info() -> dict[str, Any]:
+    """The CPU model (``model name`` of ``/proc/cpuinfo``, else :func:`platform.processor`) and the
+    logical core count, so a published wall-clock names the machine it was measured on."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() in ("model name", "Model", "Hardware") and value.strip():
+                model = value.strip()
+                break
+    except OSError:
+        pass
+    return {
+        "model": model or platform.processor() or platform.machine() or "unknown",
+        "cores": os.cpu_count(),
+    }
+
+
 def provenance(
     config: Mapping[str, Any] | None = None,
     seed: int | None = None,
@@ -60,7 +78,7 @@ def provenance(
     split: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The provenance record of one run: config, split, data hash, git sha, versions, seed, command.
+    """The provenance record of one run: config, split, data hash, git sha, versions, CPU, seed, command.
 
     Every string in it is masked (:func:`workbench.redact.mask_values`): the config's tracking URI and
     the command line (``--storage postgresql://user:pw@...``) are logged as ``user:***@...``.
@@ -70,6 +88,7 @@ def provenance(
         "versions": package_versions(),
         "command": " ".join(sys.argv),
         "platform": platform.platform(),
+        "cpu": cpu_info(),
         "seed": seed,
         "data_hash": data_hash,
         "split": dict(split) if split is not None else None,
@@ -85,6 +104,10 @@ def provenance_params(record: Mapping[str, Any]) -> dict[str, str]:
     """Flatten a provenance record into MLflow params (strings, masked, at most 6000 characters each)."""
     params: dict[str, str] = {"git_sha": str(record.get("git_sha")), "seed": str(record.get("seed"))}
     params["data_hash"] = str(record.get("data_hash"))
+    cpu = record.get("cpu") or {}
+    if cpu:
+        params["cpu_model"] = str(cpu.get("model"))
+        params["cpu_cores"] = str(cpu.get("cores"))
     for name, ver in (record.get("versions") or {}).items():
         params[f"version.{name}"] = ver
     split = record.get("split") or {}

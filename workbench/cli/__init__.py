@@ -36,6 +36,7 @@ COMMAND_MODULES = {
     "study": "study",
     "leaderboard": "leaderboard",
     "figures": "figures",
+    "report": "report",
 }
 
 

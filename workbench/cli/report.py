@@ -1,0 +1,184 @@
+"""``workbench report``: render the committed result snapshots into the docs and the README, and write
+snapshots from the stored runs (``report snapshot leaderboard|study``)."""
+
+from __future__ import annotations
+
+import shlex
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from workbench.cli._common import ConfigOption, SetOption, console, fail
+from workbench.config import ConfigError
+from workbench.data.errors import DataError
+from workbench.paths import project_root
+
+app = typer.Typer(
+    help="Published results: snapshots of the stored runs, rendered into docs/results/ and the README.",
+    invoke_without_command=True,
+)
+snapshot_app = typer.Typer(
+    help="Write a snapshot (studies/published/*.json) from the stores, read-only.", no_args_is_help=True
+)
+app.add_typer(snapshot_app, name="snapshot")
+
+CheckOption = Annotated[
+    bool,
+    typer.Option("--check", help="Write nothing; exit 1 naming each file that differs from the rendering."),
+]
+ProfileOption = Annotated[str, typer.Option("--profile", "-p", help="Budget profile: quick or paper.")]
+StorageOption = Annotated[
+    str | None,
+    typer.Option("--storage", help="Optuna storage of the runs (default studies/storage/studies.journal)."),
+]
+OutOption = Annotated[
+    Path | None, typer.Option("--out", help="Snapshot file (default studies/published/<kind>-...json).")
+]
+
+
+def _render(check: bool) -> None:
+    from workbench.studies.published import SnapshotError
+    from workbench.studies.report import ReadmeError, differing, write_report
+
+    root = project_root()
+    try:
+        if check:
+            bad = differing(root)
+            for path in bad:
+                console.print(f"differs: {path.relative_to(root)}", highlight=False)
+            if bad:
+                console.print("run `workbench report` (or `make report`) and commit the result")
+                raise typer.Exit(1)
+            console.print("the README and docs/results/ match the published snapshots")
+            return
+        changed = write_report(root)
+    except (SnapshotError, ReadmeError) as exc:
+        fail(str(exc), code=2)
+        return
+    for path in changed:
+        console.print(f"wrote {path.relative_to(root)}", highlight=False)
+    if not changed:
+        console.print("up to date: the README and docs/results/ match the published snapshots")
+
+
+@app.callback()
+def report_cmd(ctx: typer.Context, check: CheckOption = False) -> None:
+    """Render every studies/published/*.json into docs/results/ and the README's headline table."""
+    if ctx.invoked_subcommand is None:
+        _render(check)
+
+
+@app.command("render")
+def render_cmd(check: CheckOption = False) -> None:
+    """Render every studies/published/*.json into docs/results/ and the README's headline table."""
+    _render(check)
+
+
+def _command(*parts: str | None) -> str:
+    """The snapshot's own command line as given (options left out when not given)."""
+    return shlex.join(["workbench", "report", "snapshot", *(p for p in parts if p is not None)])
+
+
+def _opt(name: str, value: object) -> list[str]:
+    return [] if value is None else [name, str(value)]
+
+
+def _written(path: Path) -> None:
+    root = project_root()
+    shown = path.relative_to(root) if path.is_relative_to(root) else path
+    console.print(f"wrote {shown}", highlight=False)
+
+
+@snapshot_app.command("leaderboard")
+def snapshot_leaderboard_cmd(
+    profile: ProfileOption = "paper",
+    definition: Annotated[
+        Path | None, typer.Option("--file", help="Leaderboard definition (default studies/leaderboard.toml).")
+    ] = None,
+    storage: StorageOption = None,
+    set_: SetOption = None,
+    trainer: Annotated[
+        str | None,
+        typer.Option("--trainer", help="The board's --trainer if it ran with one (part of the keys)."),
+    ] = None,
+    out: OutOption = None,
+) -> None:
+    """Snapshot the stored leaderboard of PROFILE: rows, ranks, verdicts and provenance (nothing trains)."""
+    from workbench.studies.leaderboard import load_leaderboard
+    from workbench.studies.snapshot import leaderboard_file, leaderboard_snapshot, write
+
+    sets = [x for s in set_ or () for x in ("--set", s)]
+    command = _command(
+        "leaderboard",
+        "--profile",
+        profile,
+        *_opt("--file", definition),
+        *_opt("--storage", storage),
+        *sets,
+        *_opt("--trainer", trainer),
+        *_opt("--out", out),
+    )
+    try:
+        board = load_leaderboard(definition)
+        board.profile(profile)
+        snap = leaderboard_snapshot(board, profile, command, storage, tuple(set_ or ()), trainer)
+    except (ConfigError, DataError) as exc:
+        fail(str(exc), code=2)
+        return
+    _written(write(snap, out or leaderboard_file(profile)))
+    if not snap["complete"]:
+        console.print("note: the board is incomplete (its notes say which cells are missing)")
+
+
+@snapshot_app.command("study")
+def snapshot_study_cmd(
+    name: Annotated[str, typer.Argument(help="Study name (or its .toml file).")],
+    profile: ProfileOption = "paper",
+    storage: StorageOption = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    study_name: Annotated[
+        str | None, typer.Option("--study-name", help="Optuna study name (default NAME-PROFILE).")
+    ] = None,
+    out: OutOption = None,
+) -> None:
+    """Snapshot a study's summary (conditions, claims, baselines) and provenance from the stores."""
+    from workbench.studies import RunSpec, load_definition
+    from workbench.studies.snapshot import study_file, study_snapshot, write
+
+    sets = [x for s in set_ or () for x in ("--set", s)]
+    command = _command(
+        "study",
+        name,
+        "--profile",
+        profile,
+        *_opt("--storage", storage),
+        *_opt("--config", config),
+        *sets,
+        *_opt("--study-name", study_name),
+        *_opt("--out", out),
+    )
+    try:
+        defn = load_definition(name)
+        defn.profile(profile)
+        spec = RunSpec(
+            definition=defn,
+            profile=profile,
+            storage_url=storage,
+            config_path=None if config is None else str(config),
+            overrides=tuple(set_ or ()),
+            study_name=study_name,
+        )
+        snap = study_snapshot(spec, command)
+    except (ConfigError, DataError) as exc:
+        fail(str(exc), code=2)
+        return
+    except KeyError:
+        fail(f"study {name!r} has no stored runs under profile {profile!r} in this storage", code=2)
+        return
+    _written(write(snap, out or study_file(defn.name, profile)))
+
+
+def register(root: typer.Typer) -> None:
+    root.add_typer(app, name="report")
