@@ -97,7 +97,8 @@ def _table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
 
 def _source(file: str) -> str:
     return (
-        f"Rendered by `workbench report` from `studies/published/{file}`; edit the snapshot, not this page."
+        f"Rendered by `workbench report` from `studies/published/{file}`, which `workbench report "
+        "snapshot` wrote from the tracked runs; neither is edited by hand."
     )
 
 
@@ -107,7 +108,7 @@ def _cpu(prov: Mapping[str, Any]) -> str:
     if prov["runs_without_cpu"]:
         here = prov["cpu_at_snapshot"] or {}
         parts.append(
-            f"not recorded by {prov['runs_without_cpu']} of {prov['runs']} runs (snapshot machine: "
+            f"not recorded by {prov['runs_without_cpu']} runs (the snapshot's machine: "
             f"{here.get('model', 'unknown')}, {here.get('cores')} cores)"
         )
     return "; ".join(parts) or "not recorded"

@@ -35,7 +35,7 @@ from workbench.studies.published import FORMAT, published_dir
 from workbench.studies.records import load_study, progress_of, trials_table
 from workbench.studies.results import summarize_study
 from workbench.tags import PARENT_ATTR, PARENT_RUN_ID
-from workbench.tracking import cpu_info, resolve_tracking_uri
+from workbench.tracking import cpu_info, quiet_mlflow, resolve_tracking_uri
 
 _BATCH = 100  # run ids per MLflow search
 
@@ -112,7 +112,8 @@ def run_provenance(
     """What the runs record about how they were made: git shas, CPUs, data hashes, commands, dates.
 
     ``study_runs`` are the study parent runs (their ``provenance.json`` holds the command that created
-    them). ``cpu_at_snapshot`` names this machine when some run does not record its CPU, else None.
+    them). ``runs_without_cpu`` counts the runs with a provenance record but no CPU in it;
+    ``cpu_at_snapshot`` then names this machine (else None).
     """
     shas: set[str] = set()
     cpus: set[tuple[str, int]] = set()
@@ -122,12 +123,12 @@ def run_provenance(
     ends: list[int] = []
     for run in runs.values():
         params = run.data.params
-        if params.get("git_sha"):
+        if params.get("git_sha"):  # a run with a provenance record (trial runs hold their cell only)
             shas.add(params["git_sha"])
-        if params.get("cpu_model") and str(params.get("cpu_cores", "")).isdigit():
-            cpus.add((params["cpu_model"], int(params["cpu_cores"])))
-        else:
-            without_cpu += 1
+            if params.get("cpu_model") and str(params.get("cpu_cores", "")).isdigit():
+                cpus.add((params["cpu_model"], int(params["cpu_cores"])))
+            else:
+                without_cpu += 1
         for part in str(params.get("data_hash") or "").split(","):
             if part and part != "None":
                 hashes.add(part)
@@ -159,6 +160,7 @@ def _wall_clock_s(run: Run | None) -> float | None:
 
 
 def _client(spec: RunSpec) -> tuple[mlflow.MlflowClient, str]:
+    quiet_mlflow()
     uri = resolve_tracking_uri(spec.config().tracking.mlflow_uri)
     return mlflow.MlflowClient(uri), mask_uri(uri)
 
