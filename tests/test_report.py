@@ -84,7 +84,7 @@ def test_numbers_have_three_significant_digits_in_fixed_point() -> None:
         "52934",
         "-250414",
     ]
-    assert fmt(0.0) == "0" and fmt(-0.0001) == "-0.000100" and fmt(-0.00000001) != "-0"
+    assert fmt(0.0) == "0" and fmt(-0.0001) == "-0.000100" and fmt(-0.0004) == "-0.000400"
     assert fmt(None) == fmt(float("nan")) == "-"
     assert fmt_ci(1.234, 0.9876, 1.48) == "1.23 [0.988, 1.48]"
     assert fmt_ci(1.234, None, None) == fmt_ci(1.234, 1.234, 1.234) == "1.23"
@@ -120,7 +120,9 @@ def test_rendering_is_deterministic_and_shows_the_snapshots_numbers(tmp_path: Pa
         line = f"| {row['cycle']} | {row['rank']} | {row['strategy']} |"
         assert any(x.startswith(line) and f"| {fmt(gap)} |" in x for x in page.splitlines()), line
     assert page.index("## Claims") < page.index("## Targets") < page.index("## Provenance")
-    assert (snap["provenance"]["leaderboard_run_ids"][0] in page and "AMD" in page) or "CPU |" in page
+    cpu = snap["provenance"]["cpu"][0]
+    assert f"| CPU | {cpu['model']}, {cpu['cores']} cores |" in page
+    assert f"| leaderboard run | `{snap['provenance']['leaderboard_run_ids'][0]}` |" in page
     readme = first[root / "README.md"]
     assert readme.startswith("# A project\n\nIntro.\n\n" + START + "\n| strategy |")
     assert readme.endswith(END + "\n\nMore text.\n")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import shlex
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -13,6 +13,9 @@ from workbench.cli._common import ConfigOption, SetOption, console, fail
 from workbench.config import ConfigError
 from workbench.data.errors import DataError
 from workbench.paths import project_root
+
+if TYPE_CHECKING:
+    from workbench.studies import RunSpec
 
 app = typer.Typer(
     help="Published results: snapshots of the stored runs, rendered into docs/results/ and the README.",
@@ -175,9 +178,22 @@ def snapshot_study_cmd(
         fail(str(exc), code=2)
         return
     except KeyError:
-        fail(f"study {name!r} has no stored runs under profile {profile!r} in this storage", code=2)
+        where = f"under profile {profile!r} in this storage{_profiles(spec)}"
+        fail(f"study {name!r} has no stored runs {where}", code=2)
         return
     _written(write(snap, out or study_file(defn.name, profile)))
+
+
+def _profiles(spec: RunSpec) -> str:
+    """``; it is stored under --profile quick`` when the storage holds the study under other profiles."""
+    import optuna
+
+    from workbench.studies.storage import open_storage
+
+    stem = f"{spec.definition.name}-"
+    names = optuna.get_all_study_names(open_storage(spec.storage_url))
+    have = sorted(n[len(stem) :] for n in names if n.startswith(stem))
+    return f"; it is stored under --profile {', '.join(have)}" if have else ""
 
 
 def register(root: typer.Typer) -> None:
