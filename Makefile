@@ -149,3 +149,7 @@ docs: setup ## Regenerate docs/reference/ from the code, then build the site str
 
 docs-serve: setup ## Serve the docs site on 127.0.0.1 with live reload (DOCS_PORT=8000)
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs serve --dev-addr 127.0.0.1:$(DOCS_PORT)
+
+.PHONY: report
+report: setup ## Render studies/published/*.json into docs/results/ and the README's results table (CHECK=1: only check)
+	$(WB) report $(if $(CHECK),--check,)

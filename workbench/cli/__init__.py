@@ -37,6 +37,7 @@ COMMAND_MODULES = {
     "leaderboard": "leaderboard",
     "figures": "figures",
     "docs": "docs",
+    "report": "report",
 }
 
 
