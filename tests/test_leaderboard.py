@@ -26,22 +26,20 @@ from workbench.config import ConfigError
 from workbench.data import CERT_IDS, DataError, load_pool, make_split
 from workbench.stats import MeanCI, below
 from workbench.studies import runner
-from workbench.studies.leaderboard import (
+from workbench.studies.board_spec import (
     BoardProfile,
     BoardProfiles,
     CycleSet,
-    Row,
     Strategy,
     board_cycles,
     check_sources,
-    collect,
     leaderboard_path,
-    learned_row,
     load_leaderboard,
     parse_leaderboard,
     strategy_spec,
-    verdicts,
 )
+from workbench.studies.board_verdicts import Row, learned_row, verdicts
+from workbench.studies.leaderboard import collect
 from workbench.studies.storage import open_storage
 
 
@@ -191,7 +189,7 @@ ORACLE = Strategy("oracle", "non-causal learner", "configs/paper.toml", causal=F
 
 
 def _baseline(key: str, cycle: str, cycle_set: CycleSet, gap: float) -> Row:
-    from workbench.studies.leaderboard import baseline_row
+    from workbench.studies.board_verdicts import baseline_row
 
     return baseline_row(key, cycle, cycle_set, {"gap_to_dp_pct": gap})
 
@@ -268,7 +266,7 @@ def test_verdicts_on_known_numbers() -> None:
 def test_a_verdict_prints_the_final_soc_its_best_strategy_and_the_baseline_ended_at() -> None:
     """gap_to_dp_pct is at each rollout's own final SOC, so a claim won by a strategy that drains the
     battery says so in its text; the JSON keeps the issue's four keys."""
-    from workbench.studies.leaderboard import baseline_row
+    from workbench.studies.board_verdicts import baseline_row
 
     drains = [0.50, 0.52, 0.54]
     rows = [
@@ -298,7 +296,7 @@ def test_charge_sustaining_verdicts_test_only_the_strategies_that_hold_the_charg
     """A strategy that wins by ending low is left out of the charge-sustaining claims (per target: its
     mean final SOC; over the held-out set: on every cycle), and the factor of Bonferroni stays the number
     of all causal learned strategies."""
-    from workbench.studies.leaderboard import ChargeRule, baseline_row
+    from workbench.studies.board_verdicts import ChargeRule, baseline_row
 
     def row(s: Strategy, cycle: str, cycle_set: CycleSet, gaps: list[float], socs: list[float]) -> Row:
         return learned_row(s, cycle, cycle_set, {"gap_to_dp_pct": gaps, "final_soc": socs})
@@ -355,7 +353,8 @@ def test_goal_verdicts_test_the_best_rows_seeds_against_the_goal() -> None:
     """Issue 17's "within 1 % of DP": the best row's seeds against 1.0, Bonferroni over all causal
     learned rows; charge-sustaining, the best of the rows that hold the charge. A mean at 0.98 on noisy
     seeds is below the goal as a point estimate but not at 95 %."""
-    from workbench.studies.leaderboard import ChargeRule, baseline_row, parse_leaderboard
+    from workbench.studies.board_spec import parse_leaderboard
+    from workbench.studies.board_verdicts import ChargeRule, baseline_row
 
     def row(s: Strategy, gaps: list[float], socs: list[float]) -> Row:
         return learned_row(s, "TDC1", "target", {"gap_to_dp_pct": gaps, "final_soc": socs})
@@ -612,7 +611,7 @@ def test_a_profile_asking_for_more_held_out_cycles_than_listed_is_an_error(tmp_p
 def test_the_page_draws_every_cycle_set_and_make_figures_links_it(tmp_path: Path) -> None:
     from workbench.figures.build import build_all
     from workbench.figures.leaderboard_page import set_figure, write_leaderboard_page
-    from workbench.studies.leaderboard import Standings, ranked
+    from workbench.studies.board_verdicts import Standings, ranked
 
     rows = ranked(
         [
@@ -643,7 +642,7 @@ def test_the_zoomed_figure_cuts_the_bars_far_above_the_rule_and_labels_them(tmp_
     1.25 x 4 = 5 %, draws the 30 % bar hatched at 5 without its error bar and writes its value on it;
     the bars below keep their values and error bars; the held-out set, with nothing above, is not zoomed."""
     from workbench.figures.leaderboard_page import set_figure, write_leaderboard_page, zoom_ceiling
-    from workbench.studies.leaderboard import Standings, ranked
+    from workbench.studies.board_verdicts import Standings, ranked
 
     rows = ranked(
         [

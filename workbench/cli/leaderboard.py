@@ -26,7 +26,7 @@ from workbench.data.errors import DataError
 from workbench.paths import dashboards_dir
 
 if TYPE_CHECKING:
-    from workbench.studies.leaderboard import Row, Standings
+    from workbench.studies.board_verdicts import Row, Standings
 
 
 def _sigterm(signum: int, frame: types.FrameType | None) -> None:
@@ -44,7 +44,7 @@ def _ci(row: Row, metric: str) -> str:
 
 def _print(standings: Standings) -> None:
     from workbench.figures.leaderboard_page import SET_TITLES
-    from workbench.studies.leaderboard import ranked_by_set
+    from workbench.studies.board_verdicts import ranked_by_set
 
     for cycle_set, ranked in ranked_by_set(standings.rows):
         table = []
@@ -127,7 +127,8 @@ def leaderboard_cmd(
 ) -> None:
     """Rank DP, ECMS, A-ECMS, the rule and the learned strategies on the targets, held-out and
     certification cycles (training what is missing through the study runner; the same command resumes)."""
-    from workbench.studies.leaderboard import load_leaderboard, rank_stored, run_leaderboard
+    from workbench.studies.board_spec import load_leaderboard
+    from workbench.studies.leaderboard import rank_stored, run_leaderboard
 
     if select_held_out:
         from workbench.data.held_out import default_held_out_path, held_out_manifest, held_out_text

@@ -18,7 +18,8 @@ import plotly.graph_objects as go
 
 from workbench.figures.pages import FigurePage, write_figure_page, write_index
 from workbench.figures.study_page import DEFAULT_MLFLOW_UI_URL, _mean_ci, _table
-from workbench.studies.leaderboard import CYCLE_SETS, ROW_METRICS, Row, Standings, ranked_by_set
+from workbench.studies.board_spec import CYCLE_SETS
+from workbench.studies.board_verdicts import ROW_METRICS, Row, Standings, ranked_by_set
 
 SET_TITLES = {
     "target": "the two targets (TDC1, TDC2)",
