@@ -338,12 +338,12 @@ def test_log_std_init_default_is_sb3s_and_is_saved_with_the_model(store: Path) -
 
 
 def test_reward_scale_scales_only_what_ppo_learns_from(store: Path) -> None:
-    from workbench.agents.training import TrainingReward, _env_for
+    from workbench.agents.training import TrainingReward, training_env
 
     cfg = tiny_config(store)
-    assert isinstance(_env_for([creep_cycle()], cfg), BatchedHybridEnv)  # the paper: no wrapper
+    assert isinstance(training_env([creep_cycle()], cfg), BatchedHybridEnv)  # the paper: no wrapper
     bare = BatchedHybridEnv.from_pool([creep_cycle()], 2, cfg.env)
-    scaled = _env_for([creep_cycle()], tiny_config(store, "ppo.reward_scale=0.01"))
+    scaled = training_env([creep_cycle()], tiny_config(store, "ppo.reward_scale=0.01"))
     assert isinstance(scaled, TrainingReward)
     bare.seed(3)
     scaled.seed(3)
@@ -364,7 +364,7 @@ def test_reward_scale_scales_only_what_ppo_learns_from(store: Path) -> None:
 def test_charge_value_shaping_telescopes_to_eq7_plus_the_valued_soc_change(store: Path) -> None:
     """The "difference" shaping: per step r + k dSOC (times the scale), so per episode eq. (7)'s return
     + k (SOC_T - SOC_0)."""
-    from workbench.agents.training import TrainingReward, _env_for
+    from workbench.agents.training import TrainingReward, training_env
 
     k, scale = 150.0, 0.01
     cfg = tiny_config(
@@ -373,7 +373,7 @@ def test_charge_value_shaping_telescopes_to_eq7_plus_the_valued_soc_change(store
         f"ppo.reward_scale={scale}",
         "ppo.charge_shaping=difference",
     )
-    shaped = _env_for([creep_cycle()], cfg)
+    shaped = training_env([creep_cycle()], cfg)
     assert isinstance(shaped, TrainingReward)
     bare = BatchedHybridEnv.from_pool([creep_cycle()], 2, cfg.env)
     shaped.seed(5)
@@ -422,14 +422,17 @@ def test_potential_shaping_returns_are_eq7_returns_minus_the_potential(store: Pa
     later state minus ``k SOC_t``), because ``Phi`` is 0 past the last step. The old "difference" credit
     on the same actions is off by much more than rounding.
     """
-    from workbench.agents.training import TrainingReward, _env_for
+    from workbench.agents.training import TrainingReward, training_env
 
     k, scale, gamma = 150.0, 0.01, 0.98
     overrides = (f"ppo.charge_value_g_per_soc={k}", f"ppo.reward_scale={scale}", f"ppo.gamma={gamma}")
     cfg = tiny_config(store, *overrides, "ppo.n_envs=1")
     assert cfg.ppo.charge_shaping == "potential"
     difference = tiny_config(store, *overrides, "ppo.n_envs=1", "ppo.charge_shaping=difference")
-    envs = {"potential": _env_for([creep_cycle()], cfg), "difference": _env_for([creep_cycle()], difference)}
+    envs = {
+        "potential": training_env([creep_cycle()], cfg),
+        "difference": training_env([creep_cycle()], difference),
+    }
     bare = BatchedHybridEnv.from_pool([creep_cycle()], 1, cfg.env)
     for env in (*envs.values(), bare):
         env.seed(7)

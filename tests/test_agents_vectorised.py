@@ -24,7 +24,7 @@ from stable_baselines3.common.logger import Logger
 from test_agents_train import TINY, creep_cycle, urban_cycle
 
 from workbench.agents.ppo import build_model, probe_observations
-from workbench.agents.training import _env_for
+from workbench.agents.training import training_env
 from workbench.agents.vectorised import VectorisedPPO, train_group
 from workbench.bench.equivalence import paired_tost
 from workbench.config import ConfigError, PPOConfig, WorkbenchConfig, load_config
@@ -46,7 +46,7 @@ def _assert_same_params(mine: dict[str, torch.Tensor], theirs: dict[str, torch.T
 
 
 def _sb3(cfg: WorkbenchConfig, cycles: list[Cycle], seed: int, steps: int) -> PPO:
-    model = build_model(cfg.ppo, _env_for(cycles, cfg), seed)
+    model = build_model(cfg.ppo, training_env(cycles, cfg), seed)
     model.set_logger(Logger(folder=None, output_formats=[]))
     return model.learn(steps)
 
@@ -140,7 +140,7 @@ def test_stopped_agent_keeps_its_parameters_while_the_group_trains() -> None:
 
 def test_expert_initialisation_copies_the_expert() -> None:
     cfg = _cfg()
-    expert = build_model(cfg.ppo, _env_for([creep_cycle()], cfg), seed=5)
+    expert = build_model(cfg.ppo, training_env([creep_cycle()], cfg), seed=5)
     trainer = VectorisedPPO(cfg, [[urban_cycle()], [urban_cycle()]], [0, 1], experts=[expert, None])
     for name, tensor in expert.policy.state_dict().items():
         assert torch.equal(trainer.policy.state_dict(0)[name], tensor)

@@ -42,7 +42,7 @@ from workbench.agents.pretrain import (
     fit_errors,
     roll_out,
 )
-from workbench.agents.training import _env_for
+from workbench.agents.training import training_env
 from workbench.baselines.dp import dp_reference
 from workbench.baselines.yardstick import evaluation_metrics
 from workbench.cli import app
@@ -94,7 +94,7 @@ def test_the_clone_reproduces_the_dp_actions_on_its_source_cycle() -> None:
     replay = rollout(cycle, lambda _o, t: own[t], config=cfg.env)
     assert abs(float(replay["reward"].sum()) / dp["total_reward"] - 1.0) < 0.01
 
-    model = build_model(cfg.ppo, _env_for([cycle], cfg), 0)
+    model = build_model(cfg.ppo, training_env([cycle], cfg), 0)
     random_rmse, _ = fit_errors(model.policy, demos)
     log_std = model.policy.log_std.detach().clone()
     rmse, value_loss = clone(model.policy, demos, cfg.ppo, 0)
@@ -124,7 +124,7 @@ def test_dagger_labels_are_the_dp_policy_where_the_clone_goes() -> None:
 
     cfg = load_config(TUNED, overrides)
     policies = dp_policies([cycle], cfg)
-    model = build_model(cfg.ppo, _env_for([cycle], cfg), 0)
+    model = build_model(cfg.ppo, training_env([cycle], cfg), 0)
     clone(model.policy, dp_demonstrations([cycle], cfg), cfg.ppo, 0)
     visited = dagger_demonstrations(model.policy, [cycle], cfg, policies)
     assert visited.initial_socs == cfg.ppo.bc_initial_socs and visited.n_samples == 5 * cycle.duration_s
@@ -370,7 +370,7 @@ def test_the_action_loss_fits_the_mean_or_a_quantile_of_bimodal_labels(loss: lis
     states: MSE fits the mean, -0.55, a low running power no label asks for; L1 fits the median, off;
     the pinball loss its quantile: off up to 0.7, running above."""
     cfg = load_config(TUNED, ["env.action_map=power", *loss, "ppo.bc_epochs=60"])
-    model = build_model(cfg.ppo, _env_for([creep_cycle()], cfg), 0)
+    model = build_model(cfg.ppo, training_env([creep_cycle()], cfg), 0)
     n = 1000
     actions = np.where(np.arange(n) < 0.7 * n, -1.0, 0.5).astype(np.float32)[:, None]
     demos = Demonstrations(
@@ -390,7 +390,7 @@ def test_the_action_loss_fits_the_mean_or_a_quantile_of_bimodal_labels(loss: lis
 
 def test_a_quantile_outside_0_1_is_an_error_naming_the_field() -> None:
     cfg = load_config(TUNED, ["ppo.bc_action_loss=quantile", "ppo.bc_action_quantile=1.0"])
-    model = build_model(cfg.ppo, _env_for([creep_cycle()], cfg), 0)
+    model = build_model(cfg.ppo, training_env([creep_cycle()], cfg), 0)
     empty = Demonstrations(
         np.zeros((0, 3), np.float32), np.zeros((0, 1), np.float32), np.zeros(0, np.float32), (), (), ()
     )

@@ -16,7 +16,8 @@ Public API (the CLI ``workbench train|transfer|evaluate`` and the study runner c
     run_config(run_id, cfg) -> WorkbenchConfig   # cfg with the run's ppo, env, agent, offpolicy sections
     parse_split_spec("n20-incl-s0") / split_from_spec(...)   # CLI split specs
 
-Modules: :mod:`~workbench.agents.training` (train, transfer, the run lifecycle, ``TrainingReward``),
+Modules: :mod:`~workbench.agents.training` (train, transfer, ``TrainingReward``),
+:mod:`~workbench.agents.lifecycle` (a training run's MLflow record, how it always ends, SIGTERM),
 :mod:`~workbench.agents.evaluation` (evaluate, the gaps to DP), :mod:`~workbench.agents.artifacts`
 (MLflow plumbing, model artifacts, data provenance, the loaders), :mod:`~workbench.agents.ppo` (the SB3
 model: building, expert initialisation), :mod:`~workbench.agents.callbacks` (divergence guard, episode
@@ -108,11 +109,11 @@ from workbench.agents.algorithms import build_agent, init_agent_from_expert
 from workbench.agents.artifacts import load_model, load_spec, run_config
 from workbench.agents.callbacks import TrainingDivergedError
 from workbench.agents.evaluation import EvalResult, evaluate, evaluate_cycles
+from workbench.agents.lifecycle import TrainResult
 from workbench.agents.ppo import build_model, init_from_expert
 from workbench.agents.splits import SplitSpec, parse_split_spec, split_from_spec
 from workbench.agents.training import (
     AgentRun,
-    TrainResult,
     train,
     train_many,
     train_run,

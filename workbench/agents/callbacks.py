@@ -18,7 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from workbench.agents.mlflow_logging import MetricBuffer
 from workbench.progress import Bar
 
-# Termination signals caught while a run is open (workbench.agents.training._sigterm_raises). The handler
+# Termination signals caught while a run is open (workbench.agents.lifecycle.sigterm_raises). The handler
 # raises SystemExit at once, but Python swallows an exception raised inside a finaliser or a weakref
 # callback ("Exception ignored in ..."; seen under load while SQLAlchemy collects garbage), so the
 # signal is also kept here and raised again at the next safe point: every env step of SB3's learn
