@@ -13,7 +13,7 @@ import math
 import pytest
 from scipy import stats as sps
 
-from workbench.agents.clone_screen import SeedResult, paired, summary
+from workbench.studies.screens.clone import SeedResult, paired, summary
 
 SETS = {"TDC1": "target", "h0": "held_out", "h1": "held_out"}
 

@@ -96,7 +96,7 @@ median clone's DAgger rounds restore the charge and lose TDC1's fuel. ``"fuel"``
 that ends at SOC >= SOC_ref from each initial SOC (the yardstick's objective; from SOC_ref it is the
 charge-sustaining yardstick DP itself) and asks its policy; a scale below 1 keeps eq. (7)'s DP with
 lambda times the scale, so the DP still pulls SOC back at every step, a time-independent pull a causal
-clone can learn, but less steeply. Measured with the screen above (:mod:`workbench.agents.clone_screen`,
+clone can learn, but less steeply. Measured with the screen above (:mod:`workbench.studies.screens.clone`,
 the median loss, 2 DAgger rounds, splits n20-excl-s0..s4), ``gap_to_dp_pct`` TDC1 / TDC2 / held-out mean,
 mean final SOC on TDC1 [range over seeds], training-side mean ``|final SOC - 0.65|`` on the source cycles:
   eq. (7), lambda 1000 (the default)  2.46 / 0.36 / 0.30 %  0.654               (session 6)
