@@ -319,7 +319,7 @@ def _tiny_board(tmp_path: Path) -> Path:
 @pytest.mark.skipif(not _data_ready(), reason="the cycles are not ingested: run `make data`")
 @pytest.mark.skipif(importlib.util.find_spec("workbench.agents") is None, reason="no agents")
 def test_a_snapshot_of_a_tiny_stored_board_holds_its_numbers_and_provenance(tmp_path: Path) -> None:
-    from workbench.studies.leaderboard import load_leaderboard, strategy_spec
+    from workbench.studies.board_spec import load_leaderboard, strategy_spec
     from workbench.studies.snapshot import dumps, study_snapshot
 
     board_file = _tiny_board(tmp_path)

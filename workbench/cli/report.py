@@ -108,7 +108,7 @@ def snapshot_leaderboard_cmd(
     out: OutOption = None,
 ) -> None:
     """Snapshot the stored leaderboard of PROFILE: rows, ranks, verdicts and provenance (nothing trains)."""
-    from workbench.studies.leaderboard import load_leaderboard
+    from workbench.studies.board_spec import load_leaderboard
     from workbench.studies.snapshot import leaderboard_file, leaderboard_snapshot, write
 
     sets = [x for s in set_ or () for x in ("--set", s)]

@@ -29,8 +29,10 @@ from mlflow.entities import Run
 from workbench.redact import mask_text, mask_uri
 from workbench.studies import storage as st
 from workbench.studies.baselines import stored
+from workbench.studies.board_spec import Leaderboard, strategy_spec
+from workbench.studies.board_verdicts import Standings
 from workbench.studies.context import RunSpec
-from workbench.studies.leaderboard import Leaderboard, Standings, rank_stored, strategy_spec
+from workbench.studies.leaderboard import rank_stored
 from workbench.studies.published import FORMAT, published_dir
 from workbench.studies.records import load_study, progress_of, trials_table
 from workbench.studies.results import summarize_study

@@ -3,21 +3,21 @@
 Why: the options of the clone (``ppo.bc_*``) are screened before they become leaderboard rows, on the
 same expert splits and seeds as the board (n_source 20, targets excluded, split seed = network seed),
 at a fraction of a row's cost: no PPO, no student, no MLflow. A clone-only row of the board (PPO at
-learning rate 0 after the clone) reproduces these numbers (session-6 check: to the printed digits).
+learning rate 0 after the clone) reproduces these numbers to the printed digits.
 
 Per seed it clones the expert of that split (:func:`~workbench.agents.pretrain.pretrain` into a fresh
 :func:`~workbench.agents.ppo.build_model`), rolls the clone's deterministic action out on every cycle of
-the board's profile (targets, held-out, certification; :func:`~workbench.studies.leaderboard.board_cycles`)
+the board's profile (targets, held-out, certification; :func:`~workbench.studies.board_spec.board_cycles`)
 and reports :func:`~workbench.baselines.yardstick.evaluation_metrics`' ``gap_to_dp_pct``,
 ``reward_gap_to_dp_pct`` and ``final_soc``, plus the training-side SOC tracking: the mean
 ``|final SOC - initial SOC|`` of the clone closed loop on its own 20 source cycles (no evaluated cycle is
 involved, so a choice made on it is not made on the numbers it is judged by).
 
-    python -m workbench.agents.clone_screen --config studies/configs/ppo_tuned.toml \\
+    python -m workbench.studies.screens.clone --config studies/configs/ppo_tuned.toml \\
         --set env.action_map=power --set ppo.pretrain=dp-bc --set ppo.bc_action_loss=l1 \\
         --seeds 5 --workers 2 --out screen.json
 
-With ``--against OTHER.json`` (an earlier screen's output) it prints the paired per-seed differences
+With ``--against OTHER.json`` (another screen's output) it prints the paired per-seed differences
 (this minus the other) and their two-sided paired t-test per target and over the held-out cycles.
 """
 
@@ -59,13 +59,13 @@ def screen_seed(config: str | None, overrides: Sequence[str], seed: int, profile
     torch.set_num_threads(1)
     from workbench.agents.ppo import build_model
     from workbench.agents.pretrain import pretrain
-    from workbench.agents.training import _env_for
+    from workbench.agents.training import training_env
     from workbench.baselines.yardstick import evaluation_metrics
     from workbench.config import load_config
     from workbench.data import load_cycle, make_split
     from workbench.envs import rollout
+    from workbench.studies.board_spec import board_cycles, load_leaderboard
     from workbench.studies.definition import resolve_target, study_pool
-    from workbench.studies.leaderboard import board_cycles, load_leaderboard
 
     cfg = load_config(config, list(overrides))
     if cfg.ppo.pretrain != "dp-bc":
@@ -74,7 +74,7 @@ def screen_seed(config: str | None, overrides: Sequence[str], seed: int, profile
     pool = study_pool(cfg)
     split = make_split(pool, board.n_source, False, pool.targets, seed)
     sources = [load_cycle(c, cfg.data.dataset) for c in split.source_ids]
-    model = build_model(cfg.ppo, _env_for(sources, cfg), seed)
+    model = build_model(cfg.ppo, training_env(sources, cfg), seed)
     t0 = time.perf_counter()
     clone = pretrain(model, sources, cfg, seed)
     pretrain_s = time.perf_counter() - t0
@@ -132,16 +132,16 @@ def paired(mine: dict[str, Any], other: dict[str, Any]) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m workbench.agents.clone_screen", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m workbench.studies.screens.clone", description=__doc__)
     parser.add_argument("--config", default=None, help="config file (e.g. studies/configs/ppo_tuned.toml)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="KEY=VALUE")
     parser.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 (the board's splits)")
     parser.add_argument("--profile", default="paper", choices=("quick", "paper"))
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, required=True, help="JSON file of every seed's numbers")
-    parser.add_argument("--against", type=Path, default=None, help="an earlier screen's JSON to pair with")
+    parser.add_argument("--against", type=Path, default=None, help="another screen's JSON to pair with")
     args = parser.parse_args(argv)
-    from workbench.studies.leaderboard import board_cycles, load_leaderboard
+    from workbench.studies.board_spec import board_cycles, load_leaderboard
 
     cycle_sets = dict(board_cycles(load_leaderboard(), args.profile))
     t0 = time.perf_counter()
