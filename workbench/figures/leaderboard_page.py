@@ -1,10 +1,14 @@
 """The leaderboard's page: per cycle set, bars of ``gap_to_dp_pct`` with 95 % CIs per strategy and cycle,
-the ranked table and the verdicts (``workbench leaderboard`` writes it, default
-``dashboards/leaderboard/``, ``dashboards/leaderboard-quick/`` for the quick profile).
+the verdicts and the ranked table (``workbench leaderboard`` writes it, default ``dashboards/leaderboard/``,
+``dashboards/leaderboard-quick/`` for the quick profile).
 
-The page is drawn from :class:`~workbench.studies.leaderboard.Standings` (what the command ranked), so it
-shows exactly the printed numbers; every number's run is in MLflow under the leaderboard run, linked
-at the top. Plotly.js is bundled once per folder (:func:`workbench.figures.pages.write_figure_page`).
+The first screen is the picture and the answers: the bars of every cycle set in one chart, then one line
+per claim (supported or not, its p-value, the row tested). The verdicts in full (the test behind each
+p-value, the means and final SOCs) fold below in a ``<details>`` element, then the ranked tables and the
+figure pages. The page is drawn from :class:`~workbench.studies.leaderboard.Standings` (what the command
+ranked), so it shows exactly the printed numbers; every number's run is in MLflow under the leaderboard
+run, linked at the top. Plotly.js is bundled once per folder
+(:func:`workbench.figures.pages.write_figure_page`).
 """
 
 from __future__ import annotations
@@ -14,7 +18,9 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
+import plotly.colors
 import plotly.graph_objects as go
+from plotly.subplots import make_subplots
 
 from workbench.figures.pages import FigurePage, write_figure_page, write_index
 from workbench.figures.study_page import DEFAULT_MLFLOW_UI_URL, _mean_ci, _table
@@ -112,6 +118,87 @@ def zoom_ceiling(rows: Sequence[Row], cycle_set: str) -> float | None:
     return ceiling if any(r.gap > ceiling for r in in_set) else None
 
 
+# The overview's height: its margins, a line of legend per OVERVIEW_LEGEND_PER_LINE strategies, and this
+# much per cycle set (one row of bars each); small enough that the one-line claims start on the first
+# screen (1280 x 800) below it.
+OVERVIEW_BASE_PX = 70
+OVERVIEW_LEGEND_LINE_PX = 22
+OVERVIEW_LEGEND_PER_LINE = 4
+OVERVIEW_SET_PX = 150
+OVERVIEW_ID = "leaderboard-overview"  # the overview chart's element id on the page (a stable anchor)
+
+
+def overview_figure(rows: Sequence[Row]) -> go.Figure:
+    """Every cycle set's ``gap_to_dp_pct`` bars in one chart, a row of bars per set: the bars and 95 %
+    CIs of :func:`set_figure`, cut at :func:`zoom_ceiling` where one applies (the full bars are on the
+    set's own figure page), one colour and one legend entry per strategy across the sets."""
+    sets = [s for s in CYCLE_SETS if any(r.cycle_set == s for r in rows)]
+    titles = []
+    ceilings = [zoom_ceiling(rows, s) for s in sets]
+    for cycle_set, ceiling in zip(sets, ceilings, strict=True):
+        cut = "" if ceiling is None else f" (axis cut at {ceiling:.3g} %; hatched bars are above it)"
+        titles.append(f"{SET_TITLES.get(cycle_set, cycle_set)}{cut}")
+    strategies = len({r.strategy for r in rows if r.cycle_set in sets})
+    legend_lines = -(-strategies // OVERVIEW_LEGEND_PER_LINE)
+    height = OVERVIEW_BASE_PX + OVERVIEW_LEGEND_LINE_PX * legend_lines + OVERVIEW_SET_PX * len(sets)
+    spacing = min(0.3, 50 / height)  # room for the next set's title
+    fig = make_subplots(rows=max(1, len(sets)), cols=1, subplot_titles=titles, vertical_spacing=spacing)
+    palette = plotly.colors.qualitative.Dark24
+    colours: dict[str, str] = {}
+    for i, (cycle_set, ceiling) in enumerate(zip(sets, ceilings, strict=True), start=1):
+        for trace in set_figure(rows, cycle_set, ceiling=ceiling).data:
+            name = str(trace.name)
+            first = name not in colours
+            colours.setdefault(name, palette[len(colours) % len(palette)])
+            trace.update(legendgroup=name, showlegend=first, marker_color=colours[name], textfont_size=9)
+            fig.add_trace(trace, row=i, col=1)
+        if ceiling is not None:
+            fig.update_yaxes(range=[min(0.0, *_lows(rows, "gap_to_dp_pct")), ceiling], row=i, col=1)
+        fig.update_yaxes(title_text="gap to DP (%)", row=i, col=1)
+    fig.update_annotations(font_size=13)  # the subplot titles
+    fig.update_layout(
+        barmode="group",
+        template="plotly_white",
+        height=height,
+        margin={"t": 28, "b": 10, "l": 60, "r": 10},
+        legend={"orientation": "h", "yanchor": "top", "y": -0.08, "x": 0.0, "font": {"size": 11}},
+    )
+    return fig
+
+
+def overview_html(fig: go.Figure) -> str:
+    """The overview chart as an element of the page (plotly.js from the folder's bundle)."""
+    height = int(fig.layout.height or 600)
+    chart = fig.to_html(
+        full_html=False,
+        include_plotlyjs="directory",
+        div_id=OVERVIEW_ID,
+        default_height=f"{height}px",
+        config={"displaylogo": False, "responsive": True},
+    )
+    title = f"{METRIC_TITLES['gap_to_dp_pct']}: mean and 95 % CI per strategy and cycle"
+    return f'<h2>{html.escape(title)}</h2><div class="chart">{chart}</div>'
+
+
+def claims_summary_html(standings: Standings) -> str:
+    """One line per claim: supported or not, the claim and its cycle, the p-value and the row tested."""
+    rows, css = [], []
+    for v in standings.verdicts:
+        word, cls = _supported(v.supported)
+        p = "-" if v.p_value is None else f"{v.p_value:.3g}"
+        cells = [word, html.escape(v.claim), html.escape(v.cycle), p, html.escape(v.strategy or "-")]
+        rows.append(cells)
+        css.append([cls, "", "", "num", ""])
+    header = ["supported", "claim", "cycle", "p-value", "best learned row tested"]
+    return "<h2>Claims at 95 %</h2>" + _table(header, rows, css, kind="results claims")
+
+
+def _supported(value: bool | None) -> tuple[str, str]:
+    if value is None:
+        return "undecidable", "undecided"
+    return ("yes", "yes") if value else ("no", "no")
+
+
 def table_html(rows: Sequence[Row]) -> str:
     """The ranked rows per cycle set: cycle, rank, strategy, causal, n, mean [95 % CI] per metric."""
     out = []
@@ -128,17 +215,20 @@ def table_html(rows: Sequence[Row]) -> str:
 
 
 def verdicts_html(standings: Standings) -> str:
+    """The verdicts in full (claim, cycle, best learned, p-value, supported, the verdict's text: the means,
+    final SOCs and test behind it), folded in a ``<details>`` element under the one-line claims."""
     rows, css = [], []
     for v in standings.verdicts:
-        word, cls = ("yes", "yes") if v.supported else ("no", "no")
-        if v.supported is None:
-            word, cls = "undecidable", "undecided"
+        word, cls = _supported(v.supported)
         p = "-" if v.p_value is None else f"{v.p_value:.3g}"
         best = html.escape(v.strategy or "-")
         rows.append([html.escape(v.claim), html.escape(v.cycle), best, p, word, html.escape(v.text)])
         css.append(["", "", "", "num", cls, ""])
     header = ["claim", "cycle", "best learned", "p-value", "supported", "verdict"]
-    return "<h2>Verdicts at 95 %</h2>" + _table(header, rows, css)
+    summary = (
+        f"Verdicts at 95 % in full: the means, final SOCs and test behind each of the {len(rows)} claims"
+    )
+    return f"<details><summary>{html.escape(summary)}</summary>{_table(header, rows, css)}</details>"
 
 
 def write_leaderboard_page(
@@ -148,9 +238,21 @@ def write_leaderboard_page(
     experiment_id: str | None = None,
     mlflow_ui_url: str = DEFAULT_MLFLOW_UI_URL,
 ) -> Path:
-    """Write the figures (one per cycle set and metric) and ``index.html``; returns the index path."""
+    """Write the figures (the overview, then one per cycle set and metric) and ``index.html``, which opens
+    with the overview chart and the one-line claims (module docstring); returns the index path."""
     pages: list[FigurePage] = []
     sets = [s for s in CYCLE_SETS if any(r.cycle_set == s for r in standings.rows)]
+    overview = overview_figure(standings.rows) if sets else None
+    if overview is not None:
+        caption = (
+            "Every cycle set in one chart: mean and 95 % CI over seeds per strategy and cycle (the baselines "
+            "are one run each); a set's axis is cut where a bar loses to the rule by far (its own page "
+            "shows it whole)."
+        )
+        title = f"Overview: {METRIC_TITLES['gap_to_dp_pct']} per cycle set"
+        height = int(overview.layout.height)
+        page = write_figure_page(overview, folder, "overview", title, caption, png=png, png_height=height)
+        pages.append(page)
     for cycle_set in sets:
         for metric in ("gap_to_dp_pct", "final_soc"):
             fig = set_figure(standings.rows, cycle_set, metric)
@@ -177,12 +279,22 @@ def write_leaderboard_page(
             link = f'<a href="{html.escape(url)}">{html.escape(standings.run_id[:12])}</a>'
         else:
             link = html.escape(standings.run_id[:12])
-        link = f"<p>Leaderboard run in MLflow: {link} (the strategies' studies nest under it).</p>"
+        link = f"; leaderboard run in MLflow: {link} (the strategies' studies nest under it)"
+    meta = f"<p class='meta'>Profile {html.escape(standings.profile)}{link}.</p>"
+    chart = "" if overview is None else overview_html(overview)
     notes = "".join(f"<p class='note'>Note: {html.escape(n)}</p>" for n in standings.notes)
-    intro = (
-        f"Profile {standings.profile}. gap_to_dp_pct: fuel above the least fuel the model reaches on the "
-        "cycle ending at the rollout's own final SOC; reward_gap_to_dp_pct: eq. (7) against the eq. (7) "
-        "DP. DP and ECMS know the whole cycle (not causal)."
+    terms = (
+        "<p class='meta'>gap_to_dp_pct: fuel above the least fuel the model reaches on the cycle ending at "
+        "the rollout's own final SOC; reward_gap_to_dp_pct: eq. (7) against the eq. (7) DP. DP and ECMS "
+        "know the whole cycle (not causal).</p>"
     )
-    blocks = [link, notes, verdicts_html(standings), table_html(standings.rows)]
-    return write_index(folder, standings.title, pages, intro=intro, blocks=blocks)
+    blocks = [
+        meta,
+        chart,
+        claims_summary_html(standings),
+        notes,
+        terms,
+        verdicts_html(standings),
+        table_html(standings.rows),
+    ]
+    return write_index(folder, standings.title, pages, blocks=blocks)

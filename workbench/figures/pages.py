@@ -6,7 +6,8 @@ copied into every page. PNGs are written by kaleido through the system's Chromiu
 is available the PNG step is skipped with a message saying why.
 
 A study's page (its folder's ``index.html``) opens with the blocks of :mod:`workbench.figures.study_page`
-(results, verdicts, runs), then the figures.
+(results, verdicts, runs), then the figures; long text folds in ``<details>`` elements, so the first
+screen holds the results (the leaderboard's page: its chart and claims, :mod:`.leaderboard_page`).
 """
 
 from __future__ import annotations
@@ -26,10 +27,14 @@ li { margin: 0.35rem 0; } .meta { color: #666; font-size: 0.9rem; }
 img.thumb { max-width: 32rem; border: 1px solid #ddd; display: block; margin: 0.3rem 0 1rem; }
 .scroll { overflow-x: auto; }
 table.results { border-collapse: collapse; font-size: 0.85rem; margin: 0.4rem 0 1rem; }
-table.results th, table.results td { border: 1px solid #ccc; padding: 0.25rem 0.5rem; text-align: left; }
-table.results th { background: #dbe9f6; } table.results td.num { font-variant-numeric: tabular-nums; }
+table.results th, table.results td { border: 1px solid #ccc; padding: 0.15rem 0.5rem; text-align: left; }
+table.results th { background: #dbe9f6; }
+table.results td.num { font-variant-numeric: tabular-nums; white-space: nowrap; }
 td.yes { background: #b7e4c0; font-weight: 600; } td.no { background: #f5b7b1; font-weight: 600; }
 td.undecided { background: #e3e3e3; } .note { color: #8a4b00; } table.runs th { background: #eeeeee; }
+table.claims td { padding: 0.1rem 0.5rem; } table.claims td:not(:last-child) { white-space: nowrap; }
+.chart { margin: 0.4rem 0 0.6rem; }
+details { margin: 0.6rem 0 1rem; } summary { cursor: pointer; font-weight: 600; color: #1f4e79; }
 """
 
 
@@ -63,9 +68,15 @@ def export_png(fig: go.Figure, path: Path, width: int = 1100, height: int = 650)
 
 
 def write_figure_page(
-    fig: go.Figure, folder: Path, name: str, title: str, caption: str, png: bool = True
+    fig: go.Figure,
+    folder: Path,
+    name: str,
+    title: str,
+    caption: str,
+    png: bool = True,
+    png_height: int = 650,
 ) -> FigurePage:
-    """Write ``<folder>/<name>.html`` (and ``.png`` when possible) for one figure."""
+    """Write ``<folder>/<name>.html`` (and a ``png_height`` pixels high ``.png`` when possible)."""
     folder.mkdir(parents=True, exist_ok=True)
     html_path = folder / f"{name}.html"
     fig.write_html(
@@ -75,7 +86,7 @@ def write_figure_page(
         config={"displaylogo": False, "responsive": True},
     )
     png_path = folder / f"{name}.png"
-    wrote_png = png and export_png(fig, png_path)
+    wrote_png = png and export_png(fig, png_path, height=png_height)
     return FigurePage(name, title, caption, html_path, png_path if wrote_png else None)
 
 

@@ -1,9 +1,11 @@
 """The top of a study's page: what the study found, before any figure.
 
 The results table (mean and 95 % CI per condition and target, from the study's summary), the claim
-verdicts (each claim and target, its p-values and whether it is supported), and every run the figures
-draw linked to its MLflow UI page (``<base>/#/experiments/<experiment id>/runs/<run id>``, base
-:data:`DEFAULT_MLFLOW_UI_URL`, the address of ``make ui``). The summary is read generically
+verdicts (one line per claim and target: its p-values and whether it is supported; each verdict's full
+text folds below them in a ``<details>`` element, so the first screen holds the results and the
+verdicts), and every run the figures draw linked to its MLflow UI page
+(``<base>/#/experiments/<experiment id>/runs/<run id>``, base :data:`DEFAULT_MLFLOW_UI_URL`, the address
+of ``make ui``). The summary is read generically
 (:class:`~workbench.figures.tracked.StudyResults`): a metric or claim the runner adds shows up as is.
 """
 
@@ -131,12 +133,14 @@ def _supported(value: object) -> tuple[str, str]:
 
 
 def claims_html(results: StudyResults | None) -> str:
-    """The claim verdicts: claim, target, metric, each pairwise test's p-value, supported yes/no."""
+    """The claim verdicts, one line each (claim, target, metric, each pairwise test's p-value, supported
+    yes/no), then each verdict's full text folded in a ``<details>`` element below them."""
     if results is None or not results.claims:
         return ""
-    rows, css = [], []
+    rows, css, texts = [], [], []
     for claim in results.claims:
         statement = str(claim["statement"])
+        target = html.escape(str(claim.get("target") or "all targets"))
         tests = claim.get("tests") or []
         ps = [
             f"{html.escape(str(t.get('claim', '')))}: p = {p:.3g}"
@@ -151,16 +155,22 @@ def claims_html(results: StudyResults | None) -> str:
         rows.append(
             [
                 html.escape(statement),
-                html.escape(str(claim.get("target") or "all targets")),
+                target,
                 html.escape(str(claim.get("metric", ""))),
                 "<br>".join(ps) or "-",
                 word,
-                html.escape(verdict),
             ]
         )
-        css.append(["", "", "", "num", cls, ""])
-    header = ["claim", "target", "metric", "p-value (one-sided Welch)", "supported", "verdict"]
-    return "<h2>Claims of the paper: verdicts at 95 %</h2>" + _table(header, rows, css)
+        css.append(["", "", "", "num", cls])
+        texts.append([html.escape(statement), target, html.escape(verdict)])
+    header = ["claim", "target", "metric", "p-value (one-sided Welch)", "supported"]
+    summary = f"The {len(texts)} verdicts in full"
+    full = _table(["claim", "target", "verdict"], texts)
+    return (
+        "<h2>Claims of the paper: verdicts at 95 %</h2>"
+        + _table(header, rows, css)
+        + f"<details><summary>{html.escape(summary)}</summary>{full}</details>"
+    )
 
 
 def _fmt(value: float | None, spec: str = ".4g") -> str:
