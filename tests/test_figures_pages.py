@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import http.server
+import os
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,7 +23,8 @@ from workbench.figures.pages import browser_path, write_figure_page, write_index
 from workbench.figures.tracked import LAYOUTS
 
 pytestmark = pytest.mark.skipif(
-    browser_path() is None, reason="Debian's chromium is not installed (.ci/run installs it with apt)"
+    browser_path() is None and os.environ.get("CI") != "true",
+    reason="Debian's chromium is not installed (under CI=true this fails: .ci/run installs it with apt)",
 )
 
 
