@@ -118,12 +118,14 @@ def zoom_ceiling(rows: Sequence[Row], cycle_set: str) -> float | None:
     return ceiling if any(r.gap > ceiling for r in in_set) else None
 
 
-# The overview's height: its margins, a line of legend per OVERVIEW_LEGEND_PER_LINE strategies, and this
-# much per cycle set (one row of bars each); small enough that the one-line claims start on the first
-# screen (1280 x 800) below it.
+# The overview's height: its margins, its legend's lines (entries of about OVERVIEW_LEGEND_CHAR_PX per
+# character of the name plus a symbol, wrapped at OVERVIEW_LEGEND_WIDTH_PX) and this much per cycle set
+# (one row of bars each); small enough that the one-line claims follow on the first screen (1280 x 800)
+# of a small board.
 OVERVIEW_BASE_PX = 70
-OVERVIEW_LEGEND_LINE_PX = 22
-OVERVIEW_LEGEND_PER_LINE = 4
+OVERVIEW_LEGEND_LINE_PX = 29
+OVERVIEW_LEGEND_CHAR_PX = 6.3
+OVERVIEW_LEGEND_WIDTH_PX = 1000
 OVERVIEW_SET_PX = 150
 OVERVIEW_ID = "leaderboard-overview"  # the overview chart's element id on the page (a stable anchor)
 
@@ -138,10 +140,11 @@ def overview_figure(rows: Sequence[Row]) -> go.Figure:
     for cycle_set, ceiling in zip(sets, ceilings, strict=True):
         cut = "" if ceiling is None else f" (axis cut at {ceiling:.3g} %; hatched bars are above it)"
         titles.append(f"{SET_TITLES.get(cycle_set, cycle_set)}{cut}")
-    strategies = len({r.strategy for r in rows if r.cycle_set in sets})
-    legend_lines = -(-strategies // OVERVIEW_LEGEND_PER_LINE)
-    height = OVERVIEW_BASE_PX + OVERVIEW_LEGEND_LINE_PX * legend_lines + OVERVIEW_SET_PX * len(sets)
-    spacing = min(0.3, 50 / height)  # room for the next set's title
+    names = {r.strategy + ("" if r.causal else " (not causal)") for r in rows if r.cycle_set in sets}
+    legend_px = sum(45 + OVERVIEW_LEGEND_CHAR_PX * len(n) for n in names)
+    legend_lines = math.ceil(legend_px / OVERVIEW_LEGEND_WIDTH_PX)
+    height = int(OVERVIEW_BASE_PX + OVERVIEW_LEGEND_LINE_PX * legend_lines + OVERVIEW_SET_PX * len(sets))
+    spacing = min(0.3, 62 / height)  # room for the set's tick labels and the next set's title
     fig = make_subplots(rows=max(1, len(sets)), cols=1, subplot_titles=titles, vertical_spacing=spacing)
     palette = plotly.colors.qualitative.Dark24
     colours: dict[str, str] = {}
