@@ -1,5 +1,5 @@
 """The leaderboard's and a study's page open with their answer: the leaderboard's chart and one-line claims,
-a study's results table and verdicts, before any folded or long text; a real headless Chromium draws the
+a study's results table and verdicts, ahead of any folded or long text; a real headless Chromium draws the
 chart in the upper half of the first screen (1280 x 800).
 
 The board is small but real: its rows and its sixteen verdicts come from the leaderboard's own row and
@@ -147,7 +147,7 @@ def test_the_leaderboard_page_opens_with_its_chart_and_one_line_claims(tmp_path:
     details = source.index("<details")
     prose = _first_long_prose(source)
     assert chart < claims < details and chart < prose, (chart, claims, details, prose)
-    # the claim lines end before any long text and any fold: one short row per verdict
+    # the claim lines end above any long text and any fold: one short row per verdict
     lines = source[claims : source.index("</table>", claims)]
     assert lines.count("<tr>") == 1 + len(standings.verdicts)
     assert source.index("</table>", claims) < min(details, prose)
