@@ -25,6 +25,7 @@ FAILURE_REASON = "failure_reason"  # why a FAILED run failed (divergence, except
 PARENT_RUN_ID = "mlflow.parentRunId"  # MLflow's own nesting tag: the run this one is nested under
 BASELINE = "workbench.baseline"  # the baseline's name: dp | ecms | aecms | rule
 OBJECTIVE = "workbench.objective"  # the objective a baseline optimised: reward (eq. 7) | fuel
+BASELINE_KEY = "workbench.baseline_key"  # content key of a cached baseline run (baselines.suite)
 TRAINER = "workbench.trainer"  # "vectorised" on agent runs of workbench.agents.vectorised (absent: SB3)
 GROUP_SIZE = "workbench.group_size"  # on a vectorised agent run: how many agents trained in its group
 

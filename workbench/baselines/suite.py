@@ -6,22 +6,36 @@ Every baseline's reported numbers come from the env replay of its decisions
 evaluation): ``gap_to_dp_pct`` (fuel above the yardstick at the baseline's own final SOC,
 :mod:`workbench.baselines.yardstick`) and ``reward_gap_to_dp_pct`` (eq. (7) total reward against the
 eq. (7) DP), with the SOC-corrected fuel at the model's own fuel value of charge.
+
+A set of baseline runs on one cycle can be cached on disk (:func:`cached_runs`, under
+``data/cache/baselines/``) by a content key (:func:`set_key`: the cycle's content, the env fields the
+baselines depend on, grid, objective, the baselines and the code), so a study, a strategy or a board
+that needs them again reads them instead of computing; a logged run carries its key
+(:data:`~workbench.tags.BASELINE_KEY`), so one MLflow store holds one run per key (:func:`logged_run`).
+Processes that ask for one key together compute it once: the first holds the key's file lock
+(:func:`key_lock`) and writes the entry to a temporary folder that it renames into place.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
+import hashlib
 import json
+import os
+import shutil
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Sequence
+import uuid
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import polars as pl
 
 from workbench.baselines._actions import build_action_table, run_controller
-from workbench.baselines.dp import DpGrid, Objective, dp_reference, run_dp
+from workbench.baselines.dp import DpGrid, Objective, _dp_env, code_version, dp_reference, run_dp
 from workbench.baselines.ecms import aecms_controller, ecms_controller, tune_ecms
 from workbench.baselines.rule import rule_controller
 from workbench.baselines.yardstick import reference_gaps
@@ -30,7 +44,7 @@ from workbench.cycles import Cycle
 from workbench.metrics import summarize
 from workbench.powertrain import Powertrain, load_powertrain
 from workbench.progress import show_progress
-from workbench.tags import BASELINE, CYCLE, OBJECTIVE, ROLE
+from workbench.tags import BASELINE, BASELINE_KEY, CYCLE, OBJECTIVE, ROLE
 
 BASELINES = ("dp", "ecms", "aecms", "rule")
 CERT_BASELINE_IDS = ("udds", "hwfet", "us06", "wltc3b")  # the whole certification cycles (no phases)
@@ -47,6 +61,7 @@ class BaselineRun:
     trajectory: pl.DataFrame
     metrics: dict[str, float]
     details: dict[str, float]
+    cache_key: str | None = None  # the content key of a cached run (:func:`cached_runs`), else None
 
 
 def run_baseline(
@@ -130,6 +145,129 @@ def run_all_on_cycle(
     return [add_gaps(run, cycle, env, grid, reward) for run in runs]
 
 
+# --- the cache of baseline runs ---------------------------------------------------------------------------
+
+_CACHE_ENTRY = "runs.json"  # written last into an entry's folder: an entry without it is incomplete
+
+
+def cache_dir() -> Path:
+    """``data/cache/baselines/`` (git-ignored), or ``$WORKBENCH_BASELINE_CACHE`` if set."""
+    from workbench.paths import data_dir
+
+    override = os.environ.get("WORKBENCH_BASELINE_CACHE")
+    return Path(override) if override else data_dir() / "cache" / "baselines"
+
+
+def baseline_code_version() -> str:
+    """Short hash of the code the baselines' results depend on: the DP's (:func:`~workbench.baselines.dp.
+    code_version`: env, powertrain, maps, metrics) and every module of :mod:`workbench.baselines`."""
+    h = hashlib.sha256(code_version().encode())
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def set_key(
+    what: str, cycle: Cycle, env: EnvConfig, objective: Objective, grid: DpGrid, baselines: Sequence[str]
+) -> str:
+    """Content key of the baseline runs ``baselines`` on ``cycle``: ``what`` names the computation (its
+    caller), then the cycle's content, the env config as far as the baselines depend on it (the DP's
+    fields: every baseline decides torques in Nm, so the policy-only fields do not count), the objective,
+    the grid and :func:`baseline_code_version`."""
+    payload = {
+        "what": what,
+        "cycle": cycle.content_hash(),
+        "cycle_id": cycle.cycle_id,
+        "env": _dp_env(env),
+        "objective": objective,
+        "grid": dataclasses.asdict(grid),
+        "baselines": list(baselines),
+        "code": baseline_code_version(),
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:24]
+
+
+@contextlib.contextmanager
+def key_lock(name: str) -> Iterator[None]:
+    """Hold the exclusive file lock ``<cache_dir>/<name>.lock`` for the block (other processes that ask
+    for it wait; the kernel releases it when its holder dies)."""
+    folder = cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    with (folder / f"{name}.lock").open("a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _read_entry(folder: Path, key: str) -> list[BaselineRun]:
+    entry = json.loads((folder / _CACHE_ENTRY).read_text())
+    runs = []
+    for item in entry["runs"]:
+        objective = item["objective"]
+        if objective not in ("reward", "fuel"):
+            raise ValueError(f"{folder / _CACHE_ENTRY}: objective {objective!r} is not reward or fuel")
+        runs.append(
+            BaselineRun(
+                str(item["baseline"]),
+                str(item["cycle_id"]),
+                cast(Objective, objective),
+                pl.read_parquet(folder / item["trajectory"]),
+                {k: float(v) for k, v in item["metrics"].items()},
+                {k: float(v) for k, v in item["details"].items()},
+                f"{key}-{item['baseline']}",
+            )
+        )
+    return runs
+
+
+def _write_entry(folder: Path, key: str, runs: Sequence[BaselineRun]) -> None:
+    """Write the entry into a temporary folder of this process, then rename it onto ``folder``."""
+    tmp = folder.with_name(f"{folder.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
+    tmp.mkdir(parents=True)
+    items = []
+    for i, run in enumerate(runs):
+        name = f"{i}-{run.baseline}.parquet"
+        run.trajectory.write_parquet(tmp / name)
+        items.append(
+            {
+                "baseline": run.baseline,
+                "cycle_id": run.cycle_id,
+                "objective": run.objective,
+                "metrics": run.metrics,
+                "details": run.details,
+                "trajectory": name,
+            }
+        )
+    (tmp / _CACHE_ENTRY).write_text(json.dumps({"key": key, "runs": items}, indent=2))
+    try:
+        tmp.rename(folder)
+    except OSError:  # another writer's complete entry is there (a process without the lock): keep it
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def cached_runs(key: str, compute: Callable[[], Sequence[BaselineRun]]) -> list[BaselineRun]:
+    """The baseline runs of content key ``key`` (:func:`set_key`): read from the cache, or ``compute()``d
+    and written to it first, under the key's lock (module docstring). Each run gets its own
+    ``cache_key`` (``<key>-<baseline>``), the tag its MLflow run carries."""
+    folder = cache_dir() / key
+    with key_lock(key):
+        if not (folder / _CACHE_ENTRY).is_file():
+            if folder.exists():  # an incomplete entry (no writer renames one; a hand-made folder)
+                shutil.rmtree(folder)
+            _write_entry(folder, key, list(compute()))
+        return _read_entry(folder, key)
+
+
+def logged_run(client: Any, experiment_id: str, cache_key: str) -> str | None:
+    """The id of a FINISHED baseline run of ``experiment_id`` tagged with ``cache_key``, if there is one."""
+    flt = f"tags.`{BASELINE_KEY}` = '{cache_key}' and attributes.status = 'FINISHED'"
+    found = client.search_runs([experiment_id], filter_string=flt, max_results=1)
+    return str(found[0].info.run_id) if found else None
+
+
 def default_cycle_ids(cfg: WorkbenchConfig) -> list[str]:
     """The whole pool (``cfg.data.pool_manifest``) then :data:`CERT_BASELINE_IDS`."""
     from workbench.data import load_pool
@@ -154,6 +292,8 @@ def log_run(run: BaselineRun, cfg: WorkbenchConfig, grid: DpGrid, experiment_id:
         CYCLE: run.cycle_id,
         OBJECTIVE: run.objective,
     }
+    if run.cache_key is not None:
+        tags[BASELINE_KEY] = run.cache_key
     created = client.create_run(experiment_id, run_name=f"{run.baseline}-{run.cycle_id}", tags=tags)
     run_id = str(created.info.run_id)
     status = RunStatus.to_string(RunStatus.FAILED)

@@ -20,11 +20,18 @@ per baseline its run id and metrics) is stored in the Optuna study (:data:`BASEL
 summaries; the parent run gets the metrics (``baseline/<target>/<baseline>/<metric>``) and the run ids
 (:data:`BASELINE_RUNS`). It is computed again only when the study's parent run changed (a new MLflow
 store); two runners that finish one study at the same moment may both compute it (the last record wins).
+
+The baselines of one cycle and env config are computed once, for every study, strategy and board: the
+runs come from the disk cache of :func:`workbench.baselines.suite.cached_runs` (keyed by the cycle's
+content, the env fields they depend on and the code), and an MLflow store gets one run per baseline and
+key (:func:`~workbench.baselines.suite.logged_run`): a study that finds one reuses it, nested where it
+was first logged.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import time
@@ -36,7 +43,16 @@ import polars as pl
 from mlflow.entities import Metric, Param, RunTag
 
 from workbench.baselines.dp import DpGrid, Objective, dp_record
-from workbench.baselines.suite import BaselineRun, add_gaps, log_run, run_baseline
+from workbench.baselines.suite import (
+    BaselineRun,
+    add_gaps,
+    cached_runs,
+    key_lock,
+    log_run,
+    logged_run,
+    run_baseline,
+    set_key,
+)
 from workbench.config import WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.data import load_cycle
@@ -57,6 +73,7 @@ from workbench.tags import (
     STUDY,
     TARGET,
 )
+from workbench.tracking import resolve_tracking_uri
 
 STUDY_BASELINES = ("dp", "ecms", "aecms", "rule")
 LABELS = {
@@ -80,9 +97,15 @@ OBJECTIVE: Objective = "reward"  # eq. (7)
 def target_baselines(cycle: Cycle, cfg: WorkbenchConfig) -> list[BaselineRun]:
     """DP, ECMS, A-ECMS and the rule on ``cycle`` with ``cfg.env``, each with its gaps (module docstring).
 
-    The default ``RunSpec.baseline_fn``. The DP comes from the cache (one solve per cycle and env
-    config, ever); the others run in seconds.
+    The default ``RunSpec.baseline_fn``. Cached on disk (:func:`~workbench.baselines.suite.cached_runs`):
+    computed once per cycle and env config, whichever study, strategy or board asks.
     """
+    key = set_key("study-target-baselines", cycle, cfg.env, OBJECTIVE, GRID, STUDY_BASELINES)
+    return cached_runs(key, lambda: _compute_target_baselines(cycle, cfg))
+
+
+def _compute_target_baselines(cycle: Cycle, cfg: WorkbenchConfig) -> list[BaselineRun]:
+    """The runs of :func:`target_baselines`; the DP comes from the DP cache (one solve per cycle)."""
     record = dp_record(cycle, cfg.env, OBJECTIVE, GRID)
     dp = BaselineRun(
         "dp",
@@ -148,9 +171,8 @@ def ensure_baselines(
         cycle = load_cycle(resolve_target(pool, target), cfg.data.dataset)
         runs: dict[str, Any] = {}
         for run in compute(cycle, cfg):
-            run_id = log_run(run, cfg, GRID, exp_id)
             tags = {**base_tags, TARGET: target, CAUSAL: str(run.baseline in CAUSAL_BASELINES).lower()}
-            client.log_batch(run_id, tags=[RunTag(k, v) for k, v in tags.items()])
+            run_id = _log_once(client, exp_id, run, cfg, tags)
             runs[run.baseline] = {"run_id": run_id, "metrics": _finite(run.metrics)}
             run_ids.setdefault(target, {})[run.baseline] = run_id
             metrics += [
@@ -169,6 +191,24 @@ def ensure_baselines(
     )
     study.set_user_attr(BASELINES_ATTR, record)
     return record
+
+
+def _log_once(client: Any, exp_id: str, run: BaselineRun, cfg: WorkbenchConfig, tags: dict[str, str]) -> str:
+    """The MLflow run of baseline ``run``: the store's run of its cache key if there is one (left as it
+    was logged), else logged now with ``tags``; under a lock of (store, experiment, key), so two processes
+    log one run."""
+    if run.cache_key is None:  # a baseline function without the cache: one run per study
+        run_id = log_run(run, cfg, GRID, exp_id)
+        client.log_batch(run_id, tags=[RunTag(k, v) for k, v in tags.items()])
+        return run_id
+    store = json.dumps([resolve_tracking_uri(cfg.tracking.mlflow_uri), exp_id, run.cache_key])
+    with key_lock("mlflow-" + hashlib.sha256(store.encode()).hexdigest()[:24]):
+        found = logged_run(client, exp_id, run.cache_key)
+        if found is not None:
+            return found
+        run_id = log_run(run, cfg, GRID, exp_id)
+        client.log_batch(run_id, tags=[RunTag(k, v) for k, v in tags.items()])
+        return run_id
 
 
 def baseline_rows(record: dict[str, Any] | None) -> list[dict[str, Any]]:
