@@ -1,6 +1,7 @@
 """Progress bars (:mod:`workbench.progress`): drawn on a real pseudo-terminal, never in ``--json`` output,
 with ``--no-progress`` or when stdout is a pipe; for training, transfer's callback, ``baseline all``,
-multi-cycle ``evaluate`` and ``study run``.
+multi-cycle ``evaluate`` and ``study run``. Off a terminal, ``study run`` logs throttled plain lines on
+stderr instead (:class:`~workbench.progress.ProgressLog`).
 
 A terminal here is a real pty (``os.openpty``): the CLI runs in a subprocess whose stdout is the pty, or
 in-process with ``sys.stdout`` on it. The tiny PPO config, the short cycles and the temp stores are those
@@ -35,7 +36,14 @@ from workbench.baselines import dp as dp_module
 from workbench.baselines.suite import run_suite
 from workbench.cli import app
 from workbench.paths import processed_dir, project_root
-from workbench.progress import show_progress
+from workbench.progress import (
+    INTERVAL_ENV,
+    LOG_INTERVAL_S,
+    ProgressLog,
+    duration,
+    log_interval_s,
+    show_progress,
+)
 from workbench.studies import run as run_study
 
 _ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
@@ -226,3 +234,163 @@ def test_cli_bars_on_a_pty_but_not_with_json_no_progress_or_a_pipe(
     with terminal_stdout(monkeypatch) as out:
         _cli_in_process([*baseline, "--json"])
     assert json.loads(out[0])["runs"][0]["cycle"] == "us06" and "ETA" not in out[0]
+
+
+# --- plain progress lines off a terminal -----------------------------------------------------------------
+
+_LINE = re.compile(
+    r"^progress: (?P<label>\S+): (?P<counts>(?:\w+ \d+/\d+)(?:, \w+ \d+/\d+)*)"
+    r" \| elapsed (?P<elapsed>[\dhms]+) \| (?P<tail>eta (?:-|[\dhms]+)|finished|stopped)$"
+)
+
+
+class _Clock:
+    """A clock the test moves by hand."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_progress_lines_are_throttled_greppable_and_mask_credentials() -> None:
+    clock, out = _Clock(), io.StringIO()
+    counts = {"experts": (0, 2), "students": (0, 4), "evaluations": (0, 4)}
+    log = ProgressLog("board-quick", counts, stream=out, interval_s=30.0, clock=clock)
+    log.update(counts)  # nothing finished: no line
+    assert out.getvalue() == ""
+    clock.now += 5
+    log.update({**counts, "experts": (1, 2)})  # the first change is written at once
+    clock.now += 10
+    log.update({**counts, "experts": (2, 2)})  # 10 s later: only recorded
+    clock.now += 10
+    log.update({**counts, "experts": (2, 2), "students": (1, 4)})  # 20 s after the line: recorded
+    lines = out.getvalue().splitlines()
+    assert lines == [
+        "progress: board-quick: experts 1/2, students 0/4, evaluations 0/4 | elapsed 5s | eta 45s"
+    ]
+    clock.now += 10  # 30 s after the last line: the latest counts
+    log.update({"experts": (2, 2), "students": (1, 4), "evaluations": (1, 4)})
+    clock.now += 200
+    log.close({"experts": (2, 2), "students": (4, 4), "evaluations": (4, 4)})
+    lines = out.getvalue().splitlines()
+    assert (
+        lines[1]
+        == "progress: board-quick: experts 2/2, students 1/4, evaluations 1/4 | elapsed 35s | eta 52s"
+    )
+    assert (
+        lines[2]
+        == "progress: board-quick: experts 2/2, students 4/4, evaluations 4/4 | elapsed 3m55s | finished"
+    )
+    assert all(_LINE.match(line) for line in lines), lines
+    assert [duration(s) for s in (0, 59.9, 61, 3599, 3600 * 2 + 5 * 60 + 7)] == [
+        "0s",
+        "59s",
+        "1m01s",
+        "59m59s",
+        "2h05m",
+    ]
+
+    secret, out = "postgresql://alice:s3cret@db.example/studies", io.StringIO()
+    leaky = ProgressLog(f"study@{secret}", {"trials": (0, 1)}, stream=out, interval_s=0.0, clock=clock)
+    leaky.close()
+    assert "s3cret" not in out.getvalue() and "stopped" in out.getvalue()
+
+
+def test_the_interval_is_a_constant_overridden_by_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(INTERVAL_ENV, raising=False)
+    assert log_interval_s() == LOG_INTERVAL_S == 30.0
+    assert ProgressLog("x", {}).interval_s == 30.0
+    monkeypatch.setenv(INTERVAL_ENV, "0.5")
+    assert log_interval_s() == 0.5 and ProgressLog("x", {}).interval_s == 0.5
+    for bad in ("soon", "-1", "nan"):
+        monkeypatch.setenv(INTERVAL_ENV, bad)
+        with pytest.raises(ValueError, match=INTERVAL_ENV):
+            log_interval_s()
+
+
+def test_study_run_logs_plain_lines_on_stderr_when_stdout_is_a_pipe(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A fake-trial study in process with stdout on a pipe: evaluation counts on stderr, stdout clean."""
+    spec = study_spec(tmp_path, trial_fn=FAKE)
+    monkeypatch.setenv(INTERVAL_ENV, "0")
+    piped, err = io.StringIO(), io.StringIO()
+    monkeypatch.setattr(sys, "stdout", piped)
+    monkeypatch.setattr(sys, "stderr", err)
+    assert run_study(spec, workers=1, progress=True).complete
+    lines = [line for line in err.getvalue().splitlines() if line.startswith("progress: ")]
+    assert lines and all(_LINE.match(line) for line in lines), lines
+    assert lines[-1].startswith(f"progress: {spec.name}: evaluations 8/8 | elapsed ")
+    assert lines[-1].endswith("| finished") and piped.getvalue() == ""
+    err.truncate(0)
+    err.seek(0)
+    assert run_study(spec, workers=1, progress=False).complete  # --no-progress: no line
+    assert "progress: " not in err.getvalue()
+
+
+TINY_STUDY = """
+name = "progress_tiny"
+title = "progress lines"
+kind = "transfer"
+metric = "total_reward"
+
+[design]
+n_source = [5]
+include_targets = [false]
+init = ["expert", "scratch"]
+target = ["TDC2"]
+
+[profiles.quick]
+seeds = 1
+expert_steps = 128
+student_episodes = 1
+
+[profiles.paper]
+seeds = 1
+expert_steps = 128
+student_episodes = 1
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+@realdata
+def test_cli_study_run_with_stdout_to_a_pipe_logs_experts_students_and_evaluations(tmp_path: Path) -> None:
+    """The real ``workbench study run`` (PPO agents, Optuna journal, SQLite MLflow) in a subprocess whose
+    stdout is a pipe: its stderr has the progress lines with the three kinds, the final one complete."""
+    definition = tmp_path / "progress_tiny.toml"
+    definition.write_text(TINY_STUDY)
+    store = [
+        f"--set=tracking.mlflow_uri=sqlite:///{tmp_path / 'mlflow.db'}",
+        "--set=tracking.experiment=lines",
+        *(f"--set={s}" for s in TINY),
+    ]
+    args = [str(definition), "--profile", "quick", "--storage", str(tmp_path / "journal.log"), *store]
+    args += ["--results-dir", str(tmp_path / "results")]
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(project_root()),
+        "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false",
+        INTERVAL_ENV: "0",
+        "WORKBENCH_BASELINE_CACHE": str(tmp_path / "baseline-cache"),
+    }
+    proc = subprocess.run(
+        [sys.executable, "-m", "workbench.cli", "study", "run", *args],
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        cwd=tmp_path,
+        env=env,
+        timeout=1200,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("progress: ")]
+    assert lines and all(_LINE.match(line) for line in lines), lines
+    kinds = [m["counts"] for line in lines if (m := _LINE.match(line))]
+    assert all(re.fullmatch(r"experts \d/1, students \d/2, evaluations \d/2", k) for k in kinds), kinds
+    assert lines[-1].startswith("progress: progress_tiny-quick: experts 1/1, students 2/2, evaluations 2/2")
+    assert lines[-1].endswith("| finished")
+    assert len(lines) >= 2 and "eta" in lines[0]  # a line while it ran, then the final one
+    assert "progress:" not in proc.stdout and "progress_tiny-quick: 2/2 done" in proc.stdout

@@ -7,22 +7,44 @@ Training and transfer (timesteps or episodes), ``baseline all`` (cycles), multi-
 A bar is drawn only when it is asked for and stdout is a terminal. Otherwise :func:`show_progress` yields
 a :class:`Bar` that draws nothing, so callers update it without branching, and output that goes to a file,
 a pipe or ``--json`` stays clean.
+
+Off a terminal, the long commands (``study run``, ``leaderboard``) log plain lines on stderr instead
+(:class:`ProgressLog`): counts done/total per kind, elapsed time and the ETA, at most one line every
+:data:`LOG_INTERVAL_S` (``$WORKBENCH_PROGRESS_INTERVAL_S`` overrides it), and a final line, e.g.
+``progress: source_count-quick: experts 3/10, students 12/40, evaluations 5/20 | elapsed 4m12s | eta 11m``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import os
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
+from typing import TextIO
 
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
-__all__ = ["Bar", "eta", "on_terminal", "show_progress"]
+from workbench.redact import mask_text  # a label can carry a storage URL
+
+__all__ = [
+    "INTERVAL_ENV",
+    "LOG_INTERVAL_S",
+    "Bar",
+    "ProgressLog",
+    "duration",
+    "eta",
+    "log_interval_s",
+    "on_terminal",
+    "show_progress",
+]
+
+LOG_INTERVAL_S = 30.0  # the shortest time between two lines of a ProgressLog
+INTERVAL_ENV = "WORKBENCH_PROGRESS_INTERVAL_S"  # overrides LOG_INTERVAL_S (seconds, >= 0), e.g. in tests
 
 
 def eta(elapsed_s: float, finished: float, remaining: float) -> str:
@@ -139,3 +161,99 @@ def show_progress(
             yield bar
         finally:
             bar.flush()
+
+
+def log_interval_s() -> float:
+    """:data:`LOG_INTERVAL_S`, or ``$WORKBENCH_PROGRESS_INTERVAL_S`` when set (a number of seconds >= 0)."""
+    raw = os.environ.get(INTERVAL_ENV)
+    if raw is None or raw == "":
+        return LOG_INTERVAL_S
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ValueError(f"${INTERVAL_ENV} = {raw!r} is not a number of seconds") from None
+    if not (value >= 0 and math.isfinite(value)):
+        raise ValueError(f"${INTERVAL_ENV} = {raw!r} must be a finite number of seconds >= 0")
+    return value
+
+
+def duration(seconds: float) -> str:
+    """A short duration: ``45s``, ``4m12s``, ``2h05m``."""
+    s = max(0, int(seconds))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{s % 3600 // 60:02d}m"
+
+
+Counts = Mapping[str, tuple[int, int]]  # kind -> (done, total), in the order the line shows them
+
+
+class ProgressLog:
+    """Plain progress lines on a stream (stderr by default) for output that is not a terminal.
+
+    :meth:`update` takes the counts per kind (``{"experts": (3, 10), ...}``) and writes a line when
+    something finished since the last line and at least ``interval_s`` passed since it (the first change
+    is written at once); :meth:`close` writes the final line. The ETA is the session's pace over all
+    kinds together (units finished here, as in :func:`eta`); the counts at creation are the start.
+    """
+
+    def __init__(
+        self,
+        label: str,
+        counts: Counts,
+        stream: TextIO | None = None,
+        interval_s: float | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.label = label
+        self.interval_s = log_interval_s() if interval_s is None else interval_s
+        self._stream = stream
+        self._clock = clock
+        self._t0 = clock()
+        self._start = sum(done for done, _ in counts.values())
+        self._counts = dict(counts)
+        self._shown = dict(counts)
+        self._written_at = -math.inf
+        self._lock = threading.Lock()
+        self.lines = 0
+
+    def update(self, counts: Counts) -> None:
+        """Record the counts; write a line if something finished and the interval has passed."""
+        with self._lock:
+            self._counts = dict(counts)
+            now = self._clock()
+            if self._counts != self._shown and now - self._written_at >= self.interval_s:
+                self._write(now, final=False)
+
+    def close(self, counts: Counts | None = None) -> None:
+        """Write the final line (with ``counts`` if given)."""
+        with self._lock:
+            if counts is not None:
+                self._counts = dict(counts)
+            self._write(self._clock(), final=True)
+
+    def text(self, now: float, final: bool = False) -> str:
+        """The line for the current counts at time ``now`` (of the log's clock)."""
+        elapsed = now - self._t0
+        parts = ", ".join(f"{kind} {done}/{total}" for kind, (done, total) in self._counts.items())
+        done = sum(d for d, _ in self._counts.values())
+        remaining = sum(max(0, t - d) for d, t in self._counts.values())
+        if final:
+            tail = "finished" if remaining == 0 else "stopped"
+        elif remaining == 0:
+            tail = "eta 0s"
+        elif done - self._start <= 0:
+            tail = "eta -"
+        else:
+            tail = f"eta {duration(elapsed / (done - self._start) * remaining)}"
+        return f"progress: {self.label}: {parts} | elapsed {duration(elapsed)} | {tail}"
+
+    def _write(self, now: float, final: bool) -> None:
+        stream = self._stream or sys.stderr
+        stream.write(mask_text(self.text(now, final)) + "\n")
+        stream.flush()
+        self._written_at = now
+        self._shown = dict(self._counts)
+        self.lines += 1

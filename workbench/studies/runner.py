@@ -5,9 +5,11 @@
   and opens the study's MLflow parent run. It is idempotent: running it again changes nothing.
 * :func:`worker` claims trials (see :mod:`workbench.studies.storage`) until none is left; one per
   process, ``torch.set_num_threads(1)``.
-* :func:`run` = prepare, N spawned workers (or the calling process for N = 1) with a progress bar, then,
-  when the study is complete, its baselines (once per target, :mod:`workbench.studies.baselines`) and
-  the summary. Ctrl-C or kill -9 at any moment: the same command resumes.
+* :func:`run` = prepare, N spawned workers (or the calling process for N = 1) with a progress bar on a
+  terminal (plain lines on stderr otherwise: experts, students and evaluations done, elapsed, ETA; see
+  :class:`workbench.progress.ProgressLog`), then, when the study is complete, its baselines (once per
+  target, :mod:`workbench.studies.baselines`) and the summary. Ctrl-C or kill -9 at any moment: the same
+  command resumes.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ import optuna
 from optuna.trial import FrozenTrial, TrialState
 
 from workbench.config import ConfigError, to_dict
-from workbench.progress import eta, on_terminal, show_progress
+from workbench.progress import ProgressLog, eta, on_terminal, show_progress
 from workbench.redact import mask_text, mask_uri
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
@@ -39,7 +41,7 @@ from workbench.studies import storage as st
 from workbench.studies import students as sr
 from workbench.studies.baselines import ensure_baselines
 from workbench.studies.context import RunSpec, TrialContext, TrialOutcome, cell_tags, study_tags
-from workbench.studies.definition import Cell, cells
+from workbench.studies.definition import Cell, cells, study_pool
 from workbench.studies.records import (
     Progress,
     held_slots,
@@ -464,10 +466,14 @@ def _worker_process(spec: RunSpec, workers: int) -> None:
 
 @contextlib.contextmanager
 def _progress_bar(spec: RunSpec, enabled: bool) -> Iterator[None]:
-    """The study's :mod:`workbench.progress` bar (trials done, ETA), fed by polling the storage from a
-    background thread; only on a terminal."""
-    if not (enabled and on_terminal()):
+    """The study's :mod:`workbench.progress` bar (trials done, ETA) on a terminal, or its plain lines on
+    stderr (:func:`_progress_lines`) otherwise; fed by polling the storage from a background thread."""
+    if not enabled:
         yield
+        return
+    if not on_terminal():
+        with _progress_lines(spec):
+            yield
         return
     storage = st.open_storage(spec.storage_url)
     study = load_study(spec, storage)
@@ -484,6 +490,64 @@ def _progress_bar(spec: RunSpec, enabled: bool) -> Iterator[None]:
         finally:
             with contextlib.suppress(Exception):
                 bar.update(progress_of(study, spec).done)
+
+
+_DEFAULT_TRIAL_FN = next(f.default for f in dataclasses.fields(RunSpec) if f.name == "trial_fn")
+
+
+def shared_work(spec: RunSpec) -> tuple[frozenset[str], frozenset[str]] | None:
+    """The expert and student registry keys the cells of a transfer study with the real trial function
+    need (:func:`workbench.studies.trials.cell_work`); None for any other study (no registry work known)."""
+    if spec.definition.kind != "transfer" or spec.trial_fn != _DEFAULT_TRIAL_FN:
+        return None
+    from workbench.studies.trials import cell_work  # the agents stack, as the workers load it
+
+    cfg = spec.config()
+    pool = study_pool(cfg)
+    works = [cell_work(spec, cfg, cell, pool) for cell in cells(spec.definition, spec.budget)]
+    experts = frozenset(w.expert_key for w in works if w.expert_key is not None)
+    return experts, frozenset(w.student_key for w in works)
+
+
+def finished_keys(reg: optuna.Study, keys: frozenset[str]) -> int:
+    """How many of registry ``reg``'s ``keys`` are finished (done or failed), read only."""
+    below = st.retry_below(reg)
+    first: dict[str, FrozenTrial] = {}
+    for t in sorted(reg.get_trials(deepcopy=False), key=lambda t: t.number):
+        slot = t.user_attrs.get(SLOT)
+        if slot in keys and st.counts(t, below):
+            first.setdefault(str(slot), t)
+    return sum(st.status_of(t) in ("done", "failed") for t in first.values())
+
+
+@contextlib.contextmanager
+def _progress_lines(spec: RunSpec) -> Iterator[None]:
+    """Plain progress lines on stderr while the block runs (:class:`~workbench.progress.ProgressLog`):
+    the experts and students the cells need and the evaluated cells (trials of a tune study), done/total."""
+    storage = st.open_storage(spec.storage_url)
+    study = load_study(spec, storage)
+    work = shared_work(spec)
+    experts, students = ex.registry(storage), sr.registry(storage)
+
+    def counts() -> dict[str, tuple[int, int]]:
+        p = progress_of(study, spec)
+        if work is None:
+            return {"trials" if spec.definition.kind == "tune" else "evaluations": (p.done, p.total)}
+        return {
+            "experts": (finished_keys(experts, work[0]), len(work[0])),
+            "students": (finished_keys(students, work[1]), len(work[1])),
+            "evaluations": (p.done, p.total),
+        }
+
+    log = ProgressLog(spec.name, counts())
+    try:
+        with st.every(1.0, lambda: log.update(counts()), "workbench-progress-log"):
+            yield
+    finally:
+        final: dict[str, tuple[int, int]] | None = None
+        with contextlib.suppress(Exception):  # a storage hiccup at the end: the last counts read
+            final = counts()
+        log.close(final)
 
 
 def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool = True) -> RunReport:
