@@ -145,16 +145,13 @@ def status_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """Counts per status, running trials with their heartbeat age, and the cells still missing."""
-    from workbench.studies import records, runner
+    from workbench.studies import records, results, runner
 
     spec = _spec(name, profile, storage, config, set_, study_name)
     try:
         study = records.load_study(spec)
     except KeyError:
-        fail(
-            f"study {spec.name!r} does not exist in this storage yet; "
-            f"start it with `workbench study run {name}`"
-        )
+        fail(results.missing_study_message(spec))
         return
     rows = records.trials_table(study)
     counts: dict[str, int] = {}
@@ -247,7 +244,7 @@ def summary_cmd(
     try:
         study = records.load_study(spec)
     except KeyError:
-        fail(f"study {spec.name!r} does not exist in this storage yet")
+        fail(results.missing_study_message(spec))
         return
     if study_baselines.ensure_for_summary(spec, study):  # a study from before the baselines: once
         err_console.print(f"{spec.name}: computed the baselines of its targets (once per study)")
@@ -285,7 +282,7 @@ def best_cmd(
     try:
         study = records.load_study(spec)
     except KeyError:
-        fail(f"study {spec.name!r} does not exist in this storage yet; run `workbench study run {name}`")
+        fail(results.missing_study_message(spec))
         return
     best = results.best_vs_defaults(study)
     if best is None:

@@ -33,6 +33,7 @@ import polars as pl
 
 from workbench.paths import studies_dir
 from workbench.stats import below, greater, mean_ci95
+from workbench.studies import storage as st
 from workbench.studies.baselines import BASELINE_METRICS, LABELS, baseline_rows, stored
 from workbench.studies.context import RunSpec
 from workbench.studies.definition import Claim, Design, level_str
@@ -404,3 +405,30 @@ def baseline_table_rows(summary: Summary) -> list[dict[str, Any]]:
             )
         rows.append(row)
     return rows
+
+
+PROFILES = ("quick", "paper")  # the budget profiles a study name ``<definition>-<profile>`` can end with
+
+
+def stored_studies(storage_url: str | None, definition: str) -> list[str]:
+    """The studies of definition ``definition`` in the storage (names ``<definition>-...``), sorted."""
+    names = optuna.get_all_study_names(st.open_storage(storage_url))
+    return sorted(n for n in names if n.startswith(f"{definition}-"))
+
+
+def missing_study_message(spec: RunSpec) -> str:
+    """Why ``spec``'s study cannot be read, naming the studies of its definition that the storage holds,
+    each with the option that selects it (``--profile quick``, or ``--study-name NAME``), e.g.
+    "study 'source_count-paper' does not exist in this storage; stored: source_count-quick (use
+    --profile quick)"."""
+    defn = spec.definition.name
+    others = [n for n in stored_studies(spec.storage_url, defn) if n != spec.name]
+    head = f"study {spec.name!r} does not exist in this storage"
+    if not others:
+        return f"{head}; no study of {defn} is stored yet: start it with `workbench study run {defn}`"
+
+    def option(name: str) -> str:
+        suffix = name[len(defn) + 1 :]
+        return f"--profile {suffix}" if suffix in PROFILES else f"--study-name {name}"
+
+    return f"{head}; stored: " + ", ".join(f"{n} (use {option(n)})" for n in others)
