@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from workbench.cli import app
 from workbench.studies import run
-from workbench.studies.results import missing_study_message
+from workbench.studies.results import missing_board_message, missing_study_message
 
 cli = CliRunner()
 
@@ -48,4 +48,18 @@ def test_status_summary_and_best_under_the_wrong_profile_name_the_stored_ones(tm
     assert missing_study_message(tune) == (
         "study 'tune_ppo-quick' does not exist in this storage; "
         "stored: tune_ppo-mine (use --study-name tune_ppo-mine)"
+    )
+
+
+def test_a_board_read_under_the_wrong_profile_names_the_profiles_it_was_run_with(tmp_path: Path) -> None:
+    quick = [_spec(tmp_path, name, FAKE) for name in ("source_count", "target_inclusion")]
+    paper = [dataclasses.replace(spec, profile="paper") for spec in quick]
+    assert missing_board_message(paper) == (
+        "no study of this board's profile 'paper' is in this storage; none under another profile either"
+    )
+    assert run(quick[0], workers=1, progress=False).complete
+    assert missing_board_message(quick) is None  # one strategy's study is there
+    assert missing_board_message(paper) == (
+        "no study of this board's profile 'paper' is in this storage; "
+        "stored under: quick (use --profile quick)"
     )

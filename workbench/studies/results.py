@@ -432,3 +432,23 @@ def missing_study_message(spec: RunSpec) -> str:
         return f"--profile {suffix}" if suffix in PROFILES else f"--study-name {name}"
 
     return f"{head}; stored: " + ", ".join(f"{n} (use {option(n)})" for n in others)
+
+
+def missing_board_message(specs: Sequence[RunSpec]) -> str | None:
+    """For a board read from the stores (``leaderboard --no-train``): None when any of its strategies'
+    studies (``specs``) is stored; else a message naming the profiles under which the storage holds
+    them, e.g. "no study of this board's profile 'paper' is in this storage; stored under: quick
+    (use --profile quick)"."""
+    if not specs:
+        return None
+    found: set[str] = set()
+    for spec in specs:
+        names = stored_studies(spec.storage_url, spec.definition.name)
+        if spec.name in names:
+            return None
+        found.update(n[len(spec.definition.name) + 1 :] for n in names)
+    head = f"no study of this board's profile {specs[0].profile!r} is in this storage"
+    profiles = [p for p in PROFILES if p in found]
+    if not profiles:
+        return f"{head}; none under another profile either"
+    return f"{head}; stored under: " + ", ".join(f"{p} (use --profile {p})" for p in profiles)
