@@ -540,8 +540,9 @@ def _progress_lines(spec: RunSpec) -> Iterator[None]:
         }
 
     log = ProgressLog(spec.name, counts())
+    poll_s = min(5.0, max(1.0, log.interval_s))  # a line is at most this late; the registries are shared
     try:
-        with st.every(1.0, lambda: log.update(counts()), "workbench-progress-log"):
+        with st.every(poll_s, lambda: log.update(counts()), "workbench-progress-log"):
             yield
     finally:
         final: dict[str, tuple[int, int]] | None = None
