@@ -195,7 +195,7 @@ class ProgressLog:
 
     :meth:`update` takes the counts per kind (``{"experts": (3, 10), ...}``) and writes a line when
     something finished since the last line and at least ``interval_s`` passed since it (the first change
-    is written at once); :meth:`close` writes the final line. The ETA is the session's pace over all
+    is written at once); :meth:`close` writes the final line. The ETA is this run's pace over all
     kinds together (units finished here, as in :func:`eta`); the counts at creation are the start.
     """
 
