@@ -26,12 +26,11 @@ from workbench.figures.browser import load_page
 from workbench.figures.build import build_study, section_folder
 from workbench.figures.leaderboard_page import OVERVIEW_ID, overview_figure, write_leaderboard_page
 from workbench.figures.pages import browser_path
-from workbench.studies.leaderboard import (
+from workbench.studies.board_spec import CycleSet, Strategy
+from workbench.studies.board_verdicts import (
     ChargeRule,
-    CycleSet,
     Row,
     Standings,
-    Strategy,
     baseline_row,
     learned_row,
     ranked,

@@ -8,7 +8,7 @@ import tomllib
 import pytest
 
 from workbench.config import flatten, resolve
-from workbench.studies.leaderboard import leaderboard_path, load_leaderboard
+from workbench.studies.board_spec import leaderboard_path, load_leaderboard
 
 RECOMMENDED = leaderboard_path().parent / "configs" / "recommended.toml"
 ROW = "dp_bc_l1_soft003_dagger4_clone_only"  # the board row recommended.toml writes out

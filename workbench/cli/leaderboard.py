@@ -127,8 +127,9 @@ def leaderboard_cmd(
 ) -> None:
     """Rank DP, ECMS, A-ECMS, the rule and the learned strategies on the targets, held-out and
     certification cycles (training what is missing through the study runner; the same command resumes)."""
-    from workbench.studies.board_spec import load_leaderboard
+    from workbench.studies.board_spec import checked_specs, load_leaderboard
     from workbench.studies.leaderboard import rank_stored, run_leaderboard
+    from workbench.studies.results import missing_board_message
 
     if select_held_out:
         from workbench.data.held_out import default_held_out_path, held_out_manifest, held_out_text
@@ -157,6 +158,11 @@ def leaderboard_cmd(
                 results_root=results_dir,
                 trainer=trainer,
             )
+            hint = missing_board_message(
+                checked_specs(board, profile, storage, tuple(set_ or ()), results_dir, trainer)
+            )
+            if hint:
+                err_console.print(hint)
         else:
             standings = run_leaderboard(
                 board,

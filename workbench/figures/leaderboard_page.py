@@ -5,7 +5,7 @@ the verdicts and the ranked table (``workbench leaderboard`` writes it, default 
 The first screen is the picture and the answers: the bars of every cycle set in one chart, then one line
 per claim (supported or not, its p-value, the row tested). The verdicts in full (the test behind each
 p-value, the means and final SOCs) fold below in a ``<details>`` element, then the ranked tables and the
-figure pages. The page is drawn from :class:`~workbench.studies.leaderboard.Standings` (what the command
+figure pages. The page is drawn from :class:`~workbench.studies.board_verdicts.Standings` (what the command
 ranked), so it shows exactly the printed numbers; every number's run is in MLflow under the leaderboard
 run, linked at the top. Plotly.js is bundled once per folder
 (:func:`workbench.figures.pages.write_figure_page`).
