@@ -2,7 +2,7 @@
 
 Training and transfer (timesteps or episodes), ``baseline all`` (cycles), multi-cycle ``evaluate``
 (cycles) and ``study run`` (trials) all show the same rich bar: description, bar, done/total, a note
-(rate, latest reward, what is running), elapsed time, and the ETA at this session's pace (:func:`eta`).
+(rate, latest reward, what is running), elapsed time, and the ETA at this run's pace (:func:`eta`).
 
 A bar is drawn only when it is asked for and stdout is a terminal. Otherwise :func:`show_progress` yields
 a :class:`Bar` that draws nothing, so callers update it without branching, and output that goes to a file,
@@ -48,9 +48,9 @@ INTERVAL_ENV = "WORKBENCH_PROGRESS_INTERVAL_S"  # overrides LOG_INTERVAL_S (seco
 
 
 def eta(elapsed_s: float, finished: float, remaining: float) -> str:
-    """Time left at this session's pace, ``H:MM:SS`` (``-`` before anything finished).
+    """Time left at this run's pace, ``H:MM:SS`` (``-`` before anything finished).
 
-    The pace is the whole session's (``elapsed_s / finished``), not a moving window: study trials take
+    The pace is the whole run's (``elapsed_s / finished``), not a moving window: study trials take
     minutes, so a window would mostly hold nothing.
     """
     if remaining <= 0:
@@ -70,7 +70,7 @@ def on_terminal() -> bool:
 class Bar:
     """One task of a progress bar: :meth:`update` sets how much is done and the note.
 
-    The ETA counts only what this session did (``completed`` at creation is the starting point, e.g. the
+    The ETA counts only what this run did (``completed`` at creation is the starting point, e.g. the
     trials a resumed study had already done). Updates are thread-safe; each is drawn at once, except that
     updates less than ``min_interval_s`` after the last drawn one are only recorded (a training step is
     far shorter than a frame), and the latest values are drawn when the bar closes. A bar without a rich

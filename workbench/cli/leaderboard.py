@@ -139,7 +139,7 @@ def leaderboard_cmd(
         console.print(f"wrote {path}")
         return
     try:
-        board = load_leaderboard(definition)
+        board = load_leaderboard(definition).for_profile(profile)
         board.profile(profile)
     except (ConfigError, DataError) as exc:
         fail(str(exc), code=2)

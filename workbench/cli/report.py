@@ -123,7 +123,7 @@ def snapshot_leaderboard_cmd(
         *_opt("--out", out),
     )
     try:
-        board = load_leaderboard(definition)
+        board = load_leaderboard(definition).for_profile(profile)
         board.profile(profile)
         snap = leaderboard_snapshot(board, profile, command, storage, tuple(set_ or ()), trainer)
     except (ConfigError, DataError) as exc:

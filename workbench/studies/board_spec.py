@@ -67,6 +67,9 @@ class BoardProfile:
     student_episodes: int = 100
     held_out: int = 10  # the first N ids of the held-out manifest
     certification: tuple[str, ...] = ("udds", "hwfet", "us06", "wltc3b")
+    # The keys of the strategies this profile ranks (empty: every strategy of the board). The quick
+    # profile previews the machinery with one strategy per learner kind instead of the whole board.
+    strategies: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +100,13 @@ class Leaderboard:
             raise ConfigError(f"leaderboard: unknown profile {name!r}; valid profiles are: quick, paper")
         prof: BoardProfile = getattr(self.profiles, name)
         return prof
+
+    def for_profile(self, name: str) -> Leaderboard:
+        """The board as profile ``name`` ranks it: only the strategies that profile names, if it names any."""
+        keys = self.profile(name).strategies
+        if not keys:
+            return self
+        return dataclasses.replace(self, strategies=tuple(s for s in self.strategies if s.key in keys))
 
     def held_out_path(self) -> Path:
         path = Path(self.held_out_file)
@@ -144,6 +154,12 @@ def parse_leaderboard(data: dict[str, Any], where: str = "leaderboard") -> Leade
         if (prof.expert_steps is None) == (prof.expert_episodes is None):
             raise ConfigError(
                 f"{where}: profiles.{name} needs exactly one of expert_steps or expert_episodes"
+            )
+        unknown = [k for k in prof.strategies if k not in keys]
+        if unknown:
+            raise ConfigError(
+                f"{where}: profiles.{name}.strategies {unknown} are not keys of [[strategies]] "
+                f"({', '.join(keys)})"
             )
         bad = [c for c in prof.certification if c not in CERT_IDS]
         if bad:

@@ -115,7 +115,7 @@ def run_provenance(
 
     ``study_runs`` are the study parent runs (their ``provenance.json`` holds the command that created
     them). ``runs_without_cpu`` counts the runs with a provenance record but no CPU in it;
-    ``cpu_at_snapshot`` then names this machine (else None).
+    ``cpu_at_snapshot`` then names the machine that writes the snapshot (else None).
     """
     shas: set[str] = set()
     cpus: set[tuple[str, int]] = set()

@@ -1,0 +1,42 @@
+"""The board's definition: a profile's strategy selection."""
+
+from __future__ import annotations
+
+import pytest
+
+from workbench.config import ConfigError
+from workbench.studies.board_spec import load_leaderboard, parse_leaderboard
+
+
+def _board(quick_strategies: list[str]) -> dict[str, object]:
+    profile = {"seeds": 1, "expert_steps": 64, "student_episodes": 1, "held_out": 0, "certification": []}
+    return {
+        "strategies": [
+            {"key": "a", "name": "A", "config": "configs/paper.toml"},
+            {"key": "b", "name": "B", "config": "configs/paper.toml"},
+        ],
+        "profiles": {"quick": {**profile, "strategies": quick_strategies}, "paper": profile},
+    }
+
+
+def test_a_profile_ranks_only_the_strategies_it_names() -> None:
+    board = parse_leaderboard(_board(["b"]))
+    assert [s.key for s in board.for_profile("quick").strategies] == ["b"]
+    assert [s.key for s in board.for_profile("paper").strategies] == ["a", "b"]
+
+
+def test_a_profile_naming_an_unknown_strategy_is_an_error_naming_it() -> None:
+    with pytest.raises(ConfigError, match=r"profiles\.quick\.strategies \['c'\] are not keys"):
+        parse_leaderboard(_board(["b", "c"]), "board.toml")
+
+
+def test_the_committed_quick_profile_has_one_strategy_per_learner_kind() -> None:
+    from workbench.config import load_config
+
+    board = load_leaderboard().for_profile("quick")
+    algos = set()
+    for s in board.strategies:
+        cfg = load_config(s.config_path(), s.overrides, environ={})
+        algos.add("off-policy" if cfg.agent.algo in ("sac", "td3") else cfg.agent.algo)
+    assert algos == {"ppo", "off-policy", "dp-clone"}
+    assert len(board.strategies) < len(load_leaderboard().strategies)
