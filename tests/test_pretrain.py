@@ -3,7 +3,7 @@
 The DP solves go to a temporary cache (``WORKBENCH_DP_CACHE``), the runs to a temporary MLflow store.
 
 Bounds of the clone on the first 400 s of UDDS (ppo_tuned.toml with the power map, 16x16 net, 100 epochs
-of batch 128; measured from SOC 0.65 alone, before ``ppo.bc_initial_socs``: 0.08 and 0.9 %, the random
+of batch 128; measured from SOC 0.65 alone, before ``clone.initial_socs``: 0.08 and 0.9 %, the random
 initialisation 0.85 and 26.6 %): the RMSE of its mean action to the DP's below 0.15, and the SOC-corrected
 fuel of its deterministic rollout within 3 % of the yardstick (``gap_to_dp_pct``); both hold unchanged
 with the default five initial SOCs. Its eq. (7) reward is not bounded here: the SOC drift that the
@@ -54,7 +54,7 @@ from workbench.paths import project_root
 TUNED = project_root() / "studies" / "configs" / "ppo_tuned.toml"
 ACTION_RMSE_BOUND = 0.15
 FUEL_GAP_BOUND_PCT = 3.0
-BC = ("ppo.pretrain=dp-bc", "ppo.bc_epochs=20", "ppo.bc_batch_size=64")
+BC = ("ppo.pretrain=dp-bc", "clone.epochs=20", "clone.batch_size=64")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -78,10 +78,10 @@ def test_the_clone_reproduces_the_dp_actions_on_its_source_cycle() -> None:
     from workbench.data import load_cycle
 
     cycle = Cycle.from_speed("udds-400s", load_cycle("udds").speed_m_per_s[:400])
-    overrides = ["env.action_map=power", "ppo.net_arch=16,16", "ppo.bc_epochs=100", "ppo.bc_batch_size=128"]
+    overrides = ["env.action_map=power", "ppo.net_arch=16,16", "clone.epochs=100", "clone.batch_size=128"]
     cfg = load_config(TUNED, overrides)
     demos = dp_demonstrations([cycle], cfg)
-    socs = cfg.ppo.bc_initial_socs  # the default: SOC_ref +- 0.1, one demonstration from each
+    socs = cfg.clone.initial_socs  # the default: SOC_ref +- 0.1, one demonstration from each
     assert demos.initial_socs == socs and demos.lengths == (cycle.duration_s,) * len(socs)
     at = socs.index(cfg.env.initial_soc) * cycle.duration_s  # the demonstration from env.initial_soc
     own = demos.actions[at : at + cycle.duration_s]
@@ -97,7 +97,7 @@ def test_the_clone_reproduces_the_dp_actions_on_its_source_cycle() -> None:
     model = build_model(cfg.ppo, _env_for([cycle], cfg), 0)
     random_rmse, _ = fit_errors(model.policy, demos)
     log_std = model.policy.log_std.detach().clone()
-    rmse, value_loss = clone(model.policy, demos, cfg.ppo, 0)
+    rmse, value_loss = clone(model.policy, demos, cfg.clone, 0)
     assert random_rmse > 0.5 and rmse < ACTION_RMSE_BOUND, (random_rmse, rmse)
     assert torch.equal(model.policy.log_std, log_std)  # exploration stays log_std_init
     assert value_loss < float(np.var(demos.returns))
@@ -113,7 +113,7 @@ def test_dagger_labels_are_the_dp_policy_where_the_clone_goes() -> None:
     from workbench.data import load_cycle
 
     cycle = Cycle.from_speed("udds-400s", load_cycle("udds").speed_m_per_s[:400])
-    overrides = ["env.action_map=power", "ppo.net_arch=16,16", "ppo.bc_epochs=100", "ppo.bc_batch_size=128"]
+    overrides = ["env.action_map=power", "ppo.net_arch=16,16", "clone.epochs=100", "clone.batch_size=128"]
     # the linear map executes every DP torque exactly, so the DP's actions replay the DP's own path; the
     # power map raises running torques below its threshold, which leaves that path (10.8 % of the labels
     # differ here as the SOC drifts apart)
@@ -125,11 +125,11 @@ def test_dagger_labels_are_the_dp_policy_where_the_clone_goes() -> None:
     cfg = load_config(TUNED, overrides)
     policies = dp_policies([cycle], cfg)
     model = build_model(cfg.ppo, _env_for([cycle], cfg), 0)
-    clone(model.policy, dp_demonstrations([cycle], cfg), cfg.ppo, 0)
+    clone(model.policy, dp_demonstrations([cycle], cfg), cfg.clone, 0)
     visited = dagger_demonstrations(model.policy, [cycle], cfg, policies)
-    assert visited.initial_socs == cfg.ppo.bc_initial_socs and visited.n_samples == 5 * cycle.duration_s
+    assert visited.initial_socs == cfg.clone.initial_socs and visited.n_samples == 5 * cycle.duration_s
     before, _ = fit_errors(model.policy, visited)
-    clone(model.policy, concatenate([dp_demonstrations([cycle], cfg), visited]), cfg.ppo, 0)
+    clone(model.policy, concatenate([dp_demonstrations([cycle], cfg), visited]), cfg.clone, 0)
     after, _ = fit_errors(model.policy, dagger_demonstrations(model.policy, [cycle], cfg, policies))
     assert after < before, (before, after)
     trajectory = rollout(cycle, lambda o, _t: model.predict(o, deterministic=True)[0], config=cfg.env)
@@ -138,7 +138,7 @@ def test_dagger_labels_are_the_dp_policy_where_the_clone_goes() -> None:
 
 
 def test_dagger_rounds_through_train_log_their_rows(store: Path) -> None:
-    cfg = tiny_config(store, *BC, "ppo.bc_dagger_rounds=2")
+    cfg = tiny_config(store, *BC, "clone.dagger_rounds=2")
     res = agents.train(cfg, [creep_cycle(), urban_cycle()], seed=0, steps=64)
     metrics = _client(cfg).get_run(res.run_id).data.metrics
     assert metrics["bc/dagger_rounds"] == 2 and metrics["bc/dagger_samples"] == 2 * 5 * 240
@@ -150,8 +150,8 @@ def test_demonstrations_from_several_initial_socs_start_on_both_sides_of_soc_ref
     so the clone sees SOC below and above SOC_ref, and what DP does there: charge towards SOC_ref from
     below, discharge from above."""
     socs = (0.55, 0.65, 0.75)
-    cfg = load_config(TUNED, ["env.action_map=power", "ppo.bc_initial_socs=0.55,0.65,0.75"])
-    assert cfg.ppo.bc_initial_socs == socs
+    cfg = load_config(TUNED, ["env.action_map=power", "clone.initial_socs=0.55,0.65,0.75"])
+    assert cfg.clone.initial_socs == socs
     cycle = urban_cycle()
     demos = dp_demonstrations([cycle], cfg)
     assert demos.initial_socs == socs and demos.cycle_ids == (cycle.cycle_id,) * 3
@@ -178,7 +178,7 @@ def _replayed_final_soc(cycle: Cycle, actions: np.ndarray[Any, Any], env: EnvCon
 
 
 def test_the_fuel_objective_clones_the_least_fuel_dp_back_to_soc_ref() -> None:
-    """``ppo.bc_dp_objective = "fuel"``: each demonstration is the least-fuel DP that ends at SOC >= SOC_ref
+    """``clone.dp_objective = "fuel"``: each demonstration is the least-fuel DP that ends at SOC >= SOC_ref
     from its initial SOC (the yardstick's objective), and DAgger asks that DP's policy. Under the linear
     map the env executes every DP torque, so the replays end where the DP does: never below SOC_ref (one
     SOC grid step of tolerance), and from below exactly there, having charged only as much as the bound
@@ -186,8 +186,8 @@ def test_the_fuel_objective_clones_the_least_fuel_dp_back_to_soc_ref() -> None:
     from workbench.baselines.dp import DpGrid, dp_record
 
     socs = (0.55, 0.65, 0.75)
-    over = ["env.action_map=linear", "ppo.bc_initial_socs=0.55,0.65,0.75"]
-    fuel = load_config(TUNED, [*over, "ppo.bc_dp_objective=fuel"])
+    over = ["env.action_map=linear", "clone.initial_socs=0.55,0.65,0.75"]
+    fuel = load_config(TUNED, [*over, "clone.dp_objective=fuel"])
     reward = load_config(TUNED, over)
     cycle = urban_cycle()
     step = DpGrid().soc_step
@@ -209,18 +209,18 @@ def test_the_fuel_objective_clones_the_least_fuel_dp_back_to_soc_ref() -> None:
     own = dp_actions(cycle, fuel)
     replay = roll_out([cycle], fuel, fuel.env.initial_soc, lambda t, _obs: own[t : t + 1])
     np.testing.assert_allclose(dp_labels(replay, dp_policies([cycle], fuel), fuel)[:, 0], own, atol=1e-9)
-    with pytest.raises(ConfigError, match=r"ppo\.bc_dp_objective.*'yardstick'"):
-        load_config(TUNED, ["ppo.bc_dp_objective=yardstick"])
+    with pytest.raises(ConfigError, match=r"clone\.dp_objective.*'yardstick'"):
+        load_config(TUNED, ["clone.dp_objective=yardstick"])
 
 
 def test_a_scaled_soc_penalty_clones_the_dp_of_that_lambda() -> None:
-    """``ppo.bc_dp_soc_penalty_scale``: the cloned DP and DAgger's expert solve eq. (7) with lambda times
+    """``clone.dp_soc_penalty_scale``: the cloned DP and DAgger's expert solve eq. (7) with lambda times
     the scale (the env's reward keeps its lambda); from below SOC_ref a smaller lambda charges less."""
     from workbench.baselines.dp import dp_record
     from workbench.envs import engine_torque_to_action
 
     over = ["env.action_map=linear"]
-    cfg = load_config(TUNED, [*over, "ppo.bc_dp_soc_penalty_scale=0.01"])
+    cfg = load_config(TUNED, [*over, "clone.dp_soc_penalty_scale=0.01"])
     assert cfg.env.soc_penalty_weight == 1000.0
     cycle = urban_cycle()
     low = dataclasses.replace(cfg.env, initial_soc=0.55)
@@ -238,12 +238,12 @@ def test_a_scaled_soc_penalty_clones_the_dp_of_that_lambda() -> None:
     np.testing.assert_allclose(dp_labels(replay, dp_policies([cycle], cfg), cfg)[:, 0], own, atol=1e-9)
     for bad, match in [
         (
-            ["ppo.bc_dp_soc_penalty_scale=-1"],
-            r"bc_dp_soc_penalty_scale: must be a finite number >= 0, got -1",
+            ["clone.dp_soc_penalty_scale=-1"],
+            r"clone\.dp_soc_penalty_scale: must be a finite number >= 0, got -1",
         ),
         (
-            ["ppo.bc_dp_soc_penalty_scale=0.1", "ppo.bc_dp_objective=fuel"],
-            r"bc_dp_soc_penalty_scale = 0\.1 applies only to ppo\.bc_dp_objective = 'reward'",
+            ["clone.dp_soc_penalty_scale=0.1", "clone.dp_objective=fuel"],
+            r"clone\.dp_soc_penalty_scale = 0\.1 applies only to clone\.dp_objective = 'reward'",
         ),
     ]:
         with pytest.raises(ConfigError, match=match):
@@ -260,7 +260,7 @@ def test_dp_bc_through_train_logs_bc_metrics_then_trains(store: Path) -> None:
     assert 0.0 <= metrics["bc/action_rmse"] < 0.5 and metrics["bc/value_loss"] >= 0.0
     assert metrics["bc/wall_s"] > 0.0
     assert run.data.params["cfg.ppo.pretrain"] == "dp-bc" and run.data.params["pretrain"] == "dp-bc"
-    assert agents.load_spec(res.run_id, cfg)["ppo"]["bc_epochs"] == 20
+    assert agents.load_spec(res.run_id, cfg)["clone"]["epochs"] == 20
     # a student of the clone transfers as from any expert and is not cloned again
     student = agents.transfer(cfg, res.run_id, urban_cycle(), episodes=1, seed=1)
     student_run = _client(cfg).get_run(student.run_id)
@@ -313,14 +313,14 @@ def test_a_cloned_agent_in_a_vectorised_group_is_the_agent_trained_alone(store: 
 @pytest.mark.parametrize(
     ("override", "field"),
     [
-        ("ppo.bc_epochs=0", "ppo.bc_epochs"),
-        ("ppo.bc_batch_size=-1", "ppo.bc_batch_size"),
-        ("ppo.bc_learning_rate=0", "ppo.bc_learning_rate"),
-        ("ppo.bc_learning_rate=nan", "ppo.bc_learning_rate"),
-        ("ppo.bc_initial_socs=0.65,1.5", "ppo.bc_initial_socs"),
-        ("ppo.bc_initial_socs=nan", "ppo.bc_initial_socs"),
-        ("ppo.bc_initial_socs=", "ppo.bc_initial_socs"),
-        ("ppo.bc_dagger_rounds=-1", "ppo.bc_dagger_rounds"),
+        ("clone.epochs=0", "clone.epochs"),
+        ("clone.batch_size=-1", "clone.batch_size"),
+        ("clone.learning_rate=0", "clone.learning_rate"),
+        ("clone.learning_rate=nan", "clone.learning_rate"),
+        ("clone.initial_socs=0.65,1.5", "clone.initial_socs"),
+        ("clone.initial_socs=nan", "clone.initial_socs"),
+        ("clone.initial_socs=", "clone.initial_socs"),
+        ("clone.dagger_rounds=-1", "clone.dagger_rounds"),
     ],
 )
 def test_a_bad_bc_value_is_an_error_naming_the_field(store: Path, override: str, field: str) -> None:
@@ -338,20 +338,20 @@ def test_pretrain_is_a_choice_of_the_config() -> None:
 def test_cli_train_init_sets_ppo_pretrain(store: Path) -> None:
     uri = f"sqlite:///{store / 'mlflow.db'}"
     base = ["train", "--cycles", "udds", "--steps", "128", "--json", f"--set=tracking.mlflow_uri={uri}"]
-    base += [f"--set={s}" for s in (*TINY, "ppo.bc_epochs=2")]
+    base += [f"--set={s}" for s in (*TINY, "clone.epochs=2")]
     runner, client = CliRunner(), MlflowClient(uri)
     out = runner.invoke(app, [*base, "--init", "dp-bc"])
     assert out.exit_code == 0, out.output
     run = client.get_run(json.loads(out.stdout)["run_id"])
     assert run.data.params["pretrain"] == "dp-bc" and run.data.metrics["bc/samples"] == 5 * 1370
-    scratch = [a for a in base if a != "--set=ppo.bc_epochs=2"]
+    scratch = [a for a in base if a != "--set=clone.epochs=2"]
     out = runner.invoke(app, [*scratch, "--set=ppo.pretrain=dp-bc", "--init", "scratch"])  # --init wins
     assert out.exit_code == 0, out.output
     run = client.get_run(json.loads(out.stdout)["run_id"])
     assert run.data.params["cfg.ppo.pretrain"] == "none" and "bc/samples" not in run.data.metrics
-    # a bc_* value no one reads would only split the scratch run's keys: refused, naming it
+    # a clone.* value no one reads would only split the scratch run's keys: refused, naming it
     out = runner.invoke(app, [*base, "--init", "scratch"])
-    assert out.exit_code != 0 and "ppo.bc_epochs = 2 applies only to ppo.pretrain = 'dp-bc'" in out.output
+    assert out.exit_code != 0 and "clone.epochs = 2 applies only to agent.algo = 'dp-clone' or" in out.output
     out = runner.invoke(app, [*base, "--init", "expert"])
     assert out.exit_code == 2 and "--init must be scratch or dp-bc, got 'expert'" in out.output
 
@@ -359,17 +359,17 @@ def test_cli_train_init_sets_ppo_pretrain(store: Path) -> None:
 @pytest.mark.parametrize(
     ("loss", "want"),
     [
-        (["ppo.bc_action_loss=mse"], 0.7 * -1.0 + 0.3 * 0.5),
-        (["ppo.bc_action_loss=l1"], -1.0),
-        (["ppo.bc_action_loss=quantile", "ppo.bc_action_quantile=0.6"], -1.0),
-        (["ppo.bc_action_loss=quantile", "ppo.bc_action_quantile=0.8"], 0.5),
+        (["clone.action_loss=mse"], 0.7 * -1.0 + 0.3 * 0.5),
+        (["clone.action_loss=l1"], -1.0),
+        (["clone.action_loss=quantile", "clone.action_quantile=0.6"], -1.0),
+        (["clone.action_loss=quantile", "clone.action_quantile=0.8"], 0.5),
     ],
 )
 def test_the_action_loss_fits_the_mean_or_a_quantile_of_bimodal_labels(loss: list[str], want: float) -> None:
     """One state labelled 70 % engine off (-1) and 30 % running (0.5), DP's on/off split in similar
     states: MSE fits the mean, -0.55, a low running power no label asks for; L1 fits the median, off;
     the pinball loss its quantile: off up to 0.7, running above."""
-    cfg = load_config(TUNED, ["env.action_map=power", *loss, "ppo.bc_epochs=60"])
+    cfg = load_config(TUNED, ["env.action_map=power", *loss, "clone.epochs=60"])
     model = build_model(cfg.ppo, _env_for([creep_cycle()], cfg), 0)
     n = 1000
     actions = np.where(np.arange(n) < 0.7 * n, -1.0, 0.5).astype(np.float32)[:, None]
@@ -381,7 +381,7 @@ def test_the_action_loss_fits_the_mean_or_a_quantile_of_bimodal_labels(loss: lis
         initial_socs=(0.65,),
         lengths=(n,),
     )
-    clone(model.policy, demos, cfg.ppo, 0)
+    clone(model.policy, demos, cfg.clone, 0)
     mean = float(model.predict(demos.observations[0], deterministic=True)[0][0])
     # Adam at the default 1e-2 on the quantile losses' sign-like gradients leaves a jitter of a few
     # hundredths (up to 0.07 measured at q = 0.6, where the net pull is weakest): far from the other fits
@@ -389,15 +389,15 @@ def test_the_action_loss_fits_the_mean_or_a_quantile_of_bimodal_labels(loss: lis
 
 
 def test_a_quantile_outside_0_1_is_an_error_naming_the_field() -> None:
-    cfg = load_config(TUNED, ["ppo.bc_action_loss=quantile", "ppo.bc_action_quantile=1.0"])
+    cfg = load_config(TUNED, ["clone.action_loss=quantile", "clone.action_quantile=1.0"])
     model = build_model(cfg.ppo, _env_for([creep_cycle()], cfg), 0)
     empty = Demonstrations(
         np.zeros((0, 3), np.float32), np.zeros((0, 1), np.float32), np.zeros(0, np.float32), (), (), ()
     )
-    with pytest.raises(ConfigError, match=r"ppo\.bc_action_quantile: must lie in \(0, 1\), got 1\.0"):
-        clone(model.policy, empty, cfg.ppo, 0)
-    unused = load_config(TUNED, ["ppo.bc_action_loss=l1", "ppo.bc_action_quantile=0.7"])
+    with pytest.raises(ConfigError, match=r"clone\.action_quantile: must lie in \(0, 1\), got 1\.0"):
+        clone(model.policy, empty, cfg.clone, 0)
+    unused = load_config(TUNED, ["clone.action_loss=l1", "clone.action_quantile=0.7"])
     with pytest.raises(
-        ConfigError, match=r"bc_action_quantile = 0\.7 applies only to .*'quantile', got 'l1'"
+        ConfigError, match=r"clone\.action_quantile = 0\.7 applies only to .*'quantile', got 'l1'"
     ):
-        clone(model.policy, empty, unused.ppo, 0)
+        clone(model.policy, empty, unused.clone, 0)

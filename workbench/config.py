@@ -124,41 +124,72 @@ class PPOConfig:
     # random (the paper). "dp-bc": behaviour cloning of the DP optimum's actions on the expert's own
     # source cycles (policy mean by MSE, the critic on the discounted training returns of those
     # actions), then PPO as usual. Experts only: students start from their expert, scratch runs from
-    # random. bc_epochs passes over the demonstrations in minibatches of bc_batch_size with Adam at
-    # bc_learning_rate (defaults measured on 20 source cycles: workbench.agents.pretrain). The
-    # demonstrations are the DP optimum of every source cycle from each SOC of bc_initial_socs (within
-    # the preset's SOC bounds), so the clone also sees how DP returns to SOC_ref from off its own path
-    # (SOC_ref +- 0.1 measured against SOC_ref alone, the earlier behaviour: workbench.agents.pretrain).
+    # random. How the clone is fitted: the [clone] section (CloneConfig), which agent.algo = "dp-clone"
+    # (the clone alone, no PPO) reads too.
     pretrain: Literal["none", "dp-bc"] = "none"
-    bc_epochs: int = 10
-    bc_learning_rate: float = 0.01
-    bc_batch_size: int = 512
-    bc_initial_socs: tuple[float, ...] = (0.55, 0.60, 0.65, 0.70, 0.75)
-    # Not in the paper: DAgger rounds after the clone (0: none, the earlier behaviour). Each round rolls
-    # the clone's mean action out closed loop on every source cycle from each bc_initial_socs, labels
-    # every state it visits with the action the eq. (7) DP optimum takes from that state (its
-    # cost-to-go), adds those rows to the demonstrations and fits again (bc_epochs passes): the clone
-    # learns what to do where its own errors take it, not only on DP's paths (workbench.agents.pretrain).
-    bc_dagger_rounds: int = 0
-    # Not in the paper: the clone's action loss. "mse" (the earlier behaviour) fits the DP's conditional
-    # mean action per state; where DP runs the engine in some of the similar states and stops it in
-    # others, that mean is a low engine power DP never chooses. "l1" fits the conditional median, which
-    # lies on the majority's side (workbench.agents.pretrain). "quantile" fits the conditional
-    # bc_action_quantile-quantile (pinball loss; 0.5 is "l1" up to a factor 2): above 0.5 it leans to the
-    # higher engine power, so to charging. The critic's loss stays MSE.
-    bc_action_loss: Literal["mse", "l1", "quantile"] = "mse"
-    bc_action_quantile: float = 0.5
-    # Not in the paper: which DP optimum is cloned and asks the DAgger questions. "reward" (the earlier
-    # behaviour) is eq. (7)'s, whose SOC penalty makes it charge steeply from below SOC_ref; "fuel" is the
-    # least fuel that ends at SOC >= env.soc_ref from each initial SOC (the yardstick's objective, held to
-    # SOC_ref): it charges back only as much, and as late, as the cycle makes cheapest
-    # (workbench.agents.pretrain).
-    bc_dp_objective: Literal["reward", "fuel"] = "reward"
-    # Not in the paper: the cloned eq. (7) DP's SOC penalty weight as a multiple of env.soc_penalty_weight
-    # (objective "reward" only; 1: the env's lambda, the earlier behaviour). Below 1 the DP still pulls
-    # SOC back to SOC_ref at every step, a time-independent pull a causal clone can learn, but less
-    # steeply than eq. (7)'s lambda = 1000 (workbench.agents.pretrain). The env's reward is unchanged.
-    bc_dp_soc_penalty_scale: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class CloneConfig:
+    """The behaviour clone of the DP optimum (not in the paper; workbench.agents.pretrain), read by
+    ``agent.algo = "dp-clone"`` (the clone alone: workbench.agents.clone) and by ``ppo.pretrain =
+    "dp-bc"`` (PPO after the clone); every field at its default otherwise."""
+
+    # epochs passes over the demonstrations in minibatches of batch_size with Adam at learning_rate
+    # (defaults measured on 20 source cycles: workbench.agents.pretrain). The demonstrations are the DP
+    # optimum of every source cycle from each SOC of initial_socs (within the preset's SOC bounds), so
+    # the clone also sees how DP returns to SOC_ref from off its own path (SOC_ref +- 0.1 measured
+    # against SOC_ref alone: workbench.agents.pretrain).
+    epochs: int = 10
+    learning_rate: float = 0.01
+    batch_size: int = 512
+    initial_socs: tuple[float, ...] = (0.55, 0.60, 0.65, 0.70, 0.75)
+    # DAgger rounds after the clone (0: none). Each round rolls the clone's mean action out closed loop
+    # on every source cycle from each initial_socs, labels every state it visits with the action the
+    # eq. (7) DP optimum takes from that state (its cost-to-go), adds those rows to the demonstrations
+    # and fits again (epochs passes): the clone learns what to do where its own errors take it, not only
+    # on DP's paths (workbench.agents.pretrain).
+    dagger_rounds: int = 0
+    # The clone's action loss. "mse" fits the DP's conditional mean action per state; where DP runs the
+    # engine in some of the similar states and stops it in others, that mean is a low engine power DP
+    # never chooses. "l1" fits the conditional median, which lies on the majority's side
+    # (workbench.agents.pretrain). "quantile" fits the conditional action_quantile-quantile (pinball
+    # loss; 0.5 is "l1" up to a factor 2): above 0.5 it leans to the higher engine power, so to
+    # charging. The critic's loss stays MSE.
+    action_loss: Literal["mse", "l1", "quantile"] = "mse"
+    action_quantile: float = 0.5
+    # Which DP optimum is cloned and asks the DAgger questions. "reward" is eq. (7)'s, whose SOC penalty
+    # makes it charge steeply from below SOC_ref; "fuel" is the least fuel that ends at SOC >=
+    # env.soc_ref from each initial SOC (the yardstick's objective, held to SOC_ref): it charges back
+    # only as much, and as late, as the cycle makes cheapest (workbench.agents.pretrain).
+    dp_objective: Literal["reward", "fuel"] = "reward"
+    # The cloned eq. (7) DP's SOC penalty weight as a multiple of env.soc_penalty_weight (objective
+    # "reward" only; 1: the env's lambda). Below 1 the DP still pulls SOC back to SOC_ref at every step,
+    # a time-independent pull a causal clone can learn, but less steeply than eq. (7)'s lambda = 1000
+    # (workbench.agents.pretrain). The env's reward is unchanged.
+    dp_soc_penalty_scale: float = 1.0
+    # agent.algo = "dp-clone" only: what its students do on their target. "none": nothing, the student
+    # is its expert's clone evaluated zero-shot (0 episodes); "ppo": PPO from the clone's weights for
+    # the student's episode budget, with the [ppo] settings.
+    fine_tune: Literal["none", "ppo"] = "none"
+
+
+# The clone's options as they were named under [ppo] (old key -> new key): a config file or override
+# naming an old key is refused with its new name (resolve).
+MOVED_KEYS: Mapping[str, str] = {
+    f"ppo.bc_{name}": f"clone.{name}"
+    for name in (
+        "epochs",
+        "learning_rate",
+        "batch_size",
+        "initial_socs",
+        "dagger_rounds",
+        "action_loss",
+        "action_quantile",
+        "dp_objective",
+        "dp_soc_penalty_scale",
+    )
+}
 
 
 # Fields of a section that decide no result (how work is batched, not what is learned): left out of the
@@ -172,15 +203,7 @@ RESULT_NEUTRAL: frozenset[str] = frozenset({"ppo.group_size"})
 OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
     {
         "ppo.pretrain",
-        "ppo.bc_epochs",
-        "ppo.bc_learning_rate",
-        "ppo.bc_batch_size",
-        "ppo.bc_initial_socs",
-        "ppo.bc_dagger_rounds",
-        "ppo.bc_action_loss",
-        "ppo.bc_action_quantile",
-        "ppo.bc_dp_objective",
-        "ppo.bc_dp_soc_penalty_scale",
+        *(f"clone.{f.name}" for f in dataclasses.fields(CloneConfig)),
         "env.power_history_s",
     }
 )
@@ -210,9 +233,14 @@ class AgentConfig:
     by them: ``n_steps`` (beyond the episode budget's margin), ``batch_size``, ``n_epochs``,
     ``clip_range``, ``gae_lambda``, ``vf_coef``, ``ent_coef``, ``max_grad_norm``, ``log_std_init`` (SAC's
     std is an output of its actor) and ``group_size``. Their own settings are ``[offpolicy]``.
+
+    Not in the paper: ``"dp-clone"``, the behaviour clone of the DP optimum alone
+    (:mod:`workbench.agents.clone`): an expert is cloned on its source cycles with ``[clone]`` and
+    trains no RL; its students are evaluated zero-shot unless ``clone.fine_tune`` asks for PPO. Its
+    policy is a PPO policy of the ``[ppo]`` network settings, saved as an SB3 PPO zip.
     """
 
-    algo: Literal["ppo", "sac", "td3"] = "ppo"
+    algo: Literal["ppo", "sac", "td3", "dp-clone"] = "ppo"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,37 +321,47 @@ class WorkbenchConfig:
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
     agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
     offpolicy: OffPolicyConfig = dataclasses.field(default_factory=OffPolicyConfig)
+    clone: CloneConfig = dataclasses.field(default_factory=CloneConfig)
 
     def __post_init__(self) -> None:
         if self.agent.algo != "ppo" and self.ppo.trainer != "sb3":
             raise ConfigError(
                 f"ppo.trainer = {self.ppo.trainer!r} trains PPO only, but agent.algo = {self.agent.algo!r}; "
-                "set ppo.trainer = 'sb3' to train SAC or TD3"
+                f"set ppo.trainer = 'sb3' to train {self.agent.algo}"
             )
         if self.agent.algo != "ppo" and self.ppo.pretrain != "none":
+            then = "is the clone itself" if self.agent.algo == "dp-clone" else "trains no PPO policy"
             raise ConfigError(
-                f"ppo.pretrain = {self.ppo.pretrain!r} clones into a PPO policy only, but agent.algo = "
-                f"{self.agent.algo!r}; set ppo.pretrain = 'none' to train SAC or TD3"
+                f"ppo.pretrain = {self.ppo.pretrain!r} clones into a PPO policy before PPO only, but "
+                f"agent.algo = {self.agent.algo!r} {then}; set ppo.pretrain = 'none'"
             )
 
 
 def result_sections(cfg: WorkbenchConfig) -> dict[str, dict[str, Any]]:
     """The config sections that decide a trained result, without their :data:`RESULT_NEUTRAL` fields:
-    ``ppo`` and ``env``, and with SAC or TD3 also ``agent`` and ``offpolicy``. Under PPO both are
-    neutral (PPO reads neither), so a PPO run's registry keys are those from before they existed."""
+    ``ppo`` and ``env``; with SAC or TD3 also ``agent`` and ``offpolicy``, with the DP clone ``agent``;
+    and ``clone`` when a field of it is off its default (:data:`OMITTED_AT_DEFAULT`). Under PPO
+    ``agent`` and ``offpolicy`` are neutral (PPO reads neither), so a PPO run's registry keys are those
+    from before they existed."""
     sections = {"ppo": result_dict(cfg.ppo, "ppo"), "env": result_dict(cfg.env, "env")}
     if cfg.agent.algo != "ppo":
         sections["agent"] = to_dict(cfg.agent)
+    if cfg.agent.algo in ("sac", "td3"):
         sections["offpolicy"] = to_dict(cfg.offpolicy)
+    clone = result_dict(cfg.clone, "clone")
+    if clone:
+        sections["clone"] = clone
     return sections
 
 
 def neutral_keys(cfg: WorkbenchConfig) -> frozenset[str]:
-    """The dotted keys of ``cfg`` that decide no result: :data:`RESULT_NEUTRAL`, and under PPO every
-    ``agent.*`` and ``offpolicy.*`` key (see :func:`result_sections`)."""
-    if cfg.agent.algo != "ppo":
-        return RESULT_NEUTRAL
-    unused = {f"agent.{k}" for k in to_dict(cfg.agent)} | {f"offpolicy.{k}" for k in to_dict(cfg.offpolicy)}
+    """The dotted keys of ``cfg`` that decide no result: :data:`RESULT_NEUTRAL`, under PPO every
+    ``agent.*`` key, and unless SAC or TD3 every ``offpolicy.*`` key (see :func:`result_sections`)."""
+    unused: set[str] = set()
+    if cfg.agent.algo == "ppo":
+        unused |= {f"agent.{k}" for k in to_dict(cfg.agent)}
+    if cfg.agent.algo not in ("sac", "td3"):
+        unused |= {f"offpolicy.{k}" for k in to_dict(cfg.offpolicy)}
     return RESULT_NEUTRAL | unused
 
 
@@ -551,6 +589,15 @@ def _dotted_keys(data: Mapping[str, Any]) -> list[str]:
     return list(flat)
 
 
+def _refuse_moved(key: str, where: str) -> None:
+    """A :class:`ConfigError` when dotted ``key`` is one of :data:`MOVED_KEYS`, naming its new name."""
+    if key in MOVED_KEYS:
+        raise ConfigError(
+            f"{where}: {key} is now {MOVED_KEYS[key]} (the clone's options moved from [ppo] to their own "
+            f"section [clone], without the bc_ prefix); rename the key"
+        )
+
+
 def resolve(
     path: str | Path | None = None,
     overrides: Iterable[str] = (),
@@ -565,6 +612,10 @@ def resolve(
     env = _env_layer(os.environ if environ is None else environ)
     data = read_file(path) if path is not None else {}
     where = str(path) if path is not None else "config"
+    for key in _dotted_keys(data):
+        _refuse_moved(key, where)
+    for text in overrides:
+        _refuse_moved(".".join(_parse_override(text)[0]), f"override {text!r}")
     cfg = from_mapping(WorkbenchConfig, merge(_deep_merge(env, data), overrides), where)
     sources = dict.fromkeys(flatten(cfg), SOURCE_DEFAULT)
     sources.update({key: f"env {ENV_VARS[key]}" for key in _dotted_keys(env)})

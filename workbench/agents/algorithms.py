@@ -34,8 +34,9 @@ def algorithm_class(name: str) -> type[Agent]:
 
 
 def build_agent(cfg: WorkbenchConfig, env: VecEnv, seed: int) -> Agent:
-    """A fresh, seeded agent of ``cfg.agent.algo`` on ``env`` (see the two builders)."""
-    if cfg.agent.algo == "ppo":
+    """A fresh, seeded agent of ``cfg.agent.algo`` on ``env`` (see the two builders; the DP clone's
+    policy is a PPO policy)."""
+    if cfg.agent.algo in ("ppo", "dp-clone"):
         return build_model(cfg.ppo, env, seed)
     return build_offpolicy_model(cfg, env, seed)
 

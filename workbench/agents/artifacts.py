@@ -26,7 +26,9 @@ from mlflow.tracking import MlflowClient
 from workbench.agents.algorithms import Agent, algorithm_class
 from workbench.agents.ppo import probe_observations
 from workbench.config import (
+    MOVED_KEYS,
     AgentConfig,
+    CloneConfig,
     EnvConfig,
     OffPolicyConfig,
     PPOConfig,
@@ -110,8 +112,9 @@ def model_spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: 
     ``algorithm`` is the SB3 class (``PPO``, ``SAC``, ``TD3``) that loads ``model.zip``; the ``agent``
     and ``offpolicy`` sections are recorded for every algorithm (PPO reads neither).
 
-    ``probe`` holds the deterministic actions of the in-memory model on :func:`probe_observations`, so a
-    reloaded model can be checked to act identically.
+    ``clone`` is the ``[clone]`` section (the DP clone's options, ``agent.algo = "dp-clone"`` or
+    ``ppo.pretrain = "dp-bc"``). ``probe`` holds the deterministic actions of the in-memory model on
+    :func:`probe_observations`, so a reloaded model can be checked to act identically.
     """
     probe_actions, _ = model.predict(probe_observations(), deterministic=True)
     return {
@@ -126,6 +129,7 @@ def model_spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: 
         "env": to_dict(cfg.env),
         "agent": to_dict(cfg.agent),
         "offpolicy": to_dict(cfg.offpolicy),
+        "clone": to_dict(cfg.clone),
         "observation_space": repr(model.observation_space),
         "action_space": repr(model.action_space),
         "num_timesteps": int(model.num_timesteps),
@@ -157,6 +161,10 @@ def load_spec(run_id: str, cfg: WorkbenchConfig) -> dict[str, Any]:
     spec.setdefault("algorithm", "PPO")
     spec.setdefault("agent", to_dict(AgentConfig()))
     spec.setdefault("offpolicy", to_dict(OffPolicyConfig()))
+    # a spec saved before [clone] existed holds the clone's options under [ppo] as bc_*
+    ppo = spec.get("ppo", {})
+    moved = {new.partition(".")[2]: ppo.pop(old[4:]) for old, new in MOVED_KEYS.items() if old[4:] in ppo}
+    spec.setdefault("clone", {**to_dict(CloneConfig()), **moved})
     return spec
 
 

@@ -161,7 +161,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from workbench.agents.reward import with_training_reward
 from workbench.baselines._actions import Controller
 from workbench.baselines.dp import dp_trajectory, solve
-from workbench.config import ConfigError, EnvConfig, PPOConfig, WorkbenchConfig
+from workbench.config import CloneConfig, ConfigError, EnvConfig, WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.envs import BatchedHybridEnv, engine_torque_to_action
 from workbench.powertrain import load_powertrain
@@ -170,63 +170,71 @@ FloatArray = npt.NDArray[np.float32]
 
 
 def check_training_pretrain(cfg: WorkbenchConfig) -> None:
-    """A training run's check (:func:`check_pretrain`), and any ``bc_*`` value off its default refused
-    when ``ppo.pretrain = "none"``: nothing would read it, yet it would be part of the run's keys, so the
-    same scratch run would be stored twice (a :class:`ConfigError` naming field and value)."""
-    if cfg.ppo.pretrain == "none":
-        default = PPOConfig()
-        for field in dataclasses.fields(PPOConfig):
-            value = getattr(cfg.ppo, field.name)
-            if field.name.startswith("bc_") and value != getattr(default, field.name):
-                raise ConfigError(
-                    f"ppo.{field.name} = {value!r} applies only to ppo.pretrain = 'dp-bc', got "
-                    "ppo.pretrain = 'none' (nothing reads it there; leave it at its default)"
-                )
-    check_pretrain(cfg)
+    """A training run's check (:func:`check_pretrain` when it clones), and any ``clone.*`` value off its
+    default refused when nothing reads it (neither ``agent.algo = "dp-clone"`` nor ``ppo.pretrain =
+    "dp-bc"``; ``clone.fine_tune``: only the former): it would be part of the run's keys, so the same run
+    would be stored twice (a :class:`ConfigError` naming field and value)."""
+    clones = cfg.agent.algo == "dp-clone" or cfg.ppo.pretrain == "dp-bc"
+    default = CloneConfig()
+    for field in dataclasses.fields(CloneConfig):
+        value = getattr(cfg.clone, field.name)
+        if value == getattr(default, field.name):
+            continue
+        if field.name == "fine_tune" and cfg.agent.algo != "dp-clone":
+            raise ConfigError(
+                f"clone.fine_tune = {value!r} applies only to agent.algo = 'dp-clone' (its students), got "
+                f"agent.algo = {cfg.agent.algo!r}; leave it at its default"
+            )
+        if not clones:
+            raise ConfigError(
+                f"clone.{field.name} = {value!r} applies only to agent.algo = 'dp-clone' or ppo.pretrain "
+                f"= 'dp-bc', got agent.algo = {cfg.agent.algo!r} and ppo.pretrain = 'none' (nothing reads "
+                "it there; leave it at its default)"
+            )
+    if clones:
+        check_pretrain(cfg)
 
 
 def check_pretrain(cfg: WorkbenchConfig) -> None:
-    """Reject ``bc_*`` values the cloning cannot run (a :class:`ConfigError` naming field and value)."""
-    _check_fit(cfg.ppo)
-    socs = cfg.ppo.bc_initial_socs
+    """Reject ``clone.*`` values the cloning cannot run (a :class:`ConfigError` naming field and value)."""
+    _check_fit(cfg.clone)
+    socs = cfg.clone.initial_socs
     if not socs:
-        raise ConfigError("ppo.bc_initial_socs: must list at least one initial SOC, got ()")
+        raise ConfigError("clone.initial_socs: must list at least one initial SOC, got ()")
     b = load_powertrain(cfg.env.preset).params.battery
     for soc in socs:
         if not (math.isfinite(soc) and b.soc_min <= soc <= b.soc_max):
             raise ConfigError(
-                f"ppo.bc_initial_socs: every initial SOC must lie within the {cfg.env.preset!r} preset's "
+                f"clone.initial_socs: every initial SOC must lie within the {cfg.env.preset!r} preset's "
                 f"SOC bounds [{b.soc_min}, {b.soc_max}], got {soc} in {socs}"
             )
 
 
-def _check_fit(ppo: PPOConfig) -> None:
+def _check_fit(fit: CloneConfig) -> None:
     """The fit's own fields (:func:`clone` needs no env)."""
-    if ppo.bc_epochs < 1:
-        raise ConfigError(f"ppo.bc_epochs: must be a positive integer, got {ppo.bc_epochs}")
-    if ppo.bc_batch_size < 1:
-        raise ConfigError(f"ppo.bc_batch_size: must be a positive integer, got {ppo.bc_batch_size}")
-    if not 0.0 < ppo.bc_action_quantile < 1.0:
-        raise ConfigError(f"ppo.bc_action_quantile: must lie in (0, 1), got {ppo.bc_action_quantile}")
-    if ppo.bc_action_quantile != 0.5 and ppo.bc_action_loss != "quantile":
+    if fit.epochs < 1:
+        raise ConfigError(f"clone.epochs: must be a positive integer, got {fit.epochs}")
+    if fit.batch_size < 1:
+        raise ConfigError(f"clone.batch_size: must be a positive integer, got {fit.batch_size}")
+    if not 0.0 < fit.action_quantile < 1.0:
+        raise ConfigError(f"clone.action_quantile: must lie in (0, 1), got {fit.action_quantile}")
+    if fit.action_quantile != 0.5 and fit.action_loss != "quantile":
         raise ConfigError(
-            f"ppo.bc_action_quantile = {ppo.bc_action_quantile} applies only to ppo.bc_action_loss = "
-            f"'quantile', got {ppo.bc_action_loss!r}"
+            f"clone.action_quantile = {fit.action_quantile} applies only to clone.action_loss = "
+            f"'quantile', got {fit.action_loss!r}"
         )
-    scale = ppo.bc_dp_soc_penalty_scale
+    scale = fit.dp_soc_penalty_scale
     if not (math.isfinite(scale) and scale >= 0.0):
-        raise ConfigError(f"ppo.bc_dp_soc_penalty_scale: must be a finite number >= 0, got {scale}")
-    if scale != 1.0 and ppo.bc_dp_objective != "reward":
+        raise ConfigError(f"clone.dp_soc_penalty_scale: must be a finite number >= 0, got {scale}")
+    if scale != 1.0 and fit.dp_objective != "reward":
         raise ConfigError(
-            f"ppo.bc_dp_soc_penalty_scale = {scale} applies only to ppo.bc_dp_objective = 'reward' (the "
-            f"fuel objective has no SOC penalty), got {ppo.bc_dp_objective!r}"
+            f"clone.dp_soc_penalty_scale = {scale} applies only to clone.dp_objective = 'reward' (the "
+            f"fuel objective has no SOC penalty), got {fit.dp_objective!r}"
         )
-    if ppo.bc_dagger_rounds < 0:
-        raise ConfigError(
-            f"ppo.bc_dagger_rounds: must be 0 or a positive integer, got {ppo.bc_dagger_rounds}"
-        )
-    if not (math.isfinite(ppo.bc_learning_rate) and ppo.bc_learning_rate > 0.0):
-        raise ConfigError(f"ppo.bc_learning_rate: must be a finite number > 0, got {ppo.bc_learning_rate}")
+    if fit.dagger_rounds < 0:
+        raise ConfigError(f"clone.dagger_rounds: must be 0 or a positive integer, got {fit.dagger_rounds}")
+    if not (math.isfinite(fit.learning_rate) and fit.learning_rate > 0.0):
+        raise ConfigError(f"clone.learning_rate: must be a finite number > 0, got {fit.learning_rate}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,37 +261,37 @@ class Demonstrations:
 
 def _terminal_bound(cfg: WorkbenchConfig) -> float | None:
     """The cloned DP's terminal bound: none for eq. (7)'s, ``soc_N >= soc_ref`` for the fuel objective."""
-    return cfg.env.soc_ref if cfg.ppo.bc_dp_objective == "fuel" else None
+    return cfg.env.soc_ref if cfg.clone.dp_objective == "fuel" else None
 
 
 def _labeller_env(env: EnvConfig, cfg: WorkbenchConfig) -> EnvConfig:
     """The env config the cloned DP solves: ``env`` with eq. (7)'s lambda scaled by
-    ``ppo.bc_dp_soc_penalty_scale`` (an equal config, so the same DP cache entry, at scale 1)."""
+    ``clone.dp_soc_penalty_scale`` (an equal config, so the same DP cache entry, at scale 1)."""
     return dataclasses.replace(
-        env, soc_penalty_weight=env.soc_penalty_weight * cfg.ppo.bc_dp_soc_penalty_scale
+        env, soc_penalty_weight=env.soc_penalty_weight * cfg.clone.dp_soc_penalty_scale
     )
 
 
 def dp_actions(
     cycle: Cycle, cfg: WorkbenchConfig, initial_soc: float | None = None
 ) -> npt.NDArray[np.float64]:
-    """The actions of the DP optimum of ``cfg.ppo.bc_dp_objective`` on ``cycle`` for ``cfg.env`` (its
+    """The actions of the DP optimum of ``cfg.clone.dp_objective`` on ``cycle`` for ``cfg.env`` (its
     applied torques, inverted), from ``initial_soc`` (default ``cfg.env.initial_soc``; the DP's cache
     key holds it and the terminal bound)."""
     env = cfg.env if initial_soc is None else dataclasses.replace(cfg.env, initial_soc=initial_soc)
     labeller = _labeller_env(env, cfg)
-    trajectory = dp_trajectory(cycle, labeller, cfg.ppo.bc_dp_objective, min_final_soc=_terminal_bound(cfg))
+    trajectory = dp_trajectory(cycle, labeller, cfg.clone.dp_objective, min_final_soc=_terminal_bound(cfg))
     torque_nm = trajectory["engine_torque_nm"].to_numpy()
     return np.asarray(engine_torque_to_action(torque_nm, cfg.env), dtype=np.float64)
 
 
 def dp_demonstrations(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> Demonstrations:
-    """The DP actions of ``cycles`` from each of ``cfg.ppo.bc_initial_socs``, stepped through the training
+    """The DP actions of ``cycles`` from each of ``cfg.clone.initial_socs``, stepped through the training
     env of ``cfg`` started at that SOC (module docstring); SOC by SOC, cycles in order within each."""
     if not cycles:
         raise ValueError("dp-bc needs at least one source cycle")
     check_pretrain(cfg)
-    return concatenate([_demonstrations_from(cycles, cfg, soc) for soc in cfg.ppo.bc_initial_socs])
+    return concatenate([_demonstrations_from(cycles, cfg, soc) for soc in cfg.clone.initial_socs])
 
 
 def _demonstrations_from(cycles: Sequence[Cycle], cfg: WorkbenchConfig, initial_soc: float) -> Demonstrations:
@@ -364,11 +372,11 @@ def roll_out(
 
 
 def dp_policies(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> list[Controller]:
-    """The policy of the DP optimum of ``cfg.ppo.bc_dp_objective`` (and its terminal bound) on each cycle
+    """The policy of the DP optimum of ``cfg.clone.dp_objective`` (and its terminal bound) on each cycle
     at any (step, SOC): the torque that minimises stage cost plus cost-to-go
     (:meth:`~workbench.baselines.dp.DpSolution.controller`, the default grid, as :func:`dp_actions`'s
     trajectories). The cost-to-go does not depend on the initial SOC."""
-    objective, bound, env = cfg.ppo.bc_dp_objective, _terminal_bound(cfg), _labeller_env(cfg.env, cfg)
+    objective, bound, env = cfg.clone.dp_objective, _terminal_bound(cfg), _labeller_env(cfg.env, cfg)
     return [solve(c, env, objective=objective, min_final_soc=bound).controller() for c in cycles]
 
 
@@ -376,7 +384,7 @@ def dagger_demonstrations(
     policy: ActorCriticPolicy, cycles: Sequence[Cycle], cfg: WorkbenchConfig, policies: Sequence[Controller]
 ) -> Demonstrations:
     """One DAgger round: ``policy``'s mean action (clipped to the box) rolled out closed loop on
-    ``cycles`` from each of ``cfg.ppo.bc_initial_socs``; every visited (step, SOC) labelled with the
+    ``cycles`` from each of ``cfg.clone.initial_socs``; every visited (step, SOC) labelled with the
     action of the DP policy of its cycle (``policies``, from :func:`dp_policies`) there. The returns are
     those of ``policy``'s own rollout: the critic learns the value of the clone where it goes."""
 
@@ -387,7 +395,7 @@ def dagger_demonstrations(
 
     parts = []
     policy.set_training_mode(False)
-    for soc in cfg.ppo.bc_initial_socs:
+    for soc in cfg.clone.initial_socs:
         roll = roll_out(cycles, cfg, soc, mean_action)
         parts.append(roll.demonstrations(dp_labels(roll, policies, cfg), cfg.ppo.gamma))
     return concatenate(parts)
@@ -460,36 +468,38 @@ def fit_errors(policy: ActorCriticPolicy, demos: Demonstrations) -> tuple[float,
     return math.sqrt(float(action_mse)), float(value_mse)
 
 
-def action_loss(mean: torch.Tensor, target: torch.Tensor, ppo: PPOConfig) -> torch.Tensor:
-    """The clone's action loss of ``ppo.bc_action_loss``: MSE, mean absolute error, or the pinball loss
-    ``mean(max(q e, (q - 1) e))`` of ``e = target - mean`` at ``q = ppo.bc_action_quantile``."""
+def action_loss(mean: torch.Tensor, target: torch.Tensor, fit: CloneConfig) -> torch.Tensor:
+    """The clone's action loss of ``clone.action_loss``: MSE, mean absolute error, or the pinball loss
+    ``mean(max(q e, (q - 1) e))`` of ``e = target - mean`` at ``q = clone.action_quantile``."""
     error = target - mean
-    if ppo.bc_action_loss == "l1":
+    if fit.action_loss == "l1":
         return torch.mean(error.abs())
-    if ppo.bc_action_loss == "quantile":
-        q = ppo.bc_action_quantile
+    if fit.action_loss == "quantile":
+        q = fit.action_quantile
         return torch.mean(torch.maximum(q * error, (q - 1.0) * error))
     return torch.mean(error**2)
 
 
-def clone(policy: ActorCriticPolicy, demos: Demonstrations, ppo: PPOConfig, seed: int) -> tuple[float, float]:
+def clone(
+    policy: ActorCriticPolicy, demos: Demonstrations, fit: CloneConfig, seed: int
+) -> tuple[float, float]:
     """Fit ``policy``'s mean action and value to ``demos`` in place (module docstring); returns
     :func:`fit_errors` after the fit. ``log_std`` is not trained."""
-    _check_fit(ppo)
+    _check_fit(fit)
     params = [p for name, p in policy.named_parameters() if name != "log_std"]
-    optimizer = torch.optim.Adam(params, lr=ppo.bc_learning_rate)
+    optimizer = torch.optim.Adam(params, lr=fit.learning_rate)
     obs = torch.as_tensor(demos.observations)
     actions = torch.as_tensor(demos.actions)
     returns = torch.as_tensor(demos.returns)
     rng = np.random.default_rng(seed)
-    n, batch = demos.n_samples, ppo.bc_batch_size
+    n, batch = demos.n_samples, fit.batch_size
     policy.set_training_mode(True)
-    for _ in range(ppo.bc_epochs):
+    for _ in range(fit.epochs):
         order = torch.as_tensor(rng.permutation(n))
         for start in range(0, n, batch):
             idx = order[start : start + batch]
             mean, value = _heads(policy, obs[idx])
-            loss = action_loss(mean, actions[idx], ppo) + torch.mean((value - returns[idx]) ** 2)
+            loss = action_loss(mean, actions[idx], fit) + torch.mean((value - returns[idx]) ** 2)
             optimizer.zero_grad()
             loss.backward()  # type: ignore[no-untyped-call]
             optimizer.step()
@@ -502,14 +512,14 @@ def pretrain(model: PPO, cycles: Sequence[Cycle], cfg: WorkbenchConfig, seed: in
     the DP demonstrations of ``cycles``, cloned into its policy with ``seed``."""
     t0 = time.perf_counter()
     demos = dp_demonstrations(cycles, cfg)
-    action_rmse, value_loss = clone(model.policy, demos, cfg.ppo, seed)
-    rounds = cfg.ppo.bc_dagger_rounds
+    action_rmse, value_loss = clone(model.policy, demos, cfg.clone, seed)
+    rounds = cfg.clone.dagger_rounds
     first = demos.n_samples
     if rounds:
         policies = dp_policies(cycles, cfg)
         for _ in range(rounds):  # each round refits the aggregate from the weights the last one left
             demos = concatenate([demos, dagger_demonstrations(model.policy, cycles, cfg, policies)])
-            action_rmse, value_loss = clone(model.policy, demos, cfg.ppo, seed)
+            action_rmse, value_loss = clone(model.policy, demos, cfg.clone, seed)
     return CloneStats(
         action_rmse, value_loss, demos.n_samples, time.perf_counter() - t0, rounds, demos.n_samples - first
     )

@@ -648,7 +648,12 @@ def _ppo_experts(runs: Sequence[AgentRun]) -> list[PPO | None]:
 def _train_one(
     cfg: WorkbenchConfig, run: AgentRun, episodes: int | None, steps: int | None, progress_bar: bool
 ) -> TrainResult:
-    """``run`` with the trainer ``cfg.ppo.trainer`` names: SB3, or a vectorised group of one (no bar)."""
+    """``run`` with the trainer ``cfg.ppo.trainer`` names: SB3, or a vectorised group of one (no bar);
+    with ``agent.algo = "dp-clone"`` the clone's learner (:mod:`workbench.agents.clone`)."""
+    if cfg.agent.algo == "dp-clone":
+        from workbench.agents.clone import train_clone  # it builds on this module's run lifecycle
+
+        return train_clone(cfg, run, episodes=episodes, steps=steps, progress_bar=progress_bar)
     if cfg.ppo.trainer == "vectorised":
         return train_many(cfg, [run], episodes=episodes, steps=steps)[0]
     return _run_training(cfg, run, episodes=episodes, steps=steps, progress_bar=progress_bar)

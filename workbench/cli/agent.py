@@ -6,9 +6,9 @@ several cycles: a list of them, one per cycle); a FAILED (diverged) run exits wi
 bad argument with code 2. On a terminal and without ``--json`` or ``--no-progress`` each draws a progress
 bar while it works (:mod:`workbench.progress`).
 
-``--algo ppo|sac|td3`` on ``train`` and ``transfer`` is a shortcut for ``--set agent.algo=...`` (applied
-last, after the expert's config on ``transfer``, so a student of another algorithm than its expert's is
-refused); ``evaluate`` loads the model as the class its run recorded.
+``--algo ppo|sac|td3|dp-clone`` on ``train`` and ``transfer`` is a shortcut for ``--set agent.algo=...``
+(applied last, after the expert's config on ``transfer``, so a student of another algorithm than its
+expert's is refused); ``evaluate`` loads the model as the class its run recorded.
 
 ``--split`` takes a spec ``n<N>-<incl|excl>-s<SEED>`` (see :mod:`workbench.agents.splits`):
 ``n20-incl-s0`` is ``make_split(load_pool(), 20, True, seed=0)``.
@@ -41,11 +41,11 @@ AlgoOption = Annotated[
     str | None,
     typer.Option(
         "--algo",
-        help="Learning algorithm: ppo (the paper), sac or td3 (stable-baselines3); "
-        "a shortcut for --set agent.algo=ALGO.",
+        help="Learning algorithm: ppo (the paper), sac or td3 (stable-baselines3), dp-clone (the DP "
+        "behaviour clone alone, no RL); a shortcut for --set agent.algo=ALGO.",
     ),
 ]
-_ALGOS = ("ppo", "sac", "td3")
+_ALGOS = ("ppo", "sac", "td3", "dp-clone")
 
 
 def _algo_override(algo: str | None) -> list[str]:
@@ -120,10 +120,11 @@ def train_cmd(
     as_json: JsonOption = False,
     progress: ProgressOption = True,
 ) -> None:
-    """Train an expert (PPO, or --algo sac|td3) on source cycles (a split's or a list), logged to MLflow."""
+    """Train an expert (PPO, or --algo sac|td3|dp-clone) on source cycles (a split's or a list), logged to
+    MLflow; dp-clone needs no budget (it trains no RL)."""
     if (split is None) == (cycles is None):
         fail("give exactly one of --split SPEC or --cycles IDS", code=2)
-    if (episodes is None) == (steps is None):
+    if episodes is not None and steps is not None:
         fail("give exactly one budget: --episodes N or --steps N", code=2)
     if init is not None and init not in TRAIN_INITS:
         fail(f"--init must be {' or '.join(TRAIN_INITS)}, got {init!r}", code=2)
@@ -133,6 +134,8 @@ def train_cmd(
         *([f"ppo.pretrain={TRAIN_INITS[init]}"] if init is not None else []),
     ]
     cfg = resolve_config(config, overrides)
+    if episodes is None and steps is None and cfg.agent.algo != "dp-clone":
+        fail("give exactly one budget: --episodes N or --steps N (none for dp-clone: no RL)", code=2)
     from workbench import agents
 
     try:

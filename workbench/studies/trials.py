@@ -28,7 +28,7 @@ from mlflow.entities import Param
 from workbench.agents import TrainResult, evaluate, evaluate_cycles, train, transfer
 from workbench.config import WorkbenchConfig
 from workbench.data import Pool, Split, dataset_hash, make_split
-from workbench.metrics import learning_efficiency
+from workbench.metrics import LearningEfficiency, learning_efficiency
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import students as sr
@@ -192,7 +192,8 @@ def student_result(
     info: Mapping[str, Any],
 ) -> tuple[str, dict[str, Any]]:
     """A trained student's registry result: its evaluation on the target (logged), the zero-shot
-    ``expert_*`` metrics, the learning-efficiency metrics and ``student_train_wall_s``.
+    ``expert_*`` metrics, the learning-efficiency metrics (NaN without episodes) and
+    ``student_train_wall_s``.
 
     Returns the student's run id and ``{"metrics", "info"}`` (JSON-able: NaN as None); raises
     :class:`StudentFailedError` when the student failed.
@@ -202,8 +203,11 @@ def student_result(
     metrics = dict(zero_shot)
     ev = evaluate(res.run_id, target, cfg=cfg, log=True)
     metrics.update(_finite(ev.metrics))
-    eff = learning_efficiency(res.episode_rewards, res.episode_end_wall_s)
-    metrics.update({k: (math.nan if v is None else float(v)) for k, v in eff.to_dict().items()})
+    if res.episode_rewards:
+        eff = learning_efficiency(res.episode_rewards, res.episode_end_wall_s).to_dict()
+    else:  # a student that trains no episode (the DP clone's zero-shot student) has no learning curve
+        eff = dict.fromkeys(f.name for f in dataclasses.fields(LearningEfficiency))
+    metrics.update({k: (math.nan if v is None else float(v)) for k, v in eff.items()})
     metrics["student_train_wall_s"] = float(res.metrics.get("train_wall_s", math.nan))
     jsonable = {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
     return res.run_id, {"metrics": jsonable, "info": dict(info)}
