@@ -265,6 +265,6 @@ def test_an_option_at_its_default_identifies_nothing_and_otherwise_does(
 
 
 def test_dp_bc_with_an_off_policy_algorithm_is_refused() -> None:
-    with pytest.raises(ConfigError, match=r"ppo\.pretrain = 'dp-bc' clones into a PPO policy before PPO.*'sac'"):
+    with pytest.raises(ConfigError, match=r"ppo\.pretrain = 'dp-bc' clones into a PPO policy before.*'sac'"):
         load_config(None, ["agent.algo=sac", "ppo.pretrain=dp-bc"])
     assert load_config(None, ["agent.algo=sac"]).ppo.pretrain == "none"

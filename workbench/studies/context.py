@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import importlib
-import json
 import time
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any
@@ -15,6 +13,7 @@ import optuna
 
 from workbench.config import WorkbenchConfig, flatten, identifies, load_config, neutral_keys
 from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash, level_str
+from workbench.studies.migration import flat_hash
 from workbench.studies.storage import storage_id
 from workbench.tags import CONFIG_FILE, PROFILE, REFERENCE, RUN_CELL, SEED, STORAGE, STUDY, factor_tag
 
@@ -60,15 +59,19 @@ class RunSpec:
         overrides < --set."""
         return load_config(self.config_file(), [*self.budget.overrides, *self.overrides])
 
-    def config_hash(self) -> str:
+    def identity(self) -> dict[str, Any]:
+        """The flat ``section.key -> value`` config that decides the study's results (what
+        :meth:`config_hash` hashes): no tracking, neutral or omitted-at-default keys."""
         cfg = self.config()
         neutral = neutral_keys(cfg)
-        flat = {
+        return {
             k: v
             for k, v in flatten(cfg).items()
             if not k.startswith("tracking.") and k not in neutral and identifies(k, v)
         }
-        return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+    def config_hash(self) -> str:
+        return flat_hash(self.identity())
 
     def definition_hash(self) -> str:
         return definition_hash(self.definition, self.profile)

@@ -40,6 +40,7 @@ from workbench.studies import students as sr
 from workbench.studies.baselines import ensure_baselines
 from workbench.studies.context import RunSpec, TrialContext, TrialOutcome, cell_tags, study_tags
 from workbench.studies.definition import Cell, cells
+from workbench.studies.migration import legacy_config_hashes
 from workbench.studies.records import (
     Progress,
     held_slots,
@@ -174,6 +175,14 @@ def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
     for attr, want in ((DEF_HASH, spec.definition_hash()), (CFG_HASH, spec.config_hash())):
         have = study.user_attrs.get(attr)
         if have is not None and have != want:
+            moved = legacy_config_hashes(spec.identity()).get(str(have)) if attr == CFG_HASH else None
+            if moved is not None:
+                raise ConfigError(
+                    f"study {spec.name!r} in this storage was stored under the old names of its "
+                    f"configuration: {moved}, and its results and registry entries are keyed with them. "
+                    "Run it as a new study (--study-name NEW; on the leaderboard, a fresh --storage and "
+                    "MLflow store), or on fresh stores"
+                )
             what = "definition/profile" if attr == DEF_HASH else "configuration"
             raise ConfigError(
                 f"study {spec.name!r} in this storage was created with another {what} ({have} != {want}); "
