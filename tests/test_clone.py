@@ -219,3 +219,19 @@ def test_a_study_stored_under_the_old_names_is_refused_naming_what_moved(tmp_pat
         runner.prepare(spec)
     with pytest.raises(ConfigError, match=r"created with another configuration"):
         runner.prepare(dataclasses.replace(spec, study_name="other"))
+
+
+def test_the_clone_is_identified_by_its_learner_and_its_options_off_their_default() -> None:
+    from workbench.config import neutral_keys, result_sections
+
+    plain = load_config(None, ["agent.algo=dp-clone"])
+    assert set(result_sections(plain)) == {"ppo", "env", "agent"}  # [offpolicy] reads nothing here
+    assert "offpolicy.tau" in neutral_keys(plain) and "agent.algo" not in neutral_keys(plain)
+    l1 = load_config(None, ["agent.algo=dp-clone", "clone.action_loss=l1"])
+    assert result_sections(l1)["clone"] == {"action_loss": "l1"}
+    # PPO after the clone at the default options keeps the keys it had before [clone] existed
+    assert set(result_sections(load_config(None, ["ppo.pretrain=dp-bc"]))) == {"ppo", "env"}
+    with pytest.raises(ConfigError, match=r"ppo\.pretrain = 'dp-bc' .*agent\.algo = 'dp-clone' is the clone"):
+        load_config(None, ["agent.algo=dp-clone", "ppo.pretrain=dp-bc"])
+    with pytest.raises(ConfigError, match=r"ppo\.trainer = 'vectorised' trains PPO only.*'dp-clone'"):
+        load_config(None, ["agent.algo=dp-clone", "ppo.trainer=vectorised"])

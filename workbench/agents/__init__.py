@@ -38,7 +38,10 @@ and evaluation stay in eq. (7)'s units. All are in ``model/model.json``'s ppo
 section, so transfer (same-setup check) and evaluation reuse them; ``studies/configs/ppo_tuned.toml``
 uses them. ``cfg.ppo.pretrain = "dp-bc"`` (default ``"none"``) starts the runs of ``train`` from a
 behaviour clone of the DP optimum on their cycles (:mod:`~workbench.agents.pretrain`, metrics ``bc/*``,
-param ``pretrain`` = what was applied); ``transfer`` never clones.
+param ``pretrain`` = what was applied); ``transfer`` never clones. The clone's options are ``cfg.clone``.
+``cfg.agent.algo = "dp-clone"``: the clone alone as a learner of its own (:mod:`~workbench.agents.clone`):
+its experts train no RL step, its students are their expert's weights evaluated zero-shot (0 episodes)
+unless ``cfg.clone.fine_tune = "ppo"``; saved as SB3 PPO zips.
 Algorithm: ``cfg.agent.algo`` = ``"ppo"`` (the default, the paper), or ``"sac"`` / ``"td3"``:
 stable-baselines3's SAC and TD3 on the same env, reward wrapper, callbacks and records, with
 ``cfg.offpolicy`` and the ``cfg.ppo`` fields :class:`~workbench.config.AgentConfig` lists (learning

@@ -1,6 +1,6 @@
 """The clone screen: DP behaviour clones alone (no PPO), zero-shot on the leaderboard's cycles.
 
-Why: the options of the clone (``ppo.bc_*``) are screened before they become leaderboard rows, on the
+Why: the options of the clone (``clone.*``) are screened before they become leaderboard rows, on the
 same expert splits and seeds as the board (n_source 20, targets excluded, split seed = network seed),
 at a fraction of a row's cost: no PPO, no student, no MLflow. A clone-only row of the board (PPO at
 learning rate 0 after the clone) reproduces these numbers (session-6 check: to the printed digits).
@@ -14,7 +14,7 @@ and reports :func:`~workbench.baselines.yardstick.evaluation_metrics`' ``gap_to_
 involved, so a choice made on it is not made on the numbers it is judged by).
 
     python -m workbench.agents.clone_screen --config studies/configs/ppo_tuned.toml \\
-        --set env.action_map=power --set ppo.pretrain=dp-bc --set ppo.bc_action_loss=l1 \\
+        --set env.action_map=power --set agent.algo=dp-clone --set clone.action_loss=l1 \\
         --seeds 5 --workers 2 --out screen.json
 
 With ``--against OTHER.json`` (an earlier screen's output) it prints the paired per-seed differences
@@ -68,8 +68,11 @@ def screen_seed(config: str | None, overrides: Sequence[str], seed: int, profile
     from workbench.studies.leaderboard import board_cycles, load_leaderboard
 
     cfg = load_config(config, list(overrides))
-    if cfg.ppo.pretrain != "dp-bc":
-        raise SystemExit(f"clone screen: needs ppo.pretrain = 'dp-bc', got {cfg.ppo.pretrain!r}")
+    if cfg.agent.algo != "dp-clone" and cfg.ppo.pretrain != "dp-bc":
+        raise SystemExit(
+            f"clone screen: needs agent.algo = 'dp-clone' or ppo.pretrain = 'dp-bc', got "
+            f"{cfg.agent.algo!r} and {cfg.ppo.pretrain!r}"
+        )
     board = load_leaderboard()
     pool = study_pool(cfg)
     split = make_split(pool, board.n_source, False, pool.targets, seed)
