@@ -18,6 +18,8 @@ saved as an SB3 PPO ``model.zip`` with a ``model.json`` whose ``agent.algo`` is 
 transfer and export load it as any PPO policy. Every run goes through the run lifecycle of
 :mod:`workbench.agents.training` (tags, params, ``provenance.json``, metrics, FINISHED / FAILED / KILLED),
 so the study runner, its registries and the leaderboard store, track and rank it as any other learner.
+This module is the learner's own part (which runs clone, which start from an expert, which go on with
+PPO, and the model each starts from); :mod:`workbench.agents.training` runs it inside that lifecycle.
 
 Why a learner: the clone alone expressed as PPO at learning rate 0 after the clone gives the same weights
 (Adam leaves them as cloned) but still runs every PPO step of the expert's budget and every student
@@ -26,103 +28,57 @@ episode, rollouts and updates that change nothing.
 
 from __future__ import annotations
 
-import dataclasses
-import time
+from collections.abc import Sequence
 from typing import Literal
 
-from mlflow.tracking import MlflowClient
+from stable_baselines3 import PPO
 
-from workbench.agents.algorithms import init_agent_from_expert
-from workbench.agents.artifacts import client_and_experiment
+from workbench.agents.algorithms import Agent, init_agent_from_expert
 from workbench.agents.ppo import build_model
 from workbench.agents.pretrain import pretrain
-from workbench.agents.training import (
-    AgentRun,
-    EpisodeLog,
-    TrainingRequest,
-    TrainResult,
-    _env_for,
-    _recorded,
-    _request,
-    _resolve,
-    _RunRecord,
-    _sigterm_raises,
-    _total_timesteps,
-    _train_in_run,
-)
+from workbench.agents.reward import with_training_reward
 from workbench.config import WorkbenchConfig
+from workbench.cycles import Cycle
+from workbench.envs import BatchedHybridEnv
 
 ALGO = "dp-clone"
 
 
-def fits_clone(run: AgentRun) -> bool:
-    """Whether ``run`` fits the clone on its own cycles: an expert (a run of ``train``) or a run from
-    scratch; a student starts from its expert's clone instead."""
-    return run.pretrain or run.init == "scratch"
+def fits_clone(from_train: bool, init: str) -> Literal["none", "dp-bc"]:
+    """``"dp-bc"`` when a run fits the clone on its own cycles: an expert (``from_train``: a run of
+    ``train``) or a run from scratch; ``"none"`` for a student, which starts from its expert's clone."""
+    return "dp-bc" if from_train or init == "scratch" else "none"
 
 
-def learns_rl(cfg: WorkbenchConfig, run: AgentRun) -> bool:
-    """Whether ``run`` trains PPO after its start: only a transfer run (student or scratch) with
+def learns_rl(cfg: WorkbenchConfig, from_train: bool) -> bool:
+    """Whether a run trains PPO after its start: only a transfer run (student or scratch) with
     ``clone.fine_tune = "ppo"``; an expert never does."""
-    return cfg.clone.fine_tune == "ppo" and not run.pretrain
+    return cfg.clone.fine_tune == "ppo" and not from_train
 
 
-def check_run(cfg: WorkbenchConfig, run: AgentRun) -> None:
+def check_run(cfg: WorkbenchConfig, run_name: str, from_train: bool, init: str) -> None:
     """Refuse a run of this learner that could not mean anything (a ``ValueError`` naming the fix)."""
     if cfg.agent.algo != ALGO:
         raise ValueError(f"workbench.agents.clone trains agent.algo = {ALGO!r}, got {cfg.agent.algo!r}")
-    if run.init == "hidden" and not learns_rl(cfg, run):
+    if init == "hidden" and not learns_rl(cfg, from_train):
         raise ValueError(
-            f"run {run.run_name}: init 'hidden' copies only the expert's hidden layers, and a student of "
+            f"run {run_name}: init 'hidden' copies only the expert's hidden layers, and a student of "
             f"agent.algo = {ALGO!r} with clone.fine_tune = 'none' trains nothing, so it would act with "
             "random output layers; use init 'expert', or clone.fine_tune = 'ppo'"
         )
 
 
-def train_clone(
-    cfg: WorkbenchConfig,
-    run: AgentRun,
-    *,
-    episodes: int | None,
-    steps: int | None,
-    progress_bar: bool = False,
-) -> TrainResult:
-    """Train ``run`` with this learner (module docstring) in its own MLflow run, which always ends
-    FINISHED, FAILED or KILLED. ``episodes`` / ``steps``: the budget of a fine-tuning run (exactly one);
-    a run without RL records what it is given (none is needed) and trains no step of it."""
-    check_run(cfg, run)
-    cycles, data = _resolve(cfg, run)
-    applied: Literal["none", "dp-bc"] = "dp-bc" if fits_clone(run) else "none"
-    if learns_rl(cfg, run):
-        total_timesteps, max_episodes = _total_timesteps(cfg.ppo, cycles, episodes, steps)
-        budget = (episodes, steps, total_timesteps, max_episodes)
-        request = _request(cfg, run, cycles, data, budget, progress_bar)
-        body = _train_in_run  # the SB3 PPO body, from the clone's or the expert's weights
-    else:
-        request = _request(cfg, run, cycles, data, (episodes, steps, 0, 0))
-        body = _clone_in_run
-    request = dataclasses.replace(request, pretrain=applied)
-    client, experiment_id = client_and_experiment(cfg)
-    with _sigterm_raises():
-        run_id = client.create_run(experiment_id, run_name=run.run_name, tags=run.all_tags()).info.run_id
-        return body(request, client, run_id)
-
-
-def _clone_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -> TrainResult:
-    """A run without RL inside the open run ``run_id``, which it always terminates: a fresh PPO policy
-    of the run's seed, cloned on its cycles (``bc/*`` metrics) or loaded whole with its expert's
-    weights, saved with 0 timesteps and 0 episodes."""
-    cfg = request.cfg
-    with _recorded(_RunRecord(request, client, run_id)) as record:
-        record.log_inputs()
-        t0 = time.perf_counter()
-        model = build_model(cfg.ppo, _env_for(request.cycles, cfg), request.seed)
-        if request.pretrain == "dp-bc":
-            record.buffer.add_many(pretrain(model, request.cycles, cfg, request.seed).metrics(), 0)
-        else:
-            if request.expert is None or request.init != "expert":
-                raise ValueError(f"run {request.run_name}: a student of the clone starts from its expert")
-            init_agent_from_expert(model, request.expert, "expert")
-        wall_s = time.perf_counter() - t0
-        record.log_outcome(model, EpisodeLog([], [], [], []), 0, wall_s, {}, None)
-    return record.result()
+def start_model(
+    cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, expert: Agent | None, fits: bool
+) -> tuple[PPO, dict[str, float]]:
+    """The model a run of this learner ends with when it trains no RL (and starts PPO from otherwise),
+    and its metrics: a fresh PPO policy of ``seed`` on ``cycles``' training env, cloned on ``cycles``
+    (``fits``; the ``bc/*`` metrics) or loaded whole with ``expert``'s weights (no metrics)."""
+    env = with_training_reward(BatchedHybridEnv.from_pool(list(cycles), cfg.ppo.n_envs, cfg.env), cfg.ppo)
+    model = build_model(cfg.ppo, env, seed)
+    if fits:
+        return model, pretrain(model, cycles, cfg, seed).metrics()
+    if expert is None:
+        raise ValueError("a student of the DP clone starts from its expert (init 'expert')")
+    init_agent_from_expert(model, expert, "expert")
+    return model, {}

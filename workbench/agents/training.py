@@ -30,6 +30,7 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
 
+from workbench.agents import clone
 from workbench.agents.algorithms import Agent, build_agent, init_agent_from_expert
 from workbench.agents.artifacts import (
     MODEL_ARTIFACT,
@@ -651,12 +652,42 @@ def _train_one(
     """``run`` with the trainer ``cfg.ppo.trainer`` names: SB3, or a vectorised group of one (no bar);
     with ``agent.algo = "dp-clone"`` the clone's learner (:mod:`workbench.agents.clone`)."""
     if cfg.agent.algo == "dp-clone":
-        from workbench.agents.clone import train_clone  # it builds on this module's run lifecycle
-
-        return train_clone(cfg, run, episodes=episodes, steps=steps, progress_bar=progress_bar)
+        return _train_clone(cfg, run, episodes, steps, progress_bar)
     if cfg.ppo.trainer == "vectorised":
         return train_many(cfg, [run], episodes=episodes, steps=steps)[0]
     return _run_training(cfg, run, episodes=episodes, steps=steps, progress_bar=progress_bar)
+
+
+def _train_clone(
+    cfg: WorkbenchConfig, run: AgentRun, episodes: int | None, steps: int | None, progress_bar: bool
+) -> TrainResult:
+    """``run`` of the DP clone's learner (:mod:`workbench.agents.clone`) in its own MLflow run: its start
+    (clone or expert), then PPO only for a fine-tuning student; a run without RL records the budget it
+    is given (none is needed) and trains no step of it."""
+    clone.check_run(cfg, run.run_name, run.pretrain, run.init)
+    cycles, data = _resolve(cfg, run)
+    rl = clone.learns_rl(cfg, run.pretrain)
+    total = _total_timesteps(cfg.ppo, cycles, episodes, steps) if rl else (0, 0)
+    request = _request(cfg, run, cycles, data, (episodes, steps, *total), progress_bar)
+    request = dataclasses.replace(request, pretrain=clone.fits_clone(run.pretrain, run.init))
+    client, experiment_id = client_and_experiment(cfg)
+    with _sigterm_raises():
+        run_id = client.create_run(experiment_id, run_name=run.run_name, tags=run.all_tags()).info.run_id
+        return (_train_in_run if rl else _clone_in_run)(request, client, run_id)
+
+
+def _clone_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -> TrainResult:
+    """A run without RL inside the open run ``run_id``, which it always terminates: the clone's start
+    (:func:`~workbench.agents.clone.start_model`) saved with 0 timesteps and 0 episodes."""
+    with _recorded(_RunRecord(request, client, run_id)) as record:
+        record.log_inputs()
+        t0 = time.perf_counter()
+        expert = request.expert if request.init == "expert" else None
+        fits = request.pretrain == "dp-bc"
+        model, metrics = clone.start_model(request.cfg, request.cycles, request.seed, expert, fits)
+        record.buffer.add_many(metrics, 0)
+        record.log_outcome(model, EpisodeLog([], [], [], []), 0, time.perf_counter() - t0, {}, None)
+    return record.result()
 
 
 # --- public API -----------------------------------------------------------------------------------
