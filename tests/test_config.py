@@ -53,7 +53,8 @@ def test_unknown_key_in_file_names_key_and_valid_ones(tmp_path: Path) -> None:
 
 def test_unknown_section() -> None:
     with pytest.raises(
-        ConfigError, match=r"unknown key 'ppoo'; valid keys are: agent, data, env, offpolicy, ppo, tracking"
+        ConfigError,
+        match=r"unknown key 'ppoo'; valid keys are: agent, clone, data, env, offpolicy, ppo, tracking",
     ):
         load_config(None, ["ppoo.gamma=0.1"])
 
@@ -265,6 +266,6 @@ def test_an_option_at_its_default_identifies_nothing_and_otherwise_does(
 
 
 def test_dp_bc_with_an_off_policy_algorithm_is_refused() -> None:
-    with pytest.raises(ConfigError, match=r"ppo\.pretrain = 'dp-bc' clones into a PPO policy only.*'sac'"):
+    with pytest.raises(ConfigError, match=r"ppo\.pretrain = 'dp-bc' clones into a PPO policy before.*'sac'"):
         load_config(None, ["agent.algo=sac", "ppo.pretrain=dp-bc"])
     assert load_config(None, ["agent.algo=sac"]).ppo.pretrain == "none"

@@ -127,7 +127,7 @@ def test_every_config_field_has_unit_meaning_and_status() -> None:
 def test_the_metadata_check_catches_a_gap() -> None:
     broken = dict(FIELDS)
     del broken["ppo.gamma"]
-    broken["ppo.bc_epochs"] = dataclasses.replace(FIELDS["ppo.bc_epochs"], status="experimental")  # type: ignore[arg-type]
+    broken["clone.epochs"] = dataclasses.replace(FIELDS["clone.epochs"], status="experimental")  # type: ignore[arg-type]
     broken["env.preset"] = FieldDoc("", "two\nlines", "paper")
     broken["ppo.no_such_field"] = FIELDS["ppo.n_steps"]
     assert problems(broken) == [
@@ -135,7 +135,7 @@ def test_the_metadata_check_catches_a_gap() -> None:
         "ppo.no_such_field: in FIELDS but not a field of the schema",
         "env.preset: the meaning must be one non-empty line, got 'two\\nlines'",
         "env.preset: the unit is empty; use None for a field without a unit",
-        "ppo.bc_epochs: status 'experimental' is not one of paper, recommended, research, infrastructure",
+        "clone.epochs: status 'experimental' is not one of paper, recommended, research, infrastructure",
     ]
 
 

@@ -39,7 +39,7 @@ def test_recommended_sets_only_what_the_row_sets() -> None:
     assert mine == row_keys
 
 
-@pytest.mark.parametrize("override", ["ppo.bc_dagger_rounds=2", "env.action_map=on-off"])
+@pytest.mark.parametrize("override", ["clone.dagger_rounds=2", "env.action_map=on-off"])
 def test_a_changed_value_is_seen(override: str) -> None:
     """The comparison above can fail: one changed value makes the two configs differ."""
     board = load_leaderboard()

@@ -135,32 +135,36 @@ FIELDS: Mapping[str, FieldDoc] = {
         "Expert start: `none` (random, the paper) or `dp-bc` (behaviour cloning of the DP optimum).",
         "research",
     ),
-    "ppo.bc_epochs": _f("epochs", "`dp-bc`: passes over the demonstrations per fit.", "research"),
-    "ppo.bc_learning_rate": _f(None, "`dp-bc`: Adam learning rate of the fit.", "research"),
-    "ppo.bc_batch_size": _f("rows", "`dp-bc`: minibatch size of the fit.", "research"),
-    "ppo.bc_initial_socs": _f(None, "`dp-bc`: initial SOCs the DP demonstrations start from.", "research"),
-    "ppo.bc_dagger_rounds": _f(
-        "rounds",
-        "`dp-bc`: DAgger rounds after the clone (states the clone visits, labelled by DP).",
-        "research",
-    ),
-    "ppo.bc_action_loss": _f(
-        None, "`dp-bc`: action loss: `mse` (mean), `l1` (median) or `quantile` (pinball).", "research"
-    ),
-    "ppo.bc_action_quantile": _f(None, "`dp-bc`, `quantile` loss: the quantile fitted.", "research"),
-    "ppo.bc_dp_objective": _f(
-        None,
-        "`dp-bc`: DP optimum cloned: `reward` (eq. (7)) or `fuel` (least fuel ending at SOC_ref).",
-        "research",
-    ),
-    "ppo.bc_dp_soc_penalty_scale": _f(
-        None,
-        "`dp-bc`, `reward` objective: the cloned DP's lambda as a multiple of env.soc_penalty_weight.",
-        "research",
-    ),
     # [agent]
     "agent.algo": _f(
-        None, "Learning algorithm: `ppo` (the paper), `sac` or `td3` (stable-baselines3).", "research"
+        None,
+        "Learner: `ppo` (the paper), `sac` or `td3` (stable-baselines3), `dp-clone` (the DP clone, no RL).",
+        "research",
+    ),
+    # [clone]: the behaviour clone of the DP optimum (agent.algo = "dp-clone", or ppo.pretrain = "dp-bc")
+    "clone.epochs": _f("epochs", "Passes over the demonstrations per fit.", "research"),
+    "clone.learning_rate": _f(None, "Adam learning rate of the fit.", "research"),
+    "clone.batch_size": _f("rows", "Minibatch size of the fit.", "research"),
+    "clone.initial_socs": _f(None, "Initial SOCs the DP demonstrations start from.", "research"),
+    "clone.dagger_rounds": _f(
+        "rounds", "DAgger rounds after the clone (states the clone visits, labelled by DP).", "research"
+    ),
+    "clone.action_loss": _f(
+        None, "Action loss: `mse` (mean), `l1` (median) or `quantile` (pinball).", "research"
+    ),
+    "clone.action_quantile": _f(None, "`quantile` loss: the quantile fitted.", "research"),
+    "clone.dp_objective": _f(
+        None, "DP optimum cloned: `reward` (eq. (7)) or `fuel` (least fuel ending at SOC_ref).", "research"
+    ),
+    "clone.dp_soc_penalty_scale": _f(
+        None,
+        "`reward` objective: the cloned DP's lambda as a multiple of env.soc_penalty_weight.",
+        "research",
+    ),
+    "clone.fine_tune": _f(
+        None,
+        "`dp-clone` students: `none` (the expert's clone, zero-shot) or `ppo` (PPO from the clone).",
+        "research",
     ),
     # [offpolicy]: SAC and TD3 (SB3's defaults)
     "offpolicy.buffer_size": _f("transitions", "Replay buffer size, over all envs.", "research"),
