@@ -2,8 +2,8 @@
 
 Why: the options of the clone (``clone.*``) are screened before they become leaderboard rows, on the
 same expert splits and seeds as the board (n_source 20, targets excluded, split seed = network seed),
-at a fraction of a row's cost: no PPO, no student, no MLflow. A clone-only row of the board (PPO at
-learning rate 0 after the clone) reproduces these numbers to the printed digits.
+at a fraction of a row's cost: no PPO, no student, no MLflow. A clone-only row of the board (``agent.algo =
+"dp-clone"``) trains the same clone, so its experts' numbers are these.
 
 Per seed it clones the expert of that split (:func:`~workbench.agents.pretrain.pretrain` into a fresh
 :func:`~workbench.agents.ppo.build_model`), rolls the clone's deterministic action out on every cycle of
