@@ -129,6 +129,7 @@ def leaderboard_cmd(
     certification cycles (training what is missing through the study runner; the same command resumes)."""
     from workbench.studies.board_spec import checked_specs, load_leaderboard
     from workbench.studies.leaderboard import rank_stored, run_leaderboard
+    from workbench.progress import on_terminal
     from workbench.studies.results import missing_board_message
 
     if select_held_out:
@@ -170,7 +171,8 @@ def leaderboard_cmd(
                 storage_url=storage,
                 overrides=tuple(set_ or ()),
                 workers=max(1, workers),
-                progress=progress and not as_json,
+                # off a terminal the progress is plain lines on stderr, which --json's stdout keeps clear of
+                progress=progress and (not as_json or not on_terminal()),
                 results_root=results_dir,
                 trainer=trainer,
             )
