@@ -127,9 +127,9 @@ def leaderboard_cmd(
 ) -> None:
     """Rank DP, ECMS, A-ECMS, the rule and the learned strategies on the targets, held-out and
     certification cycles (training what is missing through the study runner; the same command resumes)."""
+    from workbench.progress import on_terminal
     from workbench.studies.board_spec import checked_specs, load_leaderboard
     from workbench.studies.leaderboard import rank_stored, run_leaderboard
-    from workbench.progress import on_terminal
     from workbench.studies.results import missing_board_message
 
     if select_held_out:
