@@ -40,3 +40,11 @@ def test_the_committed_quick_profile_has_one_strategy_per_learner_kind() -> None
         algos.add("off-policy" if cfg.agent.algo in ("sac", "td3") else cfg.agent.algo)
     assert algos == {"ppo", "off-policy", "dp-clone"}
     assert len(board.strategies) < len(load_leaderboard().strategies)
+
+
+def test_only_restricts_the_board_and_names_an_unknown_key() -> None:
+    board = parse_leaderboard(_board([]))
+    assert [s.key for s in board.only(["b"]).strategies] == ["b"]
+    assert board.only([]) is board
+    with pytest.raises(ConfigError, match=r"--only: \['z'\] are not strategies of this board \(a, b\)"):
+        board.only(["z"])

@@ -93,6 +93,13 @@ def leaderboard_cmd(
     definition: Annotated[
         Path | None, typer.Option("--file", help="Leaderboard definition (default studies/leaderboard.toml).")
     ] = None,
+    only: Annotated[
+        str | None,
+        typer.Option(
+            "--only",
+            help="Comma-separated strategy keys: only these strategies (default: every one of the profile).",
+        ),
+    ] = None,
     page: Annotated[
         Path | None,
         typer.Option(
@@ -140,7 +147,7 @@ def leaderboard_cmd(
         console.print(f"wrote {path}")
         return
     try:
-        board = load_leaderboard(definition).for_profile(profile)
+        board = load_leaderboard(definition).for_profile(profile).only(_keys(only))
         board.profile(profile)
     except (ConfigError, DataError) as exc:
         fail(str(exc), code=2)
@@ -209,3 +216,8 @@ def leaderboard_cmd(
 
 def register(root: typer.Typer) -> None:
     root.command("leaderboard")(leaderboard_cmd)
+
+
+def _keys(only: str | None) -> list[str]:
+    """The strategy keys of ``--only`` (none: every strategy)."""
+    return [k.strip() for k in (only or "").split(",") if k.strip()]

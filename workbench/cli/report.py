@@ -99,6 +99,13 @@ def snapshot_leaderboard_cmd(
     definition: Annotated[
         Path | None, typer.Option("--file", help="Leaderboard definition (default studies/leaderboard.toml).")
     ] = None,
+    only: Annotated[
+        str | None,
+        typer.Option(
+            "--only",
+            help="Comma-separated strategy keys: only these strategies (default: every one of the profile).",
+        ),
+    ] = None,
     storage: StorageOption = None,
     set_: SetOption = None,
     trainer: Annotated[
@@ -117,13 +124,14 @@ def snapshot_leaderboard_cmd(
         "--profile",
         profile,
         *_opt("--file", definition),
+        *_opt("--only", only),
         *_opt("--storage", storage),
         *sets,
         *_opt("--trainer", trainer),
         *_opt("--out", out),
     )
     try:
-        board = load_leaderboard(definition).for_profile(profile)
+        board = load_leaderboard(definition).for_profile(profile).only(_keys(only))
         board.profile(profile)
         snap = leaderboard_snapshot(board, profile, command, storage, tuple(set_ or ()), trainer)
     except (ConfigError, DataError) as exc:
@@ -198,3 +206,8 @@ def _profiles(spec: RunSpec) -> str:
 
 def register(root: typer.Typer) -> None:
     root.add_typer(app, name="report")
+
+
+def _keys(only: str | None) -> list[str]:
+    """The strategy keys of ``--only`` (none: every strategy)."""
+    return [k.strip() for k in (only or "").split(",") if k.strip()]

@@ -108,6 +108,17 @@ class Leaderboard:
             return self
         return dataclasses.replace(self, strategies=tuple(s for s in self.strategies if s.key in keys))
 
+    def only(self, keys: Sequence[str]) -> Leaderboard:
+        """The board restricted to the strategies ``keys`` names (all of them when empty); an unknown key
+        is an error naming it and the valid ones."""
+        if not keys:
+            return self
+        valid = [s.key for s in self.strategies]
+        unknown = [k for k in keys if k not in valid]
+        if unknown:
+            raise ConfigError(f"--only: {unknown} are not strategies of this board ({', '.join(valid)})")
+        return dataclasses.replace(self, strategies=tuple(s for s in self.strategies if s.key in keys))
+
     def held_out_path(self) -> Path:
         path = Path(self.held_out_file)
         return path if path.is_absolute() else project_root() / path
