@@ -82,5 +82,6 @@ nav:
       - evidence/paper-board.md
       - evidence/charge-sustaining.md
       - evidence/performance.md
+      - evidence/leaderboard-runtime.md
   - Contributing: contributing.md
   - Changelog: changelog.md
