@@ -39,6 +39,23 @@ SetOption = Annotated[
     typer.Option("--set", help="Override one config value, e.g. --set ppo.learning_rate=0.001 (repeatable)."),
 ]
 JsonOption = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")]
+BoardFileOption = Annotated[
+    Path | None, typer.Option("--file", help="Leaderboard definition (default studies/leaderboard.toml).")
+]
+OnlyOption = Annotated[
+    str | None,
+    typer.Option(
+        "--only",
+        help="Comma-separated strategy keys: only these strategies (default: every one of the profile).",
+    ),
+]
+
+
+def strategy_keys(only: str | None) -> list[str]:
+    """The strategy keys of ``--only`` (none: every strategy)."""
+    return [k.strip() for k in (only or "").split(",") if k.strip()]
+
+
 ProgressOption = Annotated[
     bool,
     typer.Option(

@@ -12,7 +12,9 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from workbench.cli._common import (
+    BoardFileOption,
     JsonOption,
+    OnlyOption,
     ProgressOption,
     SetOption,
     console,
@@ -20,6 +22,7 @@ from workbench.cli._common import (
     emit_table,
     err_console,
     fail,
+    strategy_keys,
 )
 from workbench.config import ConfigError
 from workbench.data.errors import DataError
@@ -90,16 +93,8 @@ def leaderboard_cmd(
             "TD3 strategies train with SB3, their only trainer. Part of the keys: give it again to resume.",
         ),
     ] = None,
-    definition: Annotated[
-        Path | None, typer.Option("--file", help="Leaderboard definition (default studies/leaderboard.toml).")
-    ] = None,
-    only: Annotated[
-        str | None,
-        typer.Option(
-            "--only",
-            help="Comma-separated strategy keys: only these strategies (default: every one of the profile).",
-        ),
-    ] = None,
+    definition: BoardFileOption = None,
+    only: OnlyOption = None,
     page: Annotated[
         Path | None,
         typer.Option(
@@ -147,7 +142,7 @@ def leaderboard_cmd(
         console.print(f"wrote {path}")
         return
     try:
-        board = load_leaderboard(definition).for_profile(profile).only(_keys(only))
+        board = load_leaderboard(definition).for_profile(profile).only(strategy_keys(only))
         board.profile(profile)
     except (ConfigError, DataError) as exc:
         fail(str(exc), code=2)
@@ -216,8 +211,3 @@ def leaderboard_cmd(
 
 def register(root: typer.Typer) -> None:
     root.command("leaderboard")(leaderboard_cmd)
-
-
-def _keys(only: str | None) -> list[str]:
-    """The strategy keys of ``--only`` (none: every strategy)."""
-    return [k.strip() for k in (only or "").split(",") if k.strip()]

@@ -9,7 +9,15 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from workbench.cli._common import ConfigOption, SetOption, console, fail
+from workbench.cli._common import (
+    BoardFileOption,
+    ConfigOption,
+    OnlyOption,
+    SetOption,
+    console,
+    fail,
+    strategy_keys,
+)
 from workbench.config import ConfigError
 from workbench.data.errors import DataError
 from workbench.paths import project_root
@@ -96,16 +104,8 @@ def _written(path: Path) -> None:
 @snapshot_app.command("leaderboard")
 def snapshot_leaderboard_cmd(
     profile: ProfileOption = "paper",
-    definition: Annotated[
-        Path | None, typer.Option("--file", help="Leaderboard definition (default studies/leaderboard.toml).")
-    ] = None,
-    only: Annotated[
-        str | None,
-        typer.Option(
-            "--only",
-            help="Comma-separated strategy keys: only these strategies (default: every one of the profile).",
-        ),
-    ] = None,
+    definition: BoardFileOption = None,
+    only: OnlyOption = None,
     storage: StorageOption = None,
     set_: SetOption = None,
     trainer: Annotated[
@@ -131,7 +131,7 @@ def snapshot_leaderboard_cmd(
         *_opt("--out", out),
     )
     try:
-        board = load_leaderboard(definition).for_profile(profile).only(_keys(only))
+        board = load_leaderboard(definition).for_profile(profile).only(strategy_keys(only))
         board.profile(profile)
         snap = leaderboard_snapshot(board, profile, command, storage, tuple(set_ or ()), trainer)
     except (ConfigError, DataError) as exc:
@@ -206,8 +206,3 @@ def _profiles(spec: RunSpec) -> str:
 
 def register(root: typer.Typer) -> None:
     root.add_typer(app, name="report")
-
-
-def _keys(only: str | None) -> list[str]:
-    """The strategy keys of ``--only`` (none: every strategy)."""
-    return [k.strip() for k in (only or "").split(",") if k.strip()]
