@@ -67,7 +67,10 @@ nav:
       - guides/dashboards.md
       - guides/several-machines.md
   - Where this differs from the paper: differences.md
-  - Results: results/index.md
+  - Results:
+      - results/index.md
+      - results/leaderboard-paper.md
+      - results/leaderboard-quick.md
   - Reference:
       - reference/cli.md
       - reference/config.md
