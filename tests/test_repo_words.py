@@ -2,8 +2,10 @@
 
 Scans every tracked text file for session and issue numbers, "the earlier behaviour"-style history,
 commit hashes in prose and the development machine. History belongs in ``docs/changelog.md`` and
-dated evidence (commands, dates, shas) in ``docs/evidence/``, so both are skipped, as are the lock and
-the data files, whose hex strings are hashes and ids. A hit names file, line and the matched text.
+dated evidence (commands, dates, shas) in ``docs/evidence/``, so both are skipped, as are the lock, the
+data files, whose hex strings are hashes and ids, and what ``workbench report`` renders from the
+published snapshots (``docs/results/`` and the README's results block), whose provenance names shas.
+A hit names file, line and the matched text.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from workbench.paths import project_root
 
 # Where dates, shas and history belong, and files whose hex strings are data (hashes, ids): the lock and
 # the data files (data/pool.json, data/maps/*.csv, ...; their provenance notes are scanned).
-SKIPPED_PREFIXES = ("docs/evidence/",)
+SKIPPED_PREFIXES = ("docs/evidence/", "docs/results/")
 # This file is skipped too: its self-test quotes the very phrases it forbids.
 SKIPPED_FILES = frozenset({"requirements.lock", "docs/changelog.md", "tests/test_repo_words.py"})
 SKIPPED_SUFFIXES = (".csv", ".json", ".parquet", ".png", ".lock")
@@ -144,5 +146,8 @@ def test_tracked_files_speak_of_the_code_as_it_is() -> None:
     found = []
     for name in tracked_text_files(root):
         text = (root / name).read_text(encoding="utf-8", errors="replace")
+        if name == "README.md":  # the results block is rendered provenance (workbench.studies.report)
+            block = r"<!-- results:start -->.*?<!-- results:end -->"
+            text = re.sub(block, lambda m: "\n" * m.group().count("\n"), text, flags=re.S)
         found += [f"{name}:{line}: {kind}: {matched!r}" for line, kind, matched in history_hits(text)]
     assert not found, "history in tracked files (say what the code does and why):\n" + "\n".join(found)
