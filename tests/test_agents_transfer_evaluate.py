@@ -23,10 +23,10 @@ from workbench.agents.ppo import build_model
 from workbench.baselines.dp import GRID_TOLERANCE_PCT
 from workbench.cli import app
 from workbench.config import WorkbenchConfig
+from workbench.data.vehicles import load_powertrain
 from workbench.envs import BatchedHybridEnv
 from workbench.metrics import summarize
 from workbench.paths import processed_dir
-from workbench.powertrain import load_powertrain
 
 
 @pytest.fixture(scope="module")
@@ -162,7 +162,7 @@ def test_evaluation_has_one_row_per_second_and_matches_its_metrics(
     assert result.metrics["fuel_g"] == pytest.approx(float(traj["fuel_g"].sum()), rel=1e-12)
     assert result.metrics["final_soc"] == float(traj["soc_next"][-1])
     assert result.metrics["duration_s"] == cycle.duration_s
-    battery = load_powertrain(cfg.env.preset).params.battery
+    battery = load_powertrain(cfg.env.vehicle).params.battery
     for key, value in summarize(traj, battery.capacity_ah, battery.open_circuit_voltage_v).to_dict().items():
         assert result.metrics[key] == pytest.approx(value, rel=1e-12), key
     # DP of the same objective on the same cycle is the optimum: no policy beats it beyond grid error.

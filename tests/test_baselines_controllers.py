@@ -10,7 +10,8 @@ from workbench.baselines.ecms import aecms_controller, ecms_controller, ecms_fin
 from workbench.baselines.rule import rule_controller
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
-from workbench.powertrain import feasible_engine_torque, load_powertrain
+from workbench.data.vehicles import load_powertrain
+from workbench.powertrain import feasible_engine_torque
 
 pytestmark = pytest.mark.realdata
 
@@ -50,7 +51,7 @@ def test_action_table_holds_only_feasible_outcomes(udds: Cycle) -> None:
 @pytest.mark.parametrize("objective", ["reward", "fuel"])
 def test_ecms_bisection_meets_the_final_soc(udds: Cycle, objective: str) -> None:
     env = EnvConfig()
-    pt = load_powertrain(env.preset)
+    pt = load_powertrain(env.vehicle)
     table = build_action_table(pt, udds, 1.0)
     tuning = tune_ecms(table, objective, env)
     # The final SOC jumps with the factor (discrete argmin): met within 1e-4, or the jump is below 1e-3.
@@ -65,7 +66,7 @@ def test_ecms_bisection_meets_the_final_soc(udds: Cycle, objective: str) -> None
 def test_aecms_is_online_it_does_not_look_ahead(udds: Cycle) -> None:
     """A-ECMS decisions on the first 300 s do not change when the rest of the cycle is cut off."""
     env = EnvConfig()
-    pt = load_powertrain(env.preset)
+    pt = load_powertrain(env.vehicle)
     head = Cycle.from_speed("udds-head", udds.speed_m_per_s[:301])
     full = run_controller(udds, aecms_controller(build_action_table(pt, udds, 1.0), "reward", env), env, pt)
     part = run_controller(head, aecms_controller(build_action_table(pt, head, 1.0), "reward", env), env, pt)
@@ -78,7 +79,7 @@ def test_aecms_is_online_it_does_not_look_ahead(udds: Cycle) -> None:
 
 def test_rule_sustains_the_charge_and_runs_the_engine_on_its_ool(udds: Cycle) -> None:
     env = EnvConfig()
-    pt = load_powertrain(env.preset)
+    pt = load_powertrain(env.vehicle)
     table = build_action_table(pt, udds, 1.0)
     traj = run_controller(udds, rule_controller(table, env.initial_soc), env, pt)
     assert abs(traj["soc_next"][-1] - env.initial_soc) < 0.02

@@ -27,7 +27,8 @@ from workbench.baselines.dp import (
 )
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
-from workbench.powertrain import load_powertrain, reward_terms, step
+from workbench.data.vehicles import load_powertrain
+from workbench.powertrain import reward_terms, step
 
 pytestmark = pytest.mark.realdata
 
@@ -44,7 +45,7 @@ def _enumerate(
     """(fuel, eq. (7) cost, final SOC) of every request sequence, each evaluated with the model."""
     key = (cycle.content_hash(), env, tuple(torques.tolist()))
     if key not in _ENUMERATED:
-        pt = load_powertrain(env.preset)
+        pt = load_powertrain(env.vehicle)
         from workbench.powertrain import cycle_demand
 
         demand = cycle_demand(pt, cycle.speed_m_per_s, cycle.accel_m_per_s2)
@@ -81,7 +82,7 @@ def test_dp_equals_exhaustive_search_on_a_short_cycle(objective: str) -> None:
     cycle = Cycle.from_speed("short", SHORT_SPEED_M_PER_S)
     env = EnvConfig(initial_soc=0.64)  # below SOC_ref: the eq. (7) penalty is active
     grid = DpGrid(soc_step=0.0001, torque_step_nm=40.0)
-    pt = load_powertrain(env.preset)
+    pt = load_powertrain(env.vehicle)
     torques = torque_grid_nm(pt, grid.torque_step_nm)
     assert torques.tolist() == [0.0, 40.0, 80.0, 115.0]
     best = _exhaustive(cycle, env, torques, objective)
@@ -103,7 +104,7 @@ def test_a_terminal_bound_equals_exhaustive_search_on_a_short_cycle(
     cycle = Cycle.from_speed("short", SHORT_SPEED_M_PER_S)
     env = EnvConfig(initial_soc=0.64)
     grid = DpGrid(soc_step=0.0001, torque_step_nm=40.0)
-    torques = torque_grid_nm(load_powertrain(env.preset), grid.torque_step_nm)
+    torques = torque_grid_nm(load_powertrain(env.vehicle), grid.torque_step_nm)
     node_above = math.ceil(round(min_final_soc / grid.soc_step, 6)) * grid.soc_step
     best = _exhaustive(cycle, env, torques, objective, node_above)
     assert best > _exhaustive(cycle, env, torques, objective)  # the bound binds
@@ -134,9 +135,9 @@ def test_non_nominal_soc_nodes_are_exact_near_the_soc_bounds() -> None:
 
     udds = load_cycle("udds")
     cycle = Cycle.from_speed("udds-120", udds.speed_m_per_s[:120])
-    env = EnvConfig(preset="prius-nhw20", initial_soc=0.402)
+    env = EnvConfig(vehicle="prius-nhw20", initial_soc=0.402)
     grid = DpGrid(soc_step=0.002, torque_step_nm=5.0)
-    table = build_action_table(load_powertrain(env.preset), cycle, grid.torque_step_nm)
+    table = build_action_table(load_powertrain(env.vehicle), cycle, grid.torque_step_nm)
     nodes = dp_module.soc_nodes(table.pt, grid.soc_step)
     assert np.count_nonzero(~table.is_nominal(nodes)) >= 4
     for objective in ("reward", "fuel"):
@@ -184,7 +185,7 @@ def test_the_dp_policy_through_an_action_map_reaches_the_dp_optimum_and_both_env
 
     cycle = Cycle.from_speed("udds-400s", udds.speed_m_per_s[:400])
     env = EnvConfig(action_map=action_map)  # type: ignore[arg-type]
-    pt = load_powertrain(env.preset)
+    pt = load_powertrain(env.vehicle)
     result = run_dp(cycle, env)
     controller = result.solution.controller()
     single = HybridEnergyEnv(cycle, config=env, powertrain=pt)
@@ -240,7 +241,7 @@ def test_fuel_dp_equals_tuned_ecms_as_pontryagin_predicts(
 
     monkeypatch.setattr(dp_module, "cache_dir", lambda: tmp_path)
     env = EnvConfig()
-    pt = load_powertrain(env.preset)
+    pt = load_powertrain(env.vehicle)
     table = build_action_table(pt, udds, DpGrid().torque_step_nm)
     tuning = tune_ecms(table, "fuel", env)
     ecms = run_controller(udds, ecms_controller(table, tuning.factor, "fuel", env), env, pt)

@@ -17,7 +17,7 @@ from workbench.baselines.dp import DpGrid, solve
 from workbench.baselines.ecms import aecms_controller, ecms_controller, tune_ecms
 from workbench.baselines.rule import rule_controller
 from workbench.config import EnvConfig
-from workbench.powertrain import load_powertrain
+from workbench.data.vehicles import load_powertrain
 
 pytestmark = pytest.mark.realdata
 
@@ -46,7 +46,7 @@ def test_dp_is_not_beaten_on_pool_cycle(cycle_id: str) -> None:
 
     cycle = load_cycle(cycle_id)
     env = EnvConfig()
-    pt = load_powertrain(env.preset)
+    pt = load_powertrain(env.vehicle)
     sol = solve(cycle, env, POOL_GRID, "reward", pt)
     table = build_action_table(pt, cycle, POOL_GRID.torque_step_nm)
     tuning = tune_ecms(table, "reward", env)

@@ -17,8 +17,8 @@ from workbench.baselines.rule import rule_controller
 from workbench.baselines.yardstick import evaluation_metrics, final_soc_bin, yardstick
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
+from workbench.data.vehicles import load_powertrain
 from workbench.envs import rollout
-from workbench.powertrain import load_powertrain
 
 pytestmark = pytest.mark.realdata
 
@@ -53,7 +53,7 @@ def test_the_final_soc_is_rounded_down_to_a_grid_node() -> None:
 
 def _policies(cycle: Cycle, env: EnvConfig) -> dict[str, pl.DataFrame]:
     """Trajectories through the env of every kind of policy the workbench evaluates."""
-    pt = load_powertrain(env.preset)
+    pt = load_powertrain(env.vehicle)
     table = build_action_table(pt, cycle, DpGrid().torque_step_nm)
     out: dict[str, pl.DataFrame] = {}
     for seed in (0, 1):
@@ -124,8 +124,8 @@ def test_hwfet_eq7_and_charge_sustaining_dp_both_lie_on_the_yardstick() -> None:
 
 
 def test_prius_evaluation_uses_the_prius_battery(udds_300: Cycle) -> None:
-    env = EnvConfig(preset="prius-nhw20")
-    pt = load_powertrain(env.preset)
+    env = EnvConfig(vehicle="prius-nhw20")
+    pt = load_powertrain(env.vehicle)
     trajectory = rollout(udds_300, lambda obs, t: 0.0, config=env, action_in_nm=True)  # electric drive
     m = evaluation_metrics(trajectory, udds_300, env, DpGrid(soc_step=0.002, torque_step_nm=5.0))
     delta_soc = m["final_soc"] - m["initial_soc"]

@@ -34,10 +34,10 @@ def test_precedence_defaults_file_cli(tmp_path: Path) -> None:
 
 def test_yaml_file(tmp_path: Path) -> None:
     path = tmp_path / "c.yaml"
-    path.write_text("ppo:\n  net_arch: [32, 16]\nenv:\n  preset: prius-nhw20\n")
+    path.write_text("ppo:\n  net_arch: [32, 16]\nenv:\n  vehicle: prius-nhw20\n")
     cfg = load_config(path)
     assert cfg.ppo.net_arch == (32, 16)
-    assert cfg.env.preset == "prius-nhw20"
+    assert cfg.env.vehicle == "prius-nhw20"
 
 
 def test_unknown_key_in_file_names_key_and_valid_ones(tmp_path: Path) -> None:
@@ -66,8 +66,8 @@ def test_mistyped_value_names_field_and_value(tmp_path: Path) -> None:
         load_config(path)
     with pytest.raises(ConfigError, match=r"ppo\.gamma: expected a number, got 'x'"):
         load_config(None, ["ppo.gamma=x"])
-    with pytest.raises(ConfigError, match=r"env\.preset: 'prius' is not one of 'paper', 'prius-nhw20'"):
-        load_config(None, ["env.preset=prius"])
+    with pytest.raises(ConfigError, match=r"env\.action_map: 'x' is not one of 'linear', 'on-off', 'power'"):
+        load_config(None, ["env.action_map=x"])
 
 
 def test_bool_is_not_an_int(tmp_path: Path) -> None:
@@ -184,9 +184,9 @@ def test_an_error_naming_a_credentialed_value_masks_it() -> None:
 
     from workbench.cli import app
 
-    result = CliRunner().invoke(app, ["config", "show", "--set", "env.preset=postgresql://u:s3cret@db/x"])
+    result = CliRunner().invoke(app, ["config", "show", "--set", "env.action_map=postgresql://u:s3cret@db/x"])
     assert result.exit_code == 2
-    assert "env.preset: 'postgresql://u:***@db/x' is not one of" in result.output
+    assert "env.action_map: 'postgresql://u:***@db/x' is not one of" in result.output
     assert "s3cret" not in result.output
 
 

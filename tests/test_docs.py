@@ -128,13 +128,13 @@ def test_the_metadata_check_catches_a_gap() -> None:
     broken = dict(FIELDS)
     del broken["ppo.gamma"]
     broken["clone.epochs"] = dataclasses.replace(FIELDS["clone.epochs"], status="experimental")  # type: ignore[arg-type]
-    broken["env.preset"] = FieldDoc("", "two\nlines", "paper")
+    broken["env.vehicle"] = FieldDoc("", "two\nlines", "paper")
     broken["ppo.no_such_field"] = FIELDS["ppo.n_steps"]
     assert problems(broken) == [
         "ppo.gamma: no entry in FIELDS",
         "ppo.no_such_field: in FIELDS but not a field of the schema",
-        "env.preset: the meaning must be one non-empty line, got 'two\\nlines'",
-        "env.preset: the unit is empty; use None for a field without a unit",
+        "env.vehicle: the meaning must be one non-empty line, got 'two\\nlines'",
+        "env.vehicle: the unit is empty; use None for a field without a unit",
         "clone.epochs: status 'experimental' is not one of paper, recommended, research, infrastructure",
     ]
 
@@ -143,7 +143,7 @@ def test_config_show_prints_the_status_of_every_field() -> None:
     result = runner.invoke(app, ["config", "show", "--set", "ppo.gamma=0.98"])
     assert result.exit_code == 0, result.output
     lines = result.output.splitlines()
-    assert lines[0] == "# status: paper" and lines[1] == "env.preset = 'paper'  # default"
+    assert lines[0] == "# status: paper" and lines[1] == "env.vehicle = 'paper'  # default"
     status = None
     for line in lines:
         if line.startswith("# status: "):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -11,7 +10,8 @@ import pytest
 from typer.testing import CliRunner
 
 from workbench.cli import app
-from workbench.powertrain import params
+from workbench.data.vehicles import vehicles_dir
+from workbench.paths import maps_dir
 
 runner = CliRunner()
 
@@ -52,10 +52,15 @@ def test_bad_policy(policy: str, message: str) -> None:
     assert message in result.output
 
 
-def test_constant_torque_range_is_the_presets_action_range(monkeypatch: pytest.MonkeyPatch) -> None:
-    paper = params.preset("paper")
-    low = dataclasses.replace(paper, engine=dataclasses.replace(paper.engine, action_max_torque_nm=100.0))
-    monkeypatch.setitem(params._PRESETS, "paper", low)
-    result = runner.invoke(app, ["env", "rollout", "--cycle", "udds", "--policy", "constant:110"])
+def test_constant_torque_range_is_the_vehicles_action_range(tmp_path: Path) -> None:
+    text = (
+        (vehicles_dir() / "paper.toml")
+        .read_text()
+        .replace("action_max_torque_nm = 115.0", "action_max_torque_nm = 100.0")
+    )
+    path = tmp_path / "low.toml"
+    path.write_text(text.replace('folder = "../maps"', f'folder = "{maps_dir()}"'))
+    args = ["env", "rollout", "--cycle", "udds", "--policy", "constant:110", "--set", f"env.vehicle={path}"]
+    result = runner.invoke(app, args)
     assert result.exit_code == 2
     assert "must lie in [0, 100] Nm" in result.output

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -15,6 +16,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import workbench.envs
 from workbench.config import ConfigError, EnvConfig, load_config
 from workbench.cycles import Cycle
+from workbench.data.vehicles import load_powertrain, vehicles_dir
 from workbench.envs import (
     INFO_KEYS,
     BatchedHybridEnv,
@@ -31,7 +33,7 @@ from workbench.envs._kernel import (
     power_action_map,
 )
 from workbench.envs.hev import action_max_torque_nm
-from workbench.powertrain import load_powertrain, params
+from workbench.paths import maps_dir
 
 REQUIRED_INFO_KEYS = (
     "t_s",
@@ -94,7 +96,7 @@ def test_registered_and_default_cycle_is_udds() -> None:
 
 def test_make_with_arguments() -> None:
     env = gym.make(
-        "workbench/HEV-v0", cycles=CYCLES[0], config=EnvConfig(preset="prius-nhw20", initial_soc=0.6)
+        "workbench/HEV-v0", cycles=CYCLES[0], config=EnvConfig(vehicle="prius-nhw20", initial_soc=0.6)
     )
     obs, info = env.reset(seed=1)
     assert info == {"cycle_id": "a", "soc": 0.6}
@@ -197,7 +199,7 @@ def test_power_action_map_is_engine_power_on_the_ool_and_its_inverse_is_exact() 
 
 
 def test_band_soc_observation_spans_the_working_band_and_keeps_its_box() -> None:
-    """``"band"``: SOC 0.55-0.75 onto [-1, 1], not clipped inside the preset's SOC bounds."""
+    """``"band"``: SOC 0.55-0.75 onto [-1, 1], not clipped inside the vehicle's SOC bounds."""
     cycle = Cycle.from_speed("lin", [9.0, 11.5, 11.5])
     cfg = EnvConfig(soc_observation="band")
     env = HybridEnergyEnv(cycle, config=cfg)
@@ -209,10 +211,10 @@ def test_band_soc_observation_spans_the_working_band_and_keeps_its_box() -> None
             assert -1.0 <= float(obs[2]) <= 1.0
     np.testing.assert_allclose(env.observation_space.low, [-1.0, -1.0, -6.5], rtol=1e-6)
     np.testing.assert_allclose(env.observation_space.high, [1.0, 1.0, 3.5], rtol=1e-6)
-    for soc in (0.0, 1.0):  # the preset's bounds are the box's SOC bounds
+    for soc in (0.0, 1.0):  # the vehicle's bounds are the box's SOC bounds
         obs, _ = env.reset(seed=0, options={"initial_soc": soc})
         assert env.observation_space.contains(obs)
-    prius = HybridEnergyEnv(cycle, config=dataclasses.replace(cfg, preset="prius-nhw20"))
+    prius = HybridEnergyEnv(cycle, config=dataclasses.replace(cfg, vehicle="prius-nhw20"))
     np.testing.assert_allclose(prius.observation_space.low[2], -2.5, rtol=1e-6)
     np.testing.assert_allclose(prius.observation_space.high[2], 1.5, rtol=1e-6)
     # the default is the paper's [0, 1] scaling, unchanged
@@ -288,24 +290,28 @@ def test_unknown_or_bad_action_map_and_soc_observation_values_are_rejected() -> 
         HybridEnergyEnv(cycle, config=EnvConfig(soc_observation_low=0.7, soc_observation_high=0.6))
 
 
-def test_action_range_is_the_presets_action_max_torque(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Eq. (8)'s T_max is the preset's ``engine.action_max_torque_nm``: at 100 Nm, a = 1 requests 100 Nm."""
-    pt = load_powertrain("paper")  # loaded (and cached) with the real preset
-    paper = params.preset("paper")
-    low = dataclasses.replace(paper, engine=dataclasses.replace(paper.engine, action_max_torque_nm=100.0))
-    monkeypatch.setitem(params._PRESETS, "paper", low)
-    cfg = EnvConfig()
-    assert action_max_torque_nm(cfg) == action_max_torque_nm() == 100.0
-    assert float(action_to_engine_torque_nm(1.0)) == 100.0
+def test_action_range_is_the_vehicles_action_max_torque(tmp_path: Path) -> None:
+    """Eq. (8)'s T_max is the vehicle's ``engine.action_max_torque_nm``: at 100 Nm, a = 1 requests 100 Nm."""
+    text = (
+        (vehicles_dir() / "paper.toml")
+        .read_text()
+        .replace("action_max_torque_nm = 115.0", "action_max_torque_nm = 100.0")
+    )
+    path = tmp_path / "low.toml"
+    path.write_text(text.replace('folder = "../maps"', f'folder = "{maps_dir()}"'))
+    cfg = EnvConfig(vehicle=str(path))
+    pt = load_powertrain(cfg.vehicle)
+    assert action_max_torque_nm(cfg) == 100.0 and action_max_torque_nm() == 115.0
+    assert float(action_to_engine_torque_nm(1.0, cfg)) == 100.0
     assert float(engine_torque_to_action(50.0, cfg)) == 0.0
-    on_off = EnvConfig(action_map="on-off", engine_on_min_torque_nm=40.0)
+    on_off = EnvConfig(vehicle=str(path), action_map="on-off", engine_on_min_torque_nm=40.0)
     assert float(action_to_engine_torque_nm(0.5, on_off)) == 70.0
     env = HybridEnergyEnv(CYCLES[0], config=cfg, powertrain=pt)
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.array([1.0], dtype=np.float32))
     assert info["engine_torque_requested_nm"] == 100.0
     with pytest.raises(ValueError, match=r"engine_on_min_torque_nm must be in \[0, 100.0\)"):
-        HybridEnergyEnv(CYCLES[0], config=EnvConfig(action_map="on-off", engine_on_min_torque_nm=100.0))
+        HybridEnergyEnv(CYCLES[0], config=dataclasses.replace(on_off, engine_on_min_torque_nm=100.0))
 
 
 def test_soc_penalty_uses_soc_after_the_step() -> None:
@@ -342,7 +348,7 @@ def test_sequential_cycle_order_and_options() -> None:
     assert env.reset(options={"cycle_index": 1, "initial_soc": 0.5})[1] == {"cycle_id": "b", "soc": 0.5}
     with pytest.raises(ValueError, match="unknown reset option"):
         env.reset(options={"soc": 0.5})
-    with pytest.raises(ValueError, match="outside the 'paper' preset's SOC bounds"):
+    with pytest.raises(ValueError, match="outside the 'paper' vehicle's SOC bounds"):
         env.reset(options={"initial_soc": 1.5})
 
 
@@ -385,8 +391,8 @@ def test_rollout_with_torque_policy_and_metrics() -> None:
     assert df.columns == list(INFO_KEYS)
     assert (df["engine_torque_requested_nm"] == 0.0).all()
     assert df["fuel_g"].sum() == 0.0 or (df["binding_constraint"] != "none").any()
+    from workbench.data.vehicles import load_powertrain
     from workbench.metrics import summarize
-    from workbench.powertrain import load_powertrain
 
     b = load_powertrain("paper").params.battery
     m = summarize(df, b.capacity_ah, b.open_circuit_voltage_v)

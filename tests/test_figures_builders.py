@@ -8,6 +8,7 @@ import numpy as np
 import polars as pl
 import pytest
 
+from workbench.data.vehicles import load_powertrain
 from workbench.figures.builders import (
     BaselineTrace,
     StudentRun,
@@ -23,7 +24,6 @@ from workbench.figures.builders import (
     total_reward_heatmap,
     trajectory_figure,
 )
-from workbench.powertrain import load_powertrain
 from workbench.powertrain.maps import ENGINE_ANCHORS
 
 LEVELS = ("5 SDC", "10 SDC", "20 SDC")

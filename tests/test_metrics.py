@@ -8,6 +8,7 @@ import numpy as np
 import polars as pl
 import pytest
 
+from workbench.data.vehicles import load_powertrain
 from workbench.metrics import (
     GASOLINE_DENSITY_G_PER_L,
     dp_gaps,
@@ -16,7 +17,6 @@ from workbench.metrics import (
     reward_gap_to_dp_pct,
     summarize,
 )
-from workbench.powertrain import load_powertrain
 from workbench.stats import greater, mean_ci95
 
 

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from workbench.powertrain import cycle_demand, feasible_engine_torque, load_powertrain
+from workbench.data.vehicles import load_powertrain
+from workbench.powertrain import cycle_demand, feasible_engine_torque
 from workbench.powertrain import kernel as kn
 from workbench.powertrain import model as pm
 from workbench.powertrain.model import pack_feasible

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from workbench.data.vehicles import load_powertrain
 from workbench.paths import maps_dir
-from workbench.powertrain import MapError, load_powertrain
+from workbench.powertrain import MapError
 from workbench.powertrain.maps import (
     ENGINE_FUEL_MAP_FILE,
     MG1_LOSS_FILE,
@@ -167,16 +168,14 @@ def test_missing_map_file(tmp_path: Path) -> None:
         load_powertrain("paper", folder)
 
 
-def test_unknown_preset() -> None:
-    with pytest.raises(
-        ValueError, match="unknown powertrain preset 'prius'; choose one of paper, prius-nhw20"
-    ):
+def test_unknown_vehicle() -> None:
+    with pytest.raises(ValueError, match=r"unknown vehicle 'prius'; choose one of paper, .*prius-nhw20"):
         load_powertrain("prius")
 
 
-@pytest.mark.parametrize("preset_name", ["paper", "prius-nhw20"])
-def test_ool_is_monotone_and_on_or_below_full_load(preset_name: str) -> None:
-    pt = load_powertrain(preset_name)
+@pytest.mark.parametrize("vehicle", ["paper", "prius-nhw20"])
+def test_ool_is_monotone_and_on_or_below_full_load(vehicle: str) -> None:
+    pt = load_powertrain(vehicle)
     ool = pt.ool
     assert ool.torque_nm[0] == 0.0
     assert ool.torque_nm[-1] == pytest.approx(115.0)

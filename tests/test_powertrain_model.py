@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from workbench.cycles import Cycle
+from workbench.data.vehicles import load_powertrain
 from workbench.powertrain import (
     BATTERY_TOLERANCE_KW,
     Powertrain,
@@ -17,7 +18,6 @@ from workbench.powertrain import (
     cycle_demand,
     feasible_cache,
     feasible_engine_torque,
-    load_powertrain,
     nominal_feasible,
     reward_terms,
     soc_rate_per_s,

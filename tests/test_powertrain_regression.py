@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from workbench.config import EnvConfig
+from workbench.data.vehicles import load_powertrain
 from workbench.envs import HybridEnergyEnv
 from workbench.powertrain import (
     Feasible,
@@ -24,7 +25,6 @@ from workbench.powertrain import (
     cycle_demand,
     feasible_cache,
     feasible_engine_torque,
-    load_powertrain,
 )
 from workbench.powertrain import step as model_step
 
@@ -436,7 +436,7 @@ def _env_fingerprints(preset: Preset) -> dict[str, tuple[float, float, float, in
     cyc = _udds()
     out = {}
     for policy in ("random", "constant:-0.3", "constant:-1.0"):
-        env = HybridEnergyEnv(cyc, config=EnvConfig(preset=preset))
+        env = HybridEnergyEnv(cyc, config=EnvConfig(vehicle=preset))
         env.reset(seed=0)
         rng = np.random.default_rng(0)
         cols: dict[str, list[float]] = {}

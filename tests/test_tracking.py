@@ -26,10 +26,10 @@ def test_log_provenance_to_a_real_store(tmp_path: Path) -> None:
     exp_id = setup_mlflow(uri, "t")
     assert setup_mlflow(uri, "t") == exp_id  # idempotent
     with mlflow.start_run() as run:
-        log_provenance(provenance({"env": {"preset": "paper"}}, seed=1, data_hash="h"))
+        log_provenance(provenance({"env": {"vehicle": "paper"}}, seed=1, data_hash="h"))
     client = mlflow.MlflowClient(uri)
     got = client.get_run(run.info.run_id)
-    assert got.data.params["cfg.env.preset"] == "paper"
+    assert got.data.params["cfg.env.vehicle"] == "paper"
     assert got.info.artifact_uri.startswith((tmp_path / "mlartifacts").as_uri())
     local = client.download_artifacts(run.info.run_id, "provenance.json", str(tmp_path))
     assert json.loads(Path(local).read_text())["data_hash"] == "h"

@@ -27,9 +27,11 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    """The HEV environment: powertrain preset, cost function eq. (7) and episode set-up."""
+    """The HEV environment: the vehicle, cost function eq. (7) and episode set-up."""
 
-    preset: Literal["paper", "prius-nhw20"] = "paper"
+    # The name of a vehicle file in data/vehicles/ (paper, prius-nhw20, ...) or a path to one; read and
+    # checked by workbench.data.vehicles when the env is built (docs/guides/vehicles.md).
+    vehicle: str = "paper"
     initial_soc: float = 0.65
     soc_ref: float = 0.65  # Table 1
     soc_penalty_weight: float = 1000.0  # lambda of eq. (7)
@@ -55,8 +57,8 @@ class EnvConfig:
     # over [0, 1], so the band a charge-sustaining policy lives in (0.55-0.75) is a fifth of
     # the input range. "band": SOC mapped linearly from [soc_observation_low, soc_observation_high] onto
     # [-1, 1], not clipped there (a SOC of 0.5 still reads deeper than 0.55: eq. (7)'s penalty grows
-    # with the depth), only at the preset's SOC bounds (eq. (9)), which fix the observation box. The
-    # paper gives no working band (eq. (7) has SOC_ref only; the paper preset's limits are [0, 1]), hence
+    # with the depth), only at the vehicle's SOC bounds (eq. (9)), which fix the observation box. The
+    # paper gives no working band (eq. (7) has SOC_ref only; the paper vehicle's limits are [0, 1]), hence
     # these two fields: SOC_ref 0.65 +- 0.1.
     soc_observation: Literal["unit", "band"] = "unit"
     soc_observation_low: float = 0.55
@@ -137,7 +139,7 @@ class CloneConfig:
 
     # epochs passes over the demonstrations in minibatches of batch_size with Adam at learning_rate. The
     # demonstrations are the DP optimum of every source cycle from each SOC of initial_socs (within the
-    # preset's SOC bounds), so the clone also sees how DP returns to SOC_ref from off its own path. The
+    # vehicle's SOC bounds), so the clone also sees how DP returns to SOC_ref from off its own path. The
     # screens behind the defaults: docs/evidence/dp-cloning-screens.md.
     epochs: int = 10
     learning_rate: float = 0.01
@@ -206,6 +208,16 @@ OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
         "env.power_history_s",
     }
 )
+
+
+# The name a field enters result identities under (registry keys, study hashes), where it differs from its
+# config name: the vehicle identifies results as the preset name did, so stored keys stay valid.
+IDENTITY_NAMES: Mapping[str, str] = {"env.vehicle": "env.preset"}
+
+
+def identity_name(key: str) -> str:
+    """Dotted ``key`` as it enters result identities (:data:`IDENTITY_NAMES`)."""
+    return IDENTITY_NAMES.get(key, key)
 
 
 def identifies(key: str, value: Any) -> bool:
@@ -493,7 +505,11 @@ def setup_dict(section_cfg: Any, section: str) -> dict[str, Any]:
 
 def result_dict(section_cfg: Any, section: str) -> dict[str, Any]:
     """``to_dict`` of config section ``section`` with only the fields that :func:`identifies`."""
-    return {k: v for k, v in to_dict(section_cfg).items() if identifies(f"{section}.{k}", v)}
+    return {
+        identity_name(f"{section}.{k}").partition(".")[2]: v
+        for k, v in to_dict(section_cfg).items()
+        if identifies(f"{section}.{k}", v)
+    }
 
 
 def flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:

@@ -50,7 +50,9 @@ def _f(unit: str | None, meaning: str, status: Status) -> FieldDoc:
 
 FIELDS: Mapping[str, FieldDoc] = {
     # [env]: the HEV environment (workbench.envs)
-    "env.preset": _f(None, "Powertrain preset: `paper` (Table 1 as printed) or `prius-nhw20`.", "paper"),
+    "env.vehicle": _f(
+        None, "Vehicle file: a name in `data/vehicles/` (`paper`, `prius-nhw20`, ...) or a path.", "paper"
+    ),
     "env.initial_soc": _f(None, "Battery SOC at the start of every episode (fraction of capacity).", "paper"),
     "env.soc_ref": _f(None, "SOC reference SOC_ref of eq. (7) (Table 1).", "paper"),
     "env.soc_penalty_weight": _f(

@@ -3,7 +3,7 @@
 The same names are used everywhere (tables, ``--json``, MLflow). From a trajectory alone
 (:func:`summarize`): ``total_reward`` (eq. (7) summed over the cycle), ``fuel_g``, ``fuel_l_per_100km``,
 ``distance_km``, ``duration_s``, ``initial_soc``, ``final_soc`` and ``battery_energy_change_kwh`` (the
-stored energy ``(soc_N - soc_0) Q_cap V_oc`` of the preset's battery). Against the model's optimum on the
+stored energy ``(soc_N - soc_0) Q_cap V_oc`` of the vehicle's battery). Against the model's optimum on the
 same cycle (:func:`dp_gaps`, with the numbers of :mod:`workbench.baselines.yardstick`):
 
 ``gap_to_dp_pct``
@@ -24,7 +24,7 @@ SOC-corrected fuel (``soc_corrected_fuel_g``, ``soc_corrected_fuel_l_per_100km``
 would have needed to end at its initial SOC, ``fuel_g + v (soc_0 - soc_N)``, where the fuel value of
 charge ``v = charge_value_g_per_soc`` is the slope ``dY/dsoc_f`` of the yardstick at the final SOC: what
 this model needs on this cycle per unit of final SOC (about 250-258 g on UDDS and HWFET for the paper
-preset), not a fixed conversion efficiency.
+vehicle), not a fixed conversion efficiency.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def litres_per_100km(fuel_g: float, distance_km: float) -> float:
 def summarize(trajectory: pl.DataFrame, capacity_ah: float, open_circuit_voltage_v: float) -> EmsMetrics:
     """Metrics of a per-second trajectory (the env's ``info`` columns, one row per 1 s step).
 
-    ``capacity_ah`` and ``open_circuit_voltage_v`` are the battery of the preset that produced the
+    ``capacity_ah`` and ``open_circuit_voltage_v`` are the battery of the vehicle that produced the
     trajectory (``pt.params.battery``); there is no default, so no caller reports another battery's.
     """
     missing = [c for c in REQUIRED_COLUMNS if c not in trajectory.columns]
@@ -80,7 +80,7 @@ def summarize(trajectory: pl.DataFrame, capacity_ah: float, open_circuit_voltage
     if not (capacity_ah > 0.0 and open_circuit_voltage_v > 0.0):
         raise ValueError(
             f"battery capacity_ah {capacity_ah} and open_circuit_voltage_v {open_circuit_voltage_v} must "
-            "be > 0: pass the preset's pt.params.battery.capacity_ah and .open_circuit_voltage_v"
+            "be > 0: pass the vehicle's pt.params.battery.capacity_ah and .open_circuit_voltage_v"
         )
     speed = trajectory["speed_m_per_s"].to_numpy()
     # Distance by the trapezoid rule on the speed trace, as workbench.cycles.Cycle.distance_m.

@@ -104,7 +104,7 @@ Evaluation metrics: :func:`workbench.baselines.yardstick.evaluation_metrics`, th
 reports (``total_reward``, ``fuel_g``, ``fuel_l_per_100km``, ``final_soc``, ``soc_corrected_fuel_g``
 and ``_l_per_100km``, ``gap_to_dp_pct`` against the least fuel at the rollout's own final SOC,
 ``reward_gap_to_dp_pct`` against the eq. (7) DP; the definitions are in :mod:`workbench.metrics`),
-summarised with the battery of the run's own preset.
+summarised with the battery of the run's own vehicle.
 """
 
 from __future__ import annotations

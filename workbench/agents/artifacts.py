@@ -165,6 +165,10 @@ def load_spec(run_id: str, cfg: WorkbenchConfig) -> dict[str, Any]:
     ppo = spec.get("ppo", {})
     moved = {new.partition(".")[2]: ppo.pop(old[4:]) for old, new in MOVED_KEYS.items() if old[4:] in ppo}
     spec.setdefault("clone", {**to_dict(CloneConfig()), **moved})
+    # a spec saved before vehicle files existed names its vehicle env.preset
+    env = spec.get("env", {})
+    if "preset" in env:
+        env.setdefault("vehicle", env.pop("preset"))
     return spec
 
 

@@ -42,7 +42,7 @@ def evaluate(
 
     The env is rebuilt from the run's recorded env config; ``cfg`` (default: :func:`load_config`)
     gives the tracking store and the dataset. Metrics: those of
-    :func:`workbench.baselines.yardstick.evaluation_metrics` (summarised with the run's preset battery,
+    :func:`workbench.baselines.yardstick.evaluation_metrics` (summarised with the run's vehicle battery,
     the gaps to the equal-final-SOC yardstick and to the eq. (7) DP). With ``log``, the per-second
     trajectory is logged to the run as ``trajectories/<cycle_id>.parquet`` and the metrics as
     ``eval/<cycle_id>/<name>``; the run's status is not changed.

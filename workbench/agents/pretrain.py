@@ -54,8 +54,8 @@ from workbench.baselines._actions import Controller
 from workbench.baselines.dp import dp_trajectory, solve
 from workbench.config import CloneConfig, ConfigError, EnvConfig, WorkbenchConfig
 from workbench.cycles import Cycle
+from workbench.data.vehicles import load_powertrain
 from workbench.envs import BatchedHybridEnv, engine_torque_to_action
-from workbench.powertrain import load_powertrain
 
 FloatArray = npt.NDArray[np.float32]
 
@@ -92,11 +92,11 @@ def check_pretrain(cfg: WorkbenchConfig) -> None:
     socs = cfg.clone.initial_socs
     if not socs:
         raise ConfigError("clone.initial_socs: must list at least one initial SOC, got ()")
-    b = load_powertrain(cfg.env.preset).params.battery
+    b = load_powertrain(cfg.env.vehicle).params.battery
     for soc in socs:
         if not (math.isfinite(soc) and b.soc_min <= soc <= b.soc_max):
             raise ConfigError(
-                f"clone.initial_socs: every initial SOC must lie within the {cfg.env.preset!r} preset's "
+                f"clone.initial_socs: every initial SOC must lie within the {cfg.env.vehicle!r} vehicle's "
                 f"SOC bounds [{b.soc_min}, {b.soc_max}], got {soc} in {socs}"
             )
 

@@ -123,7 +123,7 @@ def build_action_table(pt: Powertrain, cycle: Cycle, torque_step_nm: float = 1.0
     """The :class:`ActionTable` of ``cycle`` (one vectorised model call over steps x torques).
 
     Raises ``RuntimeError`` if the outcome is not SOC-independent between two nominal SOCs (the
-    property the DP's fast path needs; it holds for both presets of eq. (5)).
+    property the DP's fast path needs; it holds for the paper and prius-nhw20 vehicles of eq. (5)).
     """
     requests = torque_grid_nm(pt, torque_step_nm)
     demand = cycle_demand(pt, cycle.speed_m_per_s, cycle.accel_m_per_s2)
@@ -169,7 +169,7 @@ def nominal_soc_range(pt: Powertrain, resolution: float = 1e-5) -> tuple[float, 
     ok = (p_lo == p_lo_nom) & (p_hi == p_hi_nom)
     if not np.any(ok):
         raise ValueError(
-            f"preset {pt.name!r}: no SOC in [{b.soc_min}, {b.soc_max}] has nominal battery bounds; the SOC"
+            f"vehicle {pt.name!r}: no SOC in [{b.soc_min}, {b.soc_max}] has nominal battery bounds; the SOC"
             " window is narrower than one step's charge"
         )
     idx = np.flatnonzero(ok)

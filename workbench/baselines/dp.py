@@ -21,7 +21,7 @@ search) in float32. The penalty of eq. (7) is added at the nodes and interpolate
 interpolation error of the quadratic, ``-lambda h^2 w (1 - w)`` per interval below ``soc_ref``, is
 subtracted exactly (``soc_ref`` is a grid node on the default grids). SOC nodes whose battery bounds are
 not nominal (within a step's charge of the SOC limits) are evaluated exactly with the model, reusing
-the table where the braking split is unchanged. If the property fails for a preset
+the table where the braking split is unchanged. If the property fails for a vehicle
 (:func:`~workbench.baselines._actions.soc_independent`), a general path evaluates the model at every
 node and step (correct, about 25x slower).
 
@@ -58,8 +58,9 @@ from workbench.baselines._actions import (
 )
 from workbench.config import EnvConfig, WorkbenchConfig
 from workbench.cycles import Cycle
+from workbench.data.vehicles import load_powertrain
 from workbench.metrics import EmsMetrics, summarize
-from workbench.powertrain import Powertrain, feasible_engine_torque, load_powertrain, soc_penalty, step
+from workbench.powertrain import Powertrain, feasible_engine_torque, soc_penalty, step
 
 FloatArray = npt.NDArray[np.float64]
 Objective = Literal["reward", "fuel"]
@@ -79,9 +80,9 @@ CHARGE_VALUE_SPAN_NODES = 5  # half-width of the difference in DpSolution.initia
 class DpGrid:
     """The DP grid: SOC step (fraction) and requested-torque step (Nm).
 
-    The SOC nodes are ``soc_min + i * soc_step`` over the preset's SOC bounds; choose a step that
+    The SOC nodes are ``soc_min + i * soc_step`` over the vehicle's SOC bounds; choose a step that
     divides ``soc_max - soc_min`` and puts ``soc_ref`` and the initial SOC on nodes (0.001 does, for
-    both presets and the defaults 0.65).
+    the paper and prius-nhw20 vehicles and the defaults 0.65).
     """
 
     soc_step: float = 0.001
@@ -176,7 +177,7 @@ def stage_penalty(objective: str, env: EnvConfig, soc_next: npt.ArrayLike) -> Fl
 
 
 def soc_nodes(pt: Powertrain, soc_step: float) -> FloatArray:
-    """``soc_min + i * soc_step`` for all nodes within the preset's SOC bounds."""
+    """``soc_min + i * soc_step`` for all nodes within the vehicle's SOC bounds."""
     b = pt.params.battery
     n = math.floor((b.soc_max - b.soc_min) / soc_step + 1e-9) + 1
     return b.soc_min + np.arange(n, dtype=np.float64) * soc_step
@@ -211,14 +212,14 @@ def solve(
     env = env or EnvConfig()
     grid = grid or DpGrid()
     objective = _check_objective(objective)
-    pt = pt or load_powertrain(env.preset)
+    pt = pt or load_powertrain(env.vehicle)
     t0 = time.perf_counter()
     table = build_action_table(pt, cycle, grid.torque_step_nm)
     nodes = soc_nodes(pt, grid.soc_step)
     b = pt.params.battery
     if not b.soc_min <= env.initial_soc <= b.soc_max:
         raise ValueError(
-            f"initial_soc {env.initial_soc} is outside the preset's bounds [{b.soc_min}, {b.soc_max}]"
+            f"initial_soc {env.initial_soc} is outside the vehicle's bounds [{b.soc_min}, {b.soc_max}]"
         )
     terminal = np.zeros(nodes.size, dtype=np.float32)
     if min_final_soc is None and objective == "fuel":  # charge-sustaining: soc_N >= soc_0
@@ -226,7 +227,7 @@ def solve(
     if min_final_soc is not None:
         if not b.soc_min <= min_final_soc <= b.soc_max:
             raise ValueError(
-                f"min_final_soc {min_final_soc} is outside the preset's bounds [{b.soc_min}, {b.soc_max}]"
+                f"min_final_soc {min_final_soc} is outside the vehicle's bounds [{b.soc_min}, {b.soc_max}]"
             )
         terminal[nodes < min_final_soc - 1e-9] = BIG
     probe = table.soc_nominal_lo + 0.25 * (table.soc_nominal_hi - table.soc_nominal_lo)
@@ -415,7 +416,7 @@ def _backward_general(
     env: EnvConfig,
     terminal: npt.NDArray[np.float32],
 ) -> npt.NDArray[np.float32]:
-    """The model at every (node, torque) and step, exact interpolation: for presets without the property."""
+    """The model at every (node, torque) and step, exact interpolation: for vehicles without the property."""
     pt = table.pt
     n_steps = table.n_steps
     v = np.empty((n_steps + 1, nodes.size), dtype=np.float32)
@@ -460,7 +461,7 @@ def run_dp(
 ) -> DpResult:
     """Solve the DP (``min_final_soc`` as in :func:`solve`), replay its policy closed-loop in the env."""
     env = env or EnvConfig()
-    pt = pt or load_powertrain(env.preset)
+    pt = pt or load_powertrain(env.vehicle)
     sol = solve(cycle, env, grid, objective, pt, min_final_soc=min_final_soc)
     trajectory = run_controller(cycle, sol.controller(), env, pt)
     b = pt.params.battery
@@ -527,7 +528,7 @@ def _dp_env(env: EnvConfig) -> dict[str, object]:
 def cache_key(
     cycle: Cycle, env: EnvConfig, grid: DpGrid, objective: Objective, min_final_soc: float | None = None
 ) -> str:
-    """Key of a DP result: cycle content, preset and env config, grid, objective, terminal bound, code."""
+    """Key of a DP result: cycle content, vehicle and env config, grid, objective, terminal bound, code."""
     payload: dict[str, object] = {
         "cycle": cycle.content_hash(),
         "cycle_id": cycle.cycle_id,
@@ -590,7 +591,7 @@ def dp_record(
     """The DP result of ``objective`` (terminal bound ``min_final_soc``, see :func:`solve`), cached on disk.
 
     Cached under ``data/cache/dp/`` keyed by :func:`cache_key` (the cycle's content hash, the env config
-    with its preset, the grid, the objective, the bound and :func:`code_version`); the first call solves
+    with its vehicle, the grid, the objective, the bound and :func:`code_version`); the first call solves
     and replays (about 1-3 s per cycle), later ones read a file. ``cfg`` may be a whole
     :class:`WorkbenchConfig` (its ``data.dataset`` resolves cycle ids) or just the :class:`EnvConfig` a
     model was trained with.

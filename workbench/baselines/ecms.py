@@ -35,7 +35,7 @@ ECMS_FACTOR_RESOLUTION = 1e-6  # or the bracket narrower than this (the final SO
 
 # A-ECMS constants, fixed for every cycle (no tuning on the cycle driven):
 # s0 = 2.45, the offline ECMS factor of the certification cycles udds, hwfet, us06, wltc3b with the fuel
-# objective (2.40-2.50 on the paper preset; calibrated on standard cycles, not on the pool's real-world
+# objective (2.40-2.50 on the paper vehicle; calibrated on standard cycles, not on the pool's real-world
 # trips); kp = 30 per unit SOC (a 0.05 SOC deficit raises s by 1.5), within the usual A-ECMS range.
 AECMS_S0 = 2.45
 AECMS_KP = 30.0

@@ -41,8 +41,9 @@ from workbench.baselines.rule import rule_controller
 from workbench.baselines.yardstick import reference_gaps
 from workbench.config import EnvConfig, WorkbenchConfig, to_dict
 from workbench.cycles import Cycle
+from workbench.data.vehicles import load_powertrain
 from workbench.metrics import summarize
-from workbench.powertrain import Powertrain, load_powertrain
+from workbench.powertrain import Powertrain
 from workbench.progress import show_progress
 from workbench.tags import BASELINE, BASELINE_KEY, CYCLE, OBJECTIVE, ROLE
 
@@ -81,7 +82,7 @@ def run_baseline(
         raise ValueError(f"unknown baseline {name!r}; choose one of {', '.join(BASELINES)}")
     env = env or EnvConfig()
     grid = grid or DpGrid()
-    pt = pt or load_powertrain(env.preset)
+    pt = pt or load_powertrain(env.vehicle)
     t0 = time.perf_counter()
     details: dict[str, float] = {}
     if name == "dp":
@@ -138,7 +139,7 @@ def run_all_on_cycle(
     pt: Powertrain | None = None,
 ) -> list[BaselineRun]:
     """Every requested baseline on ``cycle``, each with its gaps (the eq. (7) DP reference solved once)."""
-    pt = pt or load_powertrain(env.preset)
+    pt = pt or load_powertrain(env.vehicle)
     runs = [run_baseline(name, cycle, env, objective, grid, pt) for name in baselines]
     eq7 = next((r for r in runs if r.baseline == "dp" and r.objective == "reward"), None)
     reward = eq7.metrics["total_reward"] if eq7 else dp_reference(cycle, env, "reward", grid)["total_reward"]
@@ -354,7 +355,7 @@ def run_suite(
     from workbench.tracking import setup_mlflow
 
     grid = grid or DpGrid()
-    pt = load_powertrain(cfg.env.preset)
+    pt = load_powertrain(cfg.env.vehicle)
     experiment_id = setup_mlflow(cfg.tracking.mlflow_uri, cfg.tracking.experiment) if log else ""
     runs: list[BaselineRun] = []
     refs = list(cycle_ids)

@@ -32,7 +32,7 @@ the bin, taken from the same solve as ``-dV_0/dsoc_0``, the slope of the DP's co
 SOC (:meth:`~workbench.baselines.dp.DpSolution.initial_charge_value_g_per_soc`). The two are equal
 because the problem is shift-invariant: at nominal SOCs neither fuel nor ``delta_soc`` of a torque
 depends on the SOC (:mod:`workbench.baselines._actions`), so starting one unit higher is the same
-problem as ending one unit lower (exact while the optimal trajectories keep off the preset's SOC limits
+problem as ending one unit lower (exact while the optimal trajectories keep off the vehicle's SOC limits
 by more than a step's charge; near them the number is the value of initial charge). Differencing
 neighbouring bins would need two more solves per bin, and over one grid step the fuel changes by about
 0.25 g, the size of the DP's own grid error; the value-function slope agrees with the difference of
@@ -55,8 +55,9 @@ import polars as pl
 from workbench.baselines.dp import INFEASIBLE_COST, DpGrid, FloatArray, dp_record, dp_reference, soc_nodes
 from workbench.config import EnvConfig, WorkbenchConfig
 from workbench.cycles import Cycle
+from workbench.data.vehicles import load_powertrain
 from workbench.metrics import dp_gaps, summarize
-from workbench.powertrain import Powertrain, load_powertrain
+from workbench.powertrain import Powertrain
 
 MAX_BINS_DOWN = 10  # lower nodes tried when the DP grid cannot reach a rollout's bin (then an error)
 BIN_TOLERANCE_SOC = 1e-9  # a final SOC this close below a node counts as on it (float rounding)
@@ -88,7 +89,7 @@ def _bin_index(final_soc: float, nodes: FloatArray, soc_step: float) -> int:
 
 
 def final_soc_bin(final_soc: float, pt: Powertrain, grid: DpGrid) -> float:
-    """The DP SOC node at or just below ``final_soc`` (clamped to the preset's SOC bounds)."""
+    """The DP SOC node at or just below ``final_soc`` (clamped to the vehicle's SOC bounds)."""
     nodes = soc_nodes(pt, grid.soc_step)
     return float(nodes[_bin_index(final_soc, nodes, grid.soc_step)])
 
@@ -112,14 +113,14 @@ def yardstick(
 ) -> Yardstick:
     """The minimum fuel on ``cycle_or_id`` from ``initial_soc`` ending at ``soc_N >= final_soc``'s bin.
 
-    ``cfg`` gives the preset and the rest of the env config (its ``initial_soc`` is replaced), as for
+    ``cfg`` gives the vehicle and the rest of the env config (its ``initial_soc`` is replaced), as for
     :func:`~workbench.baselines.dp.dp_reference`; ``grid`` defaults to :class:`DpGrid` (SOC step 0.001).
     Cached on disk: the first call per bin solves (about one DP solve and one env replay), later ones
     read a file.
     """
     grid = grid or DpGrid()
     at_soc = _with_initial_soc(cfg, initial_soc)
-    pt = load_powertrain(_env(cfg).preset)
+    pt = load_powertrain(_env(cfg).vehicle)
     nodes = soc_nodes(pt, grid.soc_step)
     first = _bin_index(final_soc, nodes, grid.soc_step)
     for i in range(first, max(first - MAX_BINS_DOWN, 0) - 1, -1):
@@ -180,11 +181,11 @@ def evaluation_metrics(
     grid: DpGrid | None = None,
 ) -> dict[str, float]:
     """Every metric of a rollout on a cycle: :func:`~workbench.metrics.summarize` with the battery of
-    ``cfg``'s preset, plus :func:`reference_gaps` (the gaps, SOC-corrected fuel and their references).
+    ``cfg``'s vehicle, plus :func:`reference_gaps` (the gaps, SOC-corrected fuel and their references).
 
     The one call for an evaluation (PPO or any other policy through the env).
     """
-    battery = load_powertrain(_env(cfg).preset).params.battery
+    battery = load_powertrain(_env(cfg).vehicle).params.battery
     metrics = {
         k: float(v)
         for k, v in summarize(trajectory, battery.capacity_ah, battery.open_circuit_voltage_v)

@@ -17,7 +17,8 @@ import numpy as np
 from workbench.baselines.dp import DpGrid, run_dp, solve
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
-from workbench.powertrain import Powertrain, load_powertrain
+from workbench.data.vehicles import load_powertrain
+from workbench.powertrain import Powertrain
 
 TARGET_S = 2.0
 
@@ -57,10 +58,10 @@ def problem_parser(name: str, doc: str | None) -> argparse.ArgumentParser:
 
 
 def problem(args: argparse.Namespace) -> tuple[EnvConfig, Powertrain, Cycle, DpGrid]:
-    """The paper preset's env and powertrain, the cycle and the grid of :func:`problem_parser`'s options."""
+    """The paper vehicle's env and powertrain, the cycle and the grid of :func:`problem_parser`'s options."""
     env = EnvConfig()
     grid = DpGrid(soc_step=args.soc_step, torque_step_nm=args.torque_step)
-    return env, load_powertrain(env.preset), _cycle(args.cycle), grid
+    return env, load_powertrain(env.vehicle), _cycle(args.cycle), grid
 
 
 def main(argv: list[str]) -> None:
@@ -73,7 +74,7 @@ def main(argv: list[str]) -> None:
     n_soc, n_torque = sol.soc_nodes.size, sol.table.requested_nm.size
     cells = cycle.duration_s * n_soc * n_torque
     print(
-        f"bench-dp: cycle {cycle.cycle_id} ({cycle.duration_s} steps), preset {env.preset}, "
+        f"bench-dp: cycle {cycle.cycle_id} ({cycle.duration_s} steps), vehicle {env.vehicle}, "
         f"SOC step {grid.soc_step} ({n_soc} nodes), "
         f"torque step {grid.torque_step_nm} Nm ({n_torque} torques), "
         f"{cells / 1e6:.0f} M state-action pairs, fast path: {sol.fast_path}"

@@ -83,7 +83,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     args = parser.parse_args(argv)
     cycle = _cycle()
-    print(f"cycle: {cycle.cycle_id} ({cycle.duration_s} s), preset paper; rates per wall-clock s (per CPU s)")
+    print(
+        f"cycle: {cycle.cycle_id} ({cycle.duration_s} s), vehicle paper; rates per wall-clock s (per CPU s)"
+    )
     n = max(args.repeat, 1)
 
     def best(runs: list[tuple[float, float]]) -> tuple[float, float]:

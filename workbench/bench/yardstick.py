@@ -55,7 +55,7 @@ def main(argv: list[str]) -> None:
     solve_wall = statistics.median(w for w, _ in solves)
     solve_cpu = statistics.median(c for _, c in solves)
     print(
-        f"bench-yardstick: cycle {cycle.cycle_id} ({cycle.duration_s} steps), preset {env.preset}, "
+        f"bench-yardstick: cycle {cycle.cycle_id} ({cycle.duration_s} steps), vehicle {env.vehicle}, "
         f"SOC step {grid.soc_step}, torque step {grid.torque_step_nm} Nm; "
         f"one DP solve: median {solve_wall:.3f} s wall, {solve_cpu:.3f} s CPU"
     )

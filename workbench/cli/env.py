@@ -35,7 +35,7 @@ def _parse_policy(text: str, max_torque_nm: float) -> tuple[str, float | None]:
             raise typer.BadParameter(f"constant:T needs a torque in Nm, got {value!r}") from None
         if not 0.0 <= torque <= max_torque_nm:
             raise typer.BadParameter(
-                f"constant:T: the torque must lie in [0, {max_torque_nm:g}] Nm (the preset's action range), "
+                f"constant:T: the torque must lie in [0, {max_torque_nm:g}] Nm (the vehicle's action range), "
                 f"got {torque}"
             )
         return "constant", torque
@@ -86,7 +86,7 @@ def rollout_cmd(
     payload: dict[str, Any] = {
         "cycle_id": cyc.cycle_id,
         "policy": policy,
-        "preset": cfg.env.preset,
+        "vehicle": cfg.env.vehicle,
         "seed": seed,
         **metrics,
         "friction_brake_kwh": float(df["friction_brake_power_kw"].sum()) / 3600.0,
@@ -105,7 +105,7 @@ def rollout_cmd(
         return
     rows = [{"metric": k, "value": v} for k, v in payload.items() if k != "binding_constraints"]
     rows += [{"metric": f"steps bound by {k}", "value": v} for k, v in payload["binding_constraints"].items()]
-    emit_table(rows, title=f"rollout of {policy} on {cyc.cycle_id} ({cfg.env.preset})")
+    emit_table(rows, title=f"rollout of {policy} on {cyc.cycle_id} ({cfg.env.vehicle})")
 
 
 def register(root: typer.Typer) -> None:

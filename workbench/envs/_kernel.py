@@ -23,7 +23,8 @@ from workbench.config import EnvConfig
 from workbench.cycles import ACCEL_MAX_M_PER_S2 as ACCEL_MAX_M_PER_S2
 from workbench.cycles import SPEED_MAX_M_PER_S as SPEED_MAX_M_PER_S
 from workbench.cycles import Cycle
-from workbench.powertrain import Powertrain, cycle_demand, feasible_cache, load_powertrain, preset
+from workbench.data.vehicles import load_powertrain
+from workbench.powertrain import Powertrain, cycle_demand, feasible_cache
 from workbench.powertrain import kernel as kn
 from workbench.powertrain.maps import FloatArray
 from workbench.powertrain.model import pack_feasible
@@ -34,8 +35,10 @@ from workbench.powertrain.model import pack_feasible
 
 def action_max_torque_nm(config: EnvConfig | None = None) -> float:
     """The top of the action's torque range in Nm, eq. (8): ``engine.action_max_torque_nm`` of the
-    config's preset (115 Nm for both presets); ``None`` is the default :class:`EnvConfig`."""
-    return preset((config if config is not None else EnvConfig()).preset).engine.action_max_torque_nm
+    config's vehicle (115 Nm for paper and prius-nhw20); ``None`` is the default :class:`EnvConfig`."""
+    return load_powertrain(
+        (config if config is not None else EnvConfig()).vehicle
+    ).params.engine.action_max_torque_nm
 
 
 ACTION_MAPS: tuple[str, ...] = get_args(get_type_hints(EnvConfig)["action_map"])
@@ -53,7 +56,7 @@ class PowerActionMap:
     battery-bound solver read it). ``top_power_kw`` is the OOL's power at the action's top torque
     (:func:`action_max_torque_nm`), so ``a = 1`` requests the same 115 Nm as on the other maps.
 
-    Why (measured on the 1NZ-FXE map's OOL, both presets): the OOL runs near full load, so engine
+    Why (measured on the 1NZ-FXE map's OOL, paper and prius-nhw20): the OOL runs near full load, so engine
     power 10-50 kW lies between 90.5 and 115.0 Nm: actions 0.574-1.000 on ``"linear"`` (a width of
     0.43, 21 % of the action range; 1-3 kW per Nm over 10-40 kW, 29 kW per Nm at 50 kW) and 0.674-1.000
     on ``"on-off"`` (0.33). On ``"power"`` the same powers span actions -0.605-0.977 (a width of 1.58,
@@ -96,17 +99,17 @@ def trailing_mean(values: FloatArray, lengths: npt.NDArray[np.int64], window: in
 
 @functools.lru_cache(maxsize=16)
 def power_action_map(config: EnvConfig, powertrain: Powertrain | None = None) -> PowerActionMap:
-    """The :class:`PowerActionMap` of ``config`` on ``powertrain`` (default: the config's preset).
+    """The :class:`PowerActionMap` of ``config`` on ``powertrain`` (default: the config's vehicle).
 
     Raises ``ValueError`` naming ``engine_on_min_power_kw`` unless it lies in [0, top power).
     """
-    pt = powertrain if powertrain is not None else load_powertrain(config.preset)
+    pt = powertrain if powertrain is not None else load_powertrain(config.vehicle)
     ool = pt.ool
     top_kw = ool_top_power_kw(config, pt)
     min_kw = config.engine_on_min_power_kw
     if not 0.0 <= min_kw < top_kw:
         raise ValueError(
-            f"engine_on_min_power_kw must be in [0, {top_kw:.3f}) kW (the {config.preset!r} preset's power "
+            f"engine_on_min_power_kw must be in [0, {top_kw:.3f}) kW (the {config.vehicle!r} vehicle's power "
             f"at the top of the action range), got {min_kw}"
         )
     return PowerActionMap(
@@ -154,7 +157,7 @@ def action_to_engine_torque_nm(
     ``T_max`` = :func:`action_max_torque_nm`. ``config.action_map`` (default ``"linear"``, the paper):
     ``(a + 1) / 2 * T_max``; ``"on-off"``: 0 for ``a <= 0``, else ``T_on + a (T_max - T_on)`` with
     ``T_on = config.engine_on_min_torque_nm``; ``"power"``: 0 below the threshold, else the OOL torque
-    at the action's power (:class:`PowerActionMap` of ``powertrain``, default the config's preset).
+    at the action's power (:class:`PowerActionMap` of ``powertrain``, default the config's vehicle).
     """
     a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
     if config is None or config.action_map == "linear":
@@ -303,7 +306,7 @@ class SocObservation:
 
     ``"unit"`` (the paper's bounds, eq. (8)): scale 2, offset -1, clipped to [-1, 1] (SOC over [0, 1]).
     ``"band"``: ``[soc_observation_low, soc_observation_high]`` onto [-1, 1], clipped only at the
-    preset's SOC bounds (eq. (9)): ``low``/``high`` are those bounds' images, the observation box.
+    vehicle's SOC bounds (eq. (9)): ``low``/``high`` are those bounds' images, the observation box.
     """
 
     scale: float
@@ -398,15 +401,15 @@ def check_config(cfg: EnvConfig) -> None:
     top = action_max_torque_nm(cfg)
     if not 0.0 <= cfg.engine_on_min_torque_nm < top:
         raise ValueError(
-            f"engine_on_min_torque_nm must be in [0, {top}) (the {cfg.preset!r} preset's action range), "
+            f"engine_on_min_torque_nm must be in [0, {top}) (the {cfg.vehicle!r} vehicle's action range), "
             f"got {cfg.engine_on_min_torque_nm}"
         )
 
 
 def check_soc(pt: Powertrain, soc: float, name: str) -> None:
-    """Reject a SOC outside the preset's bounds (``ValueError`` naming ``name`` and the bounds)."""
+    """Reject a SOC outside the vehicle's bounds (``ValueError`` naming ``name`` and the bounds)."""
     b = pt.params.battery
     if not b.soc_min <= soc <= b.soc_max:
         raise ValueError(
-            f"{name} = {soc} lies outside the {pt.name!r} preset's SOC bounds [{b.soc_min}, {b.soc_max}]"
+            f"{name} = {soc} lies outside the {pt.name!r} vehicle's SOC bounds [{b.soc_min}, {b.soc_max}]"
         )

@@ -33,6 +33,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvO
 
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
+from workbench.data.vehicles import load_powertrain
 from workbench.envs._kernel import (
     CyclePool,
     action_to_engine_torque_nm,
@@ -45,7 +46,7 @@ from workbench.envs._kernel import (
     soc_observation,
 )
 from workbench.envs.hev import step_info
-from workbench.powertrain import Powertrain, load_powertrain
+from workbench.powertrain import Powertrain
 from workbench.powertrain import kernel as kn
 
 # Attributes that hold one element per env (element i is env i's); the others are shared by all envs.
@@ -69,7 +70,7 @@ class BatchedHybridEnv(VecEnv):
         self.config = config if config is not None else EnvConfig()
         check_config(self.config)
         self.powertrain = (
-            powertrain if powertrain is not None else load_powertrain(self.config.preset, maps_dir)
+            powertrain if powertrain is not None else load_powertrain(self.config.vehicle, maps_dir)
         )
         sets = [as_cycles(s) for s in cycle_sets]
         unique: dict[int, int] = {}

@@ -13,6 +13,7 @@ import numpy.typing as npt
 
 from workbench.config import EnvConfig
 from workbench.cycles import Cycle
+from workbench.data.vehicles import load_powertrain
 from workbench.envs._kernel import (
     ACCEL_MAX_M_PER_S2,
     DEFAULT_CYCLE_ID,
@@ -28,7 +29,7 @@ from workbench.envs._kernel import (
     power_action_map,
     soc_observation,
 )
-from workbench.powertrain import CONSTRAINT_NAMES, Powertrain, StepResult, load_powertrain
+from workbench.powertrain import CONSTRAINT_NAMES, Powertrain, StepResult
 from workbench.powertrain import kernel as kn
 
 INFO_KEYS = (
@@ -124,8 +125,8 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
 
     ``soc_observation = "unit"`` (default, the paper's bounds): the box is [-1, 1]^3. ``"band"``: SOC
     column ``(2 SOC - (lo + hi)) / (hi - lo)`` with lo, hi = ``soc_observation_low``/``_high`` (0.55,
-    0.75), so the band is [-1, 1]; clipped only at the preset's SOC bounds, whose images are the box's
-    SOC bounds (paper preset: [-6.5, 3.5]).
+    0.75), so the band is [-1, 1]; clipped only at the vehicle's SOC bounds, whose images are the box's
+    SOC bounds (paper vehicle: [-6.5, 3.5]).
 
     ``power_history_s = W > 0`` (not in the paper) adds column 3: the mean wheel power demand P_req
     (eq. (1)) over the cycle's last W steps, the current one included (``2 P / P_top - 1``, P_top =
@@ -137,7 +138,7 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
     |---|---|---|---|
     | 0 | requested engine torque | Nm | see below; [-1, 1] -> [0, T_max] |
 
-    T_max is the preset's ``engine.action_max_torque_nm`` (115 Nm for both presets).
+    T_max is the vehicle's ``engine.action_max_torque_nm`` (115 Nm for the paper and prius-nhw20 vehicles).
     ``action_map = "linear"`` (default, eq. (8)): T = (action + 1) / 2 * T_max. ``"on-off"``: T = 0 for
     action <= 0, else T_on + action (T_max - T_on) with T_on = ``engine_on_min_torque_nm`` (40 Nm).
     ``"power"``: engine power P = (action + 1) / 2 * P_max along the optimal operating line (P_max its
@@ -197,7 +198,7 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
         self.config = config if config is not None else EnvConfig()
         check_config(self.config)
         self.powertrain = (
-            powertrain if powertrain is not None else load_powertrain(self.config.preset, maps_dir)
+            powertrain if powertrain is not None else load_powertrain(self.config.vehicle, maps_dir)
         )
         self.pool = CyclePool(self.powertrain, as_cycles(cycles), self.config)
         if self.config.action_map == "power":

@@ -19,12 +19,12 @@ from pathlib import Path
 import mlflow
 import plotly.graph_objects as go
 
+from workbench.data.vehicles import load_powertrain
 from workbench.figures import builders as b
 from workbench.figures.overlays import complete_baselines
 from workbench.figures.pages import FigurePage, browser_path, write_figure_page, write_index, write_top_index
 from workbench.figures.study_page import DEFAULT_MLFLOW_UI_URL, claims_html, results_html, runs_html
 from workbench.figures.tracked import LAYOUTS, NoStudyRunsError, load_results, load_study, studies_in_store
-from workbench.powertrain import load_powertrain
 
 Builder = Callable[[b.StudyData], go.Figure]
 
@@ -43,7 +43,7 @@ def _traj(column: str, y_title: str, title: str, zoom: tuple[float, float] | Non
 
 
 def _fuel_map(data: b.StudyData) -> go.Figure:
-    pt = load_powertrain(data.env.preset if data.env is not None else "paper")
+    pt = load_powertrain(data.env.vehicle if data.env is not None else "paper")
     title = "Engine operating points on the fuel map (BSFC), per condition and TDC"
     return b.fuel_map_figure(data, pt.engine_map, pt.ool, title)
 

@@ -16,9 +16,9 @@ from collections.abc import Sequence
 
 from workbench.baselines import BASELINES, dp_reference, dp_trajectory, run_baseline
 from workbench.data import DataError, load_cycle
+from workbench.data.vehicles import load_powertrain
 from workbench.figures.builders import BaselineTrace, StudyData
 from workbench.metrics import reward_gap_to_dp_pct
-from workbench.powertrain import load_powertrain
 
 
 def complete_baselines(data: StudyData, names: Sequence[str] = BASELINES) -> StudyData:
@@ -35,7 +35,7 @@ def complete_baselines(data: StudyData, names: Sequence[str] = BASELINES) -> Stu
     env = data.env
     baselines = dict(data.baselines)
     notes = list(data.notes)
-    pt = load_powertrain(env.preset)
+    pt = load_powertrain(env.vehicle)
     for target in data.targets:
         wanted = [n for n in names if (n, target) in missing]
         if not wanted:

@@ -2,7 +2,7 @@
 
 Usage::
 
-    pt = load_powertrain("paper")                      # or "prius-nhw20"; maps from data/maps
+    pt = load_powertrain("paper")                      # workbench.data.vehicles: a vehicle file's powertrain
     demand = cycle_demand(pt, cycle.speed_m_per_s, cycle.accel_m_per_s2)   # once per cycle
     cache = feasible_cache(pt, demand)                 # optional per-cycle cache (3 Feasible)
     d_k = demand.take(k)                               # step k (or an index array for a batch)
@@ -10,13 +10,15 @@ Usage::
     r = step(pt, d_k, soc, engine_torque_nm, feasible=f)                 # StepResult (projects first)
     terms = reward_terms(r.fuel_rate_g_per_s, r.soc_next, soc_ref=0.65, weight=1000.0)  # eq. (7)
 
-See :mod:`workbench.powertrain.model` for the conventions, the OOL rule, braking and the projection.
+The powertrain is built from frozen parameters and maps by :func:`build_powertrain`; vehicle files
+(``data/vehicles/*.toml``) are read and validated by :mod:`workbench.data.vehicles`. See
+:mod:`workbench.powertrain.model` for the conventions, the OOL rule, braking and the projection.
 """
 
 from __future__ import annotations
 
 from workbench.powertrain.kernel import BATTERY_TOLERANCE_KW, CONSTRAINT_NAMES, DT_S
-from workbench.powertrain.maps import MapError, write_maps
+from workbench.powertrain.maps import MapError, scale_engine_map, scale_motor_map, write_maps
 from workbench.powertrain.model import (
     Demand,
     Feasible,
@@ -39,34 +41,34 @@ from workbench.powertrain.model import (
     step,
     willis_mg1_speed_rad_per_s,
 )
-from workbench.powertrain.params import PRESETS, Powertrain, PresetParams, load_powertrain, preset
+from workbench.powertrain.params import Powertrain, PowertrainParams, build_powertrain
 
 __all__ = [
     "BATTERY_TOLERANCE_KW",
     "CONSTRAINT_NAMES",
     "DT_S",
-    "PRESETS",
     "Demand",
     "Feasible",
     "MapError",
     "Powertrain",
-    "PresetParams",
+    "PowertrainParams",
     "Projection",
     "RewardTerms",
     "StepResult",
     "battery_current_a",
     "battery_power_bounds",
+    "build_powertrain",
     "cycle_demand",
     "engine_fuel_rate_g_per_s",
     "engine_ool",
     "feasible_cache",
     "feasible_engine_torque",
-    "load_powertrain",
     "nominal_feasible",
-    "preset",
     "project_engine_torque",
     "reward_terms",
     "road_load_force_n",
+    "scale_engine_map",
+    "scale_motor_map",
     "soc_penalty",
     "soc_rate_per_s",
     "step",

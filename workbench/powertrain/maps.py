@@ -344,6 +344,22 @@ def _strictly_increasing(path: Path, field: str, x: FloatArray) -> None:
     _require(ok, path, field, x, "values must be strictly increasing")
 
 
+MAX_GAP_FRACTION = 0.125  # no step of a map axis may exceed this share of the axis' span
+
+
+def _no_gaps(path: Path, field: str, axis: FloatArray) -> None:
+    """An axis whose steps are at most :data:`MAX_GAP_FRACTION` of its span (interpolation over a wider gap
+    would invent the map between its ends)."""
+    steps = np.diff(axis)
+    limit = MAX_GAP_FRACTION * float(axis[-1] - axis[0])
+    if steps.size and float(np.max(steps)) > limit:
+        k = int(np.argmax(steps))
+        raise MapError(
+            f"{path}: field {field}: a gap from {float(axis[k])!r} to {float(axis[k + 1])!r};"
+            f" steps must be at most {MAX_GAP_FRACTION:g} of the axis span ({limit:g})"
+        )
+
+
 def read_engine_map(maps_dir: Path) -> EngineMap:
     """Read and check ``engine_fuel_map.csv`` (long format, regular grid) and ``engine_full_load.csv``."""
     path = maps_dir / ENGINE_FUEL_MAP_FILE
@@ -358,6 +374,8 @@ def read_engine_map(maps_dir: Path) -> EngineMap:
         raise MapError(f"{path}: need at least 2 speeds and 2 torques, got {speeds.size} x {torques.size}")
     if torques[0] != 0.0:
         raise MapError(f"{path}: field torque_nm: the grid must start at 0 Nm, lowest is {torques[0]!r}")
+    _no_gaps(path, "speed_rpm", speeds)
+    _no_gaps(path, "torque_nm", torques)
     expected = speeds.size * torques.size
     if speed_col.size != expected:
         raise MapError(
@@ -387,6 +405,7 @@ def read_engine_map(maps_dir: Path) -> EngineMap:
     fl_path = maps_dir / ENGINE_FULL_LOAD_FILE
     fl = _read_columns(fl_path, ENGINE_FULL_LOAD_COLUMNS)
     _strictly_increasing(fl_path, "speed_rpm", fl["speed_rpm"])
+    _no_gaps(fl_path, "speed_rpm", fl["speed_rpm"])
     _require(fl["max_torque_nm"] > 0, fl_path, "max_torque_nm", fl["max_torque_nm"], "torque must be > 0 Nm")
     _require(
         fl["max_torque_nm"] <= torques[-1],
@@ -408,6 +427,7 @@ def read_motor_map(path: Path, name: str) -> MotorMap:
     cols = _read_columns(path, MOTOR_LOSS_COLUMNS)
     speed = cols["speed_rpm"]
     _strictly_increasing(path, "speed_rpm", speed)
+    _no_gaps(path, "speed_rpm", speed)
     if speed[0] != 0.0:
         raise MapError(f"{path}: row 2, field speed_rpm: {speed[0]!r}; the table must start at 0 rpm")
     _require(cols["max_torque_nm"] > 0, path, "max_torque_nm", cols["max_torque_nm"], "torque must be > 0 Nm")
@@ -427,6 +447,51 @@ def read_motor_map(path: Path, name: str) -> MotorMap:
         cols["loss_c1_kw_per_nm"],
         cols["loss_c2_kw_per_nm2"],
         str(path),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# Scaling a reference map to another machine
+# --------------------------------------------------------------------------------------------------
+
+
+def scale_engine_map(engine: EngineMap, torque_scale: float) -> EngineMap:
+    """The engine map of a machine ``torque_scale`` times as large at the same speeds.
+
+    Torque axis and full-load torque times ``k``; the fuel rate ``k * fuel_ref(n, T / k)``, so the scaled
+    engine burns the same BSFC at the same relative load and speed (a displacement scaling: peak power
+    times ``k`` over an equal speed range). ``k = 1`` returns the map unchanged.
+    """
+    if torque_scale == 1.0:
+        return engine
+    k = float(torque_scale)
+    return EngineMap(
+        engine.speed_rpm,
+        engine.torque_nm * k,
+        engine.fuel_rate_g_per_s * k,
+        engine.full_load_speed_rpm,
+        engine.full_load_torque_nm * k,
+        f"{engine.source} (torque x {k!r})",
+    )
+
+
+def scale_motor_map(mg: MotorMap, torque_scale: float) -> MotorMap:
+    """An MG map ``torque_scale`` times as strong at equal speeds, equally efficient at equal relative load.
+
+    Envelope times ``k``; loss ``k * loss_ref(T / k)``: ``c0 * k``, ``c1`` unchanged, ``c2 / k``.
+    ``k = 1`` returns the map unchanged.
+    """
+    if torque_scale == 1.0:
+        return mg
+    k = float(torque_scale)
+    return MotorMap(
+        mg.name,
+        mg.speed_rpm,
+        mg.max_torque_nm * k,
+        mg.loss_c0_kw * k,
+        mg.loss_c1_kw_per_nm,
+        mg.loss_c2_kw_per_nm2 / k,
+        f"{mg.source} (torque x {k!r})",
     )
 
 

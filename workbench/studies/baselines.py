@@ -56,7 +56,7 @@ from workbench.baselines.suite import (
 from workbench.config import WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.data import load_cycle
-from workbench.powertrain import load_powertrain
+from workbench.data.vehicles import load_powertrain
 from workbench.studies import mlruns
 from workbench.studies import storage as st
 from workbench.studies.context import RunSpec
@@ -115,7 +115,7 @@ def _compute_target_baselines(cycle: Cycle, cfg: WorkbenchConfig) -> list[Baseli
         dict(record.metrics),
         {"dp_cost": record.dp_cost, "replayed_cost": record.replayed_cost},
     )
-    pt = load_powertrain(cfg.env.preset)
+    pt = load_powertrain(cfg.env.vehicle)
     runs = [dp, *(run_baseline(name, cycle, cfg.env, OBJECTIVE, GRID, pt) for name in STUDY_BASELINES[1:])]
     return [add_gaps(run, cycle, cfg.env, GRID, record.metrics["total_reward"]) for run in runs]
 

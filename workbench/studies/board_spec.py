@@ -297,7 +297,7 @@ def check_sources(board: Leaderboard, specs: Sequence[RunSpec], profile: str) ->
             raise ConfigError(
                 f"{spec.name}: its env config describes another vehicle than {first_key[0]}'s (the fields "
                 "DP depends on differ), so one set of baselines cannot rank both; give every strategy "
-                "the same preset and physical env fields"
+                "the same vehicle and physical env fields"
             )
 
 

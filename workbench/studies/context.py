@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import optuna
 
-from workbench.config import WorkbenchConfig, flatten, identifies, load_config, neutral_keys
+from workbench.config import WorkbenchConfig, flatten, identifies, identity_name, load_config, neutral_keys
 from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash, level_str
 from workbench.studies.migration import flat_hash
 from workbench.studies.storage import storage_id
@@ -65,7 +65,7 @@ class RunSpec:
         cfg = self.config()
         neutral = neutral_keys(cfg)
         return {
-            k: v
+            identity_name(k): v
             for k, v in flatten(cfg).items()
             if not k.startswith("tracking.") and k not in neutral and identifies(k, v)
         }
