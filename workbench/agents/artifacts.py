@@ -39,6 +39,7 @@ from workbench.config import (
 from workbench.cycles import Cycle
 from workbench.data import dataset_hash, load_cycle
 from workbench.data.store import resolve_dataset
+from workbench.data.vehicles import vehicle_hash
 from workbench.redact import mask_uri
 from workbench.tracking import quiet_mlflow, resolve_tracking_uri, setup_mlflow
 
@@ -93,14 +94,15 @@ def resolve_cycle(ref: CycleRef, cfg: WorkbenchConfig) -> Cycle:
 def data_provenance(
     refs: Sequence[CycleRef], cycles: Sequence[Cycle], cfg: WorkbenchConfig
 ) -> dict[str, str]:
-    """``data_hash`` (content hash of every dataset a cycle id came from) and ``cycles_hash``.
+    """``data_hash`` (content hash of every dataset a cycle id came from), ``cycles_hash`` and
+    ``vehicle_hash`` (:func:`~workbench.data.vehicles.vehicle_hash` of ``cfg.env.vehicle``).
 
     ``cycles_hash`` hashes the exact speed traces used, so in-memory cycles are covered too.
     """
     datasets = sorted({resolve_dataset(r, cfg.data.dataset) for r in refs if isinstance(r, str)})
     data_hash = ",".join(f"{ds}:{dataset_hash(ds)}" for ds in datasets) or "in-memory cycles"
     digest = hashlib.sha256("".join(c.content_hash() for c in cycles).encode()).hexdigest()[:16]
-    return {"data_hash": data_hash, "cycles_hash": digest}
+    return {"data_hash": data_hash, "cycles_hash": digest, "vehicle_hash": vehicle_hash(cfg.env.vehicle)}
 
 
 # --- model artifacts ------------------------------------------------------------------------------

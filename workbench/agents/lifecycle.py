@@ -32,7 +32,7 @@ from workbench.cycles import Cycle
 from workbench.data import Split
 from workbench.metrics import learning_efficiency
 from workbench.redact import mask_text
-from workbench.tags import FAILURE_REASON
+from workbench.tags import FAILURE_REASON, VEHICLE_HASH
 from workbench.tracking import provenance, provenance_params
 
 Init = Literal["expert", "scratch", "hidden"]
@@ -206,6 +206,7 @@ class RunRecord:
                 "role": request.role,
                 "init": request.init,
                 "pretrain": request.pretrain,
+                "vehicle_hash": request.data["vehicle_hash"],
             },
         )
         params = provenance_params(record)
@@ -222,6 +223,7 @@ class RunRecord:
             }
         )
         log_params(client, run_id, params)
+        client.set_tag(run_id, VEHICLE_HASH, request.data["vehicle_hash"])
         client.log_text(run_id, json.dumps(record, indent=2, default=str), "provenance.json")
 
     def log_outcome(

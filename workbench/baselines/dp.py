@@ -58,7 +58,7 @@ from workbench.baselines._actions import (
 )
 from workbench.config import EnvConfig, WorkbenchConfig
 from workbench.cycles import Cycle
-from workbench.data.vehicles import load_powertrain
+from workbench.data.vehicles import load_powertrain, vehicle_hash
 from workbench.metrics import EmsMetrics, summarize
 from workbench.powertrain import Powertrain, feasible_engine_torque, soc_penalty, step
 
@@ -528,9 +528,11 @@ def _dp_env(env: EnvConfig) -> dict[str, object]:
 def cache_key(
     cycle: Cycle, env: EnvConfig, grid: DpGrid, objective: Objective, min_final_soc: float | None = None
 ) -> str:
-    """Key of a DP result: cycle content, vehicle and env config, grid, objective, terminal bound, code."""
+    """Key of a DP result: cycle content, vehicle content (:func:`~workbench.data.vehicles.vehicle_hash`)
+    and env config, grid, objective, terminal bound, code."""
     payload: dict[str, object] = {
         "cycle": cycle.content_hash(),
+        "vehicle": vehicle_hash(env.vehicle),
         "cycle_id": cycle.cycle_id,
         "env": _dp_env(env),
         "grid": dataclasses.asdict(grid),
@@ -615,6 +617,7 @@ def dp_record(
             "min_final_soc": min_final_soc,
             "grid": dataclasses.asdict(grid),
             "env": _dp_env(env),
+            "vehicle_hash": vehicle_hash(env.vehicle),
             "dp_cost": result.dp_cost,
             "replayed_cost": result.replayed_cost,
             "initial_charge_value_g_per_soc": result.solution.initial_charge_value_g_per_soc(),

@@ -41,11 +41,11 @@ from workbench.baselines.rule import rule_controller
 from workbench.baselines.yardstick import reference_gaps
 from workbench.config import EnvConfig, WorkbenchConfig, to_dict
 from workbench.cycles import Cycle
-from workbench.data.vehicles import load_powertrain
+from workbench.data.vehicles import load_powertrain, vehicle_hash
 from workbench.metrics import summarize
 from workbench.powertrain import Powertrain
 from workbench.progress import show_progress
-from workbench.tags import BASELINE, BASELINE_KEY, CYCLE, OBJECTIVE, ROLE
+from workbench.tags import BASELINE, BASELINE_KEY, CYCLE, OBJECTIVE, ROLE, VEHICLE_HASH
 
 BASELINES = ("dp", "ecms", "aecms", "rule")
 CERT_BASELINE_IDS = ("udds", "hwfet", "us06", "wltc3b")  # the whole certification cycles (no phases)
@@ -173,13 +173,15 @@ def set_key(
     what: str, cycle: Cycle, env: EnvConfig, objective: Objective, grid: DpGrid, baselines: Sequence[str]
 ) -> str:
     """Content key of the baseline runs ``baselines`` on ``cycle``: ``what`` names the computation (its
-    caller), then the cycle's content, the env config as far as the baselines depend on it (the DP's
+    caller), then the cycle's content, the vehicle's content (:func:`~workbench.data.vehicles.vehicle_hash`),
+    the env config as far as the baselines depend on it (the DP's
     fields: every baseline decides torques in Nm, so the policy-only fields do not count), the objective,
     the grid and :func:`baseline_code_version`."""
     payload = {
         "what": what,
         "cycle": cycle.content_hash(),
         "cycle_id": cycle.cycle_id,
+        "vehicle": vehicle_hash(env.vehicle),
         "env": _dp_env(env),
         "objective": objective,
         "grid": dataclasses.asdict(grid),
@@ -292,6 +294,7 @@ def log_run(run: BaselineRun, cfg: WorkbenchConfig, grid: DpGrid, experiment_id:
         BASELINE: run.baseline,
         CYCLE: run.cycle_id,
         OBJECTIVE: run.objective,
+        VEHICLE_HASH: vehicle_hash(cfg.env.vehicle),
     }
     if run.cache_key is not None:
         tags[BASELINE_KEY] = run.cache_key
@@ -312,6 +315,7 @@ def log_run(run: BaselineRun, cfg: WorkbenchConfig, grid: DpGrid, experiment_id:
                 "cycle_id": run.cycle_id,
                 "objective": run.objective,
                 "grid": dataclasses.asdict(grid),
+                "vehicle_hash": tags[VEHICLE_HASH],
             },
         )
         params = provenance_params(record)

@@ -38,6 +38,7 @@ COMMAND_MODULES = {
     "figures": "figures",
     "docs": "docs",
     "report": "report",
+    "vehicle": "vehicle",
 }
 
 
