@@ -142,6 +142,29 @@ def snapshot_leaderboard_cmd(
         console.print("note: the board is incomplete (its notes say which cells are missing)")
 
 
+@snapshot_app.command("vehicles")
+def snapshot_vehicles_cmd(
+    vehicles: Annotated[
+        str | None, typer.Option("--vehicles", help="Comma-separated vehicle names (default: all files).")
+    ] = None,
+    out: OutOption = None,
+) -> None:
+    """Run DP, ECMS, A-ECMS and the rule of every vehicle on UDDS, HWFET, TDC1, TDC2 (CPU: minutes)."""
+    from workbench.data.vehicles import VehicleError
+    from workbench.studies.published import published_dir
+    from workbench.studies.snapshot import write
+    from workbench.studies.vehicle_table import FILE_NAME, vehicles_snapshot
+
+    command = _command("vehicles", *_opt("--vehicles", vehicles), *_opt("--out", out))
+    names = None if vehicles is None else [v.strip() for v in vehicles.split(",") if v.strip()]
+    try:
+        snap = vehicles_snapshot(command, names)
+    except (VehicleError, DataError) as exc:
+        fail(str(exc), code=2)
+        return
+    _written(write(snap, out or published_dir() / FILE_NAME))
+
+
 @snapshot_app.command("study")
 def snapshot_study_cmd(
     name: Annotated[str, typer.Argument(help="Study name (or its .toml file).")],
