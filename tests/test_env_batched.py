@@ -39,7 +39,7 @@ def test_batched_equals_single_envs_exactly(
 ) -> None:
     n_envs, n_steps, seed = 5, 150, 11
     cfg = EnvConfig(
-        vehicle=preset,  # type: ignore[arg-type]
+        vehicle=preset,
         cycle_order=order,  # type: ignore[arg-type]
         initial_soc=0.6,
         action_map=action_map,  # type: ignore[arg-type]

@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import os
 import re
 import zipfile
 from collections.abc import Mapping
@@ -27,6 +28,7 @@ from pathlib import Path
 
 from workbench.data import fetch
 from workbench.data.errors import DataError
+from workbench.paths import maps_dir
 
 VEHDB_PREFIX = "fastsim/resources/vehdb/"
 DB_MEMBER = "fastsim/resources/FASTSim_py_veh_db.csv"
@@ -176,8 +178,9 @@ def _num(x: float) -> str:
     return repr(float(round(x, 10)))
 
 
-def vehicle_toml(v: FastsimVehicle, wheel_name: str, glider_label: str = "") -> str:
-    """The vehicle file of FASTSim vehicle ``v`` (TOML text with a source comment on every value)."""
+def vehicle_toml(v: FastsimVehicle, wheel_name: str, glider_label: str = "", maps_folder: str = "../maps") -> str:
+    """The vehicle file of FASTSim vehicle ``v`` (TOML text with a source comment on every value);
+    ``maps_folder``: the reference maps, relative to where the file is written."""
     mass_kg, mass_note = fastsim_mass_kg(v)
     fc_kw, mc_kw = v.need("fc_max_kw"), v.need("mc_max_kw")
     k_engine, k_mg2 = fc_kw / REFERENCE_ENGINE_KW, mc_kw / REFERENCE_MG2_KW
@@ -252,7 +255,7 @@ def vehicle_toml(v: FastsimVehicle, wheel_name: str, glider_label: str = "") -> 
         f"soc_max = {_num(soc_max)}  # {v.source('max_soc')}",
         "",
         "[maps]",
-        'folder = "../maps"  # the reference maps of data/maps, scaled by the factors below',
+        f"folder = {_q(maps_folder)}  # the reference maps of data/maps, scaled by the factors below",
         f"engine_torque_scale = {_num(k_engine)}  # fc_max_kw / 57 kW = {fc_kw} / {REFERENCE_ENGINE_KW}",
         f"engine_fuel_scale = {_num(fuel_scale)}  # reference peak efficiency"
         f" {REFERENCE_ENGINE_PEAK_EFFICIENCY:.4f} / FASTSim fc_eff_map peak {eta}",
@@ -290,5 +293,6 @@ def import_hybrid(name: str, wheel: Path, out_dir: Path) -> Path:
     veh = find_hybrid(hybrids, name)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{veh.slug}.toml"
-    path.write_text(vehicle_toml(veh, wheel.name, GLIDER_LABELS.get(veh.slug, "")))
+    folder = os.path.relpath(maps_dir(), out_dir.resolve())
+    path.write_text(vehicle_toml(veh, wheel.name, GLIDER_LABELS.get(veh.slug, ""), folder))
     return path

@@ -142,8 +142,8 @@ def render_vehicles(snap: Mapping[str, Any], file: str) -> str:
     ]
     for v in snap["vehicles"]:
         lines.append(
-            f"| {v['vehicle']} | {v['mass_kg']:.0f} | {v['engine_peak_power_kw']:.1f} | {v['battery_kwh']:.3f}"
-            f" | `{v['hash']}` |"
+            f"| {v['vehicle']} | {v['mass_kg']:.0f} | {v['engine_peak_power_kw']:.1f}"
+            f" | {v['battery_kwh']:.3f} | `{v['hash']}` |"
         )
     by_key = {(r["vehicle"], r["cycle"], r["baseline"]): r for r in snap["rows"]}
     labels = {v["vehicle"]: v["label_l_per_100km"] for v in snap["vehicles"]}
@@ -165,7 +165,9 @@ def render_vehicles(snap: Mapping[str, Any], file: str) -> str:
             dp_soc = by_key.get((v["vehicle"], name, "dp"), {}).get("final_soc")
             which = LABEL_OF_CYCLE.get(cycle["cycle_id"])
             label = labels[v["vehicle"]].get(which) if which else None
-            lines.append(f"| {v['vehicle']} | " + " | ".join(cells) + f" | {_fmt(dp_soc, 3)} | {_fmt(label)} |")
+            lines.append(
+                f"| {v['vehicle']} | " + " | ".join(cells) + f" | {_fmt(dp_soc, 3)} | {_fmt(label)} |"
+            )
     lines += [
         "",
         "## Provenance",
