@@ -153,7 +153,8 @@ def snapshot_vehicles_cmd(
     from workbench.data.vehicles import VehicleError
     from workbench.studies.published import published_dir
     from workbench.studies.snapshot import write
-    from workbench.studies.vehicle_table import FILE_NAME, vehicles_snapshot
+    from workbench.studies.vehicle_page import FILE_NAME
+    from workbench.studies.vehicle_table import vehicles_snapshot
 
     command = _command("vehicles", *_opt("--vehicles", vehicles), *_opt("--out", out))
     names = None if vehicles is None else [v.strip() for v in vehicles.split(",") if v.strip()]

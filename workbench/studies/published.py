@@ -15,6 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from workbench.paths import project_root
+from workbench.studies.vehicle_page import FILE_NAME as VEHICLES_FILE
+from workbench.studies.vehicle_page import KIND as VEHICLES_KIND
+from workbench.studies.vehicle_page import PAGE_NAME as VEHICLES_PAGE
+from workbench.studies.vehicle_page import check_vehicles_snapshot
 
 FORMAT = 1  # the snapshot schema's version (workbench.studies.snapshot writes it)
 
@@ -196,13 +200,24 @@ def load_snapshot(path: Path) -> dict[str, Any]:
     if r.get(snap, "format", "int") != FORMAT:
         raise SnapshotError(f"{path}: field 'format' must be {FORMAT}, got {snap['format']!r}")
     r.get(snap, "profile", "str")
+    r.get(snap, "title", "str")
+    if kind == VEHICLES_KIND:
+        try:
+            check_vehicles_snapshot(str(path), snap)
+        except ValueError as exc:
+            raise SnapshotError(str(exc)) from None
+        if path.name != VEHICLES_FILE:
+            raise SnapshotError(f"{path}: a vehicles snapshot is named {VEHICLES_FILE}")
+        return snap
     _check_provenance(r, snap)
     if kind == "leaderboard":
         _check_leaderboard(r, snap)
     elif kind == "study":
         _check_study(r, snap)
     else:
-        raise SnapshotError(f"{path}: field 'kind' must be 'leaderboard' or 'study', got {kind!r}")
+        raise SnapshotError(
+            f"{path}: field 'kind' must be 'leaderboard', 'study' or 'vehicles', got {kind!r}"
+        )
     expected = page_name(snap)[: -len(".md")] + ".json"
     if path.name != expected:
         raise SnapshotError(f"{path}: a {kind} snapshot of this profile is named {expected}")
@@ -210,6 +225,8 @@ def load_snapshot(path: Path) -> dict[str, Any]:
 
 
 def page_name(snap: Mapping[str, Any]) -> str:
+    if snap["kind"] == VEHICLES_KIND:
+        return VEHICLES_PAGE
     if snap["kind"] == "leaderboard":
         return f"leaderboard-{snap['profile']}.md"
     return f"study-{snap['study']}-{snap['profile']}.md"

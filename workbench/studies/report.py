@@ -28,6 +28,8 @@ from workbench.paths import project_root
 from workbench.stats import mean_ci95
 from workbench.studies.published import load_snapshot, page_name, published_dir
 from workbench.studies.results import DESIGN_KEYS, EMS_COLUMNS, LEARNING_COLUMNS
+from workbench.studies.vehicle_page import KIND as VEHICLES_KIND
+from workbench.studies.vehicle_page import render_vehicles
 
 START = "<!-- results:start -->"
 END = "<!-- results:end -->"
@@ -382,8 +384,8 @@ def rendered(root: Path | None = None) -> dict[Path, str]:
     folder = results_dir(root)
     out: dict[Path, str] = {folder / "index.md": render_index(snaps)}
     for file, snap in snaps.items():
-        render = render_leaderboard if snap["kind"] == "leaderboard" else render_study
-        out[folder / page_name(snap)] = render(snap, file)
+        kinds = {"leaderboard": render_leaderboard, VEHICLES_KIND: render_vehicles}
+        out[folder / page_name(snap)] = kinds.get(snap["kind"], render_study)(snap, file)
     readme = root / "README.md"
     if not readme.is_file():
         raise ReadmeError(f"{readme}: no README.md to write the headline results table into")

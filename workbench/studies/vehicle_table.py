@@ -4,14 +4,15 @@
 MLflow) of each vehicle on UDDS, HWFET and the pool's two targets and records the charge-sustaining
 (SOC-corrected) fuel in L/100 km beside the label figure of the vehicle file, with provenance (command,
 date, git sha, data hash, vehicle hashes). ``workbench report snapshot vehicles`` writes it to
-``studies/published/vehicles.json``; :func:`render_vehicles` turns it into ``docs/results/vehicles.md``.
+``studies/published/vehicles.json``; :mod:`workbench.studies.vehicle_page` checks it and renders
+``docs/results/vehicles.md``.
 """
 
 from __future__ import annotations
 
 import datetime
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from workbench.baselines.dp import DpGrid
@@ -20,12 +21,8 @@ from workbench.config import EnvConfig
 from workbench.data import dataset_hash, load_cycle, load_pool
 from workbench.data.vehicles import list_vehicles, load_powertrain, read_vehicle, vehicle_hash
 from workbench.paths import git_sha
+from workbench.studies.vehicle_page import KIND
 
-KIND = "vehicles"
-FILE_NAME = "vehicles.json"
-PAGE_NAME = "vehicles.md"
-CERT_CYCLES = ("udds", "hwfet")
-LABEL_OF_CYCLE = {"udds": "udds", "hwfet": "hwy"}  # the label figure a cycle compares with
 METRICS = ("soc_corrected_fuel_l_per_100km", "fuel_l_per_100km", "final_soc", "gap_to_dp_pct")
 
 
@@ -92,92 +89,9 @@ def vehicles_snapshot(
         "provenance": {
             "snapshot_command": command,
             "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
-            "git_sha": git_sha() or "unknown",
+            "git_shas": [git_sha() or "unknown"],
             "data_hash": [f"{ds}:{dataset_hash(ds)}" for ds in datasets],
             "vehicle_hashes": {v["vehicle"]: v["hash"] for v in info},
             "wall_clock_s": time.perf_counter() - started,
         },
     }
-
-
-def check_vehicles_snapshot(path: str, snap: Mapping[str, Any]) -> None:
-    """Raise ``ValueError`` naming the file and the field when ``snap`` is not a vehicles snapshot."""
-    for key, kind in (("vehicles", list), ("rows", list), ("cycles", list), ("provenance", dict)):
-        if not isinstance(snap.get(key), kind):
-            raise ValueError(f"{path}: field {key!r} must be a {kind.__name__}")
-    prov = snap["provenance"]
-    for key in ("snapshot_command", "date", "git_sha"):
-        if not isinstance(prov.get(key), str):
-            raise ValueError(f"{path}: field 'provenance.{key}' must be a string")
-    if not isinstance(prov.get("vehicle_hashes"), dict) or not isinstance(prov.get("data_hash"), list):
-        raise ValueError(f"{path}: provenance needs 'vehicle_hashes' (an object) and 'data_hash' (a list)")
-    for i, row in enumerate(snap["rows"]):
-        for key in ("vehicle", "cycle", "baseline"):
-            if not isinstance(row.get(key), str):
-                raise ValueError(f"{path}: field 'rows[{i}].{key}' must be a string")
-
-
-def _fmt(x: Any, digits: int = 2) -> str:
-    return "n/a" if x is None else f"{float(x):.{digits}f}"
-
-
-def render_vehicles(snap: Mapping[str, Any], file: str) -> str:
-    """The ``docs/results/vehicles.md`` page of a vehicles snapshot."""
-    prov = snap["provenance"]
-    lines = [
-        f"# {snap['title']}",
-        "",
-        f"Rendered by `workbench report` from `studies/published/{file}`; do not edit by hand.",
-        "",
-        "Charge-sustaining (SOC-corrected) fuel in L/100 km of each baseline on each vehicle and cycle",
-        "(eq. (7) objective; DP is the optimum), the final SOC of the DP, and the label figure where the",
-        "vehicle file gives one (EPA city for UDDS, highway for HWFET). The vehicles are described in",
-        "[the vehicles guide](../guides/vehicles.md); the FASTSim imports run on scaled reference maps,",
-        "so their figures are the model's, not the real car's.",
-        "",
-        "## Vehicles",
-        "",
-        "| vehicle | mass (kg) | engine (kW) | battery (kWh) | hash |",
-        "|---|---|---|---|---|",
-    ]
-    for v in snap["vehicles"]:
-        lines.append(
-            f"| {v['vehicle']} | {v['mass_kg']:.0f} | {v['engine_peak_power_kw']:.1f}"
-            f" | {v['battery_kwh']:.3f} | `{v['hash']}` |"
-        )
-    by_key = {(r["vehicle"], r["cycle"], r["baseline"]): r for r in snap["rows"]}
-    labels = {v["vehicle"]: v["label_l_per_100km"] for v in snap["vehicles"]}
-    for cycle in snap["cycles"]:
-        name = cycle["name"]
-        head = " | ".join(snap["baselines"])
-        lines += [
-            "",
-            f"## {name} (`{cycle['cycle_id']}`)",
-            "",
-            f"| vehicle | {head} | DP final SOC | label |",
-            "|---|" + "---|" * (len(snap["baselines"]) + 2),
-        ]
-        for v in snap["vehicles"]:
-            cells = [
-                _fmt(by_key.get((v["vehicle"], name, b), {}).get("soc_corrected_fuel_l_per_100km"))
-                for b in snap["baselines"]
-            ]
-            dp_soc = by_key.get((v["vehicle"], name, "dp"), {}).get("final_soc")
-            which = LABEL_OF_CYCLE.get(cycle["cycle_id"])
-            label = labels[v["vehicle"]].get(which) if which else None
-            lines.append(
-                f"| {v['vehicle']} | " + " | ".join(cells) + f" | {_fmt(dp_soc, 3)} | {_fmt(label)} |"
-            )
-    lines += [
-        "",
-        "## Provenance",
-        "",
-        f"- command: `{prov['snapshot_command']}`",
-        f"- date: {prov['date']}",
-        f"- git sha: `{prov['git_sha']}`",
-        f"- data hash: {', '.join(f'`{d}`' for d in prov['data_hash'])}",
-        "- vehicle hashes: " + ", ".join(f"{k} `{h}`" for k, h in prov["vehicle_hashes"].items()),
-        f"- DP grid: SOC step {snap['grid']['soc_step']}, torque step {snap['grid']['torque_step_nm']} Nm",
-        "",
-    ]
-    return "\n".join(lines)
