@@ -58,6 +58,7 @@ nav:
   - Guides:
       - guides/data.md
       - guides/vehicle-and-env.md
+      - guides/vehicles.md
       - guides/baselines.md
       - guides/agents-and-transfer.md
       - guides/dp-cloning.md
@@ -71,6 +72,7 @@ nav:
       - results/index.md
       - results/leaderboard-paper.md
       - results/leaderboard-quick.md
+      - results/vehicles.md
   - Reference:
       - reference/cli.md
       - reference/config.md
