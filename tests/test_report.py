@@ -222,7 +222,10 @@ def test_a_readme_without_the_markers_is_an_error_naming_it_and_them(
             r"field 'provenance\.seeds\[1\]' must be an integer",
         ),
         (lambda s: s["rows"][0].update(cycle_set="train"), r"rows\[0\]\.cycle_set must be one of .*'train'"),
-        (lambda s: s.update(kind="board"), r"field 'kind' must be 'leaderboard', 'study' or 'vehicles', got 'board'"),
+        (
+            lambda s: s.update(kind="board"),
+            r"field 'kind' must be 'leaderboard', 'study' or 'vehicles', got 'board'",
+        ),
         (lambda s: s.update(format=2), r"field 'format' must be 1, got 2"),
         (lambda s: s.update(profile="paper"), r"is named leaderboard-paper\.json"),
     ],
