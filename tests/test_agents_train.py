@@ -27,8 +27,10 @@ from workbench.agents.ppo import build_model, probe_observations
 from workbench.config import EnvConfig, PPOConfig, WorkbenchConfig, load_config
 from workbench.cycles import Cycle
 from workbench.data import Split
+from workbench.data.vehicles import vehicle_hash
 from workbench.envs import BatchedHybridEnv, rollout
 from workbench.paths import project_root
+from workbench.tags import VEHICLE_HASH
 
 TINY = (
     "ppo.net_arch=16,16",
@@ -123,6 +125,7 @@ def test_training_logs_params_metrics_and_model(cfg: WorkbenchConfig, trained: a
     assert tags["workbench.seed"] == "0"
     assert tags["workbench.split_id"] == "test-split-0"
     assert tags["workbench.study"] == "unit"
+    assert tags[VEHICLE_HASH] == vehicle_hash(cfg.env.vehicle)
 
     # 512 steps over 2 envs x 64 steps = 4 updates, each logged once at its rollout's timestep.
     for key in (

@@ -13,6 +13,8 @@ from workbench.baselines import dp as dp_module
 from workbench.baselines.yardstick import yardstick
 from workbench.cli import app
 from workbench.config import load_config
+from workbench.data.vehicles import vehicle_hash
+from workbench.tags import VEHICLE_HASH
 
 pytestmark = pytest.mark.realdata
 
@@ -130,6 +132,7 @@ def test_all_logs_every_baseline_and_cycle_to_mlflow(tmp_path: Path) -> None:
             and "git_sha" in params
             and params["data_hash"].startswith("cert:")
         )
+        assert run.data.tags[VEHICLE_HASH] == vehicle_hash("paper")
         artifacts = [a.path for a in client.list_artifacts(run.info.run_id, "trajectories")]
         assert artifacts == ["trajectories/us06.parquet"]
         local = client.download_artifacts(run.info.run_id, "trajectories/us06.parquet", str(tmp_path))
