@@ -73,3 +73,19 @@ def test_import_fastsim_writes_a_checked_file(tmp_path: Path, monkeypatch: pytes
     )
     assert result.exit_code == 1
     assert "'prius' matches none of the wheel's hybrids" in result.output
+
+
+def test_the_vehicles_snapshot_is_checked_and_rendered(tmp_path: Path) -> None:
+    """The committed snapshot loads and renders its page; a snapshot without vehicle hashes is refused."""
+    from workbench.studies.published import SnapshotError, load_snapshot, published_dir
+    from workbench.studies.vehicle_page import render_vehicles
+
+    snap = load_snapshot(published_dir() / "vehicles.json")
+    assert set(snap["provenance"]["vehicle_hashes"]) == {v["vehicle"] for v in snap["vehicles"]}
+    page = render_vehicles(snap, "vehicles.json")
+    assert all(f"`{h}`" in page for h in snap["provenance"]["vehicle_hashes"].values())
+    del snap["provenance"]["vehicle_hashes"]
+    bad = tmp_path / "vehicles.json"
+    bad.write_text(json.dumps(snap))
+    with pytest.raises(SnapshotError, match=rf"{bad}: provenance needs 'vehicle_hashes'"):
+        load_snapshot(bad)
