@@ -169,7 +169,7 @@ def test_missing_map_file(tmp_path: Path) -> None:
 
 
 def test_unknown_vehicle() -> None:
-    with pytest.raises(ValueError, match=r"unknown vehicle 'prius'; choose one of paper, .*prius-nhw20"):
+    with pytest.raises(ValueError, match=r"unknown vehicle 'prius'; choose one of .*paper, prius-nhw20"):
         load_powertrain("prius")
 
 
