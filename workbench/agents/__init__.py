@@ -84,7 +84,8 @@ MLflow convention (store ``cfg.tracking.mlflow_uri``, experiment ``cfg.tracking.
 * tags ``workbench.role`` (expert | student | scratch), ``workbench.seed``, ``workbench.init``,
   ``workbench.split_id`` (when a split is given), ``workbench.cycle`` and ``workbench.expert_run_id``
   (transfer), ``failure_reason`` (FAILED runs), ``workbench.trainer`` (``vectorised``; absent for SB3)
-  and ``workbench.group_size`` (vectorised runs), plus the caller's ``tags`` (``workbench.study``,
+  and ``workbench.group_size`` (vectorised runs), ``workbench.vehicle_hash`` (the vehicle's content
+  hash, :func:`workbench.data.vehicles.vehicle_hash`), plus the caller's ``tags`` (``workbench.study``,
   ``factor.<name>``);
 * params: the flattened config ``cfg.*``, ``split.*``, ``data_hash``, ``cycles_hash``, ``cycle_ids``,
   ``git_sha``, ``version.*``, ``seed``, ``budget.*`` (and ``init``, ``from_run_id``); ``provenance.json``;
