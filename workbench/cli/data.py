@@ -1,4 +1,5 @@
-"""``workbench data``: fetch, ingest, list, show, select, check-pool, split and plot driving cycles."""
+"""``workbench data``: fetch, ingest, list, show, select, check-pool, select-validation, check-validation,
+split and plot driving cycles."""
 
 from __future__ import annotations
 
@@ -201,6 +202,38 @@ def check_pool_cmd(manifest: ManifestOption = None) -> None:
     if problems:
         fail("pool manifest check failed:\n  " + "\n  ".join(problems))
     typer.echo("pool manifest ok: reproduced by `workbench data select`, every id is in the store")
+
+
+@app.command("select-validation")
+def select_validation_cmd(
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Manifest to write (default data/validation.json).")
+    ] = None,
+) -> None:
+    """Write the validation manifest by its rule (workbench.data.validation): CMAP cycles outside the pool
+    and the held-out set, where screens choose options."""
+    from workbench.data.validation import default_validation_path, validation_manifest, validation_text
+
+    manifest = _run(validation_manifest)
+    target = out or default_validation_path()
+    target.write_text(validation_text(manifest))
+    typer.echo(f"wrote {target}: {len(manifest['cycle_ids'])} cycles")
+
+
+@app.command("check-validation")
+def check_validation_cmd(
+    manifest: Annotated[
+        Path | None, typer.Option("--manifest", help="Validation manifest (default data/validation.json).")
+    ] = None,
+) -> None:
+    """Fail when the validation manifest overlaps the targets, the pool or the held-out set (naming the
+    cycle ids), or differs from a fresh selection by its rule."""
+    from workbench.data.validation import check_validation
+
+    problems = _run(lambda: check_validation(manifest))
+    if problems:
+        fail("validation manifest check failed:\n  " + "\n  ".join(problems))
+    typer.echo("validation manifest ok: disjoint from the pool and the held-out set, reproduced by its rule")
 
 
 @app.command("split")
