@@ -173,6 +173,81 @@ class CloneConfig:
     fine_tune: Literal["none", "ppo"] = "none"
 
 
+@dataclasses.dataclass(frozen=True)
+class GuidedConfig:
+    """PPO fine-tuning that keeps what its start policy knows (not in the paper; workbench.agents.guided).
+
+    The start policy is the one PPO starts from: the clone of ``ppo.pretrain = "dp-bc"`` (an expert), or
+    the expert's clone for a student of ``agent.algo = "dp-clone"`` with ``clone.fine_tune = "ppo"``.
+    Every default is the paper's PPO; SB3's trainer only (``ppo.trainer = "sb3"``).
+    """
+
+    # Rollouts whose update trains only the critic (value loss, n_epochs passes), before any policy
+    # update: the policy is the start policy while they collect, so the critic learns its value first.
+    # They count in the run's timestep budget. 0: none.
+    critic_warmup_updates: int = 0
+    # A term in the PPO loss that holds the policy near its start: "bc", anchor_weight x MSE of the mean
+    # action to the start policy's; "kl", anchor_weight x KL(start policy || policy) of the Gaussians.
+    # anchor_schedule "fixed" keeps the weight, "linear" anneals it to 0 over the budget.
+    anchor: Literal["none", "bc", "kl"] = "none"
+    anchor_weight: float = 1.0
+    anchor_schedule: Literal["fixed", "linear"] = "fixed"
+    # Separate Adam learning rates for the actor (hidden layers, action head, log_std) and the critic;
+    # None: ppo.learning_rate.
+    actor_learning_rate: float | None = None
+    critic_learning_rate: float | None = None
+    # A residual policy: the start policy's actor is frozen, and PPO learns a correction of its mean
+    # action, residual_bound x tanh(an MLP of ppo.net_arch), zero at the start (workbench.agents.residual).
+    residual: bool = False
+    residual_bound: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.critic_warmup_updates < 0:
+            raise ConfigError(f"critic_warmup_updates: must be >= 0, got {self.critic_warmup_updates}")
+        if not (self.anchor_weight > 0.0 and self.anchor_weight < float("inf")):
+            raise ConfigError(f"anchor_weight: must be a finite number > 0, got {self.anchor_weight}")
+        for name in ("actor_learning_rate", "critic_learning_rate"):
+            rate = getattr(self, name)
+            if rate is not None and not (0.0 < rate < float("inf")):
+                raise ConfigError(f"{name}: must be a finite number > 0 or none, got {rate}")
+        if not 0.0 < self.residual_bound <= 2.0:
+            raise ConfigError(f"residual_bound: must lie in (0, 2] action units, got {self.residual_bound}")
+        default = GuidedConfig.__dataclass_fields__
+        for name in ("anchor_weight", "anchor_schedule"):
+            if self.anchor == "none" and getattr(self, name) != default[name].default:
+                raise ConfigError(
+                    f"{name} = {getattr(self, name)!r} applies only to an anchor, got anchor = 'none'"
+                )
+        if not self.residual and self.residual_bound != default["residual_bound"].default:
+            raise ConfigError(f"residual_bound = {self.residual_bound} applies only to residual = true")
+
+
+def _check_guided(cfg: WorkbenchConfig) -> None:
+    """``guided.*`` off its default needs SB3's PPO fine-tuning a start policy (a :class:`ConfigError`
+    naming both keys)."""
+    changed = [f.name for f in dataclasses.fields(GuidedConfig) if getattr(cfg.guided, f.name) != f.default]
+    if not changed:
+        return
+    key = f"guided.{changed[0]} = {getattr(cfg.guided, changed[0])!r}"
+    if cfg.ppo.trainer != "sb3":
+        raise ConfigError(
+            f"{key} is implemented on SB3's PPO only, not on ppo.trainer = {cfg.ppo.trainer!r}; set "
+            "ppo.trainer = 'sb3' or leave guided.* at its defaults"
+        )
+    if cfg.agent.algo == "ppo" and cfg.ppo.pretrain != "dp-bc":
+        raise ConfigError(
+            f"{key} fine-tunes a clone, but ppo.pretrain = {cfg.ppo.pretrain!r} starts PPO from random; "
+            "set ppo.pretrain = 'dp-bc'"
+        )
+    if cfg.agent.algo == "dp-clone" and cfg.clone.fine_tune != "ppo":
+        raise ConfigError(
+            f"{key} fine-tunes the clone by PPO, but clone.fine_tune = {cfg.clone.fine_tune!r} trains no "
+            "PPO; set clone.fine_tune = 'ppo'"
+        )
+    if cfg.agent.algo in ("sac", "td3"):
+        raise ConfigError(f"{key} fine-tunes by PPO, but agent.algo = {cfg.agent.algo!r}")
+
+
 # The clone's options as they were named under [ppo] (old key -> new key): a config file or override
 # naming an old key is refused with its new name (resolve).
 MOVED_KEYS: Mapping[str, str] = {
@@ -203,6 +278,7 @@ OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
     {
         "ppo.pretrain",
         *(f"clone.{f.name}" for f in dataclasses.fields(CloneConfig)),
+        *(f"guided.{f.name}" for f in dataclasses.fields(GuidedConfig)),
         "env.power_history_s",
     }
 )
@@ -321,8 +397,10 @@ class WorkbenchConfig:
     agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
     offpolicy: OffPolicyConfig = dataclasses.field(default_factory=OffPolicyConfig)
     clone: CloneConfig = dataclasses.field(default_factory=CloneConfig)
+    guided: GuidedConfig = dataclasses.field(default_factory=GuidedConfig)
 
     def __post_init__(self) -> None:
+        _check_guided(self)
         if self.agent.algo != "ppo" and self.ppo.trainer != "sb3":
             raise ConfigError(
                 f"ppo.trainer = {self.ppo.trainer!r} trains PPO only, but agent.algo = {self.agent.algo!r}; "
@@ -339,9 +417,9 @@ class WorkbenchConfig:
 def result_sections(cfg: WorkbenchConfig) -> dict[str, dict[str, Any]]:
     """The config sections that decide a trained result, without their :data:`RESULT_NEUTRAL` fields:
     ``ppo`` and ``env``; with SAC or TD3 also ``agent`` and ``offpolicy``, with the DP clone ``agent``;
-    and ``clone`` when a field of it is off its default (:data:`OMITTED_AT_DEFAULT`). Under PPO
-    ``agent`` and ``offpolicy`` are neutral (PPO reads neither), so a PPO run's registry keys are those
-    from before they existed."""
+    and ``clone`` and ``guided`` when a field of them is off its default (:data:`OMITTED_AT_DEFAULT`).
+    Under PPO ``agent`` and ``offpolicy`` are neutral (PPO reads neither), so a PPO run's registry keys
+    are those from before they existed."""
     sections = {"ppo": result_dict(cfg.ppo, "ppo"), "env": result_dict(cfg.env, "env")}
     if cfg.agent.algo != "ppo":
         sections["agent"] = to_dict(cfg.agent)
@@ -350,6 +428,9 @@ def result_sections(cfg: WorkbenchConfig) -> dict[str, dict[str, Any]]:
     clone = result_dict(cfg.clone, "clone")
     if clone:
         sections["clone"] = clone
+    guided = result_dict(cfg.guided, "guided")
+    if guided:
+        sections["guided"] = guided
     return sections
 
 

@@ -166,6 +166,29 @@ FIELDS: Mapping[str, FieldDoc] = {
         "`dp-clone` students: `none` (the expert's clone, zero-shot) or `ppo` (PPO from the clone).",
         "research",
     ),
+    # [guided]: PPO fine-tuning that keeps its start policy (workbench.agents.guided)
+    "guided.critic_warmup_updates": _f(
+        "rollouts", "Updates that train only the critic, before any policy update (0: none).", "research"
+    ),
+    "guided.anchor": _f(
+        None, "Term holding the policy near its start: `none`, `bc` (MSE of the mean) or `kl`.", "research"
+    ),
+    "guided.anchor_weight": _f(None, "Weight of the anchor term in the PPO loss.", "research"),
+    "guided.anchor_schedule": _f(
+        None, "Anchor weight: `fixed`, or `linear` (annealed to 0 over the budget).", "research"
+    ),
+    "guided.actor_learning_rate": _f(
+        None, "Adam learning rate of the actor (none: ppo.learning_rate).", "research"
+    ),
+    "guided.critic_learning_rate": _f(
+        None, "Adam learning rate of the critic (none: ppo.learning_rate).", "research"
+    ),
+    "guided.residual": _f(
+        None, "Freeze the start policy's actor; PPO learns a bounded correction of its action.", "research"
+    ),
+    "guided.residual_bound": _f(
+        "action units", "Residual policy: the largest correction of the mean action.", "research"
+    ),
     # [offpolicy]: SAC and TD3 (SB3's defaults)
     "offpolicy.buffer_size": _f("transitions", "Replay buffer size, over all envs.", "research"),
     "offpolicy.batch_size": _f("transitions", "Replay minibatch per gradient step.", "research"),

@@ -14,6 +14,7 @@ from typing import Literal
 from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.vec_env import VecEnv
 
+from workbench.agents.guided import GuidedPPO
 from workbench.agents.offpolicy import build_offpolicy_model, init_offpolicy_from_expert
 from workbench.agents.ppo import build_model, init_from_expert
 from workbench.config import WorkbenchConfig
@@ -21,7 +22,8 @@ from workbench.config import WorkbenchConfig
 Agent = PPO | SAC | TD3
 
 # model.json's "algorithm" (the class name) -> the SB3 class; "agent.algo" is its lower-case name
-ALGORITHM_CLASSES: Mapping[str, type[Agent]] = {"PPO": PPO, "SAC": SAC, "TD3": TD3}
+# (GuidedPPO: PPO fine-tuned with the [guided] options, workbench.agents.guided)
+ALGORITHM_CLASSES: Mapping[str, type[Agent]] = {"PPO": PPO, "GuidedPPO": GuidedPPO, "SAC": SAC, "TD3": TD3}
 
 
 def algorithm_class(name: str) -> type[Agent]:

@@ -8,11 +8,13 @@ fingerprint a saved model. See :mod:`workbench.agents` for the API and the MLflo
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from collections.abc import Mapping
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import torch
 from stable_baselines3 import PPO
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env import VecEnv
 
 from workbench.config import PPOConfig
@@ -22,16 +24,33 @@ def _activation(name: str) -> type[torch.nn.Module]:
     return {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[name]
 
 
+M = TypeVar("M", bound=PPO)
+
+
 def build_model(ppo: PPOConfig, env: VecEnv, seed: int) -> PPO:
     """A fresh SB3 PPO with ``ppo``'s hyperparameters on ``env`` (CPU, one torch thread, seeded).
 
     The optimizer is SB3's default, Adam with ``eps=1e-5``, in torch's fused CPU implementation: the
     same algorithm in one kernel instead of a Python loop over tensors, about 25 % faster updates.
     """
+    return build_ppo(PPO, ppo, env, seed)
+
+
+def build_ppo(
+    cls: type[M],
+    ppo: PPOConfig,
+    env: VecEnv,
+    seed: int,
+    policy: type[ActorCriticPolicy] | str = "MlpPolicy",
+    policy_kwargs: Mapping[str, Any] | None = None,
+) -> M:
+    """:func:`build_model` as an instance of ``cls`` (PPO or a subclass) with ``policy`` (an
+    ``ActorCriticPolicy`` class) and more ``policy_kwargs`` (the fine-tuning of
+    :mod:`workbench.agents.guided`)."""
     torch.set_num_threads(1)
     arch = list(ppo.net_arch)
-    return PPO(
-        "MlpPolicy",
+    return cls(
+        policy,
         env,
         learning_rate=ppo.learning_rate,
         n_steps=ppo.n_steps,
@@ -48,6 +67,7 @@ def build_model(ppo: PPOConfig, env: VecEnv, seed: int) -> PPO:
             "activation_fn": _activation(ppo.activation),
             "log_std_init": ppo.log_std_init,
             "optimizer_kwargs": {"eps": 1e-5, "fused": True},
+            **dict(policy_kwargs or {}),
         },
         seed=seed,
         device="cpu",

@@ -43,6 +43,7 @@ from workbench.agents.callbacks import (
     TrainingDivergedError,
     divergence_in_update,
 )
+from workbench.agents.guided import fine_tuner
 from workbench.agents.lifecycle import (
     UPDATE_METRICS,
     EpisodeLog,
@@ -230,6 +231,8 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
             if not isinstance(model, PPO):
                 raise ValueError(f"ppo.pretrain = 'dp-bc' clones into PPO only, not {type(model).__name__}")
             record.buffer.add_many(pretrain(model, request.cycles, cfg, request.seed).metrics(), 0)
+        if isinstance(model, PPO):  # the [guided] options on the start policy (the paper: model as is)
+            model = fine_tuner(model, cfg, request.seed)
         output = MlflowOutput(record.buffer)
         model.set_logger(Logger(folder=None, output_formats=[output]))
         guard = DivergenceGuard()
