@@ -1,4 +1,5 @@
-"""The clone screen's bookkeeping: per-cycle means, the held-out mean and the paired comparison.
+"""The clone screen's bookkeeping: the cycles it evaluates, per-cycle means, the means over the
+validation and held-out sets and the paired comparison.
 
 The screen itself (clones on 20 source cycles, 16 evaluated cycles, five seeds) takes minutes per seed;
 its pieces are the tested ones (``pretrain``, ``rollout``, ``evaluation_metrics``), so this checks what
@@ -13,7 +14,10 @@ import math
 import pytest
 from scipy import stats as sps
 
-from workbench.studies.screens.clone import SeedResult, paired, summary
+from workbench.config import load_config
+from workbench.data.validation import load_validation
+from workbench.studies.board_spec import board_cycles, load_leaderboard
+from workbench.studies.screens.clone import SeedResult, evaluated_cycles, paired, summary
 
 SETS = {"TDC1": "target", "h0": "held_out", "h1": "held_out"}
 
@@ -49,3 +53,30 @@ def test_paired_differences_are_per_seed_and_tested_against_zero() -> None:
     held = [(0.2 + 0.3) / 2 - (0.2 + 0.5 + 0.1 * s) / 2 for s in range(3)]
     assert lines[1].startswith(f"held_out: paired difference {sum(held) / 3:+.3f} points over 3 seeds")
     assert not math.isnan(float(lines[1].rsplit("= ", 1)[1]))
+
+
+def test_the_screen_evaluates_the_validation_set_unless_told_the_board_cycles() -> None:
+    cfg = load_config(None, ["ppo.pretrain=dp-bc"])
+    assert evaluated_cycles(cfg, False, "paper") == dict.fromkeys(load_validation(), "validation")
+    board = evaluated_cycles(cfg, True, "quick")
+    assert board == dict(board_cycles(load_leaderboard(), "quick"))
+    assert not set(board) & set(load_validation())
+
+
+def test_validation_means_and_pairs_are_over_the_validation_cycles() -> None:
+    sets = {"TDC1": "target", "v0": "validation", "v1": "validation"}
+
+    def seed(s: int, v0: float, v1: float) -> SeedResult:
+        base = _seed(s, 1.0, v0, v1)
+        return dataclasses.replace(
+            base, metrics={"TDC1": base.metrics["TDC1"], "v0": base.metrics["h0"], "v1": base.metrics["h1"]}
+        )
+
+    results = [seed(0, 0.2, 0.4), seed(1, 0.6, 0.8)]
+    got = summary(results, sets)
+    assert got["validation_mean"]["gap_to_dp_pct"] == pytest.approx(0.5)
+    assert "held_out_mean" not in got
+    payload = {"cycle_sets": sets, "seeds": [dataclasses.asdict(r) for r in results]}
+    other = {"cycle_sets": sets, "seeds": [dataclasses.asdict(seed(s, 0.1, 0.1)) for s in (0, 1)]}
+    lines = paired(payload, other)
+    assert lines[1].startswith("validation: paired difference +0.400 points over 2 seeds")
