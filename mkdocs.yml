@@ -61,6 +61,7 @@ nav:
       - guides/baselines.md
       - guides/agents-and-transfer.md
       - guides/dp-cloning.md
+      - guides/fine-tuning.md
       - guides/studies.md
       - guides/leaderboard.md
       - guides/tracking.md

@@ -179,6 +179,8 @@ def test_guided_fine_tuning_trains_end_to_end_and_loads_back(tmp_path: Path) -> 
     loaded = agents.load_model(res.run_id, cfg)
     assert isinstance(loaded, GuidedPPO) and isinstance(loaded.policy, ResidualPolicy)
     obs = probe_observations()
+    with pytest.raises(ValueError, match="residual expert"):
+        agents.transfer(cfg, res.run_id, urban_cycle(), episodes=1, seed=1)
     trained = GuidedPPO.load(res.model_path, device="cpu")
     np.testing.assert_allclose(
         loaded.predict(obs, deterministic=True)[0], trained.predict(obs, deterministic=True)[0], atol=1e-6

@@ -17,6 +17,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from workbench.agents.guided import GuidedPPO
 from workbench.agents.offpolicy import build_offpolicy_model, init_offpolicy_from_expert
 from workbench.agents.ppo import build_model, init_from_expert
+from workbench.agents.residual import ResidualPolicy
 from workbench.config import WorkbenchConfig
 
 Agent = PPO | SAC | TD3
@@ -47,6 +48,12 @@ def init_agent_from_expert(student: Agent, expert: Agent, init: Literal["expert"
     """Section 3.3's transfer for any algorithm: the expert's parameters into ``student`` (``init``
     expert: all of them; hidden: the hidden layers), fresh optimizer state; returns the copied names."""
     if isinstance(student, PPO) and isinstance(expert, PPO):
+        if isinstance(expert.policy, ResidualPolicy) and not isinstance(student.policy, ResidualPolicy):
+            raise ValueError(
+                "a residual expert (guided.residual = true) cannot initialise a student: the student is a "
+                "plain PPO policy and the expert's correction has no place in it; transfer from an expert "
+                "without guided.residual"
+            )
         return init_from_expert(student, expert, init)
     if isinstance(student, SAC | TD3) and isinstance(expert, SAC | TD3):
         return init_offpolicy_from_expert(student, expert, init)
