@@ -161,6 +161,9 @@ def test_guided_options_refuse_the_vectorised_trainer_and_a_random_start(tmp_pat
         tiny_config(tmp_path, "guided.residual=true")
     with pytest.raises(ConfigError, match=r"guided\.critic_warmup_updates.*clone\.fine_tune = 'none'"):
         tiny_config(tmp_path, "agent.algo=dp-clone", "guided.critic_warmup_updates=1")
+    cfg = tiny_config(tmp_path, *BC, "guided.anchor=kl")
+    with pytest.raises(ConfigError, match=r"guided\.\* options .* vectorised trainer"):
+        agents.train_many(cfg, [agents.train_run([creep_cycle()], seed=0)], steps=64)
     with pytest.raises(ConfigError, match="anchor_weight"):
         tiny_config(tmp_path, *BC, "guided.anchor_weight=0.5")  # no anchor to weigh
 

@@ -43,7 +43,7 @@ from workbench.agents.callbacks import (
     TrainingDivergedError,
     divergence_in_update,
 )
-from workbench.agents.guided import fine_tuner
+from workbench.agents.guided import fine_tuner, is_default
 from workbench.agents.lifecycle import (
     UPDATE_METRICS,
     EpisodeLog,
@@ -62,6 +62,7 @@ from workbench.agents.reward import with_training_reward as with_training_reward
 from workbench.agents.vectorised import AgentResult, train_group
 from workbench.config import (
     AgentConfig,
+    ConfigError,
     EnvConfig,
     OffPolicyConfig,
     PPOConfig,
@@ -315,6 +316,11 @@ def train_many(
     """
     if not runs:
         raise ValueError("train_many needs at least one run")
+    if not is_default(cfg.guided):
+        raise ConfigError(
+            "guided.* options are implemented on SB3's PPO only, not on the vectorised trainer (ppo.trainer "
+            "= 'vectorised', train_many); train these runs one by one with ppo.trainer = 'sb3'"
+        )
     inits = sorted({r.init for r in runs if r.init != "scratch"})
     if len(inits) > 1:
         raise ValueError(
