@@ -87,5 +87,6 @@ nav:
       - evidence/charge-sustaining.md
       - evidence/performance.md
       - evidence/leaderboard-runtime.md
+      - evidence/guided-fine-tuning.md
   - Contributing: contributing.md
   - Changelog: changelog.md
