@@ -62,6 +62,7 @@ nav:
       - guides/baselines.md
       - guides/agents-and-transfer.md
       - guides/dp-cloning.md
+      - guides/fine-tuning.md
       - guides/studies.md
       - guides/leaderboard.md
       - guides/tracking.md
@@ -88,5 +89,6 @@ nav:
       - evidence/charge-sustaining.md
       - evidence/performance.md
       - evidence/leaderboard-runtime.md
+      - evidence/guided-fine-tuning.md
   - Contributing: contributing.md
   - Changelog: changelog.md
