@@ -3,7 +3,8 @@ server shared by the RDB study tests (the multi-machine storage).
 
 The server is started by the test: ``initdb`` + ``pg_ctl`` into a temporary folder, as the ``postgres``
 user through ``runuser`` when the tests run as root. Debian's ``postgresql`` package provides the
-binaries (``.ci/run`` installs it); the tests that need it skip, saying so, only where they are missing.
+binaries (``.ci/run`` installs it); where they are missing the tests that need them skip with the reason,
+or fail under ``CI=true`` (see ``_prereq.py``, which also backs the ``realdata`` and ``chromium`` marks).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from _prereq import chromium_missing, data_missing, in_ci, missing, require
 
 
 def free_port() -> int:
@@ -40,13 +42,15 @@ def postgres_url() -> Iterator[str]:
     mix); yields the URL of its ``postgres`` database and stops it afterwards."""
     bindir = _pg_bin()
     if bindir is None:
-        pytest.skip("PostgreSQL is not installed (no initdb); `.ci/run` installs Debian's postgresql")
+        missing("PostgreSQL is not installed (no initdb); `.ci/run` installs Debian's postgresql")
     as_user: list[str] = []
     root = Path(tempfile.mkdtemp(prefix="wb-pg-"))
     root.chmod(0o755)
     if os.geteuid() == 0:
-        if shutil.which("runuser") is None:
-            pytest.skip("tests run as root but runuser is missing, so initdb cannot run as postgres")
+        require(
+            shutil.which("runuser") is not None,
+            "tests run as root but runuser is missing, so initdb cannot run as postgres",
+        )
         shutil.chown(root, user="postgres")
         as_user = ["runuser", "-u", "postgres", "--"]
     data, sock = root / "data", root / "sock"
@@ -90,3 +94,28 @@ def _no_mlflow_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     between the defaults and a config file), so a value set in the shell would redirect a test's store."""
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     monkeypatch.delenv("MLFLOW_EXPERIMENT_NAME", raising=False)
+
+
+def _absent(item: pytest.Item) -> str | None:
+    """What the test's ``realdata`` or ``chromium`` mark needs and the machine lacks, or None."""
+    if item.get_closest_marker("realdata") is not None and (why := data_missing()) is not None:
+        return why
+    if item.get_closest_marker("chromium") is not None and (why := chromium_missing()) is not None:
+        return why
+    return None
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Outside CI, a test whose marked prerequisite is absent skips with the reason (listed by ``-rs``
+    under the test's own name)."""
+    if in_ci():
+        return
+    for item in items:
+        if (why := _absent(item)) is not None:
+            item.add_marker(pytest.mark.skip(reason=why))
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """Under ``CI=true``, a test whose marked prerequisite is absent fails with the reason."""
+    if in_ci() and (why := _absent(item)) is not None:
+        missing(why)

@@ -25,7 +25,6 @@ from workbench.cli import app
 from workbench.config import WorkbenchConfig
 from workbench.envs import BatchedHybridEnv
 from workbench.metrics import summarize
-from workbench.paths import processed_dir
 from workbench.powertrain import load_powertrain
 
 
@@ -189,15 +188,7 @@ def test_evaluation_has_one_row_per_second_and_matches_its_metrics(
     assert again.trajectory.equals(traj)  # deterministic
 
 
-realdata = pytest.mark.skipif(
-    not (processed_dir() / "cert" / "cycles.parquet").is_file()
-    or not (processed_dir() / "cmap" / "cycles.parquet").is_file(),
-    reason="real data not ingested: run `make data`",
-)
-
-
 @pytest.mark.realdata
-@realdata
 def test_cli_train_transfer_evaluate_json(store: Path) -> None:
     runner = CliRunner()
     base = [

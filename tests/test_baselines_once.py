@@ -22,22 +22,10 @@ import pytest
 from test_studies_runner import _spec
 
 from workbench.baselines.suite import BaselineRun, cache_dir, cached_runs
-from workbench.data import load_pool
 from workbench.studies import runner
 from workbench.studies.baselines import _log_once, ensure_baselines, stored
 from workbench.tags import BASELINE_KEY, ROLE
 from workbench.tracking import setup_mlflow
-
-
-def _data_ready() -> bool:
-    try:
-        load_pool()
-    except Exception:
-        return False
-    return True
-
-
-needs_data = pytest.mark.skipif(not _data_ready(), reason="the cycles are not ingested: run `make data`")
 
 REAL_BASELINES = "workbench.studies.baselines:target_baselines"
 
@@ -61,7 +49,6 @@ def _entries() -> list[Path]:
 
 @pytest.mark.slow
 @pytest.mark.realdata
-@needs_data
 def test_a_board_of_several_strategies_computes_and_logs_each_cycles_baselines_once(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -27,12 +27,11 @@ OWN_COST_TOLERANCE_PCT = 1.0  # the DP's own (interpolated) cost may exceed a po
 
 
 def _pool_ids() -> list[str]:
-    from workbench.data import DataError, load_pool
+    """The committed pool manifest's cycles (``data/pool.json``): a missing or broken manifest is an error
+    at collection; the cycles themselves need the ingest (the ``realdata`` mark)."""
+    from workbench.data import load_pool
 
-    try:
-        return list(load_pool().cycle_ids)
-    except DataError:  # no data: the parametrisation is empty and the realdata tests are skipped
-        return []
+    return list(load_pool().cycle_ids)
 
 
 def _random_controller(seed: int) -> Callable[[int, float], float]:

@@ -21,7 +21,6 @@ from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 from stable_baselines3 import PPO
 from test_agents_train import creep_cycle, tiny_config, urban_cycle
-from test_studies_e2e import _data_ready
 
 from workbench import agents
 from workbench.config import ConfigError, WorkbenchConfig, load_config
@@ -138,9 +137,6 @@ def test_a_model_json_with_the_old_keys_is_read_with_them_under_clone(tmp_path: 
     assert student.status == "FINISHED"
 
 
-needs_data = pytest.mark.skipif(not _data_ready(), reason="the pool cycles are not ingested: run `make data`")
-
-
 def _clone_study(tmp_path: Path, *overrides: str) -> RunSpec:
     """transfer_vs_scratch's expert cells, shrunk: 5 source cycles, one seed, TDC2, the fast clone."""
     defn = load_definition("transfer_vs_scratch")
@@ -169,7 +165,6 @@ def _clone_study(tmp_path: Path, *overrides: str) -> RunSpec:
 
 @pytest.mark.slow
 @pytest.mark.realdata
-@needs_data
 def test_a_clone_strategy_runs_zero_rl_steps(tmp_path: Path) -> None:
     """Through the study runner (registries, trial runs, evaluation) as any learner: its expert and its
     student each log 0 timesteps and 0 episodes, whatever the profile's 900k steps and 100 episodes."""
@@ -198,7 +193,6 @@ def test_a_clone_strategy_runs_zero_rl_steps(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.realdata
-@needs_data
 def test_a_study_stored_under_the_old_names_is_refused_naming_what_moved(tmp_path: Path) -> None:
     """A clone-only study stored as PPO at learning rate 0 with ``ppo.bc_*`` options (its config hash made
     of those names, written here by hand) is refused with the rename and how to go on; a study under

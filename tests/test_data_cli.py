@@ -10,7 +10,6 @@ from typer.testing import CliRunner
 
 from workbench.cli import app
 from workbench.data.pool import default_manifest_path
-from workbench.paths import processed_dir
 
 runner = CliRunner()
 
@@ -20,10 +19,7 @@ def _has(output: str, text: str) -> bool:
     return "".join(text.split()) in "".join(output.split())
 
 
-REAL = (processed_dir() / "cmap" / "cycles.parquet").is_file() and (
-    processed_dir() / "cert" / "cycles.parquet"
-).is_file()
-needs_real = pytest.mark.skipif(not REAL, reason="real data not ingested: run `make data`")
+needs_real = pytest.mark.realdata
 
 
 def _trip_csv(path: Path, peak_kmh: float = 36.0) -> None:

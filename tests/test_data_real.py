@@ -1,4 +1,4 @@
-"""Checks on the fetched real data (TSDC CMAP subset and certification cycles); skipped when absent."""
+"""Checks on the fetched real data (TSDC CMAP subset and certification cycles)."""
 
 from __future__ import annotations
 
@@ -10,16 +10,8 @@ from workbench.data import list_cycles, load_cycle
 from workbench.data.fetch import cmap_dir
 from workbench.data.pool import build_manifest, check_pool, default_manifest_path, manifest_text
 from workbench.data.store import load_catalog, load_quality
-from workbench.paths import processed_dir
 
-pytestmark = [
-    pytest.mark.realdata,
-    pytest.mark.skipif(
-        not (processed_dir() / "cmap" / "cycles.parquet").is_file()
-        or not (processed_dir() / "cert" / "cycles.parquet").is_file(),
-        reason="real data not ingested: run `make data` (workbench data fetch && workbench data ingest)",
-    ),
-]
+pytestmark = pytest.mark.realdata
 
 
 def test_at_least_200_trips_ingested() -> None:

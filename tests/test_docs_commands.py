@@ -94,10 +94,6 @@ def all_commands() -> list[DocCommand]:
     return [cmd for page in PAGES for cmd in marked_commands(page)]
 
 
-def _data_ready() -> bool:
-    return (ROOT / "data" / "processed" / "cmap").is_dir() and (ROOT / "data" / "processed" / "cert").is_dir()
-
-
 def test_pages_mark_commands() -> None:
     """Getting started and the guides mark their cheap examples; a lost mark would empty this test."""
     pages = {cmd.page for cmd in all_commands()}
@@ -115,7 +111,7 @@ def test_marker_needs_a_bash_fence(tmp_path: Path, monkeypatch: pytest.MonkeyPat
         marked_commands("page.md")
 
 
-@pytest.mark.skipif(not _data_ready(), reason="the datasets are not ingested: run `make data`")
+@pytest.mark.realdata
 @pytest.mark.parametrize("cmd", all_commands(), ids=lambda c: f"{c.page}:{c.line}")
 def test_marked_command_runs(cmd: DocCommand, tmp_path: Path) -> None:
     env = dict(os.environ)

@@ -16,17 +16,7 @@ from workbench.powertrain import params
 runner = CliRunner()
 
 
-def _have_udds() -> bool:
-    try:
-        from workbench.data import load_cycle
-
-        load_cycle("udds")
-    except Exception:
-        return False
-    return True
-
-
-@pytest.mark.skipif(not _have_udds(), reason="UDDS needs `workbench data fetch`")
+@pytest.mark.realdata
 def test_rollout_json_and_trajectory(tmp_path: Path) -> None:
     out = tmp_path / "traj.parquet"
     result = runner.invoke(

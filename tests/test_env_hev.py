@@ -359,14 +359,12 @@ def _energy_balance(df: pl.DataFrame) -> tuple[float, float]:
     return float(src), float(sink)
 
 
+@pytest.mark.realdata
 def test_energy_balance_over_udds() -> None:
     """Fuel minus engine losses plus battery energy = wheel energy + losses + friction, within 0.1 %."""
     from workbench.data import load_cycle
 
-    try:
-        udds = load_cycle("udds")
-    except Exception as exc:  # the certification cycles need `workbench data fetch`
-        pytest.skip(f"UDDS not available: {exc}")
+    udds = load_cycle("udds")
     rng = np.random.default_rng(0)
     df = rollout(udds, lambda obs, t: rng.uniform(-1.0, 1.0, 1), seed=0)
     assert df.height == udds.duration_s

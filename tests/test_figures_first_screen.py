@@ -5,13 +5,12 @@ chart in the upper half of the first screen (1280 x 800).
 The board is small but real: its rows and its sixteen verdicts come from the leaderboard's own row and
 verdict code (seeds, the charge rule, the goal), as ``workbench leaderboard`` ranks them; the study is
 the finished quick study of :func:`test_figures_tracked.make_store` (a real SQLite MLflow store).
-Without Chromium these tests skip, except under ``CI=true``, where they fail.
+Without Chromium these tests skip, except under ``CI=true``, where they fail (the ``chromium`` mark).
 """
 
 from __future__ import annotations
 
 import html
-import os
 import re
 from collections.abc import Sequence
 from html.parser import HTMLParser
@@ -25,7 +24,6 @@ from test_figures_tracked import make_store
 from workbench.figures.browser import load_page
 from workbench.figures.build import build_study, section_folder
 from workbench.figures.leaderboard_page import OVERVIEW_ID, overview_figure, write_leaderboard_page
-from workbench.figures.pages import browser_path
 from workbench.studies.board_spec import CycleSet, Strategy
 from workbench.studies.board_verdicts import (
     ChargeRule,
@@ -37,10 +35,7 @@ from workbench.studies.board_verdicts import (
     verdicts,
 )
 
-pytestmark = pytest.mark.skipif(
-    browser_path() is None and os.environ.get("CI") != "true",
-    reason="Debian's chromium is not installed (under CI=true this fails: .ci/run installs it with apt)",
-)
+pytestmark = pytest.mark.chromium
 
 WIDTH, HEIGHT = 1280, 800  # the first screen
 LONG_PROSE_WORDS = 30  # a text run longer than this is prose, not a line of a table

@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import http.server
-import os
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,13 +18,10 @@ from test_figures_tracked import make_store
 
 from workbench.figures.browser import load_page
 from workbench.figures.build import build_study, section_folder
-from workbench.figures.pages import browser_path, write_figure_page, write_index, write_top_index
+from workbench.figures.pages import write_figure_page, write_index, write_top_index
 from workbench.figures.tracked import LAYOUTS
 
-pytestmark = pytest.mark.skipif(
-    browser_path() is None and os.environ.get("CI") != "true",
-    reason="Debian's chromium is not installed (under CI=true this fails: .ci/run installs it with apt)",
-)
+pytestmark = pytest.mark.chromium
 
 
 @contextlib.contextmanager

@@ -334,23 +334,16 @@ def test_results_read_from_the_runner_file_without_a_parent_artifact(tmp_path: P
         load_results(client, None, "source_count", "quick", tmp_path / "bad")
 
 
-def _data_ready() -> bool:
-    from test_studies_e2e import _data_ready as ready
-
-    return ready()
-
-
 @pytest.mark.slow
 @pytest.mark.realdata
-@pytest.mark.skipif(not _data_ready(), reason="the pool cycles are not ingested: run `make data`")
 def test_a_real_quick_study_draws_dp_and_the_baselines_without_a_baseline_command(tmp_path: Path) -> None:
     """A real (tiny) quick study, then its figures: DP, A-ECMS, the rule and ECMS are on the trajectory
     figures with nothing else run (read if the runner tracked them, else computed with the study's env
     config), and its page opens with the runner's summary."""
+    from _prereq import require_chromium
     from test_studies_e2e import _tiny
 
     from workbench.figures.browser import load_page
-    from workbench.figures.pages import browser_path
     from workbench.studies import run
 
     spec = _tiny("source_count", tmp_path, n_source=(5,))
@@ -379,13 +372,12 @@ def test_a_real_quick_study_draws_dp_and_the_baselines_without_a_baseline_comman
     assert "Results: mean [95 % CI]" in page and "Claims of the paper" in page
     assert "20 SDC &gt; 10 SDC &gt; 5 SDC (total reward on the TDC)" in page
     assert f"/#/experiments/{student.experiment_id}/runs/{student.run_id}" in page
-    if browser_path() is not None:
-        check = load_page(index.as_uri(), tmp_path / "page.png")
-        assert check.console_messages == ()
+    require_chromium()  # the page in a real browser: skips here without Chromium, fails under CI=true
+    check = load_page(index.as_uri(), tmp_path / "page.png")
+    assert check.console_messages == ()
 
 
 @pytest.mark.realdata
-@pytest.mark.skipif(not _data_ready(), reason="the pool cycles are not ingested: run `make data`")
 def test_baseline_runs_the_suite_logged_are_read_and_the_rest_computed(tmp_path: Path) -> None:
     """What ``make baselines`` logs (workbench.baselines.run_suite) is read for a study of the same env
     config; the baselines it did not run are computed with that config."""

@@ -8,7 +8,6 @@ through the real study runner, PPO agents, baselines, Optuna journal and SQLite 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import math
 import tomllib
@@ -42,26 +41,10 @@ from workbench.studies.board_verdicts import Row, learned_row, verdicts
 from workbench.studies.leaderboard import collect
 from workbench.studies.storage import open_storage
 
-
-def _data_ready() -> bool:
-    try:
-        from workbench.data import dataset_hash
-
-        load_pool()
-        dataset_hash("cmap")
-        dataset_hash("cert")
-    except Exception:
-        return False
-    return True
-
-
-needs_data = pytest.mark.skipif(not _data_ready(), reason="the cycles are not ingested: run `make data`")
-
-
 # --- the held-out rule ---------------------------------------------------------------------------------
 
 
-@needs_data
+@pytest.mark.realdata
 def test_held_out_rule_is_deterministic_and_the_committed_list() -> None:
     from workbench.data.held_out import check_held_out, load_held_out, select_held_out
     from workbench.data.store import load_catalog
@@ -76,7 +59,7 @@ def test_held_out_rule_is_deterministic_and_the_committed_list() -> None:
     assert [speeds[c] for c in ids] == sorted(speeds[c] for c in ids)  # one per stratum, slowest first
 
 
-@needs_data
+@pytest.mark.realdata
 def test_no_evaluated_cycle_is_a_source_of_any_leaderboard_expert() -> None:
     from workbench.data.held_out import load_held_out
 
@@ -102,7 +85,7 @@ def test_no_evaluated_cycle_is_a_source_of_any_leaderboard_expert() -> None:
     ]
 
 
-@needs_data
+@pytest.mark.realdata
 def test_a_held_out_file_with_a_pool_cycle_is_refused(tmp_path: Path) -> None:
     from workbench.data.held_out import load_held_out
 
@@ -452,8 +435,6 @@ def _tiny_board_file(tmp_path: Path) -> Path:
 
 @pytest.mark.slow
 @pytest.mark.realdata
-@needs_data
-@pytest.mark.skipif(importlib.util.find_spec("workbench.agents") is None, reason="no agents")
 def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
     board_file = _tiny_board_file(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"

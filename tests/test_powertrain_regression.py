@@ -417,12 +417,12 @@ PINNED: dict[str, dict[str, tuple[float, float, float, int]]] = {
 
 
 def _udds() -> Any:
-    try:
-        from workbench.data import load_cycle
+    from _prereq import require_data
 
-        return load_cycle("udds")
-    except Exception as exc:  # data not ingested here
-        pytest.skip(f"UDDS not available: {exc}")
+    from workbench.data import load_cycle
+
+    require_data()
+    return load_cycle("udds")
 
 
 def _fp(x: Any) -> tuple[float, float, float, int]:

@@ -35,7 +35,7 @@ from workbench import agents
 from workbench.baselines import dp as dp_module
 from workbench.baselines.suite import run_suite
 from workbench.cli import app
-from workbench.paths import processed_dir, project_root
+from workbench.paths import project_root
 from workbench.progress import (
     INTERVAL_ENV,
     LOG_INTERVAL_S,
@@ -48,11 +48,6 @@ from workbench.studies import run as run_study
 
 _ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
 COARSE = ["--soc-step", "0.005", "--torque-step", "5"]
-
-realdata = pytest.mark.skipif(
-    not (processed_dir() / "cert" / "cycles.parquet").is_file(),
-    reason="real data not ingested: run `make data`",
-)
 
 
 def _plain(raw: bytes) -> str:
@@ -194,7 +189,6 @@ def test_study_run_draws_its_bar_through_the_shared_helper(
 
 @pytest.mark.slow
 @pytest.mark.realdata
-@realdata
 def test_cli_bars_on_a_pty_but_not_with_json_no_progress_or_a_pipe(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -356,7 +350,6 @@ student_episodes = 1
 
 @pytest.mark.slow
 @pytest.mark.realdata
-@realdata
 def test_cli_study_run_with_stdout_to_a_pipe_logs_experts_students_and_evaluations(tmp_path: Path) -> None:
     """The real ``workbench study run`` (PPO agents, Optuna journal, SQLite MLflow) in a subprocess whose
     stdout is a pipe: its stderr has the progress lines with the three kinds, the final one complete."""

@@ -10,7 +10,6 @@ board, for the renderer's tests.
 from __future__ import annotations
 
 import copy
-import importlib.util
 import json
 import os
 import subprocess
@@ -272,18 +271,6 @@ def test_every_runs_provenance_names_its_cpu(tmp_path: Path) -> None:
 TINY = ("ppo.net_arch=8,8", "ppo.n_steps=64", "ppo.batch_size=64", "ppo.n_epochs=2", "ppo.n_envs=2")
 
 
-def _data_ready() -> bool:
-    try:
-        from workbench.data import dataset_hash, load_pool
-
-        load_pool()
-        dataset_hash("cmap")
-        dataset_hash("cert")
-    except Exception:
-        return False
-    return True
-
-
 def _tiny_board(tmp_path: Path) -> Path:
     """The committed leaderboard cut to its first strategy, TDC2, one held-out and one certification
     cycle, one seed and tiny budgets (its quick profile)."""
@@ -316,8 +303,6 @@ def _tiny_board(tmp_path: Path) -> Path:
 
 @pytest.mark.slow
 @pytest.mark.realdata
-@pytest.mark.skipif(not _data_ready(), reason="the cycles are not ingested: run `make data`")
-@pytest.mark.skipif(importlib.util.find_spec("workbench.agents") is None, reason="no agents")
 def test_a_snapshot_of_a_tiny_stored_board_holds_its_numbers_and_provenance(tmp_path: Path) -> None:
     from workbench.studies.board_spec import load_leaderboard, strategy_spec
     from workbench.studies.snapshot import dumps, study_snapshot

@@ -8,7 +8,6 @@ experts and students are trained by :mod:`workbench.agents` and evaluated on rea
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -28,28 +27,9 @@ from workbench.studies.baselines import BASELINE_METRICS
 from workbench.studies.definition import Design, Profile, Profiles
 from workbench.tags import REGISTRY_RUN_ID
 
-
-def _data_ready() -> bool:
-    """The pool's cycles are ingested (``make data``): the studies train on real pool cycles."""
-    try:
-        from workbench.data import dataset_hash, load_pool
-
-        load_pool()
-        dataset_hash("cmap")
-    except Exception:
-        return False
-    return True
-
-
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.realdata,
-    pytest.mark.skipif(
-        importlib.util.find_spec("workbench.envs") is None
-        or importlib.util.find_spec("workbench.agents") is None,
-        reason="workbench.agents (and the env it trains in) are not importable yet",
-    ),
-    pytest.mark.skipif(not _data_ready(), reason="the pool cycles are not ingested: run `make data`"),
+    pytest.mark.realdata,  # the studies train on real pool cycles
 ]
 
 TINY = (

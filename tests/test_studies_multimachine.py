@@ -35,9 +35,10 @@ from typing import Any
 
 import mlflow
 import pytest
+from _prereq import require
 from conftest import free_port
 from optuna.trial import TrialState
-from test_studies_e2e import TINY, _data_ready
+from test_studies_e2e import TINY
 from test_studies_runner import _assert_grid_exactly_once
 
 from workbench.baselines.dp import cache_dir as dp_cache_dir
@@ -57,10 +58,15 @@ MLFLOW = Path(sys.executable).with_name("mlflow")
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.realdata,
-    pytest.mark.skipif(not _data_ready(), reason="the pool cycles are not ingested: run `make data`"),
-    pytest.mark.skipif(not MLFLOW.exists(), reason=f"no mlflow executable next to {sys.executable}"),
-    pytest.mark.skipif(shutil.which("git") is None, reason="git is needed to list the tracked files"),
+    pytest.mark.usefixtures("_tools"),
 ]
+
+
+@pytest.fixture
+def _tools() -> None:
+    """The machines run MLflow's server (installed with the venv) and copy git's tracked files."""
+    require(MLFLOW.exists(), f"no mlflow executable next to {sys.executable}")
+    require(shutil.which("git") is not None, "git is needed to list the tracked files")
 
 
 def _machine(root: Path) -> Path:
@@ -84,7 +90,7 @@ def _machine(root: Path) -> Path:
 def _create_databases(postgres_url: str, *names: str) -> dict[str, str]:
     """Create databases ``names`` on the fixture's server; their URLs by name (``postgresql+psycopg2``:
     MLflow's server would pick the ``psycopg`` 3 driver for a bare ``postgresql://``)."""
-    psycopg2 = pytest.importorskip("psycopg2")
+    import psycopg2  # a dev dependency (pyproject.toml)
     from sqlalchemy.engine import make_url
 
     url = make_url(postgres_url)
