@@ -8,6 +8,7 @@ agents are in ``test_studies_e2e.py``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -53,6 +54,22 @@ FAKE = f"{__name__}:fake_trial"
 TUNE_FAKE = f"{__name__}:fake_tune_trial"
 BASELINE_FAKE = f"{__name__}:fake_baselines"
 FAKE_BASELINE_GAPS = {"dp": 0.4, "ecms": 0.7, "aecms": 1.02, "rule": 4.8}  # gap_to_dp_pct, %
+BARRIER_TIMEOUT_S = 300.0  # bounds a hang only: a second worker starts in seconds, in a minute under load
+
+
+def both_workers_in_a_cell() -> None:
+    """With ``WB_FAKE_BARRIER`` (a folder): a trial names its process there and waits until two processes
+    have, so no worker finishes a cell before another worker has claimed one (the two-worker tests
+    cannot pass with one worker running every cell)."""
+    folder = os.environ.get("WB_FAKE_BARRIER")
+    if not folder:
+        return
+    (Path(folder) / str(os.getpid())).touch()
+    deadline = time.monotonic() + BARRIER_TIMEOUT_S
+    while len(list(Path(folder).iterdir())) < 2:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"no second worker entered a cell within {BARRIER_TIMEOUT_S} s")
+        time.sleep(0.05)
 
 
 def fake_trial(ctx: TrialContext) -> TrialOutcome:
@@ -64,7 +81,7 @@ def fake_trial(ctx: TrialContext) -> TrialOutcome:
     if os.environ.get("WB_FAKE_HANG") == ctx.cell.key:
         Path(os.environ["WB_FAKE_HANG_FLAG"]).write_text("started")
         time.sleep(600)
-    time.sleep(float(os.environ.get("WB_FAKE_SLEEP", "0")))
+    both_workers_in_a_cell()
     client = mlflow.MlflowClient(mlflow.get_tracking_uri())
 
     def train_expert(claim_tid: int) -> str:
@@ -122,6 +139,11 @@ def fake_tune_trial(ctx: TrialContext) -> TrialOutcome:
 
     params = suggest(ctx.trial, ctx.spec.definition.tune.space)
     score = -abs(math.log10(params["learning_rate"]) + 3.0)
+    poor = os.environ.get("WB_FAKE_POOR_TRIAL")  # a file: the first trial started after three completed
+    if poor and len(ctx.trial.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))) >= 3:
+        with contextlib.suppress(FileExistsError), open(poor, "x") as fh:  # reports far below the median
+            fh.write(str(ctx.trial.number))
+            score = -1e6
     for step in range(3):
         ctx.report(score, step)
     return TrialOutcome(score, {"validation_total_reward": score})
@@ -420,10 +442,30 @@ def test_racing_enqueues_are_deduplicated_by_the_claim_protocol(tmp_path: Path) 
     assert statuses == Counter({"done": 8, "duplicate": 8})
 
 
+FAKE_METRICS = {"total_reward", "fuel_l_per_100km", "soc_corrected_fuel_l_per_100km", "final_soc"}
+FAKE_METRICS |= {"gap_to_dp_pct", "expert_gap_to_dp_pct", "jumpstart_reward"}  # fake_trial's metrics
+
+
+def _assert_metrics_logged(spec: RunSpec, trials: list[optuna.trial.FrozenTrial]) -> None:
+    """Every metric of :func:`fake_trial` reached the trial's record and its MLflow run with its value;
+    the NaN one (``expert_gap_to_dp_pct``) is recorded as None and not logged."""
+    client, _ = _client(spec)
+    for t in trials:
+        want = t.user_attrs[runner.METRICS]
+        assert set(want) == FAKE_METRICS, t.user_attrs[st.SLOT]
+        logged = client.get_run(t.user_attrs[runner.RUN_ID]).data.metrics
+        finite = {name: value for name, value in want.items() if value is not None}
+        assert set(finite) == FAKE_METRICS - {"expert_gap_to_dp_pct"}
+        assert {name: logged.get(name) for name in finite} == finite, t.user_attrs[st.SLOT]
+        assert "expert_gap_to_dp_pct" not in logged
+
+
 def test_two_workers_take_different_cells_and_lose_no_metrics(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setenv("WB_FAKE_SLEEP", "0.2")
+    barrier = tmp_path / "barrier"
+    barrier.mkdir()
+    monkeypatch.setenv("WB_FAKE_BARRIER", str(barrier))  # both workers hold a cell at once
     monkeypatch.setenv("WB_FAKE_EXPERT_SLEEP", "0.5")
     spec = _spec(tmp_path)
     report = run(spec, workers=2, progress=False)
@@ -432,10 +474,8 @@ def test_two_workers_take_different_cells_and_lose_no_metrics(
     done = runner.load_study(spec).get_trials(states=(TrialState.COMPLETE,))
     pids = Counter(t.user_attrs[st.PID] for t in done)
     assert len(pids) == 2 and os.getpid() not in pids, pids
-    client, _ = _client(spec)
-    for t in done:  # every metric of every trial reached the one SQLite store
-        logged = client.get_run(t.user_attrs[runner.RUN_ID]).data.metrics
-        assert logged["total_reward"] == t.user_attrs[runner.METRICS]["total_reward"]
+    assert {int(p.name) for p in barrier.iterdir()} == {int(p) for p in pids}
+    _assert_metrics_logged(spec, done)  # every metric of every trial reached the one SQLite store
     # both targets of an (n_source, seed) used one expert, even when two workers needed it at once
     reg = ex.registry(st.open_storage(spec.storage_url))
     assert (
@@ -516,11 +556,15 @@ TUNE = {
 }
 
 
-def test_tpe_study_respects_its_budget_prunes_and_exports_the_best(tmp_path: Path) -> None:
+def test_tpe_study_respects_its_budget_prunes_and_exports_the_best(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from workbench.config import load_config
     from workbench.studies.export import write_best_config
     from workbench.studies.results import best_vs_defaults
 
+    poor = tmp_path / "poor-trial"
+    monkeypatch.setenv("WB_FAKE_POOR_TRIAL", str(poor))  # one trial reports far below the median
     spec = _spec(tmp_path, TUNE, trial_fn=TUNE_FAKE)
     report = run(spec, workers=2, progress=False)
     assert report.complete
@@ -535,6 +579,8 @@ def test_tpe_study_respects_its_budget_prunes_and_exports_the_best(tmp_path: Pat
     assert all(0.0 <= t.params["charge_value_g_per_soc"] <= 300.0 for t in held)
     assert all(1e-5 <= t.params["learning_rate"] <= 3e-2 for t in held)
     assert {t.state for t in held} <= {TrialState.COMPLETE, TrialState.PRUNED}
+    pruned = {t.number for t in held if t.state == TrialState.PRUNED}
+    assert int(poor.read_text()) in pruned, (poor.read_text(), pruned)  # the median pruner pruned it
     best = best_vs_defaults(study)
     assert best is not None and best["defaults_trial"] == 0
     assert best["best_value"] >= best["defaults_value"]
