@@ -141,7 +141,7 @@ def fake_tune_trial(ctx: TrialContext) -> TrialOutcome:
     score = -abs(math.log10(params["learning_rate"]) + 3.0)
     poor = os.environ.get("WB_FAKE_POOR_TRIAL")  # a file: the first trial started after three completed
     if poor and len(ctx.trial.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))) >= 3:
-        with contextlib.suppress(FileExistsError), open(poor, "x") as fh:  # reports far below the median
+        with contextlib.suppress(FileExistsError), Path(poor).open("x") as fh:  # reports far below the median
             fh.write(str(ctx.trial.number))
             score = -1e6
     for step in range(3):
