@@ -282,13 +282,24 @@ def test_no_run_is_left_running(cfg: WorkbenchConfig, trained: agents.TrainResul
     assert mlflow.active_run() is None
 
 
-def test_sigterm_ends_the_run_killed_not_running(cfg: WorkbenchConfig, trained: agents.TrainResult) -> None:
+def test_sigterm_ends_the_run_killed_not_running(
+    cfg: WorkbenchConfig, trained: agents.TrainResult, tmp_path: Path
+) -> None:
+    """The signal comes while ``learn`` runs: the child's TerminationCheck callback (the real one, which
+    every env step of SB3's ``learn`` calls) writes a file at its first call, and the test waits for it."""
     del trained  # the store exists, so the child does not create it
+    learning = tmp_path / "learning"
     script = textwrap.dedent(
         f"""
+        from pathlib import Path
         from test_agents_train import creep_cycle, tiny_config
         from workbench import agents
-        from pathlib import Path
+        from workbench.agents.callbacks import TerminationCheck
+        check = TerminationCheck._on_step
+        def announce(self):
+            Path({str(learning)!r}).touch()
+            return check(self)
+        TerminationCheck._on_step = announce
         cfg = tiny_config(Path({str(Path(cfg.tracking.mlflow_uri.removeprefix("sqlite:///")).parent)!r}))
         agents.train(cfg, [creep_cycle()], seed=5, steps=10_000_000, run_name="to-be-terminated")
         """
@@ -300,10 +311,10 @@ def test_sigterm_ends_the_run_killed_not_running(cfg: WorkbenchConfig, trained: 
     query = "attributes.run_name = 'to-be-terminated'"
     try:
         deadline = time.monotonic() + 300  # bounds a hang only (slow start under load)
-        while not client.search_runs([experiment.experiment_id], query) and time.monotonic() < deadline:
+        while not learning.exists():
             assert child.poll() is None, "the training child exited early"
-            time.sleep(0.2)
-        time.sleep(1.0)  # inside learn()
+            assert time.monotonic() < deadline, "the training child did not reach learn()"
+            time.sleep(0.1)
         child.send_signal(signal.SIGTERM)
         assert child.wait(timeout=120) == 143
     finally:  # a failed assertion must not leave a 10M-step training running

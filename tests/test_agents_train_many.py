@@ -166,12 +166,21 @@ def test_a_group_mixing_inits_is_refused(vec_cfg: WorkbenchConfig) -> None:
 
 
 def test_sigterm_ends_every_run_of_the_group_killed(vec_cfg: WorkbenchConfig, store: Path) -> None:
+    """The signal comes inside the group's training: the child's trainer writes a file once its first
+    iteration (a rollout and an update of every agent) is done, and the test waits for it."""
     agents.train(vec_cfg, [creep_cycle()], seed=0, steps=128)  # the store exists before the child
+    learning = store / "learning"
     script = textwrap.dedent(
         f"""
         from pathlib import Path
         from test_agents_train import creep_cycle, tiny_config, urban_cycle
         from workbench import agents
+        from workbench.agents.vectorised import VectorisedPPO
+        iterate = VectorisedPPO.iterate
+        def announce(self):
+            iterate(self)
+            Path({str(learning)!r}).touch()
+        VectorisedPPO.iterate = announce
         cfg = tiny_config(Path({str(store)!r}), "ppo.trainer=vectorised")
         runs = [
             agents.train_run([creep_cycle()], seed=1, run_name="terminated-0"),
@@ -193,10 +202,10 @@ def test_sigterm_ends_every_run_of_the_group_killed(vec_cfg: WorkbenchConfig, st
             runs = client.search_runs([experiment.experiment_id], query)
             return sum("budget.steps" in r.data.params for r in runs)
 
-        while with_params() < 2:
-            assert child.poll() is None and time.monotonic() < deadline, "the training child exited early"
+        while with_params() < 2 or not learning.exists():
+            assert child.poll() is None, "the training child exited early"
+            assert time.monotonic() < deadline, "the training child did not reach its first update"
             time.sleep(0.2)
-        time.sleep(3.0)  # inside the group's training
         child.send_signal(signal.SIGTERM)
         assert child.wait(timeout=120) == 143
     finally:

@@ -8,7 +8,6 @@ import math
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
@@ -293,12 +292,15 @@ def test_processes_missing_the_dp_cache_together_each_write_their_own_temporary_
 ) -> None:
     """Two processes solving the same missing entry at once both succeed and leave one entry.
 
-    They start solving together (a go file) and each sleeps 0.5 s between writing its trajectory and
-    renaming it, so their writes overlap: with one shared temporary name, one rename would fail.
+    Their writes overlap for sure: after writing its trajectory each process names itself in a barrier
+    folder and renames only once both have written, so with one shared temporary name one rename would
+    fail (and a process that found the entry already cached would leave the other waiting: an error).
     """
-    cache, go = tmp_path / "cache", tmp_path / "go"
+    cache, barrier = tmp_path / "cache", tmp_path / "barrier"
+    barrier.mkdir()
     code = textwrap.dedent(
         f"""
+        import os
         import time
         from pathlib import Path
         import numpy as np
@@ -308,14 +310,16 @@ def test_processes_missing_the_dp_cache_together_each_write_their_own_temporary_
         from workbench.cycles import Cycle
         dp_module.cache_dir = lambda: Path({str(cache)!r})
         write = pl.DataFrame.write_parquet
-        def slow_write(self, *args, **kwargs):
+        def write_then_wait(self, *args, **kwargs):
             write(self, *args, **kwargs)
-            time.sleep(0.5)
-        pl.DataFrame.write_parquet = slow_write
+            Path({str(barrier)!r}, str(os.getpid())).touch()
+            deadline = time.monotonic() + 300
+            while len(list(Path({str(barrier)!r}).iterdir())) < 2:
+                assert time.monotonic() < deadline, "the other process never wrote its trajectory"
+                time.sleep(0.01)
+        pl.DataFrame.write_parquet = write_then_wait
         cycle = Cycle.from_speed("short", np.array({SHORT_SPEED_M_PER_S.tolist()!r}))
         grid = dp_module.DpGrid(soc_step=0.002, torque_step_nm=5.0)
-        while not Path({str(go)!r}).exists():
-            time.sleep(0.01)
         print(dp_module.dp_reference(cycle, EnvConfig(), "reward", grid)["total_reward"])
         """
     )
@@ -323,13 +327,12 @@ def test_processes_missing_the_dp_cache_together_each_write_their_own_temporary_
         subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         for _ in range(2)
     ]
-    time.sleep(3.0)  # both have imported the workbench and wait
-    go.touch()
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], [err.decode()[-2000:] for _, err in outs]
     assert outs[0][0] == outs[1][0]
     assert len(list(cache.glob("*.json"))) == 1 and len(list(cache.glob("*.parquet"))) == 1
     assert not list(cache.glob("*.tmp"))
+    assert len(list(barrier.iterdir())) == 2  # both solved and wrote
 
 
 def test_bad_arguments_are_named() -> None:
