@@ -129,7 +129,22 @@ def test_vectorised_transfer_records_what_an_sb3_transfer_records(
     assert set(run.data.tags) - set(client.get_run(sb3.run_id).data.tags) == {TRAINER, GROUP_SIZE}
     assert _metric_names(client, vec.run_id) <= _metric_names(client, sb3.run_id)
     assert _artifacts(client, vec.run_id) == _artifacts(client, sb3.run_id)
-    agents.evaluate(vec.run_id, urban_cycle(), cfg=vec_cfg, log=True)
+    # the vectorised student evaluates like the SB3 one: the same metrics, logged to its run
+    evals = {
+        name: agents.evaluate(r.run_id, urban_cycle(), cfg=vec_cfg, log=True)
+        for name, r in (("sb3", sb3), ("vec", vec))
+    }
+    assert set(evals["vec"].metrics) == set(evals["sb3"].metrics)
+    assert evals["vec"].trajectory.columns == evals["sb3"].trajectory.columns
+    assert evals["vec"].trajectory.height == urban_cycle().duration_s
+    assert (
+        math.isfinite(evals["vec"].metrics["total_reward"])
+        and 0.0 <= evals["vec"].metrics["final_soc"] <= 1.0
+    )
+    logged = client.get_run(vec.run_id).data.metrics
+    for name, value in evals["vec"].metrics.items():
+        if math.isfinite(value):
+            assert logged[f"eval/{urban_cycle().cycle_id}/{name}"] == pytest.approx(value, rel=1e-12), name
 
 
 def test_a_diverged_agent_fails_its_run_and_the_group_goes_on(vec_cfg: WorkbenchConfig) -> None:

@@ -16,10 +16,6 @@ import workbench
 
 PACKAGE = Path(workbench.__file__).parent
 
-# Edges of a known cycle that the test tolerates; each must still exist (so an entry is deleted with its
-# fix). None is left: the data layer reads the version from workbench._version, not the package root.
-KNOWN_CYCLE_EDGES: set[tuple[str, str]] = set()
-
 
 def import_graph(package: Path) -> dict[str, dict[str, int]]:
     """``{module: {imported module of the package: line}}`` for every module under ``package``."""
@@ -72,17 +68,9 @@ def find_cycle(graph: dict[str, dict[str, int]]) -> list[str] | None:
 
 def test_the_package_has_no_import_cycle() -> None:
     graph = import_graph(PACKAGE)
-    for a, b in KNOWN_CYCLE_EDGES:
-        del graph[a][b]
     cycle = find_cycle(graph)
     where = [f"{a} -> {b} (line {graph[a][b]})" for a, b in zip(cycle or [], (cycle or [])[1:], strict=False)]
     assert cycle is None, where
-
-
-def test_the_known_cycle_edges_still_exist() -> None:
-    """A fixed cycle shows here: then its entry in KNOWN_CYCLE_EDGES goes."""
-    graph = import_graph(PACKAGE)
-    assert all(b in graph[a] for a, b in KNOWN_CYCLE_EDGES), KNOWN_CYCLE_EDGES
 
 
 def test_a_lazy_import_that_closes_a_cycle_is_found(tmp_path: Path) -> None:

@@ -183,8 +183,37 @@ def _study_command(storage_url: str, tracking_uri: str) -> list[str]:
     ]
 
 
-def _run_machines(machines: list[Path], cmd: list[str]) -> list[int]:
-    """Start ``cmd`` in every machine's copy at once; wait for all; returns their pids."""
+def _holding_a_cell(storage: Any, pids: set[int], procs: list[subprocess.Popen[bytes]], until: float) -> int:
+    """Wait until one of ``pids`` has a RUNNING trial with its pid recorded (it took a cell); that pid."""
+    while True:
+        for study in storage.get_all_studies():
+            running = storage.get_all_trials(study._study_id, deepcopy=False, states=(TrialState.RUNNING,))
+            held = [int(t.user_attrs[st.PID]) for t in running if st.PID in t.user_attrs]
+            if found := [pid for pid in held if pid in pids]:
+                return found[0]
+        for proc in procs:
+            assert proc.poll() is None, f"machine {proc.pid} exited ({proc.returncode}) early"
+        assert time.monotonic() < until, f"none of {sorted(pids)} took a cell in time"
+        time.sleep(0.2)
+
+
+def _both_take_a_cell(storage_url: str, procs: list[subprocess.Popen[bytes]], deadline: float) -> None:
+    """Force both machines to run cells: the first to hold one is stopped (SIGSTOP) until the other
+    holds one too, then continued. The machines start together, so the stop is short; it must stay
+    below ``st.GRACE_S``, after which the other machine would take the silent one for dead."""
+    storage = st.open_storage(storage_url)
+    pids = {proc.pid for proc in procs}
+    first = _holding_a_cell(storage, pids, procs, deadline)
+    os.kill(first, signal.SIGSTOP)
+    try:
+        _holding_a_cell(storage, pids - {first}, procs, min(deadline, time.monotonic() + st.GRACE_S / 2))
+    finally:
+        os.kill(first, signal.SIGCONT)
+
+
+def _run_machines(machines: list[Path], cmd: list[str], storage_url: str) -> list[int]:
+    """Start ``cmd`` in every machine's copy at once, make both take a cell, wait for all; their pids."""
+    st.open_storage(storage_url)  # the schema exists before the machines and this test read it
     procs: list[subprocess.Popen[bytes]] = []
     for root in machines:
         env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
@@ -193,6 +222,7 @@ def _run_machines(machines: list[Path], cmd: list[str]) -> list[int]:
             procs.append(subprocess.Popen(cmd, cwd=root, env=env, stdout=out, stderr=subprocess.STDOUT))
     try:
         deadline = time.monotonic() + STUDY_TIMEOUT_S
+        _both_take_a_cell(storage_url, procs, deadline)
         for proc in procs:
             proc.wait(timeout=max(1.0, deadline - time.monotonic()))
     finally:
@@ -219,7 +249,7 @@ def test_two_machines_share_a_study_through_postgresql_and_an_mlflow_server(
     (tmp_path / "server").mkdir()
     artifacts = tmp_path / "server" / "artifacts"
     with _mlflow_server(urls["mlflow"], artifacts, tmp_path / "server" / "server.log") as tracking:
-        pids = _run_machines(machines, _study_command(urls["optuna"], tracking))
+        pids = _run_machines(machines, _study_command(urls["optuna"], tracking), urls["optuna"])
         copy_of = dict(zip(pids, machines, strict=True))
         spec = RunSpec(
             definition=load_definition(STUDY),
