@@ -129,7 +129,22 @@ def test_vectorised_transfer_records_what_an_sb3_transfer_records(
     assert set(run.data.tags) - set(client.get_run(sb3.run_id).data.tags) == {TRAINER, GROUP_SIZE}
     assert _metric_names(client, vec.run_id) <= _metric_names(client, sb3.run_id)
     assert _artifacts(client, vec.run_id) == _artifacts(client, sb3.run_id)
-    agents.evaluate(vec.run_id, urban_cycle(), cfg=vec_cfg, log=True)
+    # the vectorised student evaluates like the SB3 one: the same metrics, logged to its run
+    evals = {
+        name: agents.evaluate(r.run_id, urban_cycle(), cfg=vec_cfg, log=True)
+        for name, r in (("sb3", sb3), ("vec", vec))
+    }
+    assert set(evals["vec"].metrics) == set(evals["sb3"].metrics)
+    assert evals["vec"].trajectory.columns == evals["sb3"].trajectory.columns
+    assert evals["vec"].trajectory.height == urban_cycle().duration_s
+    assert (
+        math.isfinite(evals["vec"].metrics["total_reward"])
+        and 0.0 <= evals["vec"].metrics["final_soc"] <= 1.0
+    )
+    logged = client.get_run(vec.run_id).data.metrics
+    for name, value in evals["vec"].metrics.items():
+        if math.isfinite(value):
+            assert logged[f"eval/{urban_cycle().cycle_id}/{name}"] == pytest.approx(value, rel=1e-12), name
 
 
 def test_a_diverged_agent_fails_its_run_and_the_group_goes_on(vec_cfg: WorkbenchConfig) -> None:
@@ -166,12 +181,21 @@ def test_a_group_mixing_inits_is_refused(vec_cfg: WorkbenchConfig) -> None:
 
 
 def test_sigterm_ends_every_run_of_the_group_killed(vec_cfg: WorkbenchConfig, store: Path) -> None:
+    """The signal comes inside the group's training: the child's trainer writes a file once its first
+    iteration (a rollout and an update of every agent) is done, and the test waits for it."""
     agents.train(vec_cfg, [creep_cycle()], seed=0, steps=128)  # the store exists before the child
+    learning = store / "learning"
     script = textwrap.dedent(
         f"""
         from pathlib import Path
         from test_agents_train import creep_cycle, tiny_config, urban_cycle
         from workbench import agents
+        from workbench.agents.vectorised import VectorisedPPO
+        iterate = VectorisedPPO.iterate
+        def announce(self):
+            iterate(self)
+            Path({str(learning)!r}).touch()
+        VectorisedPPO.iterate = announce
         cfg = tiny_config(Path({str(store)!r}), "ppo.trainer=vectorised")
         runs = [
             agents.train_run([creep_cycle()], seed=1, run_name="terminated-0"),
@@ -193,10 +217,10 @@ def test_sigterm_ends_every_run_of_the_group_killed(vec_cfg: WorkbenchConfig, st
             runs = client.search_runs([experiment.experiment_id], query)
             return sum("budget.steps" in r.data.params for r in runs)
 
-        while with_params() < 2:
-            assert child.poll() is None and time.monotonic() < deadline, "the training child exited early"
+        while with_params() < 2 or not learning.exists():
+            assert child.poll() is None, "the training child exited early"
+            assert time.monotonic() < deadline, "the training child did not reach its first update"
             time.sleep(0.2)
-        time.sleep(3.0)  # inside the group's training
         child.send_signal(signal.SIGTERM)
         assert child.wait(timeout=120) == 143
     finally:
