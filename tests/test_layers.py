@@ -1,6 +1,6 @@
 """The package's layers point down: no module imports a layer above its own.
 
-Layers, top to bottom: ``cli``; ``figures`` and ``bench``; ``studies``; ``agents``; ``baselines``;
+Layers, top to bottom: ``cli``; ``figures`` and ``bench``; ``studies``; ``agents`` and ``controller``; ``baselines``;
 ``envs``; ``powertrain`` and ``data``; the leaves (every module at the top level of ``workbench/``:
 ``config``, ``cycles``, ``metrics``, ``stats``, ``tags``, ``paths``, ``progress``, ...). Imports within
 a layer are free (the import-cycle test keeps them acyclic). Every import counts, read with :mod:`ast`:
@@ -24,13 +24,14 @@ LAYERS: dict[str, int] = {
     "bench": 6,
     "studies": 5,
     "agents": 4,
+    "controller": 4,  # the exported policy in onnxruntime: beside agents, outside its torch imports
     "baselines": 3,
     "envs": 2,
     "powertrain": 1,
     "data": 1,
 }
 LEAVES = 0
-NAMES = {7: "cli", 6: "figures/bench", 5: "studies", 4: "agents", 3: "baselines", 2: "envs"}
+NAMES = {7: "cli", 6: "figures/bench", 5: "studies", 4: "agents/controller", 3: "baselines", 2: "envs"}
 NAMES |= {1: "powertrain/data", LEAVES: "leaves"}
 
 # Upward edges that are right, each with why; each must still exist (so an entry goes with its edge).

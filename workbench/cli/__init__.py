@@ -1,7 +1,8 @@
 """The ``workbench`` command line: one Typer app, one module per command group.
 
 Each group lives in its own module (``data``, ``env``, ``baseline``, ``agent`` for train/transfer/
-evaluate, ``study``, ``leaderboard``, ``figures``, ``ui``) and registers itself with ``register(app)``.
+evaluate, ``export``, ``controller``, ``study``, ``leaderboard``, ``figures``, ``ui``) and registers
+itself with ``register(app)``.
 The root group imports a module only when one of its commands runs or a help page lists it, so
 ``workbench data list`` does not pay for MLflow (``figures``) or the compiled powertrain;
 ``workbench --help`` loads them all.
@@ -27,6 +28,7 @@ COMMAND_MODULES = {
     "train": "agent",
     "transfer": "agent",
     "evaluate": "agent",
+    "export": "export",
     "ui": "ui",
     "optuna-dashboard": "ui",
     "config": "config",
@@ -38,6 +40,7 @@ COMMAND_MODULES = {
     "figures": "figures",
     "docs": "docs",
     "report": "report",
+    "controller": "controller",
 }
 
 
