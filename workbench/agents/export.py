@@ -213,8 +213,9 @@ def _export_graph(module: RawObservationPolicy, n_features: int, path: Path) -> 
     """``module`` as an ONNX graph at ``path`` (batch axis dynamic), checked with ``onnx.checker``."""
     dummy = torch.zeros((1, n_features), dtype=torch.float32)
     with torch.no_grad(), warnings.catch_warnings():
-        # the TorchScript exporter on purpose: torch's dynamo exporter needs onnxscript, not a dependency
-        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.onnx")
+        # the TorchScript exporter on purpose (its deprecation notices silenced for this call only):
+        # torch's dynamo exporter needs onnxscript, which is not a dependency
+        warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(
             module,
             (dummy,),
