@@ -61,6 +61,7 @@ nav:
       - guides/baselines.md
       - guides/agents-and-transfer.md
       - guides/dp-cloning.md
+      - guides/controller.md
       - guides/studies.md
       - guides/leaderboard.md
       - guides/tracking.md
@@ -86,5 +87,6 @@ nav:
       - evidence/charge-sustaining.md
       - evidence/performance.md
       - evidence/leaderboard-runtime.md
+      - evidence/controller-latency.md
   - Contributing: contributing.md
   - Changelog: changelog.md

@@ -80,7 +80,7 @@ def test_the_controller_acts_and_scores_as_the_sb3_model_on_every_board_cycle(
     assert len(ids) == 16
     for cycle_id in ids:
         cycle = load_cycle(cycle_id)
-        run = run_cycle(controller, cycle)
+        run = run_cycle(controller, cycle, with_metrics=False)
         expected, _ = model.predict(normalise(run.observations, controller.spec.features), deterministic=True)
         diff = float(np.max(np.abs(np.asarray(expected, dtype=np.float64).ravel() - run.actions)))
         assert diff <= 1e-5, f"{cycle_id}: max |ONNX - predict| = {diff}"
@@ -111,7 +111,7 @@ def test_controller_run_cli_imports_no_torch_and_matches_evaluate(
         "--set",
         "tracking.experiment=agents-test",
     ]
-    args = ["controller", "run", "--model", f"runs:/{run_id}/controller", "--cycle", "udds", "--json"]
+    args = ["controller", "run", "--model", f"runs:/{run_id}/controller", "--cycle", "hwfet", "--json"]
     args += ["--out", str(tmp_path / "sil"), "--log", *base]
     script = (
         "import sys\n"
@@ -126,17 +126,17 @@ def test_controller_run_cli_imports_no_torch_and_matches_evaluate(
     out, _, heavy = done.stdout.rpartition("HEAVY=")
     assert heavy.strip() == "", f"controller run imported {heavy.strip()}"
     (sil,) = json.loads(out)
-    (evaluated,) = agents.evaluate_cycles(run_id, ["udds"], cfg=cfg, log=False)
+    (evaluated,) = agents.evaluate_cycles(run_id, ["hwfet"], cfg=cfg, log=False)
     assert sil["metrics"].keys() == evaluated.metrics.keys()
     for key, value in evaluated.metrics.items():
         assert math.isclose(sil["metrics"][key], value, rel_tol=REL, abs_tol=1e-6), key
-    trajectory = pl.read_parquet(tmp_path / "sil" / "trajectories" / "udds.parquet")
+    trajectory = pl.read_parquet(tmp_path / "sil" / "trajectories" / "hwfet.parquet")
     assert (
         trajectory.columns == evaluated.trajectory.columns
         and trajectory.height == evaluated.trajectory.height
     )
     logged = agents.artifacts.tracking_client(cfg).get_run(run_id).data.metrics
-    assert math.isclose(logged["controller/udds/fuel_g"], evaluated.metrics["fuel_g"], rel_tol=REL)
+    assert math.isclose(logged["controller/hwfet/fuel_g"], evaluated.metrics["fuel_g"], rel_tol=REL)
 
 
 def test_controller_cli_usage_errors_exit_2(tmp_path: Path) -> None:
@@ -169,6 +169,7 @@ def _check(controller: OnnxController, obs: list[float], rule: str, action: floa
 
 def test_soc_nan_charges_with_the_engine_on_the_operating_line(controller: OnnxController) -> None:
     assert _check(controller, [10.0, 0.0, math.nan], "soc_invalid", 1.0) == 115.0
+    controller.warnings.clear()
     assert _check(controller, [10.0, 0.0, math.inf], "soc_invalid", 1.0) == 115.0
 
 

@@ -166,7 +166,7 @@ def test_the_features_normalise_as_the_env_observes(env: EnvConfig) -> None:
     each SOC option and the power history (float64, then float32: the same arithmetic)."""
     hev = HybridEnergyEnv(urban_cycle(), config=env)
     features = observation_features(env, hev.powertrain)
-    _, at = raw_features(hev, [f.name for f in features])
+    at = raw_features(hev, [f.name for f in features])
     obs, _ = hev.reset()
     done, t = False, 0
     while not done:

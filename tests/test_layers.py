@@ -1,11 +1,11 @@
 """The package's layers point down: no module imports a layer above its own.
 
-Layers, top to bottom: ``cli``; ``figures`` and ``bench``; ``studies``; ``agents`` and ``controller``; ``baselines``;
-``envs``; ``powertrain`` and ``data``; the leaves (every module at the top level of ``workbench/``:
-``config``, ``cycles``, ``metrics``, ``stats``, ``tags``, ``paths``, ``progress``, ...). Imports within
-a layer are free (the import-cycle test keeps them acyclic). Every import counts, read with :mod:`ast`:
-at module level, under ``if TYPE_CHECKING:`` and inside functions alike (a lazy upward import is still
-a floor that leans on the one above). A new subpackage must be given its layer here.
+Layers, top to bottom: ``cli``; ``figures`` and ``bench``; ``studies``; ``agents`` and ``controller``;
+``baselines``; ``envs``; ``powertrain`` and ``data``; the leaves (every module at the top level of
+``workbench/``: ``config``, ``cycles``, ``metrics``, ``stats``, ``tags``, ``paths``, ``progress``, ...).
+Imports within a layer are free (the import-cycle test keeps them acyclic). Every import counts, read
+with :mod:`ast`: at module level, under ``if TYPE_CHECKING:`` and inside functions alike (a lazy upward
+import is still a floor that leans on the one above). A new subpackage must be given its layer here.
 """
 
 from __future__ import annotations

@@ -17,9 +17,8 @@ import dataclasses
 import json
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -75,9 +74,10 @@ def load_controller(model: str | Path, cfg: WorkbenchConfig) -> OnnxController:
     return OnnxController(Path(local))
 
 
-def raw_features(env: HybridEnergyEnv, names: Sequence[str]) -> tuple[npt.NDArray[np.float64], Any]:
-    """The raw observation of ``env``'s current step as a function of the step, for ``names`` (the
-    controller's features): the cycle's columns are computed once, SOC is read from the env."""
+def raw_features(env: HybridEnergyEnv, names: Sequence[str]) -> Callable[[int], npt.NDArray[np.float64]]:
+    """``at(t_s)``: the raw observation of ``env``'s step ``t_s`` for ``names`` (the controller's
+    features; one buffer, overwritten per call): the cycle's columns are computed once, SOC is read from
+    the env."""
     cycle = env.cycle
     n = cycle.duration_s
     columns: dict[str, npt.NDArray[np.float64]] = {
@@ -101,11 +101,12 @@ def raw_features(env: HybridEnergyEnv, names: Sequence[str]) -> tuple[npt.NDArra
             x[i] = env.soc if name == "soc" else columns[name][k]
         return x
 
-    return x, at
+    return at
 
 
-def run_cycle(controller: OnnxController, cycle: Cycle) -> ControllerRun:
-    """Drive ``cycle`` closed loop with ``controller`` (the env of its ``controller.json``)."""
+def run_cycle(controller: OnnxController, cycle: Cycle, *, with_metrics: bool = True) -> ControllerRun:
+    """Drive ``cycle`` closed loop with ``controller`` (the env of its ``controller.json``);
+    ``with_metrics=False`` leaves ``metrics`` empty (no yardstick: no DP solve)."""
     spec = controller.spec
     env = HybridEnergyEnv(cycle, config=spec.env)
     own = vehicle_params_hash(env.powertrain.params)
@@ -115,7 +116,7 @@ def run_cycle(controller: OnnxController, cycle: Cycle) -> ControllerRun:
             f"{spec.vehicle['params_hash']}), but the env's {env.powertrain.name!r} hashes to {own}"
         )
     names = [f.name for f in spec.features]
-    _, at = raw_features(env, names)
+    at = raw_features(env, names)
     observations: list[npt.NDArray[np.float64]] = []
     actions: list[float] = []
     rules: list[str] = []
@@ -131,7 +132,7 @@ def run_cycle(controller: OnnxController, cycle: Cycle) -> ControllerRun:
         return np.array([decision.action], dtype=np.float32)
 
     trajectory = rollout(env, policy)
-    metrics = evaluation_metrics(trajectory, cycle, spec.env)
+    metrics = evaluation_metrics(trajectory, cycle, spec.env) if with_metrics else {}
     counts = {k: v - before.get(k, 0) for k, v in controller.warnings.items() if v - before.get(k, 0)}
     return ControllerRun(
         cycle_id=cycle.cycle_id,
