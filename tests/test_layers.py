@@ -31,7 +31,7 @@ LAYERS: dict[str, int] = {
     "data": 1,
 }
 LEAVES = 0
-NAMES = {7: "cli", 6: "figures/bench", 5: "studies", 4: "agents/controller", 3: "baselines", 2: "envs"}
+NAMES = {7: "cli", 6: "figures/bench", 5: "studies", 4: "agents", 3: "baselines", 2: "envs"}
 NAMES |= {1: "powertrain/data", LEAVES: "leaves"}
 
 # Upward edges that are right, each with why; each must still exist (so an entry goes with its edge).
