@@ -63,6 +63,7 @@ nav:
       - guides/agents-and-transfer.md
       - guides/dp-cloning.md
       - guides/fine-tuning.md
+      - guides/controller.md
       - guides/studies.md
       - guides/leaderboard.md
       - guides/tracking.md
@@ -90,5 +91,6 @@ nav:
       - evidence/performance.md
       - evidence/leaderboard-runtime.md
       - evidence/guided-fine-tuning.md
+      - evidence/controller-latency.md
   - Contributing: contributing.md
   - Changelog: changelog.md
