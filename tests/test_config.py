@@ -173,6 +173,7 @@ def test_config_show_prints_sources_and_masks_credentials(tmp_path: Path) -> Non
     assert payload["tracking"] == {
         "mlflow_uri": "postgresql://user:***@127.0.0.1/x",
         "experiment": "file-exp",
+        "service_wait_s": 180.0,
     }
     assert payload["sources"]["tracking.mlflow_uri"] == "env MLFLOW_TRACKING_URI"
     assert payload["sources"]["tracking.experiment"] == str(path)

@@ -14,7 +14,7 @@ import os
 import tomllib
 import types
 import typing
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
@@ -296,10 +296,19 @@ class TrackingConfig:
     ``experiment``: the one MLflow experiment every run goes to (experts, students, baselines, studies:
     the role and study are tags, not experiments); ``$MLFLOW_EXPERIMENT_NAME`` replaces the default, a
     config file or ``--set`` replaces that.
+
+    ``service_wait_s``: how long a call to the tracking server or to an RDB study storage waits for the
+    service when it is unreachable (retries with backoff, one line on stderr when the wait starts and
+    one when the service is back) before the command stops naming it (:mod:`workbench.outage`).
     """
 
     mlflow_uri: str = "sqlite:///mlflow.db"
     experiment: str = "workbench"
+    service_wait_s: float = 180.0
+
+    def __post_init__(self) -> None:
+        if not self.service_wait_s >= 0.0:
+            raise ConfigError(f"service_wait_s: must be >= 0 seconds, got {self.service_wait_s}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -450,26 +459,47 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     raise ConfigError(f"{where}: unsupported field type {_type_name(tp)}")  # pragma: no cover
 
 
-def from_mapping(cls: type[T], data: Mapping[str, Any], where: str = "config") -> T:
-    """Build dataclass ``cls`` from a nested mapping, rejecting unknown keys and wrong types."""
+def from_mapping(
+    cls: type[T],
+    data: Mapping[str, Any],
+    where: str = "config",
+    name_of: Callable[[str], str | None] | None = None,
+) -> T:
+    """Build dataclass ``cls`` from a nested mapping, rejecting unknown keys and wrong types.
+
+    Errors name ``where`` and the dotted key; ``name_of(dotted key)`` may name the key better (the layer
+    the value came from: ``--set ppo.gamma``), None leaving ``where``'s name.
+    """
+    return _from_mapping(cls, data, where, "", name_of or (lambda key: None))
+
+
+def _from_mapping(
+    cls: type[T], data: Mapping[str, Any], where: str, prefix: str, name_of: Callable[[str], str | None]
+) -> T:
+    def named(key: str) -> str:
+        return name_of(prefix + key) or f"{where}.{key}"
+
     if not isinstance(data, Mapping):
-        raise ConfigError(f"{where}: expected a table of keys, got {data!r}")
+        raise ConfigError(f"{name_of(prefix.rstrip('.')) or where}: expected a table of keys, got {data!r}")
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         if key not in fields:
             valid = ", ".join(sorted(fields))
-            raise ConfigError(f"{where}: unknown key {key!r}; valid keys are: {valid}")
+            what = name_of(prefix + key) or where
+            raise ConfigError(f"{what}: unknown key {key!r}; valid keys are: {valid}")
         tp = hints[key]
         if dataclasses.is_dataclass(tp):
-            kwargs[key] = from_mapping(tp, value, f"{where}.{key}")  # type: ignore[arg-type]
+            kwargs[key] = _from_mapping(tp, value, f"{where}.{key}", f"{prefix}{key}.", name_of)  # type: ignore[arg-type]
         else:
-            kwargs[key] = _coerce(value, tp, f"{where}.{key}")
+            kwargs[key] = _coerce(value, tp, named(key))
     try:
         return cls(**kwargs)
     except ConfigError as exc:  # a section's own check (__post_init__), keyed relative to the section
-        raise ConfigError(f"{where}.{exc}") from exc
+        field, sep, rest = str(exc).partition(":")
+        better = name_of(prefix + field) if sep and field in fields else None
+        raise ConfigError(f"{better}:{rest}" if better else f"{where}.{exc}") from exc
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -615,12 +645,30 @@ def resolve(
         _refuse_moved(key, where)
     for text in overrides:
         _refuse_moved(".".join(_parse_override(text)[0]), f"override {text!r}")
-    cfg = from_mapping(WorkbenchConfig, merge(_deep_merge(env, data), overrides), where)
+    layers = {key: f"env {ENV_VARS[key]}" for key in _dotted_keys(env)}
+    layers.update(dict.fromkeys(_dotted_keys(data), str(path)))
+    layers.update({".".join(_parse_override(text)[0]): SOURCE_SET for text in overrides})
+    cfg = from_mapping(
+        WorkbenchConfig, merge(_deep_merge(env, data), overrides), where, lambda key: _named(key, layers)
+    )
     sources = dict.fromkeys(flatten(cfg), SOURCE_DEFAULT)
-    sources.update({key: f"env {ENV_VARS[key]}" for key in _dotted_keys(env)})
-    sources.update(dict.fromkeys(_dotted_keys(data), str(path)))
-    sources.update({".".join(_parse_override(text)[0]): SOURCE_SET for text in overrides})
+    sources.update(layers)
     return ResolvedConfig(cfg, sources)
+
+
+def _named(key: str, layers: Mapping[str, str]) -> str | None:
+    """Dotted ``key`` (or the first given key under it) named with the layer its value came from, as
+    ``config show`` names it: ``--set ppo.gamma``, ``env MLFLOW_TRACKING_URI (tracking.mlflow_uri)``,
+    ``FILE: ppo.gamma``; None for a key no layer gave."""
+    found = key if key in layers else next((k for k in layers if k.startswith(key + ".")), None)
+    if found is None:
+        return None
+    source = layers[found]
+    if source == SOURCE_SET:
+        return f"--set {found}"
+    if source.startswith("env "):
+        return f"{source} ({found})"
+    return f"{source}: {found}"
 
 
 def load_config(

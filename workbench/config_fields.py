@@ -200,6 +200,11 @@ FIELDS: Mapping[str, FieldDoc] = {
     "tracking.experiment": _f(
         None, "The MLflow experiment every run goes to (`$MLFLOW_EXPERIMENT_NAME`).", "infrastructure"
     ),
+    "tracking.service_wait_s": _f(
+        "s",
+        "How long a call waits for an unreachable tracking server or study storage before the command stops.",
+        "infrastructure",
+    ),
     "data.dataset": _f(None, "Processed dataset the commands read (data/processed/NAME).", "infrastructure"),
     "data.pool_manifest": _f(None, "Pool manifest: the cycle pool and the targets.", "infrastructure"),
 }

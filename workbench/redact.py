@@ -8,14 +8,17 @@ message, with any number of URIs in it). The password is replaced by ``***``; th
 path and every other query parameter stay, so a masked URI still says which store was used. Masking is
 idempotent, and text without credentials comes back unchanged.
 
-Only what is shown is masked: the values the code connects with are never touched.
+Only what is shown is masked: the values the code connects with are never touched. The command line
+also masks its own output streams (:func:`mask_output`), so a library's message or a traceback that
+carries a credential shows masked too.
 """
 
 from __future__ import annotations
 
 import re
+import sys
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, TextIO
 
 MASK = "***"
 
@@ -77,3 +80,42 @@ def mask_values(value: Any) -> Any:
     if isinstance(value, tuple):
         return tuple(mask_values(v) for v in value)
     return value
+
+
+class MaskedStream:
+    """A text stream that masks what it passes on to ``inner`` (:func:`mask_text`), a line at a time.
+
+    Text is held until a newline, a carriage return (a progress bar's redraw) or :meth:`flush`, so a
+    URI written in pieces is masked whole. Everything else (``isatty``, ``fileno``, ``encoding``) is
+    ``inner``'s.
+    """
+
+    def __init__(self, inner: TextIO) -> None:
+        self.inner = inner
+        self._held = ""
+
+    def write(self, text: str) -> int:
+        self._held += text
+        cut = max(self._held.rfind("\n"), self._held.rfind("\r"))
+        if cut >= 0:
+            ready, self._held = self._held[: cut + 1], self._held[cut + 1 :]
+            self.inner.write(mask_text(ready))
+        return len(text)
+
+    def flush(self) -> None:
+        if self._held:
+            ready, self._held = self._held, ""
+            self.inner.write(mask_text(ready))
+        self.inner.flush()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
+def mask_output() -> None:
+    """Mask everything this process writes to ``sys.stdout`` and ``sys.stderr`` (see :class:`MaskedStream`);
+    calling it again changes nothing."""
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        if stream is not None and not isinstance(stream, MaskedStream):
+            setattr(sys, name, MaskedStream(stream))

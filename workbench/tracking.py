@@ -13,6 +13,11 @@ the CPU model and core count of the machine that ran it, and the seed (see :func
 The store is ``$MLFLOW_TRACKING_URI`` when set, unless a config file or ``--set tracking.mlflow_uri=...``
 names another (:mod:`workbench.config`). Credentials never reach it: every string of a provenance record
 and every param made from one is masked (``user:***@host``, :mod:`workbench.redact`).
+
+A tracking server is waited for (:func:`wait_for_server`, installed by :func:`setup_mlflow`): every HTTP
+request MLflow makes (runs, metrics, artifacts) that fails because the server is unreachable is retried
+for ``tracking.service_wait_s`` with one line on stderr when the wait starts and one when the server is
+back (:mod:`workbench.outage`), instead of MLflow's silent retries of about four minutes.
 """
 
 from __future__ import annotations
@@ -21,13 +26,21 @@ import json
 import os
 import platform
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
+from workbench import outage
 from workbench.paths import git_sha, project_root
 from workbench.redact import mask_text, mask_values
+
+TRACKING_SERVICE = "tracking server"
+TRACKING_CHECK = (
+    "check that the MLflow server runs at that address and is reachable from this machine "
+    "(tracking.mlflow_uri, $MLFLOW_TRACKING_URI)"
+)
 
 TRACKED_PACKAGES = (
     "workbench",
@@ -158,12 +171,62 @@ def quiet_mlflow() -> None:
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 
 
+def is_http_outage(exc: BaseException) -> bool:
+    """Whether an HTTP request failed because the server is unreachable: no connection, a timeout, or
+    only transient answers (5xx, 429) until MLflow's retries ran out; not an answer such as 404."""
+    import requests
+
+    errors = requests.exceptions
+    unreachable = (errors.ConnectionError, errors.Timeout, errors.RetryError)
+    return any(isinstance(e, unreachable) for e in outage.chain(exc))
+
+
+def _server_of(url: str) -> str:
+    parts = urlsplit(url)
+    return f"{parts.scheme}://{parts.netloc}" if parts.scheme and parts.netloc else url
+
+
+def wait_for_server() -> None:
+    """Make every HTTP request of MLflow wait for an unreachable server (see the module docstring).
+
+    MLflow sends each request through ``_get_http_response_with_retries`` of
+    :mod:`mlflow.utils.request_utils` (also bound in :mod:`mlflow.utils.rest_utils`); both names are
+    replaced, once per process, by a wrapper that makes one attempt at a time (MLflow's own retries
+    off) inside :func:`workbench.outage.call`.
+    """
+    from mlflow.utils import request_utils, rest_utils
+
+    original: Callable[..., Any] = request_utils._get_http_response_with_retries
+    if getattr(original, "workbench_waits", False):
+        return
+
+    def waiting(
+        method: str,
+        url: str,
+        max_retries: int,
+        backoff_factor: float,
+        backoff_jitter: float,
+        retry_codes: Any,
+        *args: Any,
+        **kwargs: Any,
+    ) -> Any:
+        def once() -> Any:
+            return original(method, url, 0, backoff_factor, backoff_jitter, retry_codes, *args, **kwargs)
+
+        return outage.call(TRACKING_SERVICE, _server_of(url), once, is_http_outage, TRACKING_CHECK)
+
+    waiting.workbench_waits = True  # type: ignore[attr-defined]
+    request_utils._get_http_response_with_retries = waiting
+    rest_utils._get_http_response_with_retries = waiting  # type: ignore[attr-defined]
+
+
 def setup_mlflow(uri: str, experiment: str) -> str:
     """Point MLflow at ``uri`` and return the id of ``experiment`` (created with the artifact root of
     :func:`artifact_root_for`; another machine may create it at the same moment)."""
     import mlflow
 
     quiet_mlflow()
+    wait_for_server()
     resolved = resolve_tracking_uri(uri)
     # mlflow.set_tracking_uri also exports MLFLOW_TRACKING_URI into os.environ (for subprocesses); the
     # workbench reads that variable as a config layer (workbench.config.ENV_VARS), so a store chosen by

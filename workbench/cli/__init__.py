@@ -10,12 +10,15 @@ The root group imports a module only when one of its commands runs or a help pag
 from __future__ import annotations
 
 import importlib
+import sys
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from typer.core import TyperGroup
 
-from workbench import __version__
+from workbench import __version__, outage
+from workbench.redact import mask_output
 
 if TYPE_CHECKING:
     from typer import _click  # Typer vendors click; its Context and Command are what TyperGroup uses
@@ -96,6 +99,21 @@ def _root(
     """HEV energy-management research workbench."""
 
 
+def guarded(command: Callable[[], object]) -> None:
+    """Run ``command`` as the command line runs every command: what it prints is masked
+    (:func:`~workbench.redact.mask_output`); a shared service that stayed unreachable ends it with one
+    line and exit code :data:`workbench.outage.EXIT_CODE`, any other uncaught error with its masked
+    traceback and 1; ``typer.Exit`` gives its code."""
+    mask_output()
+    try:
+        command()
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except Exception as exc:  # in the app, click handles its own (usage errors, typer.Exit) before this
+        outage.report(exc)
+        sys.exit(outage.EXIT_CODE if outage.unavailable(exc) is not None else 1)
+
+
 def main() -> None:
-    """Console-script entry point."""
-    app()
+    """Console-script entry point (:func:`guarded`)."""
+    guarded(app)

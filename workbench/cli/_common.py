@@ -16,6 +16,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from workbench import outage
 from workbench.config import ConfigError, ResolvedConfig, WorkbenchConfig, resolve
 from workbench.redact import mask_text
 
@@ -71,12 +72,15 @@ def resolve_config(path: Path | None, overrides: list[str] | None) -> WorkbenchC
 
 
 def resolve_config_sources(path: Path | None, overrides: list[str] | None) -> ResolvedConfig:
-    """The config and where each value came from (:func:`workbench.config.resolve`), or exit 2."""
+    """The config and where each value came from (:func:`workbench.config.resolve`), or exit 2; sets how
+    long the command waits for an unreachable service (``tracking.service_wait_s``)."""
     try:
-        return resolve(path, overrides or [])
+        resolved = resolve(path, overrides or [])
     except ConfigError as exc:
         fail(str(exc), code=2)
         raise  # unreachable; keeps type checkers happy
+    outage.set_window(resolved.config.tracking.service_wait_s)
+    return resolved
 
 
 def fail(message: str, code: int = 1) -> None:

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from workbench import outage
 from workbench.cli._common import (
     ConfigOption,
     JsonOption,
@@ -27,7 +28,7 @@ from workbench.redact import mask_text
 from workbench.tags import PARENT_ATTR
 
 if TYPE_CHECKING:
-    from workbench.studies import RunSpec
+    from workbench.studies import RunSpec, runner
     from workbench.studies.results import Summary
 
 app = typer.Typer(help="Optuna studies of the paper's experiments, tracked in MLflow.", no_args_is_help=True)
@@ -76,7 +77,7 @@ def _spec(
             retry_failed=retry_failed,
             results_dir=str(results_dir) if results_dir is not None else None,
         )
-        spec.config()
+        outage.set_window(spec.config().tracking.service_wait_s)
     except ConfigError as exc:
         fail(str(exc), code=2)
     return spec
@@ -101,8 +102,13 @@ def run_cmd(
     progress: ProgressOption = True,
     results_dir: ResultsOption = None,
 ) -> None:
-    """Run (or resume: the same command) a study: only missing cells run, nothing is duplicated."""
-    from workbench.studies import results, runner
+    """Run (or resume: the same command) a study: only missing cells run, nothing is duplicated.
+
+    Exit codes: 0 all done; 1 failed or missing cells (failed ones run again with --retry-failed; cells
+    lost to an unreachable service run again without it); 75 a shared service stayed unreachable for
+    tracking.service_wait_s; 130 interrupted.
+    """
+    from workbench.studies import runner
 
     spec = _spec(name, profile, storage, config, set_, study_name, retry_failed, results_dir)
     signal.signal(signal.SIGTERM, _sigterm)  # `kill PID` is handled like Ctrl-C: runs closed, resumable
@@ -114,6 +120,13 @@ def run_cmd(
     except ConfigError as exc:
         fail(str(exc), code=2)
         return
+    report_run(spec, report)
+
+
+def report_run(spec: RunSpec, report: runner.RunReport) -> None:
+    """Print what ``study run`` did and exit with its code (see :func:`run_cmd`)."""
+    from workbench.studies import results
+
     p = report.progress
     console.print(
         f"{report.study}: {p.done}/{p.total} done ({p.failed} failed) in {report.wall_s:.1f} s; "
@@ -131,6 +144,13 @@ def run_cmd(
         console.print(f"{p.running} still running on other workers; the last one to finish summarises")
     elif not report.complete:
         console.print("incomplete: run the same command again to resume the missing cells")
+        raise typer.Exit(1)
+    if p.failed:
+        console.print(
+            f"{p.failed} of {p.total} failed (the reasons are above, and in `workbench study status`); "
+            "run the same command with --retry-failed to run them again",
+            highlight=False,
+        )
         raise typer.Exit(1)
 
 

@@ -5,11 +5,13 @@ shared by all studies in that storage and by workers on every machine that uses 
 hashes everything that decides it: the split id, seed, budget, the ``ppo`` and ``env`` config (and
 ``agent`` and ``offpolicy`` with SAC or TD3), the dataset and its hash, and the MLflow store. Claims
 follow :mod:`workbench.studies.storage` (budget 1 per key): the first worker trains it, the others wait
-for its run id.
+for its run id. A computation lost to an unreachable service ends ``outage``, which holds no key: the
+next worker that needs it (in this run or the next) computes it again.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import time
@@ -19,7 +21,9 @@ from typing import Any
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
+from workbench import outage
 from workbench.config import WorkbenchConfig, result_sections
+from workbench.redact import mask_text
 from workbench.studies import storage as st
 from workbench.tags import REASON, REGISTRY_RESULT, REGISTRY_RUN_ID, SLOT
 
@@ -152,9 +156,13 @@ def get_or_run(
             st.finish(storage, tid, TrialState.FAIL, "failed", str(exc))
             raise
         except BaseException as exc:
-            failed = isinstance(exc, Exception)
-            status = "failed" if failed else "interrupted"
-            st.finish(storage, tid, TrialState.FAIL, status, f"{type(exc).__name__}: {exc}")
+            lost = outage.unavailable(exc)
+            if lost is not None:  # no recorded failure: the key is free for the next worker
+                with contextlib.suppress(outage.ServiceUnavailableError):  # the storage may be the one gone
+                    st.finish(storage, tid, TrialState.FAIL, "outage", str(lost))
+                raise
+            status = "failed" if isinstance(exc, Exception) else "interrupted"
+            st.finish(storage, tid, TrialState.FAIL, status, mask_text(f"{type(exc).__name__}: {exc}"))
             raise
         complete(reg, tid, run_id, result)
         return run_id, result, True

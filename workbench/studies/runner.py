@@ -10,12 +10,18 @@
   :class:`workbench.progress.ProgressLog`), then, when the study is complete, its baselines (once per
   target, :mod:`workbench.studies.baselines`) and the summary. Ctrl-C or kill -9 at any moment: the same
   command resumes.
+
+A trial lost to an unreachable service (the storage or the tracking server past ``tracking.service_wait_s``,
+:mod:`workbench.outage`) ends ``outage``: what can still be closed is closed (the trial if the storage is
+there, its MLflow run if the server is), the worker stops with the service's one-line error, and the next
+run of the same command runs the cell again and repairs what was left RUNNING.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
 import multiprocessing
 import os
@@ -32,9 +38,10 @@ import mlflow
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
+from workbench import outage
 from workbench.config import ConfigError, to_dict
 from workbench.progress import ProgressLog, eta, on_terminal, show_progress
-from workbench.redact import mask_text, mask_uri
+from workbench.redact import mask_output, mask_text, mask_uri
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import storage as st
@@ -172,6 +179,7 @@ def close_stale_runs(spec: RunSpec, storage: optuna.storages.BaseStorage) -> lis
 
 def prepare(spec: RunSpec) -> tuple[optuna.Study, str]:
     """Create or resume the study of ``spec``; returns it and its MLflow parent run id (see module doc)."""
+    outage.set_window(spec.config().tracking.service_wait_s)
     storage = st.open_storage(spec.storage_url)
     study, created = _create_or_load(spec, storage)
     for attr, want in ((DEF_HASH, spec.definition_hash()), (CFG_HASH, spec.config_hash())):
@@ -309,7 +317,34 @@ def _run_one(
     client: mlflow.MlflowClient,
     exp_id: str,
 ) -> str:
-    """Run claimed trial ``tid`` and record it; returns its workbench status."""
+    """Run claimed trial ``tid`` and record it; returns its workbench status. Lost to an outage: the
+    trial and its run are closed where their service answers, and the error is raised (module doc)."""
+    opened: list[str] = []
+    try:
+        return _run_claimed(spec, study, registry, students, tid, parent_run_id, client, exp_id, opened)
+    except Exception as exc:
+        lost = outage.unavailable(exc)
+        if lost is None:
+            raise
+        outage.attempt(lambda: st.finish(study._storage, tid, TrialState.FAIL, "outage", str(lost)))
+        tags = {FAILURE_REASON: str(lost), TRIAL_STATUS: "outage"}
+        for run_id in opened:
+            outage.attempt(functools.partial(mlruns.end_trial_run, client, run_id, "KILLED", {}, tags))
+        raise
+
+
+def _run_claimed(
+    spec: RunSpec,
+    study: optuna.Study,
+    registry: optuna.Study,
+    students: optuna.Study,
+    tid: int,
+    parent_run_id: str,
+    client: mlflow.MlflowClient,
+    exp_id: str,
+    opened: list[str],
+) -> str:
+    """The body of :func:`_run_one`; the id of the trial's MLflow run goes to ``opened``."""
     storage = study._storage
     frozen = storage.get_trial(tid)
     trial = optuna.Trial(study, tid)
@@ -331,6 +366,7 @@ def _run_one(
     else:
         run_name = f"{defn.name}-trial{frozen.number}"
     run_id = mlruns.create_trial_run(client, exp_id, parent_run_id, run_name, tags, params)
+    opened.append(run_id)
     storage.set_trial_user_attr(tid, RUN_ID, run_id)
     ctx = TrialContext(
         spec=spec,
@@ -357,6 +393,8 @@ def _run_one(
             mlruns.end_trial_run(client, run_id, "FINISHED", {}, {TRIAL_STATUS: "pruned"})
             return "pruned"
         except Exception as exc:
+            if outage.unavailable(exc) is not None:
+                raise  # not the training's failure: _run_one closes what it can, the next run retries
             reason = mask_text(f"{type(exc).__name__}: {exc}")  # MLflow's errors can carry a URI's password
             ctx.timings["trial_s"] = time.perf_counter() - t0
             _record(storage, tid, ctx, {})
@@ -422,6 +460,7 @@ def worker(spec: RunSpec, max_trials: int | None = None, workers: int = 1) -> in
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     cfg = spec.config()
+    outage.set_window(cfg.tracking.service_wait_s)
     client, exp_id = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
     storage = st.open_storage(spec.storage_url)
     study = load_study(spec, storage)
@@ -462,15 +501,21 @@ def _worker_process(spec: RunSpec, workers: int) -> None:
     """Entry point of a spawned worker: Ctrl-C, SIGTERM and the parent's death interrupt it cleanly.
 
     Both handlers are installed explicitly: a background job inherits SIGINT ignored, and the parent's
-    death is signalled with SIGTERM, which a shell never ignores. Exit code 130 when interrupted.
+    death is signalled with SIGTERM, which a shell never ignores. Exit code 130 when interrupted,
+    :data:`workbench.outage.EXIT_CODE` when a service stayed unreachable (its one line on stderr).
     """
     signal.signal(signal.SIGTERM, _interrupt)
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    mask_output()
     try:
         _die_with_parent()
         worker(spec, workers=workers)
     except KeyboardInterrupt:
         os._exit(130)
+    except Exception as exc:  # one line for a lost service, else the traceback, masked either way
+        outage.report(exc)
+        sys.stderr.flush()
+        os._exit(outage.EXIT_CODE if outage.unavailable(exc) is not None else 1)
 
 
 @contextlib.contextmanager
@@ -577,6 +622,11 @@ def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool 
                 errors = _run_processes(spec, workers)
         except KeyboardInterrupt:
             interrupted = True
+        except Exception as exc:
+            if outage.unavailable(exc) is not None:  # the parent run is closed if the server answers
+                outage.attempt(lambda: client.set_tag(parent, TRIAL_STATUS, "incomplete"))
+                outage.attempt(lambda: mlruns.set_status(client, parent, "KILLED"))
+            raise
     storage = st.open_storage(spec.storage_url)
     study = load_study(spec, storage)
     st.fail_stale(study)
@@ -591,8 +641,10 @@ def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool 
             try:
                 ensure_baselines(spec, study, parent)
             except Exception as exc:  # the trials are done: summarise; the claims say what is missing
-                traceback.print_exc()
-                errors.append(f"the baselines failed ({type(exc).__name__}: {exc})")
+                if outage.unavailable(exc) is not None:
+                    raise
+                sys.stderr.write(mask_text(traceback.format_exc()))
+                errors.append(mask_text(f"the baselines failed ({type(exc).__name__}: {exc})"))
             baselines_s = time.perf_counter() - t_base
             summary = summarize_study(spec, study)
             files = write_results(summary, Path(spec.results_dir) if spec.results_dir else None)

@@ -11,8 +11,9 @@ trial numbers increasing with creation):
 * every trial belongs to a *slot* (``workbench.slot``: a grid cell key, ``tpe`` or an expert key) that
   is fixed when the trial is created;
 * a trial *counts* for its slot while it is WAITING, RUNNING, COMPLETE or PRUNED, or FAIL with status
-  ``failed`` (a recorded failure). FAIL with status ``interrupted``/``duplicate``/``superseded`` does not
-  count, and neither does a ``failed`` trial numbered below the study's ``workbench.retry_below``;
+  ``failed`` (a recorded failure). FAIL with status ``interrupted``/``duplicate``/``superseded``/
+  ``outage`` (a service was unreachable) does not count, and neither does a ``failed`` trial numbered
+  below the study's ``workbench.retry_below``; so a slot lost to an outage is run again without a flag;
 * a worker that has claimed a trial runs it only if fewer than ``budget`` counting trials of its slot have
   a lower number (budget 1 for a cell or an expert, ``n_trials`` for TPE); otherwise it marks the trial
   ``duplicate``. Lower-numbered trials can only stop counting (never start), so two workers can never
@@ -23,6 +24,11 @@ trial numbers increasing with creation):
   and records its pid only after; a worker killed between the two leaves a RUNNING trial without a pid,
   which is stale once every claimant named on it is a dead process of this host (the winner is always
   among them). New trials (``create_running``) carry host and pid from their creation.
+
+An RDB storage waits for its database (:mod:`workbench.outage`): every storage call that fails on a lost
+connection is retried for ``tracking.service_wait_s``, then raises ``ServiceUnavailableError`` naming the
+masked URL. A write whose acknowledgement was lost may have committed: :func:`finish` accepts a trial
+that already holds the state and status it was ending with.
 """
 
 from __future__ import annotations
@@ -42,12 +48,49 @@ from optuna.exceptions import UpdateFinishedTrialError
 from optuna.storages.journal import JournalFileBackend
 from optuna.trial import FrozenTrial, TrialState
 
+from workbench import outage
 from workbench.paths import studies_dir
 from workbench.tags import CLAIMANT, HEARTBEAT, HOST, PID, REASON, RETRY_BELOW, SLOT, STATUS, claimant_attr
 
 HEARTBEAT_S = 10.0
 GRACE_S = 120.0  # a worker on another machine is presumed dead after this long without a heartbeat
-NOT_COUNTING = frozenset({"interrupted", "duplicate", "superseded"})
+NOT_COUNTING = frozenset({"interrupted", "duplicate", "superseded", "outage"})
+STORAGE_SERVICE = "study storage"
+STORAGE_CHECK = (
+    "check that the database server runs and accepts connections from this machine (host, port, user)"
+)
+# The RDBStorage methods that reach the database (the public API and what optuna's cache calls).
+_RDB_CALLS = (
+    "create_new_study",
+    "delete_study",
+    "set_study_user_attr",
+    "set_study_system_attr",
+    "get_study_id_from_name",
+    "get_study_name_from_id",
+    "get_study_directions",
+    "get_study_user_attrs",
+    "get_study_system_attrs",
+    "get_trial_user_attrs",
+    "get_trial_system_attrs",
+    "get_all_studies",
+    "create_new_trial",
+    "_create_new_trial",
+    "set_trial_param",
+    "_set_trial_param",
+    "get_trial_param",
+    "set_trial_state_values",
+    "set_trial_intermediate_value",
+    "set_trial_user_attr",
+    "set_trial_system_attr",
+    "get_trial_id_from_study_id_trial_number",
+    "get_trial",
+    "get_all_trials",
+    "_get_trials",
+    "get_best_trial",
+    "_get_best_trial_id",
+    "record_heartbeat",
+    "_get_stale_trial_ids",
+)
 
 
 def default_storage_url() -> str:
@@ -55,18 +98,73 @@ def default_storage_url() -> str:
     return str(studies_dir() / "storage" / "studies.journal")
 
 
+def is_db_outage(exc: BaseException) -> bool:
+    """Whether ``exc`` says the database is unreachable (lost or refused connection), not that the data
+    was refused: a driver's OperationalError or InterfaceError, or Optuna's StorageInternalError
+    ("invalid data in the commit") raised from one."""
+    import sqlalchemy.exc
+
+    for e in outage.chain(exc):
+        if isinstance(e, sqlalchemy.exc.DBAPIError) and e.connection_invalidated:
+            return True
+        if isinstance(e, (sqlalchemy.exc.OperationalError, sqlalchemy.exc.InterfaceError)):
+            return True
+        if type(e).__name__ in ("OperationalError", "InterfaceError") and type(e).__module__.startswith(
+            ("psycopg2", "psycopg", "sqlite3", "pymysql", "MySQLdb")
+        ):
+            return True
+        if isinstance(e, ConnectionError):
+            return True
+    return False
+
+
+class WaitingRDBStorage(optuna.storages.RDBStorage):
+    """Optuna's RDBStorage whose every database call waits for the database (:mod:`workbench.outage`)."""
+
+    def __init__(self, url: str) -> None:
+        self.workbench_url = url
+        super().__init__(url, engine_kwargs={"pool_pre_ping": True})
+
+
+def _waiting(name: str) -> Callable[..., Any]:
+    method = getattr(optuna.storages.RDBStorage, name)
+
+    def wrapped(self: WaitingRDBStorage, *args: Any, **kwargs: Any) -> Any:
+        return outage.call(
+            STORAGE_SERVICE,
+            self.workbench_url,
+            lambda: method(self, *args, **kwargs),
+            is_db_outage,
+            STORAGE_CHECK,
+        )
+
+    wrapped.__name__ = name
+    wrapped.__doc__ = method.__doc__
+    return wrapped
+
+
+for _name in _RDB_CALLS:
+    setattr(WaitingRDBStorage, _name, _waiting(_name))
+
+
+def _open_rdb(url: str) -> optuna.storages.RDBStorage:
+    import sqlalchemy.exc
+
+    for _ in range(4):  # machines starting at once race to create a fresh database's schema
+        try:
+            return WaitingRDBStorage(url)
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.ProgrammingError):
+            time.sleep(1.0)  # the winner's DDL commits; the next attempt finds the schema there
+    return WaitingRDBStorage(url)
+
+
 def open_storage(url: str | None = None) -> optuna.storages.BaseStorage:
-    """An Optuna storage: an RDB for URLs (``postgresql://``, ``sqlite:///``), else a journal file path."""
+    """An Optuna storage: an RDB for URLs (``postgresql://``, ``sqlite:///``; it waits for an unreachable
+    database, see the module docstring), else a journal file path."""
     url = url or default_storage_url()
     if "://" in url:
-        import sqlalchemy.exc
-
-        for _ in range(4):  # machines starting at once race to create a fresh database's schema
-            try:
-                return optuna.storages.RDBStorage(url, engine_kwargs={"pool_pre_ping": True})
-            except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.ProgrammingError):
-                time.sleep(1.0)  # the winner's DDL commits; the next attempt finds the schema there
-        return optuna.storages.RDBStorage(url, engine_kwargs={"pool_pre_ping": True})
+        rdb_url = url
+        return outage.call(STORAGE_SERVICE, url, lambda: _open_rdb(rdb_url), is_db_outage, STORAGE_CHECK)
     path = Path(url).expanduser()
     path.parent.mkdir(parents=True, exist_ok=True)
     return optuna.storages.JournalStorage(JournalFileBackend(str(path)))
@@ -168,14 +266,19 @@ def finish(
     reason: str | None = None,
     value: float | None = None,
 ) -> bool:
-    """End a trial with a workbench status (and reason); False when it was already finished elsewhere."""
+    """End a trial with a workbench status (and reason); False when it was already finished elsewhere.
+
+    A trial that already holds ``state`` and ``status`` counts as ended here: the write committed but
+    its acknowledgement was lost to an outage, and the retry found it done."""
     try:
         storage.set_trial_user_attr(trial_id, STATUS, status)
         if reason is not None:
             storage.set_trial_user_attr(trial_id, REASON, reason[:2000])
         storage.set_trial_state_values(trial_id, state, None if value is None else [value])
     except UpdateFinishedTrialError:
-        return False
+        trial = storage.get_trial(trial_id)
+        mine = trial.user_attrs.get(PID) == os.getpid() and trial.user_attrs.get(HOST) == host()
+        return mine and trial.state == state and trial.user_attrs.get(STATUS) == status
     return True
 
 
