@@ -86,6 +86,24 @@ def chain(exc: BaseException) -> Iterator[BaseException]:
         todo += [c for c in (e.__cause__, e.__context__) if c is not None]
 
 
+def root_cause(exc: BaseException) -> BaseException:
+    """The exception at the bottom of ``exc``'s chain (what a wrapper such as Optuna's "invalid data in
+    the commit" or MLflow's "API request failed" was raised from): the one that names the fault."""
+    seen = {id(exc)}
+    while True:
+        below = exc.__cause__ or (None if exc.__suppress_context__ else exc.__context__)
+        if below is None or id(below) in seen:
+            return exc
+        seen.add(id(below))
+        exc = below
+
+
+def describe(exc: BaseException) -> str:
+    """``Type: message`` of the root cause of ``exc`` (its first line, masked)."""
+    cause = root_cause(exc)
+    return first_line(f"{type(cause).__name__}: {cause}")
+
+
 def unavailable(exc: BaseException) -> ServiceUnavailableError | None:
     """The :class:`ServiceUnavailableError` behind ``exc`` (itself or one it was raised from), if any."""
     return next((e for e in chain(exc) if isinstance(e, ServiceUnavailableError)), None)
@@ -126,12 +144,11 @@ def call(
                 with _lock:
                     _gone.add(key)
                 waited = now - _down_since.get(key, started)
-                detail = f"{type(exc).__name__}: {exc}"
-                raise ServiceUnavailableError(service, url, detail, waited, check) from None
+                raise ServiceUnavailableError(service, url, describe(exc), waited, check) from None
             if first:
                 _say(
                     f"waiting for the {service} at {key[1]} (up to {_window_s:g} s, "
-                    f"tracking.service_wait_s): {first_line(f'{type(exc).__name__}: {exc}')}"
+                    f"tracking.service_wait_s): {describe(exc)}"
                 )
             time.sleep(min(delay, max(0.05, started + _window_s - now)))
             delay = min(MAX_BACKOFF_S, delay * 2)
