@@ -271,7 +271,7 @@ def spec_from(description: dict[str, Any]) -> Any:
         storage_url=description["storage"],
         overrides=(
             f"tracking.mlflow_uri={description['tracking']}",
-            "tracking.experiment=t",
+            f"tracking.experiment={description.get('experiment', 't')}",
             f"tracking.service_wait_s={description['wait_s']}",
         ),
         trial_fn=FAULT_TRIAL,

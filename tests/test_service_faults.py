@@ -51,9 +51,10 @@ def postgres() -> Iterator[Postgres]:
         server.close()
 
 
-@pytest.fixture()
-def mlflow_server(tmp_path: Path) -> Iterator[MlflowServer]:
-    server = MlflowServer(tmp_path / "server")
+@pytest.fixture(scope="module")
+def mlflow_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[MlflowServer]:
+    """One server for the module (a start takes a while); each test has its own experiment on it."""
+    server = MlflowServer(tmp_path_factory.mktemp("server"))
     try:
         yield server
     finally:
@@ -76,6 +77,7 @@ class Driver:
             "tracking": tracking,
             "wait_s": wait_s,
             "results": str(tmp_path / "results"),
+            "experiment": tmp_path.name,
         }
         self.runs = 0
         self.flag, self.go = tmp_path / "fault.flag", tmp_path / "fault.go"

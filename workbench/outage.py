@@ -87,15 +87,13 @@ def chain(exc: BaseException) -> Iterator[BaseException]:
 
 
 def root_cause(exc: BaseException) -> BaseException:
-    """The exception at the bottom of ``exc``'s chain (what a wrapper such as Optuna's "invalid data in
-    the commit" or MLflow's "API request failed" was raised from): the one that names the fault."""
+    """The exception at the bottom of ``exc``'s explicit chain (``raise ... from``): what a wrapper such as
+    Optuna's "invalid data in the commit" was raised from, the driver's error that names the fault."""
     seen = {id(exc)}
-    while True:
-        below = exc.__cause__ or (None if exc.__suppress_context__ else exc.__context__)
-        if below is None or id(below) in seen:
-            return exc
-        seen.add(id(below))
-        exc = below
+    while exc.__cause__ is not None and id(exc.__cause__) not in seen:
+        exc = exc.__cause__
+        seen.add(id(exc))
+    return exc
 
 
 def describe(exc: BaseException) -> str:

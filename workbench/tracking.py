@@ -38,7 +38,7 @@ from workbench.redact import mask_text, mask_values
 
 TRACKING_SERVICE = "tracking server"
 TRACKING_CHECK = (
-    "check that the MLflow server runs at that address and is reachable from this machine "
+    "check that the MLflow server runs at that address and is reachable from the host running the command "
     "(tracking.mlflow_uri, $MLFLOW_TRACKING_URI)"
 )
 

@@ -57,7 +57,8 @@ GRACE_S = 120.0  # a worker on another machine is presumed dead after this long 
 NOT_COUNTING = frozenset({"interrupted", "duplicate", "superseded", "outage"})
 STORAGE_SERVICE = "study storage"
 STORAGE_CHECK = (
-    "check that the database server runs and accepts connections from this machine (host, port, user)"
+    "check that the database server runs and accepts connections from the host running the command "
+    "(host, port, user)"
 )
 # The RDBStorage methods that reach the database (the public API and what optuna's cache calls).
 _RDB_CALLS = (
