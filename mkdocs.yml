@@ -86,5 +86,6 @@ nav:
       - evidence/charge-sustaining.md
       - evidence/performance.md
       - evidence/leaderboard-runtime.md
+      - evidence/service-faults.md
   - Contributing: contributing.md
   - Changelog: changelog.md
