@@ -92,5 +92,6 @@ nav:
       - evidence/leaderboard-runtime.md
       - evidence/guided-fine-tuning.md
       - evidence/controller-latency.md
+      - evidence/service-faults.md
   - Contributing: contributing.md
   - Changelog: changelog.md
