@@ -26,7 +26,6 @@ from workbench.config import WorkbenchConfig
 from workbench.data.vehicles import load_powertrain
 from workbench.envs import BatchedHybridEnv
 from workbench.metrics import summarize
-from workbench.paths import processed_dir
 
 
 @pytest.fixture(scope="module")

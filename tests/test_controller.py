@@ -32,9 +32,9 @@ from workbench.config import EnvConfig, WorkbenchConfig
 from workbench.controller import Decision, OnnxController, engine_torque_nm, run_cycle
 from workbench.controller.spec import POLICY_FILE, action_map_record, normalise
 from workbench.data import load_cycle, load_pool
+from workbench.data.vehicles import load_powertrain
 from workbench.envs import action_to_engine_torque_nm, rollout
 from workbench.metrics import summarize
-from workbench.powertrain import load_powertrain
 from workbench.studies.board_spec import board_cycles, load_leaderboard
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,7 +75,7 @@ def test_the_controller_acts_and_scores_as_the_sb3_model_on_every_board_cycle(
     cfg, run_id, folder = exported
     controller = OnnxController(folder)
     model = agents.load_model(run_id, cfg)
-    battery = load_powertrain(controller.spec.env.preset).params.battery
+    battery = load_powertrain(controller.spec.env.vehicle).params.battery
     ids = _board_cycle_ids()
     assert len(ids) == 16
     for cycle_id in ids:
@@ -261,7 +261,7 @@ def test_a_sensor_fault_in_closed_loop_never_gives_a_nan_torque(
 @pytest.mark.parametrize("env", [EnvConfig(), EnvConfig(action_map="on-off"), EnvConfig(action_map="power")])
 def test_the_recorded_action_map_gives_the_env_torque(env: EnvConfig) -> None:
     """controller.json's action map (formula and parameters) against the env's own mapping."""
-    record = json.loads(json.dumps(action_map_record(env, load_powertrain(env.preset))))
+    record = json.loads(json.dumps(action_map_record(env, load_powertrain(env.vehicle))))
     actions = np.concatenate([np.linspace(-1.2, 1.2, 241), [0.0, record["engine_on_threshold_action"]]])
     expected = action_to_engine_torque_nm(actions, env)
     got = np.array([engine_torque_nm(float(a), record) for a in actions])

@@ -26,9 +26,9 @@ from workbench.cli import app
 from workbench.config import EnvConfig, WorkbenchConfig
 from workbench.controller import ARTIFACT_PATH, OnnxController, load_controller, read_spec, run_cycle
 from workbench.controller.sil import raw_features
-from workbench.controller.spec import normalise, observation_features, vehicle_params_hash
+from workbench.controller.spec import normalise, observation_features
+from workbench.data.vehicles import load_powertrain, vehicle_hash
 from workbench.envs import HybridEnergyEnv, rollout
-from workbench.powertrain import load_powertrain
 
 OFFPOLICY = ("offpolicy.buffer_size=5000", "offpolicy.batch_size=32", "offpolicy.learning_starts=64")
 LEARNERS: dict[str, tuple[tuple[str, ...], int]] = {
@@ -92,10 +92,10 @@ def test_controller_json_records_the_vehicle_features_and_provenance(
     export_run(run_id, cfg, out=tmp_path, log=False)
     spec = read_spec(tmp_path)
     env = agents.run_config(run_id, cfg).env
-    pt = load_powertrain(env.preset)
+    pt = load_powertrain(env.vehicle)
     params = MlflowClient(cfg.tracking.mlflow_uri).get_run(run_id).data.params
     assert spec.source_run_id == run_id and spec.learner == cfg.agent.algo
-    assert spec.vehicle == {"name": pt.name, "params_hash": vehicle_params_hash(pt.params)}
+    assert spec.vehicle == {"name": pt.name, "content_hash": vehicle_hash(pt)}
     assert [f.name for f in spec.features] == ["speed_m_per_s", "accel_m_per_s2", "soc"]
     assert [f.unit for f in spec.features] == ["m/s", "m/s^2", "1"]
     assert (spec.soc_min, spec.soc_max) == (pt.params.battery.soc_min, pt.params.battery.soc_max)

@@ -45,11 +45,10 @@ from workbench.controller.spec import (
     action_map_record,
     normalise,
     observation_features,
-    vehicle_params_hash,
     write_spec,
 )
+from workbench.data.vehicles import load_powertrain, vehicle_hash
 from workbench.paths import git_sha
-from workbench.powertrain import load_powertrain
 
 EXPORT_TOLERANCE = 1e-5  # max |graph action - predict action| over the check grid (float32 arithmetic)
 OPSET = 17
@@ -165,7 +164,7 @@ def export_run(
     model = load_model(run_id, cfg)
     trained = run_config(run_id, cfg)
     spec_json = load_spec(run_id, cfg)
-    pt = load_powertrain(trained.env.preset)
+    pt = load_powertrain(trained.env.vehicle)
     features = observation_features(trained.env, pt)
     folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="workbench-export-"))
     folder.mkdir(parents=True, exist_ok=True)
@@ -178,7 +177,7 @@ def export_run(
         learner=trained.agent.algo,
         features=features,
         action_map=action_map_record(trained.env, pt),
-        vehicle={"name": pt.name, "params_hash": vehicle_params_hash(pt.params)},
+        vehicle={"name": pt.name, "content_hash": vehicle_hash(pt)},
         soc_min=pt.params.battery.soc_min,
         soc_max=pt.params.battery.soc_max,
         soc_ref=trained.env.soc_ref,

@@ -47,8 +47,8 @@ from workbench.config import WorkbenchConfig, load_config
 from workbench.controller import OnnxController, run_cycle
 from workbench.controller.spec import POLICY_FILE, normalise
 from workbench.data import load_cycle
+from workbench.data.vehicles import load_powertrain
 from workbench.paths import git_sha
-from workbench.powertrain import load_powertrain
 from workbench.tracking import cpu_info
 
 GOAL_P99_US = 50.0
@@ -186,7 +186,7 @@ def main(argv: list[str]) -> None:
         model = agents.load_model(run_id, cfg)
         module = raw_policy(model, controller.spec.features)
         env = controller.spec.env
-        pt = load_powertrain(env.preset)
+        pt = load_powertrain(env.vehicle)
         table = build_action_table(pt, cycle)
         socs = run.trajectory["soc"].to_list()
         aecms = aecms_controller(table, "fuel", env)

@@ -21,7 +21,6 @@ from workbench.controller.spec import (
     Feature,
     observation_features,
     read_spec,
-    vehicle_params_hash,
 )
 
 __all__ = [
@@ -40,5 +39,4 @@ __all__ = [
     "read_spec",
     "run_cycle",
     "run_cycles",
-    "vehicle_params_hash",
 ]

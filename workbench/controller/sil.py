@@ -29,9 +29,9 @@ from mlflow.tracking import MlflowClient
 from workbench.baselines.yardstick import evaluation_metrics
 from workbench.config import WorkbenchConfig
 from workbench.controller.policy import OnnxController
-from workbench.controller.spec import vehicle_params_hash
 from workbench.cycles import Cycle
 from workbench.data import load_cycle
+from workbench.data.vehicles import vehicle_hash
 from workbench.envs import HybridEnergyEnv, rollout
 from workbench.envs._kernel import trailing_mean
 from workbench.powertrain import cycle_demand
@@ -109,11 +109,11 @@ def run_cycle(controller: OnnxController, cycle: Cycle, *, with_metrics: bool = 
     ``with_metrics=False`` leaves ``metrics`` empty (no yardstick: no DP solve)."""
     spec = controller.spec
     env = HybridEnergyEnv(cycle, config=spec.env)
-    own = vehicle_params_hash(env.powertrain.params)
-    if own != spec.vehicle["params_hash"]:
+    own = vehicle_hash(env.powertrain)
+    if own != spec.vehicle["content_hash"]:
         raise ValueError(
-            f"{controller.folder}: exported for vehicle {spec.vehicle['name']!r} (params hash "
-            f"{spec.vehicle['params_hash']}), but the env's {env.powertrain.name!r} hashes to {own}"
+            f"{controller.folder}: exported for vehicle {spec.vehicle['name']!r} (content hash "
+            f"{spec.vehicle['content_hash']}), but the env's {env.powertrain.name!r} hashes to {own}"
         )
     names = [f.name for f in spec.features]
     at = raw_features(env, names)

@@ -12,7 +12,6 @@ and any other runtime (docs/guides/controller.md).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 from collections.abc import Mapping
@@ -26,7 +25,6 @@ from workbench.config import ConfigError, EnvConfig, from_mapping, to_dict
 from workbench.cycles import ACCEL_MAX_M_PER_S2, SPEED_MAX_M_PER_S
 from workbench.envs._kernel import action_max_torque_nm, ool_top_power_kw, power_action_map, soc_observation
 from workbench.powertrain import Powertrain
-from workbench.powertrain.params import PresetParams
 
 SPEC_FORMAT = 1
 POLICY_FILE = "policy.onnx"
@@ -68,7 +66,7 @@ class ControllerSpec:
     learner: str  # cfg.agent.algo: ppo, sac, td3, dp-clone
     features: tuple[Feature, ...]
     action_map: dict[str, Any]
-    vehicle: dict[str, str]  # name, params_hash
+    vehicle: dict[str, str]  # name, content_hash (workbench.data.vehicles.vehicle_hash)
     soc_min: float
     soc_max: float
     soc_ref: float
@@ -79,13 +77,6 @@ class ControllerSpec:
     @property
     def n_features(self) -> int:
         return len(self.features)
-
-
-def vehicle_params_hash(params: PresetParams) -> str:
-    """Content hash of a vehicle's frozen parameters: sha256 of their JSON (sorted keys, ``repr`` floats),
-    first 16 hex digits. The maps are not part of it (their files carry their own hashes)."""
-    text = json.dumps(dataclasses.asdict(params), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def observation_features(env: EnvConfig, pt: Powertrain) -> tuple[Feature, ...]:
@@ -293,7 +284,7 @@ def _parse(data: Any, where: str) -> ControllerSpec:
         learner=_field(data, "learner", str, where),
         features=tuple(features),
         action_map=dict(action_map),
-        vehicle={k: _field(vehicle, k, str, f"{where}: vehicle") for k in ("name", "params_hash")},
+        vehicle={k: _field(vehicle, k, str, f"{where}: vehicle") for k in ("name", "content_hash")},
         soc_min=_number(bounds, "soc_min", f"{where}: soc_bounds"),
         soc_max=_number(bounds, "soc_max", f"{where}: soc_bounds"),
         soc_ref=_number(data, "soc_ref", where),
