@@ -157,7 +157,7 @@ def test_cli_export_end_to_end_and_its_usage_errors(store: Path, tmp_path: Path)
     [
         EnvConfig(),
         EnvConfig(soc_observation="band"),
-        EnvConfig(preset="prius-nhw20", soc_observation="band", power_history_s=10, initial_soc=0.6),
+        EnvConfig(vehicle="prius-nhw20", soc_observation="band", power_history_s=10, initial_soc=0.6),
     ],
     ids=["unit", "band", "prius-band-history"],
 )
