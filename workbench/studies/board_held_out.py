@@ -40,6 +40,11 @@ def _expert_eval(run: Any, cycle: str) -> dict[str, float] | None:
     return {k[len(prefix) :]: float(v) for k, v in run.data.metrics.items() if k.startswith(prefix)}
 
 
+def expert_evaluated(run: Any, cycle: str) -> bool:
+    """Whether an expert's MLflow run holds its rollout on ``cycle``."""
+    return _expert_eval(run, cycle) is not None
+
+
 def expert_runs(spec: RunSpec, study: Any) -> list[Any]:
     """The MLflow runs of the study's experts, one per seed (fetched once per strategy)."""
     cfg = spec.config()

@@ -10,7 +10,9 @@ then finds every expert and student cached.
    the keys ``transfer_trial`` uses) that no claim holds. The worker claims up to
    ``G = min(ppo.group_size, ceil(free keys / workers))`` of them, so that the workers split them, and
    trains them as one group (parent run: the study's MLflow parent run). It repeats while keys are
-   free, then waits until no needed expert is still being trained by another worker.
+   free; while other workers still train needed experts, it trains the students that are ready
+   (step 2) instead of waiting, and waits only when none is (``wait=False``: it returns then, for a
+   scheduler that has other studies' work, :mod:`workbench.studies.board_schedule`).
 2. Students: the same for the student keys of the open cells whose expert is COMPLETE (or that train
    from scratch), one group per kind of init (``hidden`` apart from ``expert`` and ``scratch``). Each
    student is evaluated and its result stored as ``_student_cell`` stores it
@@ -114,22 +116,32 @@ def run_groups(
     students: optuna.Study,
     parent_run_id: str,
     workers: int,
-) -> None:
+    wait: bool = True,
+    works: dict[str, CellWork] | None = None,
+) -> bool:
     """The group phase of one worker (see the module docstring); nothing unless :func:`grouped`.
+    Returns whether it claimed any work; ``works`` caches the cells' work between calls.
 
     An error that ends a whole group is recorded on its claims (so the cells that need them fail with
     the reason) and printed; the worker goes on to its trials. Ctrl-C and SIGTERM are re-raised.
     """
     cfg = spec.config()
     if not grouped(spec, cfg):
-        return
+        return False
     if cfg.ppo.group_size < 1:
         raise ConfigError(f"ppo.group_size: must be at least 1, got {cfg.ppo.group_size}")
-    pool = study_pool(cfg)
-    works = [trials.cell_work(spec, cfg, cell, pool) for cell in open_cells(spec, study)]
+    cache = {} if works is None else works
+    todo = open_cells(spec, study)
+    if any(cell.key not in cache for cell in todo):
+        pool = study_pool(cfg)
+        for cell in todo:
+            cache.setdefault(cell.key, trials.cell_work(spec, cfg, cell, pool))
+    open_works = [cache[cell.key] for cell in todo]
     phase = _Phase(spec, cfg, experts, students, parent_run_id, workers, study_tags(spec))
-    _expert_groups(phase, works)
-    _student_groups(phase, works)
+    ran = _expert_groups(phase, open_works, wait)
+    while _student_round(phase, open_works):
+        ran = True
+    return ran
 
 
 def _claim_some(
@@ -188,25 +200,33 @@ def _end(
 # --- experts ----------------------------------------------------------------------------------------
 
 
-def _expert_groups(phase: _Phase, works: Sequence[CellWork]) -> None:
+def _expert_groups(phase: _Phase, works: Sequence[CellWork], wait: bool = True) -> bool:
+    """Train the free experts ``works`` need in groups; while other workers train the rest, the ready
+    students (``wait``) or return (not ``wait``). Returns whether it claimed any work."""
     needed: dict[str, CellWork] = {}
     for w in works:
         if w.expert_key is not None:
             needed.setdefault(w.expert_key, w)
+    ran = False
     while needed:
         held = ex.holders(phase.experts)
         free = [k for k in needed if k not in held]
         if not free:
-            if not any(held[k].state == TrialState.RUNNING for k in needed):
-                return
-            time.sleep(POLL_S)  # another worker trains some: its students are groupable once done
+            if not wait or not any(held[k].state == TrialState.RUNNING for k in needed):
+                return ran
+            if _student_round(phase, works):  # no idle worker while another trains an expert
+                ran = True
+                continue
+            time.sleep(POLL_S)  # nothing ready: the other workers' experts make students ready
             continue
         training = [k for k in needed if k in held and held[k].state == TrialState.RUNNING]
         size = group_size(phase.cfg.ppo.group_size, len(free) + len(training), phase.workers)
         claimed = _claim_some(phase.experts, {k: _describe_expert(needed[k]) for k in free}, size)
         if claimed:
+            ran = True
             with contextlib.suppress(Exception):  # recorded on the claims; printed by _train_experts
                 _train_experts(phase, [(needed[k], tid) for k, tid in claimed])
+    return ran
 
 
 def _describe_expert(w: CellWork) -> dict[str, str]:
@@ -276,25 +296,26 @@ def _ready_students(phase: _Phase, works: Sequence[CellWork]) -> list[CellWork]:
     return list(ready.values())
 
 
-def _student_groups(phase: _Phase, works: Sequence[CellWork]) -> None:
-    while True:
-        ready = _ready_students(phase, works)
-        if not ready:
-            return
-        hidden = [w for w in ready if w.init == "hidden"]
-        kind = [w for w in ready if w.init != "hidden"] or hidden  # one init per group (train_many)
-        by_key = {w.student_key: w for w in kind}
-        held = ex.holders(phase.students)
-        training = {
-            w.student_key for w in works if (t := held.get(w.student_key)) and t.state == TrialState.RUNNING
-        }
-        size = group_size(phase.cfg.ppo.group_size, len(kind) + len(training), phase.workers)
-        study = phase.spec.definition.name
-        describe = {k: {"cell": w.cell.key, "study": study} for k, w in by_key.items()}  # as transfer_trial
-        claimed = _claim_some(phase.students, describe, size)
-        if claimed:
-            with contextlib.suppress(Exception):  # recorded on the claims; printed by _train_students
-                _train_students(phase, [(by_key[k], tid) for k, tid in claimed])
+def _student_round(phase: _Phase, works: Sequence[CellWork]) -> bool:
+    """Claim and train one group of ready students; False when none is ready and free."""
+    ready = _ready_students(phase, works)
+    if not ready:
+        return False
+    hidden = [w for w in ready if w.init == "hidden"]
+    kind = [w for w in ready if w.init != "hidden"] or hidden  # one init per group (train_many)
+    by_key = {w.student_key: w for w in kind}
+    held = ex.holders(phase.students)
+    training = {
+        w.student_key for w in works if (t := held.get(w.student_key)) and t.state == TrialState.RUNNING
+    }
+    size = group_size(phase.cfg.ppo.group_size, len(kind) + len(training), phase.workers)
+    study = phase.spec.definition.name
+    describe = {k: {"cell": w.cell.key, "study": study} for k, w in by_key.items()}  # as transfer_trial
+    claimed = _claim_some(phase.students, describe, size)
+    if claimed:
+        with contextlib.suppress(Exception):  # recorded on the claims; printed by _train_students
+            _train_students(phase, [(by_key[k], tid) for k, tid in claimed])
+    return bool(claimed)
 
 
 def _expert_run_id(experts: dict[str, FrozenTrial], w: CellWork) -> str | None:

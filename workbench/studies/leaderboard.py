@@ -31,6 +31,7 @@ from workbench.studies import runner as study_runner
 from workbench.studies import storage as st
 from workbench.studies.baselines import ensure_baselines, stored
 from workbench.studies.board_held_out import evaluate_held_out, expert_runs, held_out_metrics
+from workbench.studies.board_schedule import run_board
 from workbench.studies.board_spec import Leaderboard, board_cycles, checked_specs, held_out_levels
 from workbench.studies.board_verdicts import (
     BASELINE_STRATEGIES,
@@ -47,6 +48,8 @@ from workbench.studies.context import RunSpec
 from workbench.studies.records import load_study
 from workbench.studies.results import trial_rows
 from workbench.tags import LEADERBOARD_STUDIES, PARENT_RUN_ID, PROFILE, ROLE, STORAGE, TRIAL_STATUS
+
+TIMINGS_FILE = "leaderboard_timings.json"  # on the leaderboard's run: the last invocation's phases
 
 
 def collect(board: Leaderboard, profile: str, specs: Sequence[RunSpec]) -> tuple[list[Row], list[str]]:
@@ -129,14 +132,31 @@ def run_leaderboard(
     studies: dict[str, str] = {}
     notes: list[str] = []
     complete = True
+    timings: dict[str, Any] = {"workers": workers, "studies": {}}
     try:
         held_out = held_out_levels(board, profile)
+        for spec in specs:  # every study exists before the workers start: they share one pool
+            _, parent = study_runner.prepare(spec)
+            client.set_tag(parent, PARENT_RUN_ID, run_id)
+        t_pool = time.perf_counter()
+        notes += [f"leaderboard: {e}" for e in run_board(specs, held_out, workers, progress)]
+        timings["pool_s"] = time.perf_counter() - t_pool
         for strategy, spec in zip(board.strategies, specs, strict=True):
-            report = study_runner.run(spec, workers=workers, progress=progress)
-            client.set_tag(report.parent_run_id, PARENT_RUN_ID, run_id)
-            if report.complete and held_out:  # zero-shot: the experts and the baselines on them
+            t_study = time.perf_counter()
+            left = study_runner.progress_of(load_study(spec), spec)
+            more_work = left.done < left.total  # a crashed worker's cells: resumed here
+            report = study_runner.run(
+                spec, workers=workers if more_work else 1, progress=progress and more_work
+            )
+            t_held = time.perf_counter()
+            if report.complete and held_out:  # zero-shot: the experts (what the workers missed) and baselines
                 evaluate_held_out(spec, held_out)
                 ensure_baselines(spec, load_study(spec), report.parent_run_id, extra=held_out)
+            timings["studies"][strategy.key] = {
+                "finish_s": t_held - t_study,
+                "baselines_s": report.baselines_s,
+                "held_out_s": time.perf_counter() - t_held,
+            }
             studies[strategy.key] = report.parent_run_id
             complete = complete and report.complete
             notes += [f"{spec.name}: {e}" for e in report.errors]
@@ -150,6 +170,8 @@ def run_leaderboard(
     except BaseException:
         mlruns.set_status(client, run_id, "KILLED")
         raise
+    timings["wall_s"] = time.perf_counter() - t0
+    client.log_text(run_id, json.dumps(timings, indent=2), TIMINGS_FILE)
     rows, more = collect(board, profile, specs)
     standings = Standings(
         board.title,

@@ -43,6 +43,7 @@ from workbench.studies.baselines import ensure_baselines
 from workbench.studies.context import RunSpec, TrialContext, TrialOutcome, cell_tags, study_tags
 from workbench.studies.definition import Cell, cells, study_pool
 from workbench.studies.migration import legacy_config_hashes
+from workbench.studies.readiness import Readiness, knows_work
 from workbench.studies.records import (
     Progress,
     held_slots,
@@ -270,10 +271,17 @@ def _enqueue_missing(spec: RunSpec, study: optuna.Study) -> int:
     return len(missing)
 
 
-def _claim(spec: RunSpec, study: optuna.Study) -> int | None:
-    """The next trial this worker may run, or None when the study has no work left."""
+def _claim(
+    spec: RunSpec, study: optuna.Study, ready: Readiness | None = None, blocked: bool = True
+) -> int | None:
+    """The next trial this worker may run, or None when the study has no work left.
+
+    With ``ready`` a grid study's cells are taken runnable first (:mod:`workbench.studies.readiness`);
+    ``blocked=False`` leaves the cells that would wait for another worker (None if only those are left).
+    """
     if spec.definition.kind != "tune":
-        return st.claim_waiting(study, budget=1)
+        prefer = None if ready is None else ready.ranker(blocked)
+        return st.claim_waiting(study, budget=1, prefer=prefer)
     n = spec.budget.n_trials
     tid = st.claim_waiting(study, budget=n)
     if tid is not None:
@@ -428,14 +436,16 @@ def worker(spec: RunSpec, max_trials: int | None = None, workers: int = 1) -> in
     registry = ex.registry(storage)
     students = sr.registry(storage)
     parent = str(study.user_attrs[PARENT_ATTR])
+    spec.load_trial_fn()  # imported at the start: a trial module's set-up runs before any work
     if spec.definition.kind != "tune" and cfg.ppo.trainer == "vectorised":
         # imported only here: the agents (torch, SB3) are not loaded by SB3 or fake-trial workers
         from workbench.studies.groups import run_groups
 
         run_groups(spec, study, registry, students, parent, workers)
+    ready = Readiness(spec, registry, students) if knows_work(spec) else None
     ran = 0
     while max_trials is None or ran < max_trials:
-        tid = _claim(spec, study)
+        tid = _claim(spec, study, ready)
         if tid is None:
             break
         _run_one(spec, study, registry, students, tid, parent, client, exp_id)
@@ -458,8 +468,9 @@ def _die_with_parent() -> None:
             raise KeyboardInterrupt("the parent process is gone")
 
 
-def _worker_process(spec: RunSpec, workers: int) -> None:
-    """Entry point of a spawned worker: Ctrl-C, SIGTERM and the parent's death interrupt it cleanly.
+def worker_process(fn: Callable[..., object], *args: Any) -> None:
+    """Entry point of a spawned worker running ``fn(*args)``: Ctrl-C, SIGTERM and the parent's death
+    interrupt it cleanly.
 
     Both handlers are installed explicitly: a background job inherits SIGINT ignored, and the parent's
     death is signalled with SIGTERM, which a shell never ignores. Exit code 130 when interrupted.
@@ -468,7 +479,7 @@ def _worker_process(spec: RunSpec, workers: int) -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         _die_with_parent()
-        worker(spec, workers=workers)
+        fn(*args)
     except KeyboardInterrupt:
         os._exit(130)
 
@@ -608,12 +619,15 @@ def run(spec: RunSpec, workers: int = 1, progress: bool = True, summarize: bool 
 
 
 def _run_processes(spec: RunSpec, workers: int) -> list[str]:
-    """``workers`` spawned processes; Ctrl-C is passed on to them and waited for; returns crash notes."""
+    """``workers`` spawned processes running :func:`worker` (see :func:`spawn_workers`)."""
+    return spawn_workers(worker, (spec, None, workers), workers, "study-worker")
+
+
+def spawn_workers(fn: Callable[..., object], args: tuple[Any, ...], workers: int, name: str) -> list[str]:
+    """``workers`` spawned processes running ``fn(*args)`` (:func:`worker_process`); Ctrl-C is passed on
+    to them and waited for; returns crash notes."""
     ctx = multiprocessing.get_context("spawn")
-    procs = [
-        ctx.Process(target=_worker_process, args=(spec, workers), name=f"study-worker-{i}")
-        for i in range(workers)
-    ]
+    procs = [ctx.Process(target=worker_process, args=(fn, *args), name=f"{name}-{i}") for i in range(workers)]
     for p in procs:
         p.start()
     try:

@@ -204,10 +204,21 @@ def mark_claimed(storage: optuna.storages.BaseStorage, trial_id: int) -> None:
     storage.set_trial_user_attr(trial_id, HEARTBEAT, time.time())
 
 
-def claim_waiting(study: optuna.Study, budget: int = 1) -> int | None:
-    """Claim the lowest WAITING trial that may run (see the protocol); None when none is left."""
+def claim_waiting(
+    study: optuna.Study,
+    budget: int = 1,
+    prefer: Callable[[FrozenTrial], int | None] | None = None,
+) -> int | None:
+    """Claim the lowest WAITING trial that may run (see the protocol); None when none is left.
+
+    ``prefer(trial)`` ranks the WAITING trials (lower first, then by number; None: not now), so a
+    scheduler can take runnable work before work that would wait for another worker."""
     storage = study._storage
-    for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+    waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+    if prefer is not None:
+        ranks = [(rank, t.number, t) for t in waiting if (rank := prefer(t)) is not None]
+        waiting = [t for _, _, t in sorted(ranks, key=lambda x: (x[0], x[1]))]
+    for t in waiting:
         try:
             storage.set_trial_user_attr(t._trial_id, claimant_attr(host(), os.getpid()), time.time())
             if not storage.set_trial_state_values(t._trial_id, TrialState.RUNNING):
