@@ -4,13 +4,16 @@ What the board holds and how each strategy's study is set up: :mod:`workbench.st
 rows and the claims tested on them: :mod:`workbench.studies.board_verdicts`; the zero-shot held-out
 evaluation: :mod:`workbench.studies.board_held_out`.
 
-Training goes through the study runner: each learned strategy is one transfer study, run with
-:func:`workbench.studies.runner.run`, so it resumes, reuses experts and students through the registries
-of the storage and is tracked in MLflow (the studies' parent runs nest under one leaderboard run per
-profile and storage, which holds the board's JSON and one metric per row). Targets and certification
-cycles are transfer cells: a student per seed trains on that cycle for ``student_episodes`` episodes;
-the held-out cycles are the experts' zero-shot rollouts. :func:`run_leaderboard` trains what is missing
-and ranks; :func:`rank_stored` ranks what the stores hold, read-only.
+Training goes through the study runner: each learned strategy is one transfer study, prepared with
+:func:`workbench.studies.runner.prepare`, its cells and its experts' held-out rollouts run by one pool
+of workers for the whole board (:mod:`workbench.studies.board_schedule`), then finished with
+:func:`workbench.studies.runner.run` (summary, baselines); so it resumes, reuses experts and students
+through the registries of the storage and is tracked in MLflow (the studies' parent runs nest under one
+leaderboard run per profile and storage, which holds the board's JSON, one metric per row and the
+phases' seconds, :data:`TIMINGS_FILE`). Targets and certification cycles are transfer cells: a student
+per seed trains on that cycle for ``student_episodes`` episodes; the held-out cycles are the experts'
+zero-shot rollouts. :func:`run_leaderboard` trains what is missing and ranks; :func:`rank_stored` ranks
+what the stores hold, read-only.
 """
 
 from __future__ import annotations
