@@ -75,6 +75,7 @@ REGISTRY_RESULT = "workbench.result"  # the shared result (metrics, info) stored
 GROUP_TIMING = (
     "workbench.group_timing"  # a registry trial trained in a group: {study, phase, agents, train_s, eval_s}
 )
+EVAL_SECONDS = "workbench.eval_s"  # a held-out evaluation claim (workbench-evaluations): its seconds
 
 # Study attributes.
 RETRY_BELOW = "workbench.retry_below"  # failed trials numbered below this do not count (--retry-failed)

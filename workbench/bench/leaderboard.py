@@ -57,10 +57,10 @@ def row_times(spec: Any, storage: Any, finish: dict[str, float]) -> dict[str, fl
     """Worker seconds of one strategy's study by part, and its wall-clock (module doc)."""
     from workbench.studies import experts as ex
     from workbench.studies import students as sr
-    from workbench.studies.board_schedule import EVAL_S, eval_registry
+    from workbench.studies.board_schedule import eval_registry
     from workbench.studies.groups import group_times
     from workbench.studies.records import load_study
-    from workbench.tags import GROUP_TIMING, TIMINGS
+    from workbench.tags import EVAL_SECONDS, GROUP_TIMING, TIMINGS
 
     out = dict.fromkeys(PARTS, 0.0)
     spans: list[tuple[float, float]] = []
@@ -90,8 +90,8 @@ def row_times(spec: Any, storage: Any, finish: dict[str, float]) -> dict[str, fl
             if mine and (s := _span(t.datetime_start, t.datetime_complete)) is not None:
                 spans.append(s)
     for t in eval_registry(storage).get_trials(deepcopy=False):
-        if t.user_attrs.get("study") == spec.name and EVAL_S in t.user_attrs:
-            out["evaluation"] += float(t.user_attrs[EVAL_S])
+        if t.user_attrs.get("study") == spec.name and EVAL_SECONDS in t.user_attrs:
+            out["evaluation"] += float(t.user_attrs[EVAL_SECONDS])
             if (s := _span(t.datetime_start, t.datetime_complete)) is not None:
                 spans.append(s)
     out["baselines"] = float(finish.get("baselines_s", 0.0))

@@ -14,8 +14,9 @@ zero-shot held-out rollouts run in the workers as soon as each expert is trained
 
 A held-out evaluation is claimed in the registry study ``workbench-evaluations`` (key: the expert's
 run and the cycles; the claim protocol of :mod:`workbench.studies.storage`), so it runs once however
-many workers look; the claim records its seconds (:data:`EVAL_S`). The rollouts are logged on the
-expert's run (:func:`workbench.studies.board_held_out.evaluate_held_out` skips what is logged).
+many workers look; the claim records its seconds (:data:`~workbench.tags.EVAL_SECONDS`). The rollouts
+are logged on the expert's run (:func:`workbench.studies.board_held_out.evaluate_held_out` skips what
+is logged).
 """
 
 from __future__ import annotations
@@ -45,10 +46,9 @@ from workbench.studies.context import RunSpec
 from workbench.studies.definition import cells
 from workbench.studies.readiness import Readiness, knows_work
 from workbench.studies.records import load_study, progress_of
-from workbench.tags import PARENT_ATTR, REGISTRY_RUN_ID
+from workbench.tags import EVAL_SECONDS, PARENT_ATTR, REGISTRY_RUN_ID
 
 EVAL_REGISTRY = "workbench-evaluations"
-EVAL_S = "workbench.eval_s"  # a held-out evaluation claim's seconds (user attribute)
 POLL_S = 1.0
 
 
@@ -146,7 +146,7 @@ def evaluate_expert(spec: RunSpec, reg: optuna.Study, run_id: str, cycles: Seque
     except BaseException as exc:
         st.finish(storage, tid, TrialState.FAIL, "interrupted", f"{type(exc).__name__}: {exc}")
         raise
-    storage.set_trial_user_attr(tid, EVAL_S, time.perf_counter() - t0)
+    storage.set_trial_user_attr(tid, EVAL_SECONDS, time.perf_counter() - t0)
     ex.complete(reg, tid, run_id)
     return True
 
