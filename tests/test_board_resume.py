@@ -22,7 +22,7 @@ from pathlib import Path
 import mlflow
 from test_leaderboard import TINY
 from test_studies_e2e import pytestmark  # noqa: F401  (same skips and markers)
-from test_studies_runner import _assert_grid_exactly_once
+from test_studies_runner import _cell_counts
 
 from workbench.paths import project_root
 from workbench.studies import experts as ex
@@ -30,7 +30,8 @@ from workbench.studies import storage as st
 from workbench.studies import students as sr
 from workbench.studies.board_schedule import eval_registry
 from workbench.studies.board_spec import leaderboard_path, load_leaderboard, strategy_spec
-from workbench.tags import SLOT
+from workbench.studies.definition import cells
+from workbench.tags import ROLE, RUN_CELL, SLOT, STUDY
 
 HELD = "4107032_1_008"
 
@@ -72,7 +73,7 @@ def test_kill_9_mid_board_resumes_every_cell_once(tmp_path: Path) -> None:
     cmd += [x for s in sets for x in ("--set", s)]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL)
     try:
-        deadline = time.time() + 300  # only bounds a hang
+        deadline = time.time() + 900  # only bounds a hang
         while True:  # the kill point: a student run of the agents training
             assert proc.poll() is None and time.time() < deadline, "the board did not start a student"
             if Path(tmp_path / "mlflow.db").exists():
@@ -91,14 +92,24 @@ def test_kill_9_mid_board_resumes_every_cell_once(tmp_path: Path) -> None:
     learned = [r for r in rows if r["strategy"] not in ("DP", "ECMS", "A-ECMS", "rule")]
     assert len(learned) == 2 * 3 and all(r["n"] == 1 for r in learned)  # 2 strategies x 3 cycles
     board = load_leaderboard(board_file)
-    for s in board.strategies:
-        _assert_grid_exactly_once(strategy_spec(board, s, "quick", journal, sets))
+    client = mlflow.MlflowClient(uri)
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()], max_results=5000)
+    for s in board.strategies:  # each strategy's cells: one done trial and one finished trial run each
+        spec = strategy_spec(board, s, "quick", journal, sets)
+        keys = [c.key for c in cells(spec.definition, spec.budget)]
+        assert _cell_counts(spec) == Counter(keys)
+        finished = Counter(
+            r.data.tags[RUN_CELL]
+            for r in runs
+            if r.data.tags.get(STUDY) == spec.definition.name
+            and r.data.tags.get(ROLE) == "trial"
+            and r.info.status == "FINISHED"
+        )
+        assert finished == Counter(keys)
     storage = st.open_storage(journal)
     _done_once(ex.registry(storage), 2)  # one expert per strategy
     _done_once(sr.registry(storage), 4)  # TDC2 and HWFET per strategy
     _done_once(eval_registry(storage), 2)  # each expert's held-out rollout
-    client = mlflow.MlflowClient(uri)
-    runs = client.search_runs([e.experiment_id for e in client.search_experiments()], max_results=5000)
     assert not [r.info.run_name for r in runs if r.info.status == "RUNNING"]
     experts = [
         r for r in runs if r.data.tags.get("workbench.role") == "expert" and r.info.status == "FINISHED"
