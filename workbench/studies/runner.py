@@ -3,8 +3,8 @@
 * :func:`prepare` creates or loads the Optuna study, marks stale trials ``interrupted``, closes their
   MLflow runs, enqueues the grid cells that hold no trial (or the paper-defaults trial of a tune study)
   and opens the study's MLflow parent run. It is idempotent: running it again changes nothing.
-* :func:`worker` claims trials (see :mod:`workbench.studies.storage`) until none is left; one per
-  process, ``torch.set_num_threads(1)``.
+* :func:`worker` claims trials (see :mod:`workbench.studies.storage`), runnable ones first, until none
+  is left; one per process, ``torch.set_num_threads(1)``.
 * :func:`run` = prepare, N spawned workers (or the calling process for N = 1) with a progress bar on a
   terminal (plain lines on stderr otherwise: experts, students and evaluations done, elapsed, ETA; see
   :class:`workbench.progress.ProgressLog`), then, when the study is complete, its baselines (once per
@@ -417,7 +417,9 @@ def _record(
 
 
 def worker(spec: RunSpec, max_trials: int | None = None, workers: int = 1) -> int:
-    """Claim and run trials of a prepared study until none is left; returns how many it ran.
+    """Claim and run trials of a prepared study until none is left; returns how many it ran. A transfer
+    study's cells are taken runnable first (:mod:`workbench.studies.readiness`), so a worker trains a
+    free expert or a ready student before it waits for an expert another worker trains.
 
     With ``ppo.trainer = "vectorised"`` a grid study's worker first trains the open cells' experts and
     students in groups (:mod:`workbench.studies.groups`), sharing them with the other ``workers``.
