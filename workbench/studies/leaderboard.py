@@ -4,13 +4,16 @@ What the board holds and how each strategy's study is set up: :mod:`workbench.st
 rows and the claims tested on them: :mod:`workbench.studies.board_verdicts`; the zero-shot held-out
 evaluation: :mod:`workbench.studies.board_held_out`.
 
-Training goes through the study runner: each learned strategy is one transfer study, run with
-:func:`workbench.studies.runner.run`, so it resumes, reuses experts and students through the registries
-of the storage and is tracked in MLflow (the studies' parent runs nest under one leaderboard run per
-profile and storage, which holds the board's JSON and one metric per row). Targets and certification
-cycles are transfer cells: a student per seed trains on that cycle for ``student_episodes`` episodes;
-the held-out cycles are the experts' zero-shot rollouts. :func:`run_leaderboard` trains what is missing
-and ranks; :func:`rank_stored` ranks what the stores hold, read-only.
+Training goes through the study runner: each learned strategy is one transfer study, prepared with
+:func:`workbench.studies.runner.prepare`, its cells and its experts' held-out rollouts run by one pool
+of workers for the whole board (:mod:`workbench.studies.board_schedule`), then finished with
+:func:`workbench.studies.runner.run` (summary, baselines); so it resumes, reuses experts and students
+through the registries of the storage and is tracked in MLflow (the studies' parent runs nest under one
+leaderboard run per profile and storage, which holds the board's JSON, one metric per row and the
+phases' seconds, :data:`TIMINGS_FILE`). Targets and certification cycles are transfer cells: a student
+per seed trains on that cycle for ``student_episodes`` episodes; the held-out cycles are the experts'
+zero-shot rollouts. :func:`run_leaderboard` trains what is missing and ranks; :func:`rank_stored` ranks
+what the stores hold, read-only.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from workbench.studies import runner as study_runner
 from workbench.studies import storage as st
 from workbench.studies.baselines import ensure_baselines, stored
 from workbench.studies.board_held_out import evaluate_held_out, expert_runs, held_out_metrics
+from workbench.studies.board_schedule import run_board
 from workbench.studies.board_spec import Leaderboard, board_cycles, checked_specs, held_out_levels
 from workbench.studies.board_verdicts import (
     BASELINE_STRATEGIES,
@@ -47,6 +51,8 @@ from workbench.studies.context import RunSpec
 from workbench.studies.records import load_study
 from workbench.studies.results import trial_rows
 from workbench.tags import LEADERBOARD_STUDIES, PARENT_RUN_ID, PROFILE, ROLE, STORAGE, TRIAL_STATUS
+
+TIMINGS_FILE = "leaderboard_timings.json"  # on the leaderboard's run: the last invocation's phases
 
 
 def collect(board: Leaderboard, profile: str, specs: Sequence[RunSpec]) -> tuple[list[Row], list[str]]:
@@ -129,14 +135,31 @@ def run_leaderboard(
     studies: dict[str, str] = {}
     notes: list[str] = []
     complete = True
+    timings: dict[str, Any] = {"workers": workers, "studies": {}}
     try:
         held_out = held_out_levels(board, profile)
+        for spec in specs:  # every study exists before the workers start: they share one pool
+            _, parent = study_runner.prepare(spec)
+            client.set_tag(parent, PARENT_RUN_ID, run_id)
+        t_pool = time.perf_counter()
+        notes += [f"leaderboard: {e}" for e in run_board(specs, held_out, workers, progress)]
+        timings["pool_s"] = time.perf_counter() - t_pool
         for strategy, spec in zip(board.strategies, specs, strict=True):
-            report = study_runner.run(spec, workers=workers, progress=progress)
-            client.set_tag(report.parent_run_id, PARENT_RUN_ID, run_id)
-            if report.complete and held_out:  # zero-shot: the experts and the baselines on them
+            t_study = time.perf_counter()
+            left = study_runner.progress_of(load_study(spec), spec)
+            more_work = left.done < left.total  # a crashed worker's cells: resumed here
+            report = study_runner.run(
+                spec, workers=workers if more_work else 1, progress=progress and more_work
+            )
+            t_held = time.perf_counter()
+            if report.complete and held_out:  # zero-shot: the experts (what the workers missed) and baselines
                 evaluate_held_out(spec, held_out)
                 ensure_baselines(spec, load_study(spec), report.parent_run_id, extra=held_out)
+            timings["studies"][strategy.key] = {
+                "finish_s": t_held - t_study,
+                "baselines_s": report.baselines_s,
+                "held_out_s": time.perf_counter() - t_held,
+            }
             studies[strategy.key] = report.parent_run_id
             complete = complete and report.complete
             notes += [f"{spec.name}: {e}" for e in report.errors]
@@ -150,6 +173,8 @@ def run_leaderboard(
     except BaseException:
         mlruns.set_status(client, run_id, "KILLED")
         raise
+    timings["wall_s"] = time.perf_counter() - t0
+    client.log_text(run_id, json.dumps(timings, indent=2), TIMINGS_FILE)
     rows, more = collect(board, profile, specs)
     standings = Standings(
         board.title,
