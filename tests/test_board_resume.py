@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -63,6 +64,22 @@ def _done_once(reg: object, keys: int) -> None:
     assert len(done) == keys and all(claims[(slot, "done")] == 1 for slot in done), claims
 
 
+def _student_running(db: Path) -> bool:
+    """Whether a student run is RUNNING, read from the store's tables without an MLflow client: a client
+    would run the store's schema migrations while the board's own processes are running them."""
+    if not db.exists():
+        return False
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as con:
+            rows = con.execute(
+                "SELECT 1 FROM runs JOIN tags ON tags.run_uuid = runs.run_uuid WHERE runs.status = 'RUNNING'"
+                " AND tags.key = 'workbench.role' AND tags.value = 'student' LIMIT 1"
+            ).fetchall()
+    except sqlite3.OperationalError:  # the tables do not exist yet, or the database is locked
+        return False
+    return bool(rows)
+
+
 def test_kill_9_mid_board_resumes_every_cell_once(tmp_path: Path) -> None:
     board_file = _board_file(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -76,12 +93,8 @@ def test_kill_9_mid_board_resumes_every_cell_once(tmp_path: Path) -> None:
         deadline = time.time() + 900  # only bounds a hang
         while True:  # the kill point: a student run of the agents training
             assert proc.poll() is None and time.time() < deadline, "the board did not start a student"
-            if Path(tmp_path / "mlflow.db").exists():
-                client = mlflow.MlflowClient(uri)
-                exps = [e.experiment_id for e in client.search_experiments()]
-                running = client.search_runs(exps, "attributes.status = 'RUNNING'") if exps else []
-                if any(r.data.tags.get("workbench.role") == "student" for r in running):
-                    break
+            if _student_running(tmp_path / "mlflow.db"):
+                break
             time.sleep(0.2)
     finally:
         os.killpg(proc.pid, signal.SIGKILL)

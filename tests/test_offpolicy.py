@@ -223,7 +223,7 @@ def test_the_vectorised_trainer_refuses_sac_and_td3_naming_both_fields(tmp_path:
 def test_offpolicy_settings_are_checked_and_named(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
     path.write_text("[offpolicy]\ntau = 1.5\n")
-    with pytest.raises(ConfigError, match=r"bad\.toml\.offpolicy\.tau: must be in \(0, 1\], got 1\.5"):
+    with pytest.raises(ConfigError, match=r"bad\.toml: offpolicy\.tau: must be in \(0, 1\], got 1\.5"):
         load_config(path)
     with pytest.raises(ConfigError, match=r"offpolicy\.ent_coef: 'learned' is not one of 'auto', 'fixed'"):
         load_config(None, ["offpolicy.ent_coef=learned"])
