@@ -90,7 +90,6 @@ def fake_trial(ctx: TrialContext) -> TrialOutcome:
         tags["mlflow.parentRunId"] = ctx.run_id
         exp_id = client.get_run(ctx.run_id).info.experiment_id
         run = client.create_run(exp_id, run_name="fake-expert", tags=tags)
-        time.sleep(float(os.environ.get("WB_FAKE_EXPERT_SLEEP", "0")))
         client.set_terminated(run.info.run_id)
         return str(run.info.run_id)
 
@@ -466,7 +465,6 @@ def test_two_workers_take_different_cells_and_lose_no_metrics(
     barrier = tmp_path / "barrier"
     barrier.mkdir()
     monkeypatch.setenv("WB_FAKE_BARRIER", str(barrier))  # both workers hold a cell at once
-    monkeypatch.setenv("WB_FAKE_EXPERT_SLEEP", "0.5")
     spec = _spec(tmp_path)
     report = run(spec, workers=2, progress=False)
     assert report.complete
@@ -476,7 +474,7 @@ def test_two_workers_take_different_cells_and_lose_no_metrics(
     assert len(pids) == 2 and os.getpid() not in pids, pids
     assert {int(p.name) for p in barrier.iterdir()} == {int(p) for p in pids}
     _assert_metrics_logged(spec, done)  # every metric of every trial reached the one SQLite store
-    # both targets of an (n_source, seed) used one expert, even when two workers needed it at once
+    # both targets of an (n_source, seed) used one expert (waiting for a held one: test_studies_experts_race)
     reg = ex.registry(st.open_storage(spec.storage_url))
     assert (
         Counter(t.user_attrs[st.SLOT] for t in reg.get_trials(states=(TrialState.COMPLETE,))).most_common(1)[
