@@ -134,7 +134,7 @@ def test_the_definition_rejects_bad_entries() -> None:
         parse_leaderboard({**data, "charge_tolerance_soc": -0.02})
 
 
-def test_the_board_trainer_sets_ppo_rows_and_leaves_sac_and_td3_on_sb3() -> None:
+def test_the_board_trainer_sets_ppo_and_td3_rows_and_leaves_sac_on_sb3() -> None:
     """``--trainer vectorised`` serves a board with off-policy rows; ``--set`` would reach every row."""
     board = load_leaderboard()
     ppo = board.strategies[1]
@@ -147,7 +147,7 @@ def test_the_board_trainer_sets_ppo_rows_and_leaves_sac_and_td3_on_sb3() -> None
     assert [(s.config().agent.algo, s.config().ppo.trainer) for s in specs] == [
         ("ppo", "vectorised"),
         ("sac", "sb3"),
-        ("td3", "sb3"),
+        ("td3", "vectorised"),
     ]
     by_set = strategy_spec(board, ppo, "quick", overrides=("ppo.trainer=vectorised",))
     assert by_set.config() == specs[0].config() and by_set.config_hash() == specs[0].config_hash()

@@ -113,9 +113,11 @@ class PPOConfig:
     # Training only, like reward_scale: episode metrics and evaluation report eq. (7).
     charge_value_g_per_soc: float = 0.0
     charge_shaping: Literal["potential", "difference"] = "potential"
-    # Not in the paper: which implementation trains. "sb3": stable-baselines3's PPO, one agent per
-    # process. "vectorised": workbench.agents.vectorised, the same algorithm for many agents of one
-    # config at once (stacked parameters, one batched update); its agents are saved as SB3 PPO zips.
+    # Not in the paper: which implementation trains. "sb3": stable-baselines3's PPO (or the
+    # agent.algo's SB3 class), one agent per process. "vectorised": the same algorithm for many agents
+    # of one config at once (stacked parameters, one batched update; VECTORISED_ALGOS lists the
+    # algorithms: PPO in workbench.agents.vectorised, TD3 in workbench.agents.vectorised_offpolicy);
+    # its agents are saved as SB3 zips of their algorithm.
     trainer: Literal["sb3", "vectorised"] = "sb3"
     # Not in the paper: with trainer "vectorised", the most agents a study worker trains as one group
     # (workbench.studies.runner: its experts, then its students, each group at most this many). It
@@ -316,10 +318,11 @@ class AgentConfig:
     mean the same for any actor-critic learner, so a SAC row differs from a PPO row of the same file only
     in the algorithm: ``learning_rate``, ``gamma``, ``net_arch`` (actor and each critic), ``activation``,
     ``n_envs``, ``reward_scale``, ``charge_value_g_per_soc`` and ``charge_shaping``
-    (:class:`~workbench.agents.reward.TrainingReward`); ``trainer`` must stay ``"sb3"``. PPO-only, unused
+    (:class:`~workbench.agents.reward.TrainingReward`), and ``trainer`` (``"vectorised"``: TD3 only, SAC
+    stays ``"sb3"``; :data:`VECTORISED_ALGOS`) with ``group_size``. PPO-only, unused
     by them: ``n_steps`` (beyond the episode budget's margin), ``batch_size``, ``n_epochs``,
     ``clip_range``, ``gae_lambda``, ``vf_coef``, ``ent_coef``, ``max_grad_norm``, ``log_std_init`` (SAC's
-    std is an output of its actor) and ``group_size``. Their own settings are ``[offpolicy]``.
+    std is an output of its actor). Their own settings are ``[offpolicy]``.
 
     Not in the paper: ``"dp-clone"``, the behaviour clone of the DP optimum alone
     (:mod:`workbench.agents.clone`): an expert is cloned on its source cycles with ``[clone]`` and
@@ -328,6 +331,10 @@ class AgentConfig:
     """
 
     algo: Literal["ppo", "sac", "td3", "dp-clone"] = "ppo"
+
+
+# The agent.algo values ppo.trainer = "vectorised" trains (the others train with SB3 only).
+VECTORISED_ALGOS: tuple[str, ...] = ("ppo", "td3")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -422,10 +429,11 @@ class WorkbenchConfig:
 
     def __post_init__(self) -> None:
         _check_guided(self)
-        if self.agent.algo != "ppo" and self.ppo.trainer != "sb3":
+        if self.ppo.trainer == "vectorised" and self.agent.algo not in VECTORISED_ALGOS:
+            algos = " and ".join(a.upper() for a in VECTORISED_ALGOS)
             raise ConfigError(
-                f"ppo.trainer = {self.ppo.trainer!r} trains PPO only, but agent.algo = {self.agent.algo!r}; "
-                f"set ppo.trainer = 'sb3' to train {self.agent.algo}"
+                f"ppo.trainer = {self.ppo.trainer!r} trains {algos} only, but agent.algo = "
+                f"{self.agent.algo!r}; set ppo.trainer = 'sb3' to train {self.agent.algo}"
             )
         if self.agent.algo != "ppo" and self.ppo.pretrain != "none":
             then = "is the clone itself" if self.agent.algo == "dp-clone" else "trains no PPO policy"

@@ -20,12 +20,12 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 from mlflow.tracking import MlflowClient
-from stable_baselines3 import PPO
+from stable_baselines3 import PPO, TD3
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
 
-from workbench.agents import clone
+from workbench.agents import clone, vectorised_offpolicy
 from workbench.agents.algorithms import Agent, build_agent, init_agent_from_expert
 from workbench.agents.artifacts import (
     CycleRef,
@@ -303,6 +303,9 @@ def train_many(
 ) -> list[TrainResult]:
     """Train the agents of ``runs`` as one group with the vectorised trainer, each in its own MLflow run.
 
+    PPO trains with :mod:`workbench.agents.vectorised`, TD3 with :mod:`workbench.agents.vectorised_offpolicy`
+    (``cfg.agent.algo``; the config refuses the vectorised trainer for the others).
+
     Each run records what :func:`train` or :func:`transfer` record for it with SB3 (tags, params,
     ``provenance.json``, episode and per-run metrics, ``model/model.zip`` and ``model.json``), plus the
     tags ``workbench.trainer`` = ``vectorised`` and ``workbench.group_size``. The group shares one
@@ -352,20 +355,29 @@ def train_many(
             records.append(stack.enter_context(recorded(RunRecord(request, client, run_id))))
         for record in records:
             record.log_inputs()
-        starts = _ppo_experts(runs)
-        for k, record in enumerate(records):  # a cloned agent starts from its clone, as from an expert
-            if record.request.pretrain != "none":
-                starts[k] = _cloned(record)
-        t0 = time.perf_counter()
-        agents = train_group(
-            cfg,
-            [request.cycles for request in requests],
-            [run.seed for run in runs],
-            total_timesteps,
-            max_episodes=max_episodes,
-            experts=starts,
-            init="hidden" if inits == ["hidden"] else "expert",
-        )
+        cycles = [request.cycles for request in requests]
+        seeds = [run.seed for run in runs]
+        init: Literal["expert", "hidden"] = "hidden" if inits == ["hidden"] else "expert"
+        if cfg.agent.algo == "td3":
+            t0 = time.perf_counter()
+            agents = vectorised_offpolicy.train_group(
+                cfg,
+                cycles,
+                seeds,
+                total_timesteps,
+                max_episodes=max_episodes,
+                experts=_td3_experts(runs),
+                init=init,
+            )
+        else:
+            starts = _ppo_experts(runs)
+            for k, record in enumerate(records):  # a cloned agent starts from its clone, as from an expert
+                if record.request.pretrain != "none":
+                    starts[k] = _cloned(record)
+            t0 = time.perf_counter()
+            agents = train_group(
+                cfg, cycles, seeds, total_timesteps, max_episodes=max_episodes, experts=starts, init=init
+            )
         wall_s = time.perf_counter() - t0
         for record, agent in zip(records, agents, strict=True):
             _log_group_agent(record, agent, wall_s)
@@ -373,15 +385,28 @@ def train_many(
 
 
 def _ppo_experts(runs: Sequence[AgentRun]) -> list[PPO | None]:
-    """The experts of a vectorised group (None from scratch); the trainer is PPO-only (see
-    :class:`~workbench.config.WorkbenchConfig`, which refuses ``trainer = "vectorised"`` with SAC/TD3)."""
+    """The experts of a vectorised PPO group (None from scratch), each checked to be a PPO."""
     experts: list[PPO | None] = []
     for run in runs:
         expert = run.expert if run.init != "scratch" else None
         if expert is not None and not isinstance(expert, PPO):
             raise ValueError(
-                f"run {run.run_name}: the vectorised trainer trains PPO only, "
-                f"its expert is a {type(expert).__name__}"
+                f"run {run.run_name}: a vectorised PPO group trains PPO, its expert is a "
+                f"{type(expert).__name__}"
+            )
+        experts.append(expert)
+    return experts
+
+
+def _td3_experts(runs: Sequence[AgentRun]) -> list[TD3 | None]:
+    """The experts of a vectorised TD3 group (None from scratch), each checked to be a TD3."""
+    experts: list[TD3 | None] = []
+    for run in runs:
+        expert = run.expert if run.init != "scratch" else None
+        if expert is not None and not isinstance(expert, TD3):
+            raise ValueError(
+                f"run {run.run_name}: a vectorised TD3 group trains TD3, its expert is a "
+                f"{type(expert).__name__}"
             )
         experts.append(expert)
     return experts

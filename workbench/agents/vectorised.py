@@ -60,7 +60,7 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 import torch
-from stable_baselines3 import PPO
+from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.vec_env import VecEnv
 
 from workbench.agents.callbacks import raise_if_terminated
@@ -188,7 +188,8 @@ def _normal_log_prob(actions: torch.Tensor, mean: torch.Tensor, scale: torch.Ten
 class AgentResult:
     """What one agent of a group produced.
 
-    ``model`` is the trained agent as a standard SB3 ``PPO`` and ``model_path`` its saved zip (with
+    ``model`` is the trained agent as a standard SB3 ``PPO`` (``TD3`` from
+    :mod:`workbench.agents.vectorised_offpolicy`) and ``model_path`` its saved zip (with
     ``save_dir``); both None for a FAILED agent, whose ``failure_reason`` says what diverged.
     Episodes are listed in the order they ended, each with the agent's env steps (over its
     ``n_envs`` envs) at its end, for learning curves. ``last_losses`` holds the last update's values
@@ -200,7 +201,7 @@ class AgentResult:
     seed: int
     status: Literal["FINISHED", "FAILED"]
     failure_reason: str | None
-    model: PPO | None
+    model: PPO | SAC | TD3 | None
     model_path: Path | None
     timesteps: int
     episode_rewards: list[float]

@@ -7,7 +7,18 @@ import sys
 
 
 def _run() -> None:
-    names = ("data", "env", "dp", "yardstick", "train", "equivalence", "studies", "controller", "leaderboard")
+    names = (
+        "data",
+        "env",
+        "dp",
+        "yardstick",
+        "train",
+        "offpolicy",
+        "equivalence",
+        "studies",
+        "controller",
+        "leaderboard",
+    )
     if len(sys.argv) < 2 or sys.argv[1] not in names:
         sys.exit(f"usage: python -m workbench.bench {{{'|'.join(names)}}} [args...]")
     module = importlib.import_module(f"workbench.bench.{sys.argv[1]}")

@@ -50,7 +50,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 from scipy import stats as _st
-from stable_baselines3 import PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import Logger
 
@@ -107,7 +107,9 @@ def _score_curve(episodes: Sequence[tuple[int, float, str]], steps: int, dp: dic
     return [float(np.mean(b)) if b else math.nan for b in bins]
 
 
-def _evaluate(model: PPO, cycles: Sequence[Cycle], cfg: WorkbenchConfig, dp: dict[str, float]) -> float:
+def _evaluate(
+    model: BaseAlgorithm, cycles: Sequence[Cycle], cfg: WorkbenchConfig, dp: dict[str, float]
+) -> float:
     """The deterministic policy's eq. (7) reward on each cycle over ``|DP|``, mean over the cycles."""
     scores = []
     for cycle in cycles:

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from workbench.baselines.dp import cache_key
-from workbench.config import ConfigError, from_mapping, read_file
+from workbench.config import VECTORISED_ALGOS, ConfigError, from_mapping, read_file
 from workbench.data import CERT_IDS, load_cycle, make_split
 from workbench.data.held_out import load_held_out
 from workbench.paths import project_root, studies_dir
@@ -252,9 +252,10 @@ def strategy_spec(
 ) -> RunSpec:
     """The runner's spec of one strategy's study (its overrides under the command line's ``--set``).
 
-    ``trainer`` (``--trainer``) sets ``ppo.trainer`` of a strategy that trains PPO, under its overrides
-    and ``--set``; a SAC or TD3 strategy keeps SB3, their only trainer, so one board-wide choice serves
-    every row (``--set ppo.trainer=vectorised`` on a SAC row is refused by the config, naming both)."""
+    ``trainer`` (``--trainer``) sets ``ppo.trainer`` of a strategy whose algorithm that trainer trains
+    (:data:`~workbench.config.VECTORISED_ALGOS`: PPO and TD3), under its overrides and ``--set``; a SAC
+    or DP-clone strategy keeps SB3, so one board-wide choice serves every row (``--set
+    ppo.trainer=vectorised`` on a SAC row is refused by the config, naming both)."""
     defn = strategy_definition(board, strategy, profile)
     name = f"{defn.name}-{profile}"
     spec = RunSpec(
@@ -264,7 +265,7 @@ def strategy_spec(
         overrides=(*strategy.overrides, *overrides),
         results_dir=None if results_root is None else str(results_root / name),
     )
-    if trainer is None or spec.config().agent.algo != "ppo":
+    if trainer is None or spec.config().agent.algo not in VECTORISED_ALGOS:
         return spec
     layered = (*strategy.overrides, f"ppo.trainer={trainer}", *overrides)
     return dataclasses.replace(spec, overrides=layered)
