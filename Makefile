@@ -20,7 +20,7 @@ STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),) $(TRAINER_SET)
 
 .DEFAULT_GOAL := help
 .PHONY: help setup lock test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-yardstick \
-	bench-train bench-controller bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer tune studies leaderboard \
+	bench-train bench-offpolicy bench-controller bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer tune studies leaderboard \
 	figures dashboard ui optuna-dashboard baselines
 
 help: ## List the targets
@@ -98,6 +98,9 @@ bench-yardstick: setup ## Benchmark: the yardstick per evaluated trajectory, col
 
 bench-train: data ## Benchmark: PPO training throughput, SB3 (batched env, DummyVecEnv) vs the vectorised trainer (K = 5, 10)
 	$(BIN)/python -m workbench.bench train
+
+bench-offpolicy: data ## Benchmark: TD3 (ALGO=sac: SAC) training wall-clock, K = 5 agents one by one (SB3) vs one vectorised group
+	$(BIN)/python -m workbench.bench offpolicy --algo $(or $(ALGO),td3)
 
 bench-controller: data ## Benchmark: per-decision latency of the exported ONNX policy (onnxruntime) beside torch, SB3 predict, A-ECMS and the rule
 	$(BIN)/python -m workbench.bench controller

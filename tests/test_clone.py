@@ -227,5 +227,7 @@ def test_the_clone_is_identified_by_its_learner_and_its_options_off_their_defaul
     assert set(result_sections(load_config(None, ["ppo.pretrain=dp-bc"]))) == {"ppo", "env"}
     with pytest.raises(ConfigError, match=r"ppo\.pretrain = 'dp-bc' .*agent\.algo = 'dp-clone' is the clone"):
         load_config(None, ["agent.algo=dp-clone", "ppo.pretrain=dp-bc"])
-    with pytest.raises(ConfigError, match=r"ppo\.trainer = 'vectorised' trains PPO and TD3 only.*'dp-clone'"):
+    with pytest.raises(
+        ConfigError, match=r"ppo\.trainer = 'vectorised' trains PPO, TD3, SAC only.*'dp-clone'"
+    ):
         load_config(None, ["agent.algo=dp-clone", "ppo.trainer=vectorised"])

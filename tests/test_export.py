@@ -37,6 +37,8 @@ LEARNERS: dict[str, tuple[tuple[str, ...], int]] = {
     "dp-clone": (("agent.algo=dp-clone", "clone.epochs=2", "clone.initial_socs=0.65"), 128),
     "sac": (("agent.algo=sac", *OFFPOLICY), 200),
     "td3": (("agent.algo=td3", *OFFPOLICY), 200),
+    "td3-vectorised": (("agent.algo=td3", "ppo.trainer=vectorised", *OFFPOLICY), 200),
+    "sac-vectorised": (("agent.algo=sac", "ppo.trainer=vectorised", *OFFPOLICY), 200),
     "ppo-band-power-map": (("env.soc_observation=band", "env.action_map=power"), 128),
 }
 

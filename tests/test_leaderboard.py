@@ -134,7 +134,7 @@ def test_the_definition_rejects_bad_entries() -> None:
         parse_leaderboard({**data, "charge_tolerance_soc": -0.02})
 
 
-def test_the_board_trainer_sets_ppo_and_td3_rows_and_leaves_sac_on_sb3() -> None:
+def test_the_board_trainer_sets_ppo_sac_and_td3_rows() -> None:
     """``--trainer vectorised`` serves a board with off-policy rows; ``--set`` would reach every row."""
     board = load_leaderboard()
     ppo = board.strategies[1]
@@ -146,7 +146,7 @@ def test_the_board_trainer_sets_ppo_and_td3_rows_and_leaves_sac_on_sb3() -> None
     specs = [strategy_spec(board, s, "quick", trainer="vectorised") for s in board.strategies]
     assert [(s.config().agent.algo, s.config().ppo.trainer) for s in specs] == [
         ("ppo", "vectorised"),
-        ("sac", "sb3"),
+        ("sac", "vectorised"),
         ("td3", "vectorised"),
     ]
     by_set = strategy_spec(board, ppo, "quick", overrides=("ppo.trainer=vectorised",))
@@ -158,8 +158,9 @@ def test_the_board_trainer_sets_ppo_and_td3_rows_and_leaves_sac_on_sb3() -> None
         .ppo.trainer
         == "sb3"
     )
-    with pytest.raises(ConfigError, match=r"ppo\.trainer = 'vectorised'.*agent\.algo = 'sac'"):
-        strategy_spec(board, off[0], "quick", overrides=("ppo.trainer=vectorised",)).config()
+    assert strategy_spec(board, off[0], "quick", overrides=("ppo.trainer=vectorised",)).config() == (
+        specs[1].config()
+    )
     with pytest.raises(ConfigError, match=r"ppo\.trainer"):
         strategy_spec(board, ppo, "quick", trainer="jax").config()
 

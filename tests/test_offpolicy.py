@@ -1,6 +1,6 @@
 """SAC and TD3 beside PPO (``agent.algo``): train, transfer and evaluate end to end on a real temporary
 MLflow store, the expert's tensors in the student, the algorithm travelling with the model, and the
-setups that are refused (a PPO expert for a SAC student, SAC on the vectorised trainer).
+setups that are refused (a PPO expert for a SAC student).
 
 A "frozen" pair trains with ``offpolicy.learning_starts`` above its budget, so no gradient step (and no
 Polyak update of the targets) runs: a student trained so still holds exactly what ``transfer`` copied.
@@ -201,20 +201,18 @@ def test_a_ppo_expert_cannot_seed_a_sac_student(store: Path) -> None:
         init_agent_from_expert(student, agents.load_model(ppo_expert.run_id, ppo_cfg), "expert")
 
 
-def test_the_vectorised_trainer_refuses_sac_naming_both_fields(tmp_path: Path) -> None:
+def test_the_vectorised_trainer_takes_sac_and_td3_and_refuses_the_clone_naming_both_fields(
+    tmp_path: Path,
+) -> None:
     path = tmp_path / "x.toml"
-    path.write_text('[ppo]\ntrainer = "vectorised"\n[agent]\nalgo = "sac"\n')
+    path.write_text('[ppo]\ntrainer = "vectorised"\n[agent]\nalgo = "dp-clone"\n')
     with pytest.raises(ConfigError) as info:
         load_config(path)
     msg = str(info.value)
-    assert str(path) in msg and "ppo.trainer = 'vectorised'" in msg and "agent.algo = 'sac'" in msg
-    assert load_config(None, ["ppo.trainer=vectorised", "agent.algo=td3"]).agent.algo == "td3"
+    assert str(path) in msg and "ppo.trainer = 'vectorised'" in msg and "agent.algo = 'dp-clone'" in msg
+    for algo in ALGOS:
+        assert load_config(None, ["ppo.trainer=vectorised", f"agent.algo={algo}"]).agent.algo == algo
     assert load_config(None, ["ppo.trainer=vectorised"]).agent.algo == "ppo"  # PPO's default stays
-    out = CliRunner().invoke(
-        app,
-        ["train", "--cycles", "udds", "--steps", "64", "--algo", "sac", "--set", "ppo.trainer=vectorised"],
-    )
-    assert out.exit_code == 2 and "agent.algo = 'sac'" in out.output
     out = CliRunner().invoke(app, ["train", "--cycles", "udds", "--steps", "64", "--algo", "a2c"])
     assert out.exit_code == 2 and "--algo must be one of ppo, sac, td3" in out.output
 

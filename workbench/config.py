@@ -116,7 +116,7 @@ class PPOConfig:
     # Not in the paper: which implementation trains. "sb3": stable-baselines3's PPO (or the
     # agent.algo's SB3 class), one agent per process. "vectorised": the same algorithm for many agents
     # of one config at once (stacked parameters, one batched update; VECTORISED_ALGOS lists the
-    # algorithms: PPO in workbench.agents.vectorised, TD3 in workbench.agents.vectorised_offpolicy);
+    # algorithms: PPO in workbench.agents.vectorised, TD3 and SAC in workbench.agents.vectorised_offpolicy);
     # its agents are saved as SB3 zips of their algorithm.
     trainer: Literal["sb3", "vectorised"] = "sb3"
     # Not in the paper: with trainer "vectorised", the most agents a study worker trains as one group
@@ -318,8 +318,8 @@ class AgentConfig:
     mean the same for any actor-critic learner, so a SAC row differs from a PPO row of the same file only
     in the algorithm: ``learning_rate``, ``gamma``, ``net_arch`` (actor and each critic), ``activation``,
     ``n_envs``, ``reward_scale``, ``charge_value_g_per_soc`` and ``charge_shaping``
-    (:class:`~workbench.agents.reward.TrainingReward`), and ``trainer`` (``"vectorised"``: TD3 only, SAC
-    stays ``"sb3"``; :data:`VECTORISED_ALGOS`) with ``group_size``. PPO-only, unused
+    (:class:`~workbench.agents.reward.TrainingReward`), and ``trainer`` (:data:`VECTORISED_ALGOS`) with
+    ``group_size``. PPO-only, unused
     by them: ``n_steps`` (beyond the episode budget's margin), ``batch_size``, ``n_epochs``,
     ``clip_range``, ``gae_lambda``, ``vf_coef``, ``ent_coef``, ``max_grad_norm``, ``log_std_init`` (SAC's
     std is an output of its actor). Their own settings are ``[offpolicy]``.
@@ -334,7 +334,7 @@ class AgentConfig:
 
 
 # The agent.algo values ppo.trainer = "vectorised" trains (the others train with SB3 only).
-VECTORISED_ALGOS: tuple[str, ...] = ("ppo", "td3")
+VECTORISED_ALGOS: tuple[str, ...] = ("ppo", "td3", "sac")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -430,7 +430,7 @@ class WorkbenchConfig:
     def __post_init__(self) -> None:
         _check_guided(self)
         if self.ppo.trainer == "vectorised" and self.agent.algo not in VECTORISED_ALGOS:
-            algos = " and ".join(a.upper() for a in VECTORISED_ALGOS)
+            algos = ", ".join(a.upper() for a in VECTORISED_ALGOS)
             raise ConfigError(
                 f"ppo.trainer = {self.ppo.trainer!r} trains {algos} only, but agent.algo = "
                 f"{self.agent.algo!r}; set ppo.trainer = 'sb3' to train {self.agent.algo}"

@@ -124,7 +124,8 @@ FIELDS: Mapping[str, FieldDoc] = {
     ),
     "ppo.trainer": _f(
         None,
-        "Implementation: `sb3` (one agent per process) or `vectorised` (many agents of one config).",
+        "Implementation: `sb3` (one agent per process) or `vectorised` (many agents of one config: PPO, "
+        "TD3, SAC).",
         "infrastructure",
     ),
     "ppo.group_size": _f(

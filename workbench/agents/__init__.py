@@ -49,13 +49,13 @@ stable-baselines3's SAC and TD3 on the same env, reward wrapper, callbacks and r
 ``cfg.offpolicy`` and the ``cfg.ppo`` fields :class:`~workbench.config.AgentConfig` lists (learning
 rate, gamma, net_arch, activation, n_envs, reward scale, charge credit). ``model/model.json`` records
 the algorithm (``"algorithm": "SAC"``) and its ``agent`` and ``offpolicy`` sections; the loaders read
-them back. The vectorised trainer trains PPO and TD3 (a ``ConfigError`` with SAC).
+them back. The vectorised trainer trains PPO, TD3 and SAC (a ``ConfigError`` with the DP clone).
 A budget is ``steps`` (env steps over all envs) or ``episodes``: training stops at the start of the
 first rollout after that many episodes ended, and the first ``episodes`` episodes are kept.
 
 Trainer: ``cfg.ppo.trainer`` = ``"sb3"`` (the default) trains each agent with SB3's PPO (or SAC, TD3);
 ``"vectorised"`` with :mod:`~workbench.agents.vectorised` (PPO) or
-:mod:`~workbench.agents.vectorised_offpolicy` (TD3): the same algorithm for K agents at once,
+:mod:`~workbench.agents.vectorised_offpolicy` (TD3, SAC): the same algorithm for K agents at once,
 saved as SB3 zips. ``train_many`` trains a list of :class:`AgentRun` (built with ``train_run`` and
 ``transfer_run`` from the arguments of ``train`` and ``transfer``) as one vectorised group, one MLflow
 run per agent with everything an SB3 run records (below), under one budget (``episodes`` or

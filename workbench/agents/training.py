@@ -20,7 +20,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 from mlflow.tracking import MlflowClient
-from stable_baselines3 import PPO, TD3
+from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
@@ -303,7 +303,8 @@ def train_many(
 ) -> list[TrainResult]:
     """Train the agents of ``runs`` as one group with the vectorised trainer, each in its own MLflow run.
 
-    PPO trains with :mod:`workbench.agents.vectorised`, TD3 with :mod:`workbench.agents.vectorised_offpolicy`
+    PPO trains with :mod:`workbench.agents.vectorised`, TD3 and SAC with
+    :mod:`workbench.agents.vectorised_offpolicy`
     (``cfg.agent.algo``; the config refuses the vectorised trainer for the others).
 
     Each run records what :func:`train` or :func:`transfer` record for it with SB3 (tags, params,
@@ -358,7 +359,7 @@ def train_many(
         cycles = [request.cycles for request in requests]
         seeds = [run.seed for run in runs]
         init: Literal["expert", "hidden"] = "hidden" if inits == ["hidden"] else "expert"
-        if cfg.agent.algo == "td3":
+        if cfg.agent.algo in ("td3", "sac"):
             t0 = time.perf_counter()
             agents = vectorised_offpolicy.train_group(
                 cfg,
@@ -366,7 +367,7 @@ def train_many(
                 seeds,
                 total_timesteps,
                 max_episodes=max_episodes,
-                experts=_td3_experts(runs),
+                experts=_offpolicy_experts(runs),
                 init=init,
             )
         else:
@@ -398,14 +399,14 @@ def _ppo_experts(runs: Sequence[AgentRun]) -> list[PPO | None]:
     return experts
 
 
-def _td3_experts(runs: Sequence[AgentRun]) -> list[TD3 | None]:
-    """The experts of a vectorised TD3 group (None from scratch), each checked to be a TD3."""
-    experts: list[TD3 | None] = []
+def _offpolicy_experts(runs: Sequence[AgentRun]) -> list[TD3 | SAC | None]:
+    """The experts of a vectorised TD3 or SAC group (None from scratch), each checked to be one."""
+    experts: list[TD3 | SAC | None] = []
     for run in runs:
         expert = run.expert if run.init != "scratch" else None
-        if expert is not None and not isinstance(expert, TD3):
+        if expert is not None and not isinstance(expert, TD3 | SAC):
             raise ValueError(
-                f"run {run.run_name}: a vectorised TD3 group trains TD3, its expert is a "
+                f"run {run.run_name}: a vectorised off-policy group trains TD3 or SAC, its expert is a "
                 f"{type(expert).__name__}"
             )
         experts.append(expert)

@@ -1,42 +1,48 @@
-"""Vectorised TD3: K independent TD3 agents trained at once on stacked tensors, saved as SB3 models.
+"""Vectorised TD3 and SAC: K independent agents trained at once on stacked tensors, saved as SB3 models.
 
-Why: SB3's TD3 takes one gradient step of three small MLPs per env step (``train_freq = 1``), and at
-64x64 each step costs Python and dispatch overhead, not arithmetic. Here the parameters of K agents
-are stacked along a leading axis ``[K, ...]`` (the two critics ``[K, 2, ...]``): each gradient step
-is one batched forward and backward (``torch.baddbmm``) and one Adam step for all K agents. One
-:class:`~workbench.envs.BatchedHybridEnv` over ``K * n_envs`` envs feeds them: agent ``k`` owns
-envs ``k * n_envs`` to ``(k + 1) * n_envs - 1``.
+Why: SB3's TD3 and SAC take one gradient step of three small MLPs per env step (``train_freq = 1``),
+and at 64x64 each step costs Python and dispatch overhead besides the arithmetic. Here the parameters
+of K agents are stacked along a leading axis ``[K, ...]`` (the two critics ``[K, 2, ...]``,
+:mod:`workbench.agents.stacked_offpolicy`): each gradient step is one batched forward and backward
+(``torch.baddbmm``) and one Adam step for all K agents. One :class:`~workbench.envs.BatchedHybridEnv`
+over ``K * n_envs`` envs feeds them: agent ``k`` owns envs ``k * n_envs`` to ``(k + 1) * n_envs - 1``.
 
-Per agent, the algorithm is SB3's ``TD3`` as :func:`~workbench.agents.offpolicy.build_offpolicy_model`
-configures it (stable-baselines3 2.x), line by line:
+Per agent, the algorithm is SB3's ``TD3`` or ``SAC`` as
+:func:`~workbench.agents.offpolicy.build_offpolicy_model` configures it (stable-baselines3 2.x):
 
-* networks: the actor ``mu`` (``net_arch``, ``activation``, a linear head, tanh), two critics
-  ``qf0``, ``qf1`` on ``[obs, action]`` (``net_arch``, a linear Q head) and their targets; the initial
+* networks: TD3's actor ``mu`` (``net_arch``, ``activation``, a linear head, tanh) and its target;
+  SAC's actor ``latent_pi`` with the heads ``mu`` and ``log_std`` (clamped to [-20, 2]), a Gaussian
+  squashed by tanh; two critics ``qf0``, ``qf1`` on ``[obs, action]`` and their targets. The initial
   parameters are copied from the SB3 model built with the agent's seed (optionally after
   :func:`~workbench.agents.offpolicy.init_offpolicy_from_expert`).
-* acting: below ``learning_starts`` env steps the action space's uniform samples, then the actor;
-  then SB3's ``scale_action``, the Gaussian exploration noise (``action_noise_std``), the clip to
-  [-1, 1], and ``unscale_action`` for the env. The replay buffer (``buffer_size // n_envs`` rows of
-  ``n_envs`` transitions) stores the scaled action, the terminal observation as next observation of
-  a finished episode, and ``done * (1 - TimeLimit.truncated)``.
+* acting: below ``learning_starts`` env steps the action space's uniform samples, then the actor
+  (SAC: a sample); then SB3's ``scale_action``, for TD3 the Gaussian exploration noise
+  (``action_noise_std``) and the clip to [-1, 1], and ``unscale_action`` for the env. The replay
+  buffer (``buffer_size // n_envs`` rows of ``n_envs`` transitions) stores the scaled action, the
+  terminal observation as next observation of a finished episode, and ``done * (1 - timeout)``.
 * update: after every ``train_freq`` steps of each env, once past ``learning_starts``,
-  ``gradient_steps`` (-1: the env steps just collected) steps of minibatch ``batch_size``: the
+  ``gradient_steps`` (-1: the env steps just collected) steps of minibatch ``batch_size``. TD3: the
   clipped double-Q target with target policy smoothing, the sum of the two critics' MSE, and every
-  ``policy_delay``-th step the actor loss ``-Q1(s, mu(s))`` and the Polyak updates (``tau``). Adam is
-  SB3's (``eps = 1e-8``, fused), element-wise, so one Adam over the stacked tensors is K independent.
-* randomness: agent ``k``'s env ``i`` is seeded ``seed_k + i``. SB3 draws the exploration noise and
+  ``policy_delay``-th step the actor loss ``-Q1(s, mu(s))`` and the Polyak updates (``tau``). SAC:
+  the entropy coefficient (``ent_coef`` auto: its log learned towards the target entropy
+  ``-action_dim``), half the critics' MSE to the soft double-Q target, the actor loss
+  ``alpha log pi - min Q``, the critics' Polyak update. Adam is SB3's (``eps = 1e-8``, fused for the
+  networks), element-wise, so one Adam over the stacked tensors is K independent ones.
+* randomness: agent ``k``'s env ``i`` is seeded ``seed_k + i``. SB3 draws TD3's exploration noise and
   the minibatch indices from numpy's global generator after ``np.random.seed(seed)``, here
   ``np.random.RandomState(seed_k)`` in the same order; the warm-up actions from the action space
-  seeded with ``seed_k`` (a copy of the model's); the target policy noise from torch's generator in the
-  state SB3's global one has after building the model. So agent ``k`` is the same agent trained alone,
-  in any group, or by SB3 with the same seed, up to float rounding of batched against single matmuls.
-  tests/test_agents_vectorised_offpolicy.py bounds that rounding.
+  seeded with ``seed_k`` (a copy of the model's); TD3's target policy noise and SAC's action samples
+  from torch's generator in the state SB3's global one has after building the model. So agent ``k`` is
+  the same agent trained alone, in any group, or by SB3 with the same seed, up to float rounding of
+  batched against single matmuls. tests/test_agents_vectorised_offpolicy.py bounds that rounding.
 
 Divergence per agent, as :class:`~workbench.agents.callbacks.DivergenceGuard` checks it: a
 non-finite action or reward at a step, or a non-finite loss after a gradient step (or parameter at the
 end), marks that agent FAILED with the reason; its env actions become 0 and nothing mixes agents, so
-the others train on. Each agent's result is a standard SB3 ``TD3`` (its zip loads with ``TD3.load``):
-parameters through ``policy.load_state_dict``, the Adam moments into its two optimizers.
+the others train on (a stopped agent's slice is not frozen; its model was saved when it stopped).
+Each agent's result is a standard SB3 ``TD3`` or ``SAC`` (its zip loads with ``TD3.load`` /
+``SAC.load``): parameters through ``policy.load_state_dict``, the Adam moments into its optimizers,
+SAC's learned entropy coefficient into ``log_ent_coef``.
 """
 
 from __future__ import annotations
@@ -54,12 +60,13 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 import torch
-from stable_baselines3 import TD3
+from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.vec_env import VecEnv
 
 from workbench.agents.callbacks import raise_if_terminated
 from workbench.agents.offpolicy import build_offpolicy_model, init_offpolicy_from_expert
 from workbench.agents.reward import with_training_reward
+from workbench.agents.stacked_offpolicy import StackedOffPolicy, polyak
 from workbench.agents.vectorised import AgentResult
 from workbench.config import WorkbenchConfig
 from workbench.cycles import Cycle
@@ -67,147 +74,7 @@ from workbench.data import load_cycle
 from workbench.envs import BatchedHybridEnv
 
 FloatArray = npt.NDArray[np.float32]
-Layer = tuple[torch.Tensor, torch.Tensor]  # (weight [*lead, out, in], bias [*lead, out])
-
-
-# --- stacked networks -----------------------------------------------------------------------------
-
-
-def stacked_mlp(x: torch.Tensor, layers: Sequence[Layer], activation: str) -> torch.Tensor:
-    """SB3's ``create_mlp`` stack (Linear, act, ..., Linear) per network: x ``[N, B, in]`` -> ``[N, B, out]``.
-
-    ``layers`` hold ``N`` networks' tensors (``nn.Linear``'s ``[out, in]`` layout after the leading
-    ``N``). The hidden layers are one ``baddbmm``; the output layer (a few units) is a multiply-and-sum,
-    since ``baddbmm`` with one output column rounds differently for ``N > 1`` than for ``N = 1`` (as
-    :class:`~workbench.agents.vectorised.StackedPolicy`'s heads).
-    """
-    act = torch.tanh if activation == "tanh" else torch.relu
-    for weight, bias in layers[:-1]:
-        x = act(torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2)))
-    weight, bias = layers[-1]
-    return (x.unsqueeze(2) * weight.unsqueeze(1)).sum(dim=-1) + bias.unsqueeze(1)
-
-
-def _flat(layers: Sequence[Layer]) -> list[torch.Tensor]:
-    return [t for layer in layers for t in layer]
-
-
-def _stack_layers(
-    states: Sequence[dict[str, torch.Tensor]], prefixes: Sequence[str], grad: bool
-) -> list[Layer]:
-    """The Linear layers under each of ``prefixes`` of every agent's state dict, stacked
-    ``[K, len(prefixes), ...]`` (``[K, ...]`` for one prefix), as leaf tensors (with grad if ``grad``)."""
-    layers: list[Layer] = []
-    position = 0
-    while f"{prefixes[0]}.{position}.weight" in states[0]:
-        pair = []
-        for kind in ("weight", "bias"):
-            per_agent = [torch.stack([s[f"{p}.{position}.{kind}"] for p in prefixes]) for s in states]
-            t = torch.stack(per_agent).detach().clone()
-            if len(prefixes) == 1:
-                t = t.squeeze(1).contiguous()
-            pair.append(t.requires_grad_(grad))
-        layers.append((pair[0], pair[1]))
-        position += 2
-    return layers
-
-
-class StackedTD3:
-    """K copies of SB3's ``TD3Policy`` (``MlpPolicy``) as stacked tensors: actor, critics and their targets.
-
-    The actor's tensors are ``[K, *sb3_shape]``, the critics' ``[K, 2, *sb3_shape]`` (``qf0``, ``qf1``).
-    """
-
-    def __init__(self, states: Sequence[dict[str, torch.Tensor]], activation: str) -> None:
-        if activation not in ("tanh", "relu"):
-            raise ValueError(f"activation must be 'tanh' or 'relu', got {activation!r}")
-        self.activation = activation
-        self.names = tuple(states[0])
-        for k, state in enumerate(states):
-            if tuple(state) != self.names or any(state[n].shape != states[0][n].shape for n in self.names):
-                raise ValueError(f"model {k} has another architecture than model 0: {list(state)}")
-        self.actor = _stack_layers(states, ["actor.mu"], grad=True)
-        self.actor_target = _stack_layers(states, ["actor_target.mu"], grad=False)
-        self.critic = _stack_layers(states, ["critic.qf0", "critic.qf1"], grad=True)
-        self.critic_target = _stack_layers(states, ["critic_target.qf0", "critic_target.qf1"], grad=False)
-        expected = 2 * (len(self.actor) + len(self.actor_target)) + 4 * (
-            len(self.critic) + len(self.critic_target)
-        )
-        if not self.actor or len(self.critic) != len(self.actor) or expected != len(self.names):
-            raise ValueError(f"not a TD3 MlpPolicy with two critics: {self.names}")
-
-    @property
-    def n_agents(self) -> int:
-        return int(self.actor[0][0].shape[0])
-
-    def act(self, obs: torch.Tensor, target: bool = False) -> torch.Tensor:
-        """The actor's (or its target's) actions ``[K, B, A]`` in [-1, 1] of observations ``[K, B, obs]``."""
-        layers = self.actor_target if target else self.actor
-        return torch.tanh(stacked_mlp(obs, layers, self.activation))
-
-    def q_values(self, obs: torch.Tensor, actions: torch.Tensor, target: bool = False) -> torch.Tensor:
-        """Both critics' (or targets') Q values ``[K, 2, B, 1]`` of SB3's input ``cat([obs, actions])``."""
-        layers = self.critic_target if target else self.critic
-        x = torch.cat([obs, actions], dim=-1)
-        k_n, b_n, d_n = x.shape
-        x = x.unsqueeze(1).expand(k_n, 2, b_n, d_n).reshape(2 * k_n, b_n, d_n)
-        flat = [(w.flatten(0, 1), b.flatten(0, 1)) for w, b in layers]
-        return stacked_mlp(x, flat, self.activation).view(k_n, 2, b_n, -1)
-
-    def q1(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The first critic's Q ``[K, B, 1]`` (SB3's ``q1_forward``)."""
-        x = torch.cat([obs, actions], dim=-1)
-        layers = [(w[:, 0], b[:, 0]) for w, b in self.critic]
-        return stacked_mlp(x, layers, self.activation)
-
-    def actor_params(self) -> list[torch.Tensor]:
-        """The actor's tensors in SB3's ``actor.parameters()`` order (the actor optimizer's)."""
-        return _flat(self.actor)
-
-    def critic_params(self) -> list[torch.Tensor]:
-        """The critics' stacked tensors (layer by layer; SB3's critic optimizer holds qf0's, then qf1's)."""
-        return _flat(self.critic)
-
-    def state_dict(self, k: int) -> dict[str, torch.Tensor]:
-        """Agent ``k``'s parameters under SB3's names, for ``policy.load_state_dict``."""
-        out: dict[str, torch.Tensor] = {}
-        for prefix, layers in (("actor.mu", self.actor), ("actor_target.mu", self.actor_target)):
-            for i, (w, b) in enumerate(layers):
-                out[f"{prefix}.{2 * i}.weight"] = w[k].detach().clone()
-                out[f"{prefix}.{2 * i}.bias"] = b[k].detach().clone()
-        for prefix, layers in (("critic", self.critic), ("critic_target", self.critic_target)):
-            for j in range(2):
-                for i, (w, b) in enumerate(layers):
-                    out[f"{prefix}.qf{j}.{2 * i}.weight"] = w[k, j].detach().clone()
-                    out[f"{prefix}.qf{j}.{2 * i}.bias"] = b[k, j].detach().clone()
-        return out
-
-    def critic_optimizer_order(self) -> list[tuple[int, int]]:
-        """SB3's critic optimizer parameter ``i`` -> (index into :meth:`critic_params`, critic j)."""
-        n = len(self.critic_params())
-        return [(i, j) for j in range(2) for i in range(n)]
-
-    def non_finite(self) -> list[str | None]:
-        """Per agent, the first tensor (actor or critic, by SB3's name) holding a NaN or inf, or None."""
-        found: list[str | None] = [None] * self.n_agents
-        with torch.no_grad():
-            for k in range(self.n_agents):
-                for name, t in self.state_dict(k).items():
-                    bad = ~torch.isfinite(t)
-                    if bool(bad.any()):
-                        found[k] = f"policy parameter {name} holds {float(t[bad][0])}"
-                        break
-        return found
-
-
-def polyak(params: Sequence[torch.Tensor], targets: Sequence[torch.Tensor], tau: float) -> None:
-    """SB3's ``polyak_update``: ``target = (1 - tau) * target + tau * param``, the same two ops per tensor."""
-    with torch.no_grad():
-        for param, target in zip(params, targets, strict=True):
-            target.mul_(1 - tau)
-            torch.add(target, param, alpha=tau, out=target)
-
-
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))  # as torch.distributions.Normal.log_prob
 # --- the trainer ----------------------------------------------------------------------------------
 
 
@@ -216,7 +83,7 @@ class _Agent:
     """Mutable bookkeeping of one agent while the group trains (its SB3 model and random streams)."""
 
     seed: int
-    model: TD3
+    model: TD3 | SAC
     generator: torch.Generator  # target policy noise (SB3: torch's global generator)
     rng: np.random.RandomState  # exploration noise and minibatch indices (SB3: numpy's global one)
     action_space: gym.spaces.Box  # warm-up actions (SB3: the model's seeded action space)
@@ -232,7 +99,7 @@ class _Agent:
     last_losses: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
-class VectorisedTD3:
+class VectorisedOffPolicy:
     """K TD3 agents of one config trained as one batch; see the module docstring.
 
     ``cycles_per_agent[k]`` are the cycles agent ``k``'s envs draw episodes from and ``seeds[k]`` its
@@ -247,11 +114,11 @@ class VectorisedTD3:
         cycles_per_agent: Sequence[Sequence[Cycle]],
         seeds: Sequence[int],
         *,
-        experts: Sequence[TD3 | None] | None = None,
+        experts: Sequence[TD3 | SAC | None] | None = None,
         init: Literal["expert", "hidden"] = "expert",
     ) -> None:
-        if cfg.agent.algo != "td3":
-            raise ValueError(f"VectorisedTD3 trains agent.algo = 'td3', got {cfg.agent.algo!r}")
+        if cfg.agent.algo not in ("td3", "sac"):
+            raise ValueError(f"VectorisedOffPolicy trains agent.algo 'td3' or 'sac', got {cfg.agent.algo!r}")
         if len(seeds) == 0 or len(cycles_per_agent) != len(seeds):
             raise ValueError(
                 f"need one cycle list per seed and at least one seed, got {len(cycles_per_agent)} cycle "
@@ -268,10 +135,28 @@ class VectorisedTD3:
         off = cfg.offpolicy
         self.n_agents, self.n_envs = len(seeds), cfg.ppo.n_envs
         self._agents = self._build_agents(cfg, cycles_per_agent, seeds, experts, init)
-        self.nets = StackedTD3([a.model.policy.state_dict() for a in self._agents], cfg.ppo.activation)
+        self.sac = cfg.agent.algo == "sac"
+        states = [a.model.policy.state_dict() for a in self._agents]
+        self.nets = StackedOffPolicy(states, cfg.ppo.activation)
         lr = cfg.ppo.learning_rate
         self.actor_optimizer = torch.optim.Adam(self.nets.actor_params(), lr=lr, fused=True)
         self.critic_optimizer = torch.optim.Adam(self.nets.critic_params(), lr=lr, fused=True)
+        # SAC's entropy coefficient: learned (log, [K, 1], SB3's own Adam) or fixed ([K, 1])
+        self.log_ent_coef: torch.Tensor | None = None
+        self.ent_coef_optimizer: torch.optim.Adam | None = None
+        self._ent_coef = torch.ones(len(seeds), 1)
+        self._target_entropy = -float(self.action_dim_of(self._agents[0].model))
+        self._target_update_interval = 1
+        models = [a.model for a in self._agents]
+        if all(isinstance(m, SAC) for m in models):
+            sac = [m for m in models if isinstance(m, SAC)]
+            self._target_update_interval = sac[0].target_update_interval
+            if sac[0].log_ent_coef is not None:
+                logs = [m.log_ent_coef for m in sac if m.log_ent_coef is not None]
+                self.log_ent_coef = torch.stack([t.detach() for t in logs]).clone().requires_grad_(True)
+                self.ent_coef_optimizer = torch.optim.Adam([self.log_ent_coef], lr=lr)
+            else:
+                self._ent_coef = torch.full((len(seeds), 1), float(cfg.offpolicy.ent_coef_value))
         self.n_updates = 0  # SB3's _n_updates: gradient steps done
 
         env = BatchedHybridEnv([list(c) for c in cycles_per_agent for _ in range(self.n_envs)], cfg.env)
@@ -294,12 +179,18 @@ class VectorisedTD3:
         rows = max(off.buffer_size // self.n_envs, 1)  # SB3's ReplayBuffer.buffer_size
         k_n, e_n = self.n_agents, self.n_envs
         self._rows = rows
-        self._b_obs = np.zeros((k_n, rows, e_n, self.obs_dim), dtype=np.float32)
-        self._b_next_obs = np.zeros((k_n, rows, e_n, self.obs_dim), dtype=np.float32)
-        self._b_actions = np.zeros((k_n, rows, e_n, self.action_dim), dtype=np.float32)
-        self._b_rewards = np.zeros((k_n, rows, e_n), dtype=np.float32)
-        self._b_dones = np.zeros((k_n, rows, e_n), dtype=np.float32)
-        self._b_timeouts = np.zeros((k_n, rows, e_n), dtype=np.float32)
+        # One row per transition, columns: obs, next obs, action, reward, done, timeout (one gather per
+        # minibatch); agent k's transition (row, env) is row (k * rows + row) * n_envs + env.
+        d_n, a_n = self.obs_dim, self.action_dim
+        self._columns = {
+            "obs": slice(0, d_n),
+            "next_obs": slice(d_n, 2 * d_n),
+            "actions": slice(2 * d_n, 2 * d_n + a_n),
+            "rewards": slice(2 * d_n + a_n, 2 * d_n + a_n + 1),
+            "dones": slice(2 * d_n + a_n + 1, 2 * d_n + a_n + 2),
+            "timeouts": slice(2 * d_n + a_n + 2, 2 * d_n + a_n + 3),
+        }
+        self._buffer = np.zeros((k_n, rows, e_n, 2 * d_n + a_n + 3), dtype=np.float32)
         self._pos = 0
         self._full = False
         self._t0 = time.perf_counter()  # episode end times count from here
@@ -307,14 +198,18 @@ class VectorisedTD3:
         self.rollout_s = 0.0  # wall seconds spent acting and stepping the envs (the rest is updates)
 
     @staticmethod
+    def action_dim_of(model: TD3 | SAC) -> int:
+        return int(np.prod(model.action_space.shape or (1,)))
+
+    @staticmethod
     def _build_agents(
         cfg: WorkbenchConfig,
         cycles_per_agent: Sequence[Sequence[Cycle]],
         seeds: Sequence[int],
-        experts: Sequence[TD3 | None] | None,
+        experts: Sequence[TD3 | SAC | None] | None,
         init: Literal["expert", "hidden"],
     ) -> list[_Agent]:
-        """One SB3 TD3 per agent, built as SB3 would (seeded), and the random streams SB3 would then use.
+        """One SB3 TD3 or SAC per agent, built as SB3 would (seeded), and the random streams SB3 then uses.
 
         The caller's global RNG states (python, numpy, torch), which SB3's seeding resets, are restored.
         """
@@ -324,7 +219,7 @@ class VectorisedTD3:
             for k, seed in enumerate(seeds):
                 spaces_env = BatchedHybridEnv.from_pool(list(cycles_per_agent[k]), cfg.ppo.n_envs, cfg.env)
                 model = build_offpolicy_model(cfg, spaces_env, int(seed))
-                assert isinstance(model, TD3)  # cfg.agent.algo is td3
+                assert isinstance(model, TD3 | SAC)  # cfg.agent.algo is td3 or sac
                 action_space = copy.deepcopy(model.action_space)  # seeded with seed, nothing drawn yet
                 assert isinstance(action_space, gym.spaces.Box)
                 expert = experts[k] if experts is not None else None
@@ -388,6 +283,19 @@ class VectorisedTD3:
                         "exp_avg_sq": found["exp_avg_sq"][index].detach().clone(),
                     }
             optim.load_state_dict(state)
+        if isinstance(model, SAC) and model.log_ent_coef is not None and self.log_ent_coef is not None:
+            with torch.no_grad():
+                model.log_ent_coef.copy_(self.log_ent_coef[k])
+            assert model.ent_coef_optimizer is not None and self.ent_coef_optimizer is not None
+            found = self.ent_coef_optimizer.state.get(self.log_ent_coef)
+            if found:
+                state = model.ent_coef_optimizer.state_dict()
+                state["state"][0] = {
+                    "step": found["step"].detach().clone(),
+                    "exp_avg": found["exp_avg"][k].detach().clone(),
+                    "exp_avg_sq": found["exp_avg_sq"][k].detach().clone(),
+                }
+                model.ent_coef_optimizer.load_state_dict(state)
 
     # ------------------------------------------------------------------ acting
 
@@ -411,14 +319,31 @@ class VectorisedTD3:
         else:
             obs = torch.from_numpy(self._obs).view(k_n, e_n, self.obs_dim)
             with torch.no_grad():
-                unscaled = self._unscale(self.nets.act(obs).numpy())  # SB3's predict of a squashed policy
+                actions = self._sac_sample(obs)[0] if self.sac else self.nets.act(obs)
+                unscaled = self._unscale(actions.numpy())  # SB3's predict of a squashed policy
         scaled = self._scale(unscaled)
-        if self.cfg.offpolicy.action_noise_std > 0.0:
+        if not self.sac and self.cfg.offpolicy.action_noise_std > 0.0:
             noise = np.stack(
                 [a.rng.normal(self._noise_mu, self._noise_sigma).astype(np.float32) for a in self._agents]
             )
             scaled = np.clip(scaled + noise, -1, 1)
         return self._unscale(scaled), scaled
+
+    def _normal(self, shape: Sequence[int], std: float = 1.0) -> torch.Tensor:
+        """``[K, *shape]`` Gaussian noise, agent k's from its generator (SB3: ``tensor.normal_(0, std)``)."""
+        return torch.stack(
+            [torch.empty(tuple(shape)).normal_(0, std, generator=a.generator) for a in self._agents]
+        )
+
+    def _sac_sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """SAC's ``actor.action_log_prob``: squashed actions ``[K, B, A]``, log probs ``[K, B, 1]``."""
+        mean, log_std = self.nets.gaussian(obs)
+        scale = torch.ones_like(mean) * log_std.exp()
+        gaussian = mean + self._normal(mean.shape[1:]) * scale  # Normal.rsample
+        actions = torch.tanh(gaussian)
+        log_prob = -((gaussian - mean) ** 2) / (2 * scale**2) - scale.log() - _LOG_SQRT_2PI  # Normal.log_prob
+        log_prob = log_prob.sum(dim=-1) - torch.log(1 - actions**2 + 1e-6).sum(dim=-1)  # the tanh's Jacobian
+        return actions, log_prob.unsqueeze(-1)
 
     def _mark_non_finite(self, finite_per_env: npt.NDArray[np.bool_], what: str) -> None:
         ok = finite_per_env.reshape(self.n_agents, self.n_envs).all(axis=1)
@@ -458,13 +383,18 @@ class VectorisedTD3:
                 if infos[i].get("terminal_observation") is not None:
                     next_obs[i] = infos[i]["terminal_observation"]
                 timeouts[i] = float(infos[i].get("TimeLimit.truncated", False))
-        pos = self._pos
-        self._b_obs[:, pos] = self._obs.reshape(k_n, e_n, self.obs_dim)
-        self._b_next_obs[:, pos] = next_obs.reshape(k_n, e_n, self.obs_dim)
-        self._b_actions[:, pos] = buffer_actions
-        self._b_rewards[:, pos] = rewards.reshape(k_n, e_n)
-        self._b_dones[:, pos] = np.asarray(dones, dtype=np.float32).reshape(k_n, e_n)
-        self._b_timeouts[:, pos] = timeouts.reshape(k_n, e_n)
+        transitions = np.concatenate(
+            [
+                self._obs.reshape(k_n, e_n, self.obs_dim),
+                next_obs.reshape(k_n, e_n, self.obs_dim),
+                buffer_actions,
+                rewards.reshape(k_n, e_n, 1),
+                np.asarray(dones, dtype=np.float32).reshape(k_n, e_n, 1),
+                timeouts.reshape(k_n, e_n, 1),
+            ],
+            axis=-1,
+        )
+        self._buffer[:, self._pos] = transitions
         self._pos += 1
         if self._pos == self._rows:
             self._full = True
@@ -488,28 +418,94 @@ class VectorisedTD3:
 
     # ------------------------------------------------------------------ update
 
-    def _sample(self, batch_size: int) -> tuple[torch.Tensor, ...]:
-        """SB3's ``ReplayBuffer.sample`` per agent from its own generator: obs, actions, next obs,
-        dones (without timeouts) ``[K, B, 1]`` and rewards ``[K, B, 1]``."""
+    def replay(self, k: int) -> dict[str, FloatArray]:
+        """Agent ``k``'s replay buffer as SB3's ``ReplayBuffer`` arrays (``[rows, n_envs, ...]``; the
+        rewards, dones and timeouts ``[rows, n_envs]``), views of the filled rows."""
         upper = self._rows if self._full else self._pos
-        rows = np.zeros((self.n_agents, batch_size), dtype=np.int64)
-        envs = np.zeros((self.n_agents, batch_size), dtype=np.int64)
+        rows = self._buffer[k, :upper]
+        out = {name: rows[..., cols] for name, cols in self._columns.items()}
+        for name in ("rewards", "dones", "timeouts"):
+            out[name] = out[name][..., 0]
+        return out
+
+    def _sample(self, batch_size: int) -> dict[str, torch.Tensor]:
+        """SB3's ``ReplayBuffer.sample`` per agent from its own generator: ``[K, B, ...]`` tensors of
+        obs, actions, next obs, dones (without timeouts, ``[K, B, 1]``) and rewards (``[K, B, 1]``)."""
+        upper = self._rows if self._full else self._pos
+        k_n, e_n = self.n_agents, self.n_envs
+        flat = np.zeros((k_n, batch_size), dtype=np.int64)
         for k, agent in enumerate(self._agents):
             if agent.running:
-                rows[k] = agent.rng.randint(0, upper, size=batch_size)
-                envs[k] = agent.rng.randint(0, high=self.n_envs, size=(batch_size,))
-        ks = np.arange(self.n_agents)[:, None]
-        dones = self._b_dones[ks, rows, envs] * (1 - self._b_timeouts[ks, rows, envs])
-        return (
-            torch.from_numpy(self._b_obs[ks, rows, envs]),
-            torch.from_numpy(self._b_actions[ks, rows, envs]),
-            torch.from_numpy(self._b_next_obs[ks, rows, envs]),
-            torch.from_numpy(dones).unsqueeze(-1),
-            torch.from_numpy(self._b_rewards[ks, rows, envs]).unsqueeze(-1),
-        )
+                rows = agent.rng.randint(0, upper, size=batch_size)
+                envs = agent.rng.randint(0, high=e_n, size=(batch_size,))
+                flat[k] = (k * self._rows + rows) * e_n + envs
+        table = self._buffer.reshape(-1, self._buffer.shape[-1])
+        batch = torch.from_numpy(np.take(table, flat.reshape(-1), axis=0)).view(k_n, batch_size, -1)
+        c = self._columns
+        return {
+            "obs": batch[..., c["obs"]],
+            "actions": batch[..., c["actions"]],
+            "next_obs": batch[..., c["next_obs"]],
+            "dones": batch[..., c["dones"]] * (1 - batch[..., c["timeouts"]]),
+            "rewards": batch[..., c["rewards"]],
+        }
 
     def train(self, gradient_steps: int) -> dict[str, list[float]]:
-        """SB3's ``TD3.train(gradient_steps, batch_size)`` for every agent; the mean losses per agent."""
+        """SB3's ``train(gradient_steps, batch_size)`` (TD3's or SAC's) for every agent; the mean losses
+        per agent under SB3's ``train/*`` names."""
+        return self._train_sac(gradient_steps) if self.sac else self._train_td3(gradient_steps)
+
+    def _step(
+        self, optimizer: torch.optim.Optimizer, loss: torch.Tensor, params: Sequence[torch.Tensor]
+    ) -> None:
+        """One optimizer step on ``params`` from the per-agent losses ``loss`` ``[K]`` (agent k's gradient is
+        its own loss's)."""
+        grads = torch.autograd.grad(loss.sum(), list(params))
+        for p, g in zip(params, grads, strict=True):
+            p.grad = g.contiguous()  # fused Adam reads the gradient in the parameter's layout
+        optimizer.step()
+
+    def _train_sac(self, gradient_steps: int) -> dict[str, list[float]]:
+        """SB3's ``SAC.train``: entropy coefficient, critics, actor, then the critics' Polyak update."""
+        off, gamma, nets = self.cfg.offpolicy, self.cfg.ppo.gamma, self.nets
+        actor_params, critic_params = nets.actor_params(), nets.critic_params()
+        losses: dict[str, list[torch.Tensor]] = {"critic_loss": [], "actor_loss": [], "ent_coef": []}
+        for gradient_step in range(gradient_steps):
+            sample = self._sample(off.batch_size)
+            obs, actions, next_obs = sample["obs"], sample["actions"], sample["next_obs"]
+            actions_pi, log_prob = self._sac_sample(obs)
+            if self.log_ent_coef is not None and self.ent_coef_optimizer is not None:
+                ent_coef = torch.exp(self.log_ent_coef.detach()).unsqueeze(-1)  # [K, 1, 1]
+                target = (log_prob + self._target_entropy).detach().squeeze(-1)
+                ent_coef_loss = -(self.log_ent_coef * target).mean(dim=1)
+                losses.setdefault("ent_coef_loss", []).append(ent_coef_loss.detach())
+                self._step(self.ent_coef_optimizer, ent_coef_loss, [self.log_ent_coef])
+            else:
+                ent_coef = self._ent_coef.unsqueeze(-1)
+            losses["ent_coef"].append(ent_coef.view(-1))
+            with torch.no_grad():
+                next_actions, next_log_prob = self._sac_sample(next_obs)
+                next_q = torch.min(nets.q_values(next_obs, next_actions, target=True), dim=1).values
+                next_q = next_q - ent_coef * next_log_prob
+                target_q = sample["rewards"] + (1 - sample["dones"]) * gamma * next_q
+            current_q = nets.q_values(obs, actions)
+            critic_loss = 0.5 * ((current_q - target_q.unsqueeze(1)) ** 2).mean(dim=(2, 3)).sum(dim=1)
+            self._step(self.critic_optimizer, critic_loss, critic_params)
+            losses["critic_loss"].append(critic_loss.detach())
+            min_q_pi = torch.min(nets.q_values(obs, actions_pi), dim=1).values
+            actor_loss = (ent_coef * log_prob - min_q_pi).mean(dim=(1, 2))
+            self._step(self.actor_optimizer, actor_loss, actor_params)
+            losses["actor_loss"].append(actor_loss.detach())
+            if gradient_step % self._target_update_interval == 0:
+                polyak(critic_params, nets.critic_targets(), off.tau)
+        self.n_updates += gradient_steps
+        return {
+            name: [float(v) for v in torch.stack(values).double().mean(dim=0)]
+            for name, values in losses.items()
+        }
+
+    def _train_td3(self, gradient_steps: int) -> dict[str, list[float]]:
+        """SB3's ``TD3.train``: the critics every step, the actor and Polyak updates every policy_delay."""
         off, gamma = self.cfg.offpolicy, self.cfg.ppo.gamma
         nets = self.nets
         actor_params, critic_params = nets.actor_params(), nets.critic_params()
@@ -517,16 +513,11 @@ class VectorisedTD3:
         actor_losses: list[torch.Tensor] = []
         for _ in range(gradient_steps):
             self.n_updates += 1
-            obs, actions, next_obs, dones, rewards = self._sample(off.batch_size)
+            sample = self._sample(off.batch_size)
+            obs, actions, next_obs = sample["obs"], sample["actions"], sample["next_obs"]
+            dones, rewards = sample["dones"], sample["rewards"]
             with torch.no_grad():
-                noise = torch.stack(
-                    [
-                        torch.empty(actions.shape[1:]).normal_(
-                            0, off.target_policy_noise, generator=a.generator
-                        )
-                        for a in self._agents
-                    ]
-                )
+                noise = self._normal(actions.shape[1:], off.target_policy_noise)
                 noise = noise.clamp(-off.target_noise_clip, off.target_noise_clip)
                 next_actions = (nets.act(next_obs, target=True) + noise).clamp(-1, 1)
                 next_q = nets.q_values(next_obs, next_actions, target=True)  # [K, 2, B, 1]
@@ -534,20 +525,14 @@ class VectorisedTD3:
                 target_q = rewards + (1 - dones) * gamma * next_q
             current_q = nets.q_values(obs, actions)
             critic_loss = ((current_q - target_q.unsqueeze(1)) ** 2).mean(dim=(2, 3)).sum(dim=1)  # [K]
-            grads = torch.autograd.grad(critic_loss.sum(), critic_params)
-            for p, g in zip(critic_params, grads, strict=True):
-                p.grad = g.contiguous()  # fused Adam reads the gradient in the parameter's layout
-            self.critic_optimizer.step()
+            self._step(self.critic_optimizer, critic_loss, critic_params)
             critic_losses.append(critic_loss.detach())
             if self.n_updates % off.policy_delay == 0:
                 actor_loss = -nets.q1(obs, nets.act(obs)).mean(dim=(1, 2))  # [K]
-                grads = torch.autograd.grad(actor_loss.sum(), actor_params)
-                for p, g in zip(actor_params, grads, strict=True):
-                    p.grad = g.contiguous()
-                self.actor_optimizer.step()
+                self._step(self.actor_optimizer, actor_loss, actor_params)
                 actor_losses.append(actor_loss.detach())
-                polyak(critic_params, _flat(nets.critic_target), off.tau)
-                polyak(actor_params, _flat(nets.actor_target), off.tau)
+                polyak(critic_params, nets.critic_targets(), off.tau)
+                polyak(actor_params, nets.actor_targets(), off.tau)
         stats = {"critic_loss": [float(v) for v in torch.stack(critic_losses).double().mean(dim=0)]}
         if actor_losses:
             stats["actor_loss"] = [float(v) for v in torch.stack(actor_losses).double().mean(dim=0)]
@@ -642,11 +627,12 @@ def train_group(
     total_timesteps: int,
     *,
     max_episodes: int | None = None,
-    experts: Sequence[TD3 | None] | None = None,
+    experts: Sequence[TD3 | SAC | None] | None = None,
     init: Literal["expert", "hidden"] = "expert",
     save_dir: str | Path | None = None,
 ) -> list[AgentResult]:
-    """Train ``len(seeds)`` TD3 agents at once: agent ``k`` on ``cycles_per_agent[k]`` with ``seeds[k]``.
+    """Train ``len(seeds)`` TD3 or SAC agents (``cfg.agent.algo``) at once: agent ``k`` on
+    ``cycles_per_agent[k]`` with ``seeds[k]``.
 
     As :func:`workbench.agents.vectorised.train_group` for PPO: ``total_timesteps`` each agent's env
     steps, ``max_episodes`` an episode cap, ``experts`` and ``init`` the start; cycles as ids of
@@ -662,6 +648,6 @@ def train_group(
         return loaded[ref]
 
     cycles = [[resolve(r) for r in refs] for refs in cycles_per_agent]
-    trainer = VectorisedTD3(cfg, cycles, seeds, experts=experts, init=init)
+    trainer = VectorisedOffPolicy(cfg, cycles, seeds, experts=experts, init=init)
     trainer.learn(total_timesteps, max_episodes)
     return trainer.results(save_dir)

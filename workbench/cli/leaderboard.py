@@ -89,8 +89,8 @@ def leaderboard_cmd(
         str | None,
         typer.Option(
             "--trainer",
-            help="ppo.trainer of the PPO strategies (sb3 or vectorised; default: their configs'). SAC and "
-            "TD3 strategies train with SB3, their only trainer. Part of the keys: give it again to resume.",
+            help="ppo.trainer of the PPO, TD3 and SAC strategies (sb3 or vectorised; default: their "
+            "configs'). The DP clone keeps its own learner. Part of the keys: give it again to resume.",
         ),
     ] = None,
     definition: BoardFileOption = None,

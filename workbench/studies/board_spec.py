@@ -253,9 +253,9 @@ def strategy_spec(
     """The runner's spec of one strategy's study (its overrides under the command line's ``--set``).
 
     ``trainer`` (``--trainer``) sets ``ppo.trainer`` of a strategy whose algorithm that trainer trains
-    (:data:`~workbench.config.VECTORISED_ALGOS`: PPO and TD3), under its overrides and ``--set``; a SAC
-    or DP-clone strategy keeps SB3, so one board-wide choice serves every row (``--set
-    ppo.trainer=vectorised`` on a SAC row is refused by the config, naming both)."""
+    (:data:`~workbench.config.VECTORISED_ALGOS`: PPO, TD3 and SAC), under its overrides and ``--set``;
+    a DP-clone strategy keeps its own learner, so one board-wide choice serves every row (``--set
+    ppo.trainer=vectorised`` on a DP-clone row is refused by the config, naming both)."""
     defn = strategy_definition(board, strategy, profile)
     name = f"{defn.name}-{profile}"
     spec = RunSpec(
