@@ -38,6 +38,7 @@ from workbench.studies.board_spec import (
     strategy_spec,
 )
 from workbench.studies.board_verdicts import Row, learned_row, verdicts
+from workbench.studies.groups import grouped
 from workbench.studies.leaderboard import collect
 from workbench.studies.storage import open_storage
 
@@ -149,6 +150,8 @@ def test_the_board_trainer_sets_ppo_sac_and_td3_rows() -> None:
         ("sac", "vectorised"),
         ("td3", "vectorised"),
     ]
+    # the study workers train the off-policy rows' experts and students in groups too
+    assert all(grouped(spec, spec.config()) for spec in specs)
     by_set = strategy_spec(board, ppo, "quick", overrides=("ppo.trainer=vectorised",))
     assert by_set.config() == specs[0].config() and by_set.config_hash() == specs[0].config_hash()
     # --set is the user's last word on every row, under the trainer option too

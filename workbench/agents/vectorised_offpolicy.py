@@ -67,6 +67,7 @@ from workbench.agents.callbacks import raise_if_terminated
 from workbench.agents.offpolicy import build_offpolicy_model, init_offpolicy_from_expert
 from workbench.agents.reward import with_training_reward
 from workbench.agents.stacked_offpolicy import StackedOffPolicy, polyak
+from workbench.agents.stacked_replay import StackedReplayBuffer
 from workbench.agents.vectorised import AgentResult
 from workbench.config import WorkbenchConfig
 from workbench.cycles import Cycle
@@ -176,23 +177,9 @@ class VectorisedOffPolicy:
         self._any_failed = False
         self._obs: FloatArray = np.asarray(self.env.reset(), dtype=np.float32)
 
-        rows = max(off.buffer_size // self.n_envs, 1)  # SB3's ReplayBuffer.buffer_size
-        k_n, e_n = self.n_agents, self.n_envs
-        self._rows = rows
-        # One row per transition, columns: obs, next obs, action, reward, done, timeout (one gather per
-        # minibatch); agent k's transition (row, env) is row (k * rows + row) * n_envs + env.
-        d_n, a_n = self.obs_dim, self.action_dim
-        self._columns = {
-            "obs": slice(0, d_n),
-            "next_obs": slice(d_n, 2 * d_n),
-            "actions": slice(2 * d_n, 2 * d_n + a_n),
-            "rewards": slice(2 * d_n + a_n, 2 * d_n + a_n + 1),
-            "dones": slice(2 * d_n + a_n + 1, 2 * d_n + a_n + 2),
-            "timeouts": slice(2 * d_n + a_n + 2, 2 * d_n + a_n + 3),
-        }
-        self._buffer = np.zeros((k_n, rows, e_n, 2 * d_n + a_n + 3), dtype=np.float32)
-        self._pos = 0
-        self._full = False
+        self.buffer = StackedReplayBuffer(
+            self.n_agents, off.buffer_size, self.n_envs, self.obs_dim, self.action_dim
+        )
         self._t0 = time.perf_counter()  # episode end times count from here
         self.num_timesteps = 0  # env steps of each agent so far (SB3's num_timesteps)
         self.rollout_s = 0.0  # wall seconds spent acting and stepping the envs (the rest is updates)
@@ -383,22 +370,14 @@ class VectorisedOffPolicy:
                 if infos[i].get("terminal_observation") is not None:
                     next_obs[i] = infos[i]["terminal_observation"]
                 timeouts[i] = float(infos[i].get("TimeLimit.truncated", False))
-        transitions = np.concatenate(
-            [
-                self._obs.reshape(k_n, e_n, self.obs_dim),
-                next_obs.reshape(k_n, e_n, self.obs_dim),
-                buffer_actions,
-                rewards.reshape(k_n, e_n, 1),
-                np.asarray(dones, dtype=np.float32).reshape(k_n, e_n, 1),
-                timeouts.reshape(k_n, e_n, 1),
-            ],
-            axis=-1,
+        self.buffer.add(
+            self._obs.reshape(k_n, e_n, self.obs_dim),
+            next_obs.reshape(k_n, e_n, self.obs_dim),
+            buffer_actions,
+            rewards,
+            dones,
+            timeouts,
         )
-        self._buffer[:, self._pos] = transitions
-        self._pos += 1
-        if self._pos == self._rows:
-            self._full = True
-            self._pos = 0
         self._obs = new_obs
         self.rollout_s += time.perf_counter() - t_start
 
@@ -419,36 +398,12 @@ class VectorisedOffPolicy:
     # ------------------------------------------------------------------ update
 
     def replay(self, k: int) -> dict[str, FloatArray]:
-        """Agent ``k``'s replay buffer as SB3's ``ReplayBuffer`` arrays (``[rows, n_envs, ...]``; the
-        rewards, dones and timeouts ``[rows, n_envs]``), views of the filled rows."""
-        upper = self._rows if self._full else self._pos
-        rows = self._buffer[k, :upper]
-        out = {name: rows[..., cols] for name, cols in self._columns.items()}
-        for name in ("rewards", "dones", "timeouts"):
-            out[name] = out[name][..., 0]
-        return out
+        """Agent ``k``'s replay buffer as SB3's ``ReplayBuffer`` arrays (:meth:`StackedReplayBuffer.view`)."""
+        return self.buffer.view(k)
 
     def _sample(self, batch_size: int) -> dict[str, torch.Tensor]:
-        """SB3's ``ReplayBuffer.sample`` per agent from its own generator: ``[K, B, ...]`` tensors of
-        obs, actions, next obs, dones (without timeouts, ``[K, B, 1]``) and rewards (``[K, B, 1]``)."""
-        upper = self._rows if self._full else self._pos
-        k_n, e_n = self.n_agents, self.n_envs
-        flat = np.zeros((k_n, batch_size), dtype=np.int64)
-        for k, agent in enumerate(self._agents):
-            if agent.running:
-                rows = agent.rng.randint(0, upper, size=batch_size)
-                envs = agent.rng.randint(0, high=e_n, size=(batch_size,))
-                flat[k] = (k * self._rows + rows) * e_n + envs
-        table = self._buffer.reshape(-1, self._buffer.shape[-1])
-        batch = torch.from_numpy(np.take(table, flat.reshape(-1), axis=0)).view(k_n, batch_size, -1)
-        c = self._columns
-        return {
-            "obs": batch[..., c["obs"]],
-            "actions": batch[..., c["actions"]],
-            "next_obs": batch[..., c["next_obs"]],
-            "dones": batch[..., c["dones"]] * (1 - batch[..., c["timeouts"]]),
-            "rewards": batch[..., c["rewards"]],
-        }
+        """A minibatch of every running agent from its own buffer and generator (SB3's ``sample``)."""
+        return self.buffer.sample(batch_size, [a.rng if a.running else None for a in self._agents])
 
     def train(self, gradient_steps: int) -> dict[str, list[float]]:
         """SB3's ``train(gradient_steps, batch_size)`` (TD3's or SAC's) for every agent; the mean losses
