@@ -92,6 +92,7 @@ nav:
       - evidence/leaderboard-runtime.md
       - evidence/guided-fine-tuning.md
       - evidence/controller-latency.md
+      - evidence/offpolicy-groups.md
       - evidence/service-faults.md
   - Contributing: contributing.md
   - Changelog: changelog.md

@@ -75,7 +75,7 @@ class StackedReplayBuffer:
     def sample(
         self, batch_size: int, rngs: Sequence[np.random.RandomState | None]
     ) -> dict[str, torch.Tensor]:
-        """SB3's ``ReplayBuffer.sample`` per agent from ``rngs[k]`` (None: an agent no longer trained,
+        """SB3's ``ReplayBuffer.sample`` per agent from ``rngs[k]`` (None: an agent that has stopped training,
         given row 0): ``[K, B, ...]`` tensors of obs, actions, next obs, dones (without timeouts,
         ``[K, B, 1]``) and rewards (``[K, B, 1]``)."""
         upper = self.rows if self.full else self.pos
