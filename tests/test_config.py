@@ -54,8 +54,8 @@ def test_unknown_key_in_file_names_key_and_valid_ones(tmp_path: Path) -> None:
 def test_unknown_section() -> None:
     with pytest.raises(
         ConfigError,
-        match=r"unknown key 'ppoo'; valid keys are: agent, clone, data, env, guided, offpolicy, ppo, "
-        r"tracking",
+        match=r"unknown key 'ppoo'; valid keys are: agent, clone, data, env, guided, offline, offpolicy, "
+        r"ppo, tracking",
     ):
         load_config(None, ["ppoo.gamma=0.1"])
 

@@ -250,6 +250,62 @@ def _check_guided(cfg: WorkbenchConfig) -> None:
         raise ConfigError(f"{key} fine-tunes by PPO, but agent.algo = {cfg.agent.algo!r}")
 
 
+@dataclasses.dataclass(frozen=True)
+class OfflineConfig:
+    """Offline-to-online RL from the DP demonstrations (not in the paper; workbench.agents.offline).
+
+    ``method = "td3bc"`` (``agent.algo = "td3"``, SB3's trainer): an expert's TD3 first learns offline
+    from the DP optimum of its source cycles, stepped through the training env (the demonstrations of
+    the ``[clone]`` section's ``initial_socs``, ``dp_objective`` and ``dp_soc_penalty_scale``), with
+    TD3+BC's actor loss (Fujimoto and Gu 2021), then trains as TD3 online for its budget.
+    """
+
+    method: Literal["none", "td3bc"] = "none"
+    # Gradient steps of the offline phase (offpolicy.batch_size transitions each; 0: none).
+    offline_steps: int = 20_000
+    # The Q term's weight: the actor loss is -lambda Q(s, pi(s)) + (pi(s) - a_dp)^2 with lambda =
+    # alpha / mean|Q| (detached); 0 is behaviour cloning. 2.5: the paper's.
+    alpha: float = 2.5
+    # Online: the BC term on a minibatch of the demonstrations, with this weight at the start of the
+    # online phase, annealed linearly to 0 over its budget (0: ordinary TD3 online).
+    online_bc_weight: float = 0.0
+    # Online: the demonstrations stay in the replay buffer beside the online transitions.
+    keep_demonstrations: bool = True
+
+    def __post_init__(self) -> None:
+        if self.offline_steps < 0:
+            raise ConfigError(f"offline_steps: must be 0 or a positive integer, got {self.offline_steps}")
+        for name in ("alpha", "online_bc_weight"):
+            value = getattr(self, name)
+            if not (value >= 0.0 and value < float("inf")):
+                raise ConfigError(f"{name}: must be a finite number >= 0, got {value}")
+
+
+def _check_offline(cfg: WorkbenchConfig) -> None:
+    """``offline.*`` off its default needs ``offline.method = "td3bc"``, which needs SB3's TD3 (a
+    :class:`ConfigError` naming the keys)."""
+    off = cfg.offline
+    changed = [f.name for f in dataclasses.fields(OfflineConfig) if getattr(off, f.name) != f.default]
+    if not changed:
+        return
+    if off.method == "none":
+        name = changed[0]
+        raise ConfigError(
+            f"offline.{name} = {getattr(off, name)!r} applies only to offline.method = 'td3bc', got "
+            "offline.method = 'none'; set offline.method or leave offline.* at its defaults"
+        )
+    if cfg.ppo.trainer != "sb3":
+        raise ConfigError(
+            f"offline.method = {off.method!r} is implemented on SB3's TD3 only, not on ppo.trainer = "
+            f"{cfg.ppo.trainer!r}; set ppo.trainer = 'sb3' and agent.algo = 'td3'"
+        )
+    if cfg.agent.algo != "td3":
+        raise ConfigError(
+            f"offline.method = {off.method!r} is implemented on SB3's TD3 only, not on agent.algo = "
+            f"{cfg.agent.algo!r}; set agent.algo = 'td3'"
+        )
+
+
 # The clone's options as they were named under [ppo] (old key -> new key): a config file or override
 # naming an old key is refused with its new name (resolve).
 MOVED_KEYS: Mapping[str, str] = {
@@ -281,6 +337,7 @@ OMITTED_AT_DEFAULT: frozenset[str] = frozenset(
         "ppo.pretrain",
         *(f"clone.{f.name}" for f in dataclasses.fields(CloneConfig)),
         *(f"guided.{f.name}" for f in dataclasses.fields(GuidedConfig)),
+        *(f"offline.{f.name}" for f in dataclasses.fields(OfflineConfig)),
         "env.power_history_s",
     }
 )
@@ -419,9 +476,11 @@ class WorkbenchConfig:
     offpolicy: OffPolicyConfig = dataclasses.field(default_factory=OffPolicyConfig)
     clone: CloneConfig = dataclasses.field(default_factory=CloneConfig)
     guided: GuidedConfig = dataclasses.field(default_factory=GuidedConfig)
+    offline: OfflineConfig = dataclasses.field(default_factory=OfflineConfig)
 
     def __post_init__(self) -> None:
         _check_guided(self)
+        _check_offline(self)
         if self.agent.algo != "ppo" and self.ppo.trainer != "sb3":
             raise ConfigError(
                 f"ppo.trainer = {self.ppo.trainer!r} trains PPO only, but agent.algo = {self.agent.algo!r}; "
@@ -438,7 +497,8 @@ class WorkbenchConfig:
 def result_sections(cfg: WorkbenchConfig) -> dict[str, dict[str, Any]]:
     """The config sections that decide a trained result, without their :data:`RESULT_NEUTRAL` fields:
     ``ppo`` and ``env``; with SAC or TD3 also ``agent`` and ``offpolicy``, with the DP clone ``agent``;
-    and ``clone`` and ``guided`` when a field of them is off its default (:data:`OMITTED_AT_DEFAULT`).
+    and ``clone``, ``guided`` and ``offline`` when a field of them is off its default
+    (:data:`OMITTED_AT_DEFAULT`).
     Under PPO ``agent`` and ``offpolicy`` are neutral (PPO reads neither), so a PPO run's registry keys
     are those from before they existed."""
     sections = {"ppo": result_dict(cfg.ppo, "ppo"), "env": result_dict(cfg.env, "env")}
@@ -452,6 +512,9 @@ def result_sections(cfg: WorkbenchConfig) -> dict[str, dict[str, Any]]:
     guided = result_dict(cfg.guided, "guided")
     if guided:
         sections["guided"] = guided
+    offline = result_dict(cfg.offline, "offline")
+    if offline:
+        sections["offline"] = offline
     return sections
 
 

@@ -191,6 +191,20 @@ FIELDS: Mapping[str, FieldDoc] = {
     "guided.residual_bound": _f(
         "action units", "Residual policy: the largest correction of the mean action.", "research"
     ),
+    # [offline]: offline-to-online RL from the DP demonstrations (workbench.agents.offline)
+    "offline.method": _f(
+        None, "`none`, or `td3bc`: TD3 learns offline from the DP demonstrations, then online.", "research"
+    ),
+    "offline.offline_steps": _f(
+        "gradient steps", "Gradient steps of the offline phase (0: none).", "research"
+    ),
+    "offline.alpha": _f(None, "TD3+BC: weight of the normalised Q term (0: behaviour cloning).", "research"),
+    "offline.online_bc_weight": _f(
+        None, "Online: weight of the BC term on the demonstrations, annealed to 0 (0: plain TD3).", "research"
+    ),
+    "offline.keep_demonstrations": _f(
+        None, "Online: the demonstrations stay in the replay buffer.", "research"
+    ),
     # [offpolicy]: SAC and TD3 (SB3's defaults)
     "offpolicy.buffer_size": _f("transitions", "Replay buffer size, over all envs.", "research"),
     "offpolicy.batch_size": _f("transitions", "Replay minibatch per gradient step.", "research"),

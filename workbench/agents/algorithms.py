@@ -15,6 +15,7 @@ from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.vec_env import VecEnv
 
 from workbench.agents.guided import GuidedPPO
+from workbench.agents.offline import TD3BC
 from workbench.agents.offpolicy import build_offpolicy_model, init_offpolicy_from_expert
 from workbench.agents.ppo import build_model, init_from_expert
 from workbench.agents.residual import ResidualPolicy
@@ -24,7 +25,14 @@ Agent = PPO | SAC | TD3
 
 # model.json's "algorithm" (the class name) -> the SB3 class; "agent.algo" is its lower-case name
 # (GuidedPPO: PPO fine-tuned with the [guided] options, workbench.agents.guided)
-ALGORITHM_CLASSES: Mapping[str, type[Agent]] = {"PPO": PPO, "GuidedPPO": GuidedPPO, "SAC": SAC, "TD3": TD3}
+# (TD3BC: TD3 after an offline phase on the DP demonstrations, workbench.agents.offline)
+ALGORITHM_CLASSES: Mapping[str, type[Agent]] = {
+    "PPO": PPO,
+    "GuidedPPO": GuidedPPO,
+    "SAC": SAC,
+    "TD3": TD3,
+    "TD3BC": TD3BC,
+}
 
 
 def algorithm_class(name: str) -> type[Agent]:

@@ -147,7 +147,7 @@ class TrainingRequest:
     hidden, ``extra_params`` more params to log;
     ``run_name`` names the progress bar drawn with ``progress_bar`` (see :mod:`workbench.progress`);
     ``pretrain`` the initialisation applied before PPO (``cfg.ppo.pretrain`` if the run takes it, else
-    ``"none"``).
+    ``"none"``), or ``"td3bc"``: the offline phase of ``offline.method`` before TD3 (an expert).
     """
 
     cfg: WorkbenchConfig
@@ -165,7 +165,7 @@ class TrainingRequest:
     extra_params: Mapping[str, str]
     run_name: str = ""
     progress_bar: bool = False
-    pretrain: Literal["none", "dp-bc"] = "none"
+    pretrain: Literal["none", "dp-bc", "td3bc"] = "none"
 
 
 class RunRecord:

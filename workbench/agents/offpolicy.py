@@ -25,6 +25,7 @@ from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import VecEnv
 
+from workbench.agents.offline import TD3BC
 from workbench.config import WorkbenchConfig
 
 OffPolicyModel = SAC | TD3
@@ -40,7 +41,8 @@ def build_offpolicy_model(cfg: WorkbenchConfig, env: VecEnv, seed: int) -> OffPo
     ``learning_rate``, ``gamma``, ``net_arch`` (the actor's and each critic's hidden layers) and
     ``activation`` come from ``cfg.ppo``, the rest from ``cfg.offpolicy``. Adam keeps SB3's defaults
     (``eps=1e-8``) in torch's fused CPU implementation, as :func:`workbench.agents.ppo.build_model`;
-    SAC's entropy-coefficient optimizer is SB3's own.
+    SAC's entropy-coefficient optimizer is SB3's own. With ``offline.method = "td3bc"`` the TD3 is a
+    :class:`~workbench.agents.offline.TD3BC` (TD3 with an offline phase, the same networks).
     """
     torch.set_num_threads(1)
     ppo, off = cfg.ppo, cfg.offpolicy
@@ -72,7 +74,8 @@ def build_offpolicy_model(cfg: WorkbenchConfig, env: VecEnv, seed: int) -> OffPo
         noise = None
         if off.action_noise_std > 0.0:
             noise = NormalActionNoise(np.zeros(n_actions), np.full(n_actions, off.action_noise_std))
-        return TD3(
+        cls = TD3BC if cfg.offline.method == "td3bc" else TD3
+        return cls(
             "MlpPolicy",
             env,
             action_noise=noise,
@@ -110,7 +113,7 @@ def init_offpolicy_from_expert(
     (actor, critic, SAC's entropy coefficient) keeps its fresh, empty state, and the replay buffer
     starts empty.
     """
-    if type(student) is not type(expert):
+    if isinstance(student, SAC) != isinstance(expert, SAC):  # a TD3BC is a TD3 (workbench.agents.offline)
         raise ValueError(
             f"a {type(expert).__name__} expert cannot initialise a {type(student).__name__} student; "
             "train the student with the expert's agent.algo"

@@ -60,17 +60,31 @@ from workbench.envs import BatchedHybridEnv, engine_torque_to_action
 FloatArray = npt.NDArray[np.float32]
 
 
+# The [clone] fields that say which demonstrations are made (read by TD3+BC too), not how they are fitted.
+DEMONSTRATION_FIELDS = ("initial_socs", "dp_objective", "dp_soc_penalty_scale")
+
+
 def check_training_pretrain(cfg: WorkbenchConfig) -> None:
     """A training run's check (:func:`check_pretrain` when it clones), and any ``clone.*`` value off its
     default refused when nothing reads it (neither ``agent.algo = "dp-clone"`` nor ``ppo.pretrain =
-    "dp-bc"``; ``clone.fine_tune``: only the former): it would be part of the run's keys, so the same run
-    would be stored twice (a :class:`ConfigError` naming field and value)."""
+    "dp-bc"``; ``clone.fine_tune``: only the former; with ``offline.method``, only the
+    :data:`DEMONSTRATION_FIELDS`): it would be part of the run's keys, so the same run would be stored
+    twice (a :class:`ConfigError` naming field and value)."""
     clones = cfg.agent.algo == "dp-clone" or cfg.ppo.pretrain == "dp-bc"
+    offline = cfg.offline.method != "none"
     default = CloneConfig()
     for field in dataclasses.fields(CloneConfig):
         value = getattr(cfg.clone, field.name)
         if value == getattr(default, field.name):
             continue
+        if offline and not clones:
+            if field.name in DEMONSTRATION_FIELDS:
+                continue
+            raise ConfigError(
+                f"clone.{field.name} = {value!r} fits the clone, which offline.method = "
+                f"{cfg.offline.method!r} does not train (it reads only clone."
+                f"{', clone.'.join(DEMONSTRATION_FIELDS)}: which demonstrations); leave it at its default"
+            )
         if field.name == "fine_tune" and cfg.agent.algo != "dp-clone":
             raise ConfigError(
                 f"clone.fine_tune = {value!r} applies only to agent.algo = 'dp-clone' (its students), got "
@@ -82,7 +96,7 @@ def check_training_pretrain(cfg: WorkbenchConfig) -> None:
                 f"= 'dp-bc', got agent.algo = {cfg.agent.algo!r} and ppo.pretrain = 'none' (nothing reads "
                 "it there; leave it at its default)"
             )
-    if clones:
+    if clones or offline:
         check_pretrain(cfg)
 
 
@@ -188,13 +202,21 @@ def dp_demonstrations(cycles: Sequence[Cycle], cfg: WorkbenchConfig) -> Demonstr
 def _demonstrations_from(cycles: Sequence[Cycle], cfg: WorkbenchConfig, initial_soc: float) -> Demonstrations:
     """The demonstrations of ``cycles`` from ``initial_soc``: one env per cycle, all started there (the
     env config's ``initial_soc``; SOC_ref and the rest of eq. (7) stay ``cfg.env``'s)."""
+    roll = dp_rollout(cycles, cfg, initial_soc)
+    return roll.demonstrations(roll.actions, cfg.ppo.gamma)
+
+
+def dp_rollout(cycles: Sequence[Cycle], cfg: WorkbenchConfig, initial_soc: float) -> Rollout:
+    """The DP actions of ``cycles`` from ``initial_soc`` stepped open loop through the training env (one
+    env per cycle): what the clone's demonstrations and TD3+BC's transitions
+    (:mod:`workbench.agents.offline`) are made of. Steps past a cycle's end act -1 (the env restarts
+    that cycle; those rows are not demonstrations)."""
     actions = [dp_actions(c, cfg, initial_soc) for c in cycles]
     horizon = max(a.size for a in actions)
-    table = np.full((horizon, len(cycles)), -1.0)  # past a cycle's end (the env restarts it): dropped rows
+    table = np.full((horizon, len(cycles)), -1.0)
     for i, a in enumerate(actions):
         table[: a.size, i] = a
-    roll = roll_out(cycles, cfg, initial_soc, lambda t, _obs: table[t])
-    return roll.demonstrations(roll.actions, cfg.ppo.gamma)
+    return roll_out(cycles, cfg, initial_soc, lambda t, _obs: table[t])
 
 
 @dataclasses.dataclass(frozen=True)

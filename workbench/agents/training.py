@@ -55,6 +55,7 @@ from workbench.agents.lifecycle import (
     sigterm_raises,
 )
 from workbench.agents.mlflow_logging import MlflowOutput
+from workbench.agents.offline import offline_start
 from workbench.agents.ppo import build_model
 from workbench.agents.pretrain import check_training_pretrain, pretrain
 from workbench.agents.reward import TrainingReward as TrainingReward
@@ -194,8 +195,16 @@ def _request(
         extra_params=dict(run.extra_params),
         run_name=run.run_name,
         progress_bar=progress_bar,
-        pretrain=cfg.ppo.pretrain if run.pretrain else "none",
+        pretrain=_start_of(cfg) if run.pretrain else "none",
     )
+
+
+def _start_of(cfg: WorkbenchConfig) -> Literal["none", "dp-bc", "td3bc"]:
+    """What an expert of ``cfg`` learns before its RL: the clone (``ppo.pretrain``), the offline phase
+    of ``offline.method``, or nothing."""
+    if cfg.offline.method != "none":
+        return cfg.offline.method
+    return cfg.ppo.pretrain
 
 
 def _run_training(
@@ -232,6 +241,8 @@ def _train_in_run(request: TrainingRequest, client: MlflowClient, run_id: str) -
             if not isinstance(model, PPO):
                 raise ValueError(f"ppo.pretrain = 'dp-bc' clones into PPO only, not {type(model).__name__}")
             record.buffer.add_many(pretrain(model, request.cycles, cfg, request.seed).metrics(), 0)
+        if request.pretrain == "td3bc":  # TD3+BC's offline phase on the DP demonstrations, then TD3
+            record.buffer.add_many(offline_start(model, request.cycles, cfg, request.seed).metrics(), 0)
         if isinstance(model, PPO):  # the [guided] options on the start policy (the paper: model as is)
             model = fine_tuner(model, cfg, request.seed)
         output = MlflowOutput(record.buffer)
@@ -320,6 +331,12 @@ def train_many(
         raise ConfigError(
             "guided.* options are implemented on SB3's PPO only, not on the vectorised trainer (ppo.trainer "
             "= 'vectorised', train_many); train these runs one by one with ppo.trainer = 'sb3'"
+        )
+    if cfg.offline.method != "none":
+        raise ConfigError(
+            f"offline.method = {cfg.offline.method!r} is implemented on SB3's TD3 only, not on the "
+            "vectorised trainer (ppo.trainer = 'vectorised', train_many); train these runs one by one with "
+            "agent.algo = 'td3' and ppo.trainer = 'sb3'"
         )
     inits = sorted({r.init for r in runs if r.init != "scratch"})
     if len(inits) > 1:
