@@ -17,7 +17,7 @@ from scipy import stats as sps
 from workbench.config import load_config
 from workbench.data.validation import load_validation
 from workbench.studies.board_spec import board_cycles, load_leaderboard
-from workbench.studies.screens.clone import SeedResult, evaluated_cycles, paired, summary
+from workbench.studies.screens.clone import SeedResult, check_options, evaluated_cycles, paired, summary
 
 SETS = {"TDC1": "target", "h0": "held_out", "h1": "held_out"}
 
@@ -80,3 +80,11 @@ def test_validation_means_and_pairs_are_over_the_validation_cycles() -> None:
     other = {"cycle_sets": sets, "seeds": [dataclasses.asdict(seed(s, 0.1, 0.1)) for s in (0, 1)]}
     lines = paired(payload, other)
     assert lines[1].startswith("validation: paired difference +0.400 points over 2 seeds")
+
+
+def test_the_screen_takes_td3bc_in_place_of_the_clone_and_refuses_neither() -> None:
+    check_options(load_config(None, ["agent.algo=td3", "offline.method=td3bc"]), 20480)
+    with pytest.raises(SystemExit, match=r"offline\.method = 'td3bc'"):
+        check_options(load_config(None, ["agent.algo=td3"]), 0)
+    with pytest.raises(SystemExit, match=r"--rl-steps must be a number >= 0"):
+        check_options(load_config(None, ["agent.algo=td3", "offline.method=td3bc"]), -1)

@@ -16,7 +16,10 @@ only, not for choosing options".
 Per seed it clones the expert of that split (:func:`~workbench.agents.pretrain.pretrain` into a fresh
 :func:`~workbench.agents.ppo.build_model`); with ``--rl-steps N`` (and ``ppo.pretrain = "dp-bc"``) PPO then
 trains N steps from the clone on the sources, through :func:`~workbench.agents.guided.fine_tuner` as a
-training run does. It rolls the deterministic action out on every evaluated cycle and reports
+training run does. With ``offline.method = "td3bc"`` (``agent.algo = "td3"``) the expert is TD3+BC's
+offline phase on the same DP demonstrations (:func:`~workbench.agents.offline.offline_start`) instead,
+and ``--rl-steps N`` trains TD3 online for N steps after it. It rolls the deterministic action out on
+every evaluated cycle and reports
 :func:`~workbench.baselines.yardstick.evaluation_metrics`' ``gap_to_dp_pct``, ``reward_gap_to_dp_pct``
 and ``final_soc``, plus the training-side SOC tracking: the mean ``|final SOC - initial SOC|`` of the
 closed loop on its own 20 source cycles.
@@ -92,7 +95,9 @@ def screen_seed(
     import torch
 
     torch.set_num_threads(1)
+    from workbench.agents.algorithms import Agent, build_agent
     from workbench.agents.guided import fine_tuner
+    from workbench.agents.offline import offline_start
     from workbench.agents.ppo import build_model
     from workbench.agents.pretrain import pretrain
     from workbench.agents.training import training_env
@@ -113,12 +118,19 @@ def screen_seed(
     if shared:
         raise SystemExit(f"clone screen: evaluated cycles {shared} are sources of the seed-{seed} expert")
     sources = [load_cycle(c, cfg.data.dataset) for c in split.source_ids]
-    model = build_model(cfg.ppo, training_env(sources, cfg), seed)
+    model: Agent
     t0 = time.perf_counter()
-    clone = pretrain(model, sources, cfg, seed)
-    if rl_steps:
-        model = fine_tuner(model, cfg, seed)
-        model.learn(rl_steps)
+    if cfg.offline.method == "td3bc":  # TD3+BC offline on the DP demonstrations, then TD3 online
+        model = build_agent(cfg, training_env(sources, cfg), seed)
+        action_rmse = offline_start(model, sources, cfg, seed).action_rmse
+        if rl_steps:
+            model.learn(rl_steps)
+    else:
+        model = build_model(cfg.ppo, training_env(sources, cfg), seed)
+        action_rmse = pretrain(model, sources, cfg, seed).action_rmse
+        if rl_steps:
+            model = fine_tuner(model, cfg, seed)
+            model.learn(rl_steps)
     pretrain_s = time.perf_counter() - t0
 
     def act(obs: np.ndarray[Any, Any], t_s: int) -> np.ndarray[Any, Any]:
@@ -135,15 +147,20 @@ def screen_seed(
     s0 = cfg.env.initial_soc
     last = [float(rollout(c, act, config=cfg.env)["soc_next"][-1]) for c in sources]
     deviation = statistics.fmean(abs(s - s0) for s in last)
-    return SeedResult(seed, out, deviation, clone.action_rmse, pretrain_s)
+    return SeedResult(seed, out, deviation, action_rmse, pretrain_s)
 
 
 def check_options(cfg: WorkbenchConfig, rl_steps: int) -> None:
-    """Refuse a screen that clones nothing, or fine-tunes what is not PPO after a clone."""
+    """Refuse a screen that clones nothing (nor learns offline from DP), or fine-tunes what is not PPO
+    after a clone or TD3 after TD3+BC."""
+    if cfg.offline.method != "none":
+        if rl_steps < 0:
+            raise SystemExit(f"clone screen: --rl-steps must be a number >= 0, got {rl_steps}")
+        return
     if cfg.agent.algo != "dp-clone" and cfg.ppo.pretrain != "dp-bc":
         raise SystemExit(
-            f"clone screen: needs agent.algo = 'dp-clone' or ppo.pretrain = 'dp-bc', got "
-            f"{cfg.agent.algo!r} and {cfg.ppo.pretrain!r}"
+            f"clone screen: needs agent.algo = 'dp-clone', ppo.pretrain = 'dp-bc' or offline.method = "
+            f"'td3bc', got {cfg.agent.algo!r}, {cfg.ppo.pretrain!r} and {cfg.offline.method!r}"
         )
     if rl_steps < 0 or (rl_steps and cfg.ppo.pretrain != "dp-bc"):
         raise SystemExit(
@@ -205,7 +222,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--profile", default="paper", choices=("quick", "paper"), help="with --board-cycles")
     parser.add_argument(
-        "--rl-steps", type=int, default=0, help="PPO steps after the clone (ppo.pretrain = dp-bc)"
+        "--rl-steps",
+        type=int,
+        default=0,
+        help="RL steps after the start: PPO after the clone (ppo.pretrain = dp-bc), or TD3 after TD3+BC's "
+        "offline phase (offline.method = td3bc)",
     )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, required=True, help="JSON file of every seed's numbers")
