@@ -50,6 +50,9 @@ stable-baselines3's SAC and TD3 on the same env, reward wrapper, callbacks and r
 rate, gamma, net_arch, activation, n_envs, reward scale, charge credit). ``model/model.json`` records
 the algorithm (``"algorithm": "SAC"``) and its ``agent`` and ``offpolicy`` sections; the loaders read
 them back. The vectorised trainer is PPO-only (a ``ConfigError`` with SAC or TD3).
+``cfg.offline.method = "td3bc"`` (TD3 only): an expert's TD3 learns offline from the DP demonstrations of
+its cycles with TD3+BC's actor loss before its online budget (:mod:`~workbench.agents.offline`, metrics
+``offline/*``, param ``pretrain`` = ``td3bc``); saved as a ``TD3BC``, an SB3 TD3 zip.
 A budget is ``steps`` (env steps over all envs) or ``episodes``: training stops at the start of the
 first rollout after that many episodes ended, and the first ``episodes`` episodes are kept.
 
