@@ -36,7 +36,12 @@ class EvalResult:
 
 
 def evaluate(
-    run_id: str, cycle_id: CycleRef, *, cfg: WorkbenchConfig | None = None, log: bool = True
+    run_id: str,
+    cycle_id: CycleRef,
+    *,
+    cfg: WorkbenchConfig | None = None,
+    log: bool = True,
+    vehicle: str | None = None,
 ) -> EvalResult:
     """Deterministic rollout of run ``run_id``'s model over cycle ``cycle_id``.
 
@@ -45,9 +50,10 @@ def evaluate(
     :func:`workbench.baselines.yardstick.evaluation_metrics` (summarised with the run's vehicle battery,
     the gaps to the equal-final-SOC yardstick and to the eq. (7) DP). With ``log``, the per-second
     trajectory is logged to the run as ``trajectories/<cycle_id>.parquet`` and the metrics as
-    ``eval/<cycle_id>/<name>``; the run's status is not changed.
+    ``eval/<cycle_id>/<name>``; the run's status is not changed. ``vehicle`` rolls the policy out on
+    another vehicle than its own (a cross-vehicle zero-shot), every other env field the run's.
     """
-    return evaluate_cycles(run_id, [cycle_id], cfg=cfg, log=log)[0]
+    return evaluate_cycles(run_id, [cycle_id], cfg=cfg, log=log, vehicle=vehicle)[0]
 
 
 def evaluate_cycles(
@@ -57,6 +63,7 @@ def evaluate_cycles(
     cfg: WorkbenchConfig | None = None,
     log: bool = True,
     progress_bar: bool = False,
+    vehicle: str | None = None,
 ) -> list[EvalResult]:
     """:func:`evaluate` on each of ``cycle_ids``, loading the run's model and config once.
 
@@ -65,6 +72,8 @@ def evaluate_cycles(
     cfg = cfg or load_config()
     model = load_model(run_id, cfg)
     trained = run_config(run_id, cfg)
+    if vehicle is not None and vehicle != trained.env.vehicle:
+        trained = dataclasses.replace(trained, env=dataclasses.replace(trained.env, vehicle=vehicle))
 
     def policy(obs: np.ndarray[Any, Any], t_s: int) -> np.ndarray[Any, Any]:
         del t_s

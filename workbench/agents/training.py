@@ -477,6 +477,7 @@ def train(
     run_name: str | None = None,
     parent_run_id: str | None = None,
     progress_bar: bool = False,
+    other_vehicle: bool = False,
 ) -> TrainResult:
     """Train PPO from scratch on ``cycle_ids`` through the batched env for ``episodes`` or ``steps``.
 
@@ -500,11 +501,14 @@ def train(
     return _train_one(cfg, run, episodes, steps, progress_bar)
 
 
-def _check_same_setup(cfg: WorkbenchConfig, spec: Mapping[str, Any], from_run_id: str) -> None:
+def _check_same_setup(
+    cfg: WorkbenchConfig, spec: Mapping[str, Any], from_run_id: str, other_vehicle: bool = False
+) -> None:
     """The paper keeps the hyperparameters (and the MDP) the same for expert and student (the
     :data:`~workbench.config.RESULT_NEUTRAL` fields aside; options at their default included), and so
     the algorithm: a PPO expert cannot seed a SAC student (``agent.algo``); with SAC or TD3 the
-    ``offpolicy`` section too."""
+    ``offpolicy`` section too. ``other_vehicle``: ``env.vehicle`` may differ (cross-vehicle transfer);
+    every other env field must not."""
     diffs = []
     sections = [
         ("ppo", setup_dict(cfg.ppo, "ppo"), to_dict(PPOConfig())),
@@ -516,6 +520,8 @@ def _check_same_setup(cfg: WorkbenchConfig, spec: Mapping[str, Any], from_run_id
     for section, mine, defaults in sections:
         theirs = spec.get(section, {})
         for key, value in mine.items():
+            if other_vehicle and section == "env" and key == "vehicle":
+                continue
             # a key added after the expert was saved: the expert was trained with its default
             if theirs.get(key, defaults[key]) != value:
                 diffs.append(f"{section}.{key}: expert {theirs.get(key)!r}, given {value!r}")
@@ -538,6 +544,7 @@ def transfer_run(
     tags: Mapping[str, str] | None = None,
     run_name: str | None = None,
     parent_run_id: str | None = None,
+    other_vehicle: bool = False,
 ) -> AgentRun:
     """The :class:`AgentRun` of ``transfer(cfg, from_run_id, cycle_id, ...)``: checks the setup, loads
     the expert (see :func:`transfer`)."""
@@ -550,8 +557,11 @@ def transfer_run(
     if init != "scratch":
         if from_run_id is None:
             raise ValueError(f"init={init!r} needs the expert's run id (from_run_id)")
-        _check_same_setup(cfg, load_spec(from_run_id, cfg), from_run_id)
+        expert_spec = load_spec(from_run_id, cfg)
+        _check_same_setup(cfg, expert_spec, from_run_id, other_vehicle)
         expert = load_model(from_run_id, cfg)
+        if other_vehicle:
+            extra["expert_vehicle"] = str(expert_spec.get("env", {}).get("vehicle"))
         all_tags[EXPERT_RUN_ID] = from_run_id
         extra["from_run_id"] = from_run_id
     role = "scratch" if init == "scratch" else "student"
@@ -581,6 +591,7 @@ def transfer(
     run_name: str | None = None,
     parent_run_id: str | None = None,
     progress_bar: bool = False,
+    other_vehicle: bool = False,
 ) -> TrainResult:
     """Train a fresh agent on the target cycle for ``episodes`` episodes, initialised per ``init``.
 
@@ -592,6 +603,10 @@ def transfer(
     :func:`train`. ``cfg.ppo.pretrain`` is never applied here: a student starts from its expert (which
     may itself be a clone), and ``"scratch"`` means from random, the paper's baseline, so a scratch run
     of a ``dp-bc`` config is not cloned (its provenance records ``pretrain: none``).
+
+    ``other_vehicle`` lets the expert's ``env.vehicle`` differ from ``cfg.env.vehicle`` (cross-vehicle
+    transfer): the student's env is ``cfg``'s vehicle, and the policy carries over in normalised units
+    (observation eq. (8); the action in [-1, 1] of each vehicle's own engine torque range).
     """
     run = transfer_run(
         cfg,
@@ -602,5 +617,6 @@ def transfer(
         tags=tags,
         run_name=run_name,
         parent_run_id=parent_run_id,
+        other_vehicle=other_vehicle,
     )
     return _train_one(cfg, run, episodes, None, progress_bar)

@@ -425,3 +425,18 @@ def vehicle_hash(vehicle: str | Path | Powertrain) -> str:
     for array in arrays:
         h.update(np.ascontiguousarray(array, dtype="<f8").tobytes())
     return h.hexdigest()[:16]
+
+
+# Content hashes of the two vehicles that were built-in presets (paper, prius-nhw20) before vehicles were
+# files, whose results are keyed by their name alone (:data:`workbench.config.IDENTITY_NAMES`). With this
+# content a vehicle's hash is left out of result identities, as an option at its default is, so stored
+# experts, students and studies stay found; any other content (another vehicle, an edited file) enters
+# them (:func:`vehicle_identity`).
+NAME_KEYED_HASHES = frozenset({"3185d5db080763c4", "f2b88f323b338a86"})
+
+
+def vehicle_identity(vehicle: str | Path | Powertrain) -> dict[str, str]:
+    """``{"vehicle_hash": ...}`` for the registry keys and study hashes, empty for a vehicle of
+    :data:`NAME_KEYED_HASHES`: a result's identity holds the vehicle's content, not only its name."""
+    digest = vehicle_hash(vehicle)
+    return {} if digest in NAME_KEYED_HASHES else {"vehicle_hash": digest}

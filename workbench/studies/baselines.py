@@ -1,7 +1,8 @@
 """The deterministic baselines beside every learned result of a transfer study.
 
-Once per target (``design.target``) the study runner computes, on the target cycle with the study's env
-config, the baselines of :mod:`workbench.baselines` (objective eq. (7), their numbers from the env
+Once per target (``design.target``; with ``design.target_vehicle`` once per target and target vehicle,
+named ``vehicle/target``) the study runner computes, on the target cycle with the study's env config
+(on that vehicle), the baselines of :mod:`workbench.baselines` (objective eq. (7), their numbers from the env
 replay):
 
 * ``dp``: the eq. (7) DP optimum, from the DP cache (:func:`~workbench.baselines.dp.dp_record`); it knows
@@ -53,14 +54,14 @@ from workbench.baselines.suite import (
     run_baseline,
     set_key,
 )
-from workbench.config import WorkbenchConfig
+from workbench.config import WorkbenchConfig, replace
 from workbench.cycles import Cycle
 from workbench.data import load_cycle
 from workbench.data.vehicles import load_powertrain
 from workbench.studies import mlruns
 from workbench.studies import storage as st
 from workbench.studies.context import RunSpec
-from workbench.studies.definition import resolve_target, study_pool
+from workbench.studies.definition import evaluated_targets, resolve_target, study_pool, target_label
 from workbench.tags import (
     BASELINE_RUNS,
     BASELINES_ATTR,
@@ -143,7 +144,9 @@ def ensure_baselines(
     defn = spec.definition
     if defn.kind != "transfer":
         return None
-    targets = list(dict.fromkeys([*(str(t) for t in defn.design.target), *extra]))
+    where = {target_label(t, v): (t, v) for t, v in evaluated_targets(defn)}
+    where.update({x: (x, None) for x in extra if x not in where})
+    targets = list(where)
     have = stored(study)
     same = have is not None and have.get("parent_run_id") == parent_run_id
     if have is not None and same and set(targets) <= set(have["targets"]):
@@ -168,11 +171,13 @@ def ensure_baselines(
     now = int(time.time() * 1000)
     metrics: list[Metric] = []
     for target in targets:
-        cycle = load_cycle(resolve_target(pool, target), cfg.data.dataset)
+        level, vehicle = where[target]
+        cycle = load_cycle(resolve_target(pool, level), cfg.data.dataset)
         runs: dict[str, Any] = {}
-        for run in compute(cycle, cfg):
+        on = cfg if vehicle is None else dataclasses.replace(cfg, env=replace(cfg.env, vehicle=vehicle))
+        for run in compute(cycle, on):
             tags = {**base_tags, TARGET: target, CAUSAL: str(run.baseline in CAUSAL_BASELINES).lower()}
-            run_id = _log_once(client, exp_id, run, cfg, tags)
+            run_id = _log_once(client, exp_id, run, on, tags)
             runs[run.baseline] = {"run_id": run_id, "metrics": _finite(run.metrics)}
             run_ids.setdefault(target, {})[run.baseline] = run_id
             metrics += [

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import optuna
 
 from workbench.config import WorkbenchConfig, flatten, identifies, identity_name, load_config, neutral_keys
+from workbench.data.vehicles import vehicle_identity
 from workbench.studies.definition import Cell, Profile, StudyDefinition, definition_hash, level_str
 from workbench.studies.migration import flat_hash
 from workbench.studies.storage import storage_id
@@ -61,14 +62,17 @@ class RunSpec:
 
     def identity(self) -> dict[str, Any]:
         """The flat ``section.key -> value`` config that decides the study's results (what
-        :meth:`config_hash` hashes): no tracking, neutral or omitted-at-default keys."""
+        :meth:`config_hash` hashes): no tracking, neutral or omitted-at-default keys, and the vehicle's
+        content hash as ``env.vehicle_hash`` (:func:`~workbench.data.vehicles.vehicle_identity`)."""
         cfg = self.config()
         neutral = neutral_keys(cfg)
-        return {
+        flat = {
             identity_name(k): v
             for k, v in flatten(cfg).items()
             if not k.startswith("tracking.") and k not in neutral and identifies(k, v)
         }
+        flat.update({f"env.{k}": v for k, v in vehicle_identity(cfg.env.vehicle).items()})
+        return flat
 
     def config_hash(self) -> str:
         return flat_hash(self.identity())

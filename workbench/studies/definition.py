@@ -20,9 +20,10 @@ from typing import Any, Literal, get_args, get_type_hints
 
 from workbench.config import ConfigError, EnvConfig, WorkbenchConfig, from_mapping, read_file
 from workbench.data import Pool, load_pool
+from workbench.data.vehicles import VehicleError, vehicle_hash, vehicle_path
 from workbench.paths import project_root, studies_dir
 
-STUDY_NAMES = ("source_count", "target_inclusion", "transfer_vs_scratch", "tune_ppo")
+STUDY_NAMES = ("source_count", "target_inclusion", "transfer_vs_scratch", "cross_vehicle", "tune_ppo")
 PROFILES = ("quick", "paper")
 Init = Literal["expert", "scratch", "hidden"]
 
@@ -35,6 +36,34 @@ class Design:
     include_targets: tuple[bool, ...] = (True,)
     init: tuple[Init, ...] = ("expert",)
     target: tuple[str, ...] = ("TDC1", "TDC2")  # TDC1/TDC2 name the pool's targets; other ids are used as is
+    # Vehicles (names in data/vehicles/ or paths) the expert trains on and the student learns on. Empty:
+    # the config's env.vehicle for both, and no level of the cells (a study without them keeps its cell
+    # keys and hashes). A scratch cell has no source vehicle (:func:`cells`).
+    source_vehicle: tuple[str, ...] = ()
+    target_vehicle: tuple[str, ...] = ()
+
+
+VEHICLE_KEYS = ("source_vehicle", "target_vehicle")
+# A factor derived from the vehicles of a cross-vehicle cell, for claims (:func:`vehicle_source`).
+VEHICLE_SOURCE = "vehicle_source"
+VEHICLE_SOURCE_LEVELS = ("same", "other", "scratch")
+
+
+def design_keys(design: Design) -> tuple[str, ...]:
+    """The design keys that are levels of the cells: every key but an empty vehicle key."""
+    return tuple(
+        f.name for f in dataclasses.fields(Design) if f.name not in VEHICLE_KEYS or getattr(design, f.name)
+    )
+
+
+def vehicle_source(params: dict[str, Any]) -> str | None:
+    """``same``/``other``: the cell's expert trained on its target vehicle or on another; ``scratch``: no
+    expert; None for a study without vehicle levels."""
+    if "target_vehicle" not in params:
+        return None
+    if params.get("init") == "scratch":
+        return "scratch"
+    return "same" if params.get("source_vehicle") == params["target_vehicle"] else "other"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +165,12 @@ class StudyDefinition:
 
     def factors(self) -> tuple[str, ...]:
         """Design keys with more than one level, in declaration order."""
-        return tuple(f.name for f in dataclasses.fields(Design) if len(getattr(self.design, f.name)) > 1)
+        return tuple(n for n in design_keys(self.design) if len(getattr(self.design, n)) > 1)
+
+    def claim_factors(self) -> tuple[str, ...]:
+        """The keys a claim may test: the design keys, and with target vehicles :data:`VEHICLE_SOURCE`."""
+        keys = design_keys(self.design)
+        return (*keys, VEHICLE_SOURCE) if "target_vehicle" in keys else keys
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,7 +202,7 @@ def expert_group(cell: Cell) -> tuple[Any, ...]:
     p = cell.params
     if p["init"] == "scratch":
         return ("scratch", cell.key)
-    return (p["n_source"], p["include_targets"], cell.seed)
+    return (p["n_source"], p["include_targets"], cell.seed, p.get("source_vehicle"))
 
 
 def cells(defn: StudyDefinition, profile: Profile) -> list[Cell]:
@@ -177,15 +211,24 @@ def cells(defn: StudyDefinition, profile: Profile) -> list[Cell]:
     The order is round-robin over expert groups: first one cell of every group, then the second, ...
     so that workers starting together train different experts instead of waiting for the same one,
     and later cells find their expert cached. The order is stable (resumes enqueue the same way).
+    A scratch cell has no ``source_vehicle`` level: it trains no expert, so one cell per target vehicle,
+    target and seed (not one copy per source vehicle, which would count one result several times).
     """
     if defn.kind != "transfer":
         raise ConfigError(f"study {defn.name}: only transfer studies have a grid (kind = {defn.kind!r})")
-    names = [f.name for f in dataclasses.fields(Design)]
+    names = list(design_keys(defn.design))
     values = [getattr(defn.design, n) for n in names]
     groups: dict[tuple[Any, ...], list[Cell]] = {}
+    seen: set[str] = set()
     for seed in range(profile.seeds):
         for combo in itertools.product(*values):
-            cell = Cell(tuple(zip(names, combo, strict=True)), seed)
+            levels = tuple(zip(names, combo, strict=True))
+            if dict(levels)["init"] == "scratch":
+                levels = tuple((k, v) for k, v in levels if k != "source_vehicle")
+            cell = Cell(levels, seed)
+            if cell.key in seen:
+                continue
+            seen.add(cell.key)
             groups.setdefault(expert_group(cell), []).append(cell)
     rounds = itertools.zip_longest(*groups.values())
     return [cell for batch in rounds for cell in batch if cell is not None]
@@ -226,13 +269,28 @@ def _check(defn: StudyDefinition, where: str) -> StudyDefinition:
             "0 <= low <= high"
         )
     for field in dataclasses.fields(Design):
-        if not getattr(defn.design, field.name):
+        if not getattr(defn.design, field.name) and field.name not in VEHICLE_KEYS:
             raise ConfigError(f"{where}: design.{field.name} needs at least one level")
+    if bool(defn.design.source_vehicle) != bool(defn.design.target_vehicle):
+        raise ConfigError(
+            f"{where}: design.source_vehicle and design.target_vehicle go together (both or neither); got "
+            f"source_vehicle = {list(defn.design.source_vehicle)}, target_vehicle = "
+            f"{list(defn.design.target_vehicle)}"
+        )
+    for key in VEHICLE_KEYS:
+        for name in getattr(defn.design, key):
+            try:
+                vehicle_path(name)
+            except VehicleError as exc:
+                raise ConfigError(f"{where}: design.{key} {name!r}: {exc}") from None
     for i, claim in enumerate(defn.claims):
-        levels = getattr(defn.design, claim.factor, None)
-        if levels is None:
-            valid = ", ".join(f.name for f in dataclasses.fields(Design))
+        if claim.factor not in defn.claim_factors():
+            valid = ", ".join(defn.claim_factors())
             raise ConfigError(f"{where}: claims[{i}].factor {claim.factor!r} is not a design key ({valid})")
+        if claim.factor == VEHICLE_SOURCE:
+            levels: tuple[Any, ...] = VEHICLE_SOURCE_LEVELS
+        else:
+            levels = getattr(defn.design, claim.factor)
         known = {level_str(v) for v in levels}
         bad = [lv for lv in claim.levels if lv not in known]
         if bad or len(claim.levels) < 2:
@@ -247,6 +305,19 @@ def study_pool(cfg: WorkbenchConfig) -> Pool:
     """The pool of ``cfg.data.pool_manifest`` (a relative path is under the project root)."""
     path = Path(cfg.data.pool_manifest)
     return load_pool(path if path.is_absolute() else project_root() / path)
+
+
+def evaluated_targets(defn: StudyDefinition) -> list[tuple[str, str | None]]:
+    """The (target cycle level, target vehicle) pairs a study's claims and baselines are given for; the
+    vehicle is None in a study without ``design.target_vehicle`` (the config's vehicle)."""
+    vehicles: tuple[str | None, ...] = defn.design.target_vehicle or (None,)
+    return [(str(t), v) for v in vehicles for t in defn.design.target]
+
+
+def target_label(target: str, vehicle: str | None) -> str:
+    """The name of an evaluated target in verdicts and baseline records: ``TDC1``, or ``paper/TDC1`` on a
+    target vehicle (a slash, as MLflow metric names allow it)."""
+    return target if vehicle is None else f"{vehicle}/{target}"
 
 
 def resolve_target(pool: Pool, name: str) -> str:
@@ -293,17 +364,24 @@ def parse_definition(data: dict[str, Any], where: str = "study") -> StudyDefinit
 
 def definition_hash(defn: StudyDefinition, profile: str) -> str:
     """Short hash of the parts of a definition that decide the grid and budgets of one profile."""
-    payload = {
-        "design": dataclasses.asdict(defn.design),
+    design = dataclasses.asdict(defn.design)
+    for key in VEHICLE_KEYS:  # empty: no level, and the hash of a study from before these keys
+        if not design[key]:
+            del design[key]
+    vehicles = sorted({v for key in VEHICLE_KEYS for v in getattr(defn.design, key)})
+    payload: dict[str, Any] = {
+        "design": design,
         "profile": dataclasses.asdict(defn.profile(profile)),
         "tune": dataclasses.asdict(defn.tune),
         "split_seed": defn.split_seed,
         "kind": defn.kind,
     }
+    if vehicles:  # a vehicle's content decides its cells' results as its name does
+        payload["vehicle_hashes"] = {v: vehicle_hash(v) for v in vehicles}
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def iter_definitions() -> Iterator[StudyDefinition]:
-    """The four committed study definitions."""
+    """The committed study definitions (:data:`STUDY_NAMES`)."""
     for name in STUDY_NAMES:
         yield load_definition(name)

@@ -3,7 +3,8 @@
 The registry is an Optuna study (``workbench-experts``) in the same storage as the studies, so it is
 shared by all studies in that storage and by workers on every machine that uses it. An expert's key
 hashes everything that decides it: the split id, seed, budget, the ``ppo`` and ``env`` config (and
-``agent`` and ``offpolicy`` with SAC or TD3), the dataset and its hash, and the MLflow store. Claims
+``agent`` and ``offpolicy`` with SAC or TD3), the vehicle's content hash, the dataset and its hash, and
+the MLflow store. Claims
 follow :mod:`workbench.studies.storage` (budget 1 per key): the first worker trains it, the others wait
 for its run id. A computation lost to an unreachable service ends ``outage``, which holds no key: the
 next worker that needs it (in this run or the next) computes it again.
@@ -23,6 +24,7 @@ from optuna.trial import FrozenTrial, TrialState
 
 from workbench import outage
 from workbench.config import WorkbenchConfig, result_sections
+from workbench.data.vehicles import vehicle_identity
 from workbench.redact import mask_text
 from workbench.studies import storage as st
 from workbench.tags import REASON, REGISTRY_RESULT, REGISTRY_RUN_ID, SLOT
@@ -55,11 +57,13 @@ def expert_key(
 
 def config_key(cfg: WorkbenchConfig, data_hash: str, tracking_uri: str, fields: dict[str, Any]) -> str:
     """Hash of ``fields`` plus what decides any trained result: the ``ppo`` and ``env`` config, with SAC
-    or TD3 also ``agent`` and ``offpolicy`` (:func:`~workbench.config.result_sections`), the dataset and
-    its hash, and the MLflow store (shared by the expert and the student registries)."""
+    or TD3 also ``agent`` and ``offpolicy`` (:func:`~workbench.config.result_sections`), the vehicle's
+    content (:func:`~workbench.data.vehicles.vehicle_identity`: the env section names it only), the
+    dataset and its hash, and the MLflow store (shared by the expert and the student registries)."""
     payload: dict[str, Any] = {
         **fields,
         **result_sections(cfg),
+        **vehicle_identity(cfg.env.vehicle),
         "dataset": cfg.data.dataset,
         "data_hash": data_hash,
         "tracking": [tracking_uri, cfg.tracking.experiment],

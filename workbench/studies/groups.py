@@ -42,7 +42,7 @@ import dataclasses
 import math
 import time
 import traceback
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import optuna
@@ -235,7 +235,40 @@ def _describe_expert(w: CellWork) -> dict[str, str]:
     return {"split_id": w.split.split_id, "seed": str(w.cell.seed)}
 
 
+def _by_vehicle(
+    claimed: Sequence[tuple[CellWork, int]], which: str
+) -> list[tuple[WorkbenchConfig, list[tuple[CellWork, int]]]]:
+    """``claimed`` split by the vehicle of their ``expert_cfg`` or ``student_cfg`` (``which``): one
+    group trains on one vehicle (:func:`workbench.agents.train_many` takes one config)."""
+    parts: dict[str, tuple[WorkbenchConfig, list[tuple[CellWork, int]]]] = {}
+    for w, tid in claimed:
+        cfg: WorkbenchConfig = getattr(w, which)
+        parts.setdefault(cfg.env.vehicle, (cfg, []))[1].append((w, tid))
+    return list(parts.values())
+
+
+def _each_vehicle(
+    claimed: Sequence[tuple[CellWork, int]],
+    which: str,
+    train: Callable[[WorkbenchConfig, Sequence[tuple[CellWork, int]]], None],
+) -> None:
+    """``train(cfg, part)`` for each vehicle's part of ``claimed``; a part that fails (its claims end
+    ``failed``) does not stop the others; the first error is raised at the end."""
+    error: Exception | None = None
+    for cfg, part in _by_vehicle(claimed, which):
+        try:
+            train(cfg, part)
+        except Exception as exc:
+            error = error or exc
+    if error is not None:
+        raise error
+
+
 def _train_experts(phase: _Phase, claimed: Sequence[tuple[CellWork, int]]) -> None:
+    _each_vehicle(claimed, "expert_cfg", lambda cfg, part: _train_expert_group(phase, cfg, part))
+
+
+def _train_expert_group(phase: _Phase, cfg: WorkbenchConfig, claimed: Sequence[tuple[CellWork, int]]) -> None:
     reg, prof = phase.experts, phase.spec.budget
     storage = reg._storage
     with _holding(storage, [tid for _, tid in claimed]) as pending:
@@ -255,7 +288,7 @@ def _train_experts(phase: _Phase, claimed: Sequence[tuple[CellWork, int]]) -> No
                 )
                 runs.append(run)
             t0 = time.perf_counter()
-            results = train_many(phase.cfg, runs, steps=prof.expert_steps, episodes=prof.expert_episodes)
+            results = train_many(cfg, runs, steps=prof.expert_steps, episodes=prof.expert_episodes)
             wall_s = time.perf_counter() - t0
         except Exception:
             traceback.print_exc()
@@ -325,8 +358,9 @@ def _expert_run_id(experts: dict[str, FrozenTrial], w: CellWork) -> str | None:
 
 
 def _prepare_student(phase: _Phase, experts: dict[str, FrozenTrial], w: CellWork, tid: int) -> _Student:
-    """Zero-shot rollout of the cell's expert on its target and the student's :class:`AgentRun`."""
-    cfg = phase.cfg
+    """Zero-shot rollout of the cell's expert on its target and the student's :class:`AgentRun`, both on
+    the cell's target vehicle (``w.student_cfg``)."""
+    cfg = w.student_cfg
     t0 = time.perf_counter()
     from_run = _expert_run_id(experts, w)
     zero: dict[str, float] = {}
@@ -346,12 +380,19 @@ def _prepare_student(phase: _Phase, experts: dict[str, FrozenTrial], w: CellWork
         init=w.cell.params["init"],  # a design level: expert | hidden | scratch
         tags=tags,
         parent_run_id=phase.parent_run_id,
+        other_vehicle=cfg.env.vehicle != w.expert_cfg.env.vehicle,
     )
     return _Student(w, tid, run, zero, info, eval_s)
 
 
 def _train_students(phase: _Phase, claimed: Sequence[tuple[CellWork, int]]) -> None:
-    reg, cfg, prof = phase.students, phase.cfg, phase.spec.budget
+    _each_vehicle(claimed, "student_cfg", lambda cfg, part: _train_student_group(phase, cfg, part))
+
+
+def _train_student_group(
+    phase: _Phase, cfg: WorkbenchConfig, claimed: Sequence[tuple[CellWork, int]]
+) -> None:
+    reg, prof = phase.students, phase.spec.budget
     storage = reg._storage
     with _holding(storage, [tid for _, tid in claimed]) as pending:
         experts = ex.holders(phase.experts)

@@ -36,7 +36,15 @@ from workbench.stats import below, greater, mean_ci95
 from workbench.studies import storage as st
 from workbench.studies.baselines import BASELINE_METRICS, LABELS, baseline_rows, stored
 from workbench.studies.context import RunSpec
-from workbench.studies.definition import Claim, Design, level_str
+from workbench.studies.definition import (
+    VEHICLE_SOURCE,
+    Claim,
+    Design,
+    evaluated_targets,
+    level_str,
+    target_label,
+    vehicle_source,
+)
 from workbench.studies.records import load_study, trials_table
 from workbench.studies.tuning import to_env, to_ppo
 from workbench.tags import REFERENCE, RETRY_BELOW
@@ -116,6 +124,9 @@ def trial_rows(study: optuna.Study) -> tuple[pl.DataFrame, list[dict[str, Any]]]
         for key in DESIGN_KEYS:
             if key in (cell.get("levels") or {}):
                 row[key] = level_str(cell["levels"][key])
+        source = vehicle_source(dict(cell.get("levels") or {}))
+        if source is not None:
+            row[VEHICLE_SOURCE] = source
         row["seed"] = cell.get("seed", r["params"].get("seed"))
         row["value"] = r["value"]
         row.update({k: v for k, v in r["params"].items() if k not in row})
@@ -149,7 +160,16 @@ def condition_table(trials: pl.DataFrame, factors: Sequence[str]) -> pl.DataFram
     return pl.DataFrame(out) if out else pl.DataFrame()
 
 
+def _on_vehicle(done: pl.DataFrame, vehicle: str | None) -> pl.DataFrame:
+    """The rows of target vehicle ``vehicle`` (all rows for None)."""
+    if vehicle is None or "target_vehicle" not in done.columns:
+        return done
+    return done.filter(pl.col("target_vehicle") == vehicle)
+
+
 def _values(done: pl.DataFrame, factor: str, level: str, target: str | None, metric: str) -> list[float]:
+    if factor not in done.columns:
+        return []
     frame = done.filter(pl.col(factor) == level)
     if target is not None and "target" in frame.columns:
         frame = frame.filter(pl.col("target") == target)
@@ -158,9 +178,12 @@ def _values(done: pl.DataFrame, factor: str, level: str, target: str | None, met
     return [float(v) for v in frame[metric].to_list() if v is not None]
 
 
-def verdict(claim: Claim, done: pl.DataFrame, target: str | None) -> Verdict:
-    """Test one claim on one target (adjacent pairs of ``claim.levels``; all must hold)."""
+def verdict(claim: Claim, done: pl.DataFrame, target: str | None, vehicle: str | None = None) -> Verdict:
+    """Test one claim on one target (adjacent pairs of ``claim.levels``; all must hold), on target
+    vehicle ``vehicle`` when the study has target vehicles (the verdict's target is then
+    ``vehicle/target``)."""
     sign = 1.0 if claim.better == "higher" else -1.0
+    done = _on_vehicle(done, vehicle)
     tests: list[dict[str, Any]] = []
     decided: list[bool | None] = []
     for a, b in zip(claim.levels, claim.levels[1:], strict=False):
@@ -174,7 +197,8 @@ def verdict(claim: Claim, done: pl.DataFrame, target: str | None) -> Verdict:
             ok = None if math.isnan(cmp.p_value) else not cmp.supported
         decided.append(ok)
         tests.append({**dataclasses.asdict(cmp), "verdict": cmp.verdict, "better": claim.better})
-    where = f" on {target}" if target else ""
+    label = None if target is None else target_label(target, vehicle)
+    where = f" on {label}" if label else ""
     if any(d is None for d in decided):
         supported, word = None, "undecidable (needs >= 2 seeds per group)"
     elif claim.relation == "greater":
@@ -185,7 +209,7 @@ def verdict(claim: Claim, done: pl.DataFrame, target: str | None) -> Verdict:
         word = "not contradicted at 95 %" if supported else "contradicted at 95 %"
     ps = ", ".join(f"p = {t['p_value']:.3g}" for t in tests if not math.isnan(t["p_value"]))
     text = f"{claim.statement}{where}: {word}" + (f" ({ps})" if ps else "")
-    return Verdict(claim.statement, target or "", claim.metric, supported, text, tuple(tests))
+    return Verdict(claim.statement, label or "", claim.metric, supported, text, tuple(tests))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,7 +246,7 @@ def best_condition(
     if done.is_empty() or metric not in done.columns:
         return None
     frame = done.filter(pl.col("target") == target) if "target" in done.columns else done
-    keys = [k for k in DESIGN_KEYS if k in frame.columns and k != "target"]
+    keys = [k for k in DESIGN_KEYS if k in frame.columns and k not in ("target", "target_vehicle")]
     groups = frame.partition_by(keys, as_dict=True, maintain_order=True) if keys else {(): frame}
     best: tuple[float, str, list[float]] | None = None
     for level, group in groups.items():
@@ -237,14 +261,21 @@ def best_condition(
 
 
 def baseline_verdict(
-    claim: BaselineClaim, done: pl.DataFrame, record: dict[str, Any] | None, target: str
+    claim: BaselineClaim,
+    done: pl.DataFrame,
+    record: dict[str, Any] | None,
+    target: str,
+    vehicle: str | None = None,
 ) -> Verdict:
-    """Test ``claim`` on ``target``: the best-mean condition's seeds against the baseline's value."""
+    """Test ``claim`` on ``target`` (on target vehicle ``vehicle``, if the study has them): the best-mean
+    condition's seeds against the baseline's value."""
     label = LABELS.get(claim.baseline, claim.baseline)
-    run = ((record or {}).get("targets", {}).get(target) or {}).get("runs", {}).get(claim.baseline)
+    where = target_label(target, vehicle)
+    run = ((record or {}).get("targets", {}).get(where) or {}).get("runs", {}).get(claim.baseline)
     value = None if run is None else run["metrics"].get(BASELINE_CLAIM_METRIC)
-    best = best_condition(done, target)
-    head = f"{claim.statement} on {target}"
+    best = best_condition(_on_vehicle(done, vehicle), target)
+    head = f"{claim.statement} on {where}"
+    target = where
     if value is None or best is None:
         missing = "no baseline run on this target" if value is None else "no learned result on this target"
         return Verdict(
@@ -287,15 +318,11 @@ def summarize_study(spec: RunSpec, study: optuna.Study | None = None) -> Summary
         factors = [*defn.factors()]
         table = condition_table(trials, factors)
         done = trials.filter(pl.col("status") == "done") if not trials.is_empty() else trials
-        verdicts = tuple(
-            verdict(c, done, str(t) if len(defn.design.target) > 1 else None)
-            for c in defn.claims
-            for t in defn.design.target
-        )
+        pairs = evaluated_targets(defn)
+        named = len(pairs) > 1 or pairs[0][1] is not None  # a single target needs no "on TDC1"
+        verdicts = tuple(verdict(c, done, t if named else None, v) for c in defn.claims for t, v in pairs)
         record = stored(study)
-        verdicts += tuple(
-            baseline_verdict(c, done, record, str(t)) for c in BASELINE_CLAIMS for t in defn.design.target
-        )
+        verdicts += tuple(baseline_verdict(c, done, record, t, v) for c in BASELINE_CLAIMS for t, v in pairs)
         rows = tuple(baseline_rows(record))
     return Summary(defn.name, spec.name, trials, table, verdicts, tuple(failed), best, rows)
 

@@ -26,7 +26,7 @@ from typing import Any
 from mlflow.entities import Param
 
 from workbench.agents import TrainResult, evaluate, evaluate_cycles, train, transfer
-from workbench.config import WorkbenchConfig
+from workbench.config import WorkbenchConfig, replace
 from workbench.data import Pool, Split, dataset_hash, make_split
 from workbench.metrics import LearningEfficiency, learning_efficiency
 from workbench.studies import experts as ex
@@ -88,16 +88,27 @@ def expert_key_of(cfg: WorkbenchConfig, prof: Profile, split: Split, seed: int) 
     )
 
 
+def with_vehicle(cfg: WorkbenchConfig, vehicle: str | None) -> WorkbenchConfig:
+    """``cfg`` with ``env.vehicle = vehicle`` (None: ``cfg`` as it is)."""
+    if vehicle is None or vehicle == cfg.env.vehicle:
+        return cfg
+    return dataclasses.replace(cfg, env=replace(cfg.env, vehicle=vehicle))
+
+
 @dataclasses.dataclass(frozen=True)
 class CellWork:
     """The shared work a transfer cell needs: its target cycle id, its expert's split and registry key
-    (None from scratch) and its student registry key."""
+    (None from scratch), its student registry key, and the configs of the expert and the student: the
+    study's config on the cell's source and target vehicle (``design.source_vehicle`` and
+    ``target_vehicle``; without them both are the study's config)."""
 
     cell: Cell
     target: str
     split: Split | None
     expert_key: str | None
     student_key: str
+    expert_cfg: WorkbenchConfig
+    student_cfg: WorkbenchConfig
 
     @property
     def init(self) -> str:
@@ -105,22 +116,28 @@ class CellWork:
 
 
 def cell_work(spec: RunSpec, cfg: WorkbenchConfig, cell: Cell, pool: Pool | None = None) -> CellWork:
-    """What transfer cell ``cell`` of ``spec`` needs (see the module docstring); ``pool`` if loaded."""
+    """What transfer cell ``cell`` of ``spec`` needs (see the module docstring); ``pool`` if loaded.
+
+    The expert's config is ``cfg`` on the cell's source vehicle and the student's on its target vehicle,
+    so each env, action range, observation box and DP yardstick is its own vehicle's, and each key holds
+    its own vehicle's content hash (:func:`~workbench.studies.experts.config_key`)."""
     defn, prof = spec.definition, spec.budget
     lv, seed = cell.params, cell.seed
     pool = pool or study_pool(cfg)
     target = resolve_target(pool, str(lv["target"]))
+    expert_cfg = with_vehicle(cfg, lv.get("source_vehicle"))
+    student_cfg = with_vehicle(cfg, lv.get("target_vehicle"))
     split: Split | None = None
     ekey: str | None = None
     if lv["init"] != "scratch":
         split_seed = seed if defn.split_seed is None else defn.split_seed
         split = make_split(pool, int(lv["n_source"]), bool(lv["include_targets"]), pool.targets, split_seed)
-        ekey = expert_key_of(cfg, prof, split, seed)
+        ekey = expert_key_of(expert_cfg, prof, split, seed)
     uri = resolve_tracking_uri(cfg.tracking.mlflow_uri)
-    key = sr.student_key(
-        cfg, ekey, target, str(lv["init"]), prof.student_episodes, seed, dataset_hash(cfg.data.dataset), uri
-    )
-    return CellWork(cell, target, split, ekey, key)
+    data_hash = dataset_hash(cfg.data.dataset)
+    episodes = prof.student_episodes
+    key = sr.student_key(student_cfg, ekey, target, str(lv["init"]), episodes, seed, data_hash, uri)
+    return CellWork(cell, target, split, ekey, key, expert_cfg, student_cfg)
 
 
 def expert_tags(
@@ -136,9 +153,16 @@ def expert_tags(
     }
 
 
-def expert_run(ctx: TrialContext, split: Split, seed: int, key: str | None = None) -> str:
-    """The expert of ``split`` and ``seed`` under this study's budget: cached, awaited or trained here."""
-    cfg, prof = ctx.cfg, ctx.spec.budget
+def expert_run(
+    ctx: TrialContext,
+    split: Split,
+    seed: int,
+    key: str | None = None,
+    cfg: WorkbenchConfig | None = None,
+) -> str:
+    """The expert of ``split`` and ``seed`` under this study's budget: cached, awaited or trained here
+    (with ``cfg``, default the trial's: a cross-vehicle cell's expert trains on its source vehicle)."""
+    cfg, prof = cfg or ctx.cfg, ctx.spec.budget
     key = key or expert_key_of(cfg, prof, split, seed)
     keep = (STUDY, PROFILE, STORAGE, CONFIG_FILE)
     base_tags = {k: v for k, v in ctx.tags.items() if k in keep}
@@ -171,8 +195,9 @@ def expert_run(ctx: TrialContext, split: Split, seed: int, key: str | None = Non
 
 
 def zero_shot_metrics(cfg: WorkbenchConfig, expert_run_id: str, target: str) -> dict[str, float]:
-    """The expert's deterministic rollout on the target, as ``expert_<metric>`` (not logged)."""
-    zero = evaluate(expert_run_id, target, cfg=cfg, log=False)
+    """The expert's deterministic rollout on the target with the student's vehicle (``cfg.env.vehicle``,
+    which may be another than the expert's), as ``expert_<metric>`` (not logged)."""
+    zero = evaluate(expert_run_id, target, cfg=cfg, log=False, vehicle=cfg.env.vehicle)
     return {f"expert_{k}": v for k, v in _finite(zero.metrics).items()}
 
 
@@ -213,33 +238,28 @@ def student_result(
     return res.run_id, {"metrics": jsonable, "info": dict(info)}
 
 
-def _student_cell(
-    ctx: TrialContext,
-    target: str,
-    split: Split | None,
-    expert_key: str | None,
-    key: str,
-    claim_tid: int | None,
-) -> tuple[str, dict[str, Any]]:
+def _student_cell(ctx: TrialContext, work: CellWork, claim_tid: int | None) -> tuple[str, dict[str, Any]]:
     """The shared part of a cell: expert, zero-shot rollout, student, evaluation, efficiency metrics.
 
     Returns the student's run id and ``{"metrics", "info"}`` (JSON-able: NaN as None) for the student
-    registry; raises :class:`StudentFailedError` when the student fails.
+    registry; raises :class:`StudentFailedError` when the student fails. The expert trains with
+    ``work.expert_cfg`` (its source vehicle), the student with ``work.student_cfg`` (its target vehicle).
     """
 
     assert ctx.cell is not None
-    prof, cfg = ctx.spec.budget, ctx.cfg
+    prof, cfg = ctx.spec.budget, work.student_cfg
     lv, seed = ctx.cell.params, ctx.cell.seed
+    target = work.target
     zero: dict[str, float] = {}
     from_run: str | None = None
-    if split is not None:
-        from_run = expert_run(ctx, split, seed, expert_key)
+    if work.split is not None:
+        from_run = expert_run(ctx, work.split, seed, work.expert_key, work.expert_cfg)
         with ctx.timed("eval_s"):
             zero = zero_shot_metrics(cfg, from_run, target)
     number = None
     if claim_tid is not None and ctx.students is not None:
         number = ctx.students._storage.get_trial(claim_tid).number
-    tags = student_tags(ctx.tags, key, number)
+    tags = student_tags(ctx.tags, work.student_key, number)
     with ctx.timed("student_s"):
         res = transfer(
             cfg,
@@ -250,6 +270,7 @@ def _student_cell(
             init=lv["init"],
             tags=tags,
             parent_run_id=ctx.run_id,
+            other_vehicle=cfg.env.vehicle != work.expert_cfg.env.vehicle,
         )
     ctx.info["student_run_id"] = res.run_id
     info: dict[str, Any] = {
@@ -264,7 +285,7 @@ def transfer_trial(ctx: TrialContext) -> TrialOutcome:
     assert ctx.cell is not None, "transfer trials run grid cells"
     defn, cfg = ctx.spec.definition, ctx.cfg
     work = cell_work(ctx.spec, cfg, ctx.cell)
-    target, split, ekey, key = work.target, work.split, work.expert_key, work.student_key
+    target, split, key = work.target, work.split, work.student_key
     ctx.info["target_cycle"] = target
     if split is not None:
         ctx.info["split_id"] = split.split_id
@@ -272,13 +293,13 @@ def transfer_trial(ctx: TrialContext) -> TrialOutcome:
     t0 = time.perf_counter()
     try:
         if ctx.students is None:  # no registry (a trial function called directly): compute here
-            run_id, result = _student_cell(ctx, target, split, ekey, key, None)
+            run_id, result = _student_cell(ctx, work, None)
             trained = True
         else:
             run_id, result, trained = ex.get_or_run(
                 ctx.students,
                 key,
-                lambda tid: _student_cell(ctx, target, split, ekey, key, tid),
+                lambda tid: _student_cell(ctx, work, tid),
                 {"cell": ctx.cell.key, "study": defn.name},
                 error=sr.StudentFailedError,
             )
