@@ -271,3 +271,23 @@ def test_dp_bc_with_an_off_policy_algorithm_is_refused() -> None:
     with pytest.raises(ConfigError, match=r"ppo\.pretrain = 'dp-bc' clones into a PPO policy before.*'sac'"):
         load_config(None, ["agent.algo=sac", "ppo.pretrain=dp-bc"])
     assert load_config(None, ["agent.algo=sac"]).ppo.pretrain == "none"
+
+
+def test_env_preset_is_refused_naming_env_vehicle(tmp_path: Path) -> None:
+    """A config of the preset era: a file, a YAML file or an override naming env.preset is told to use
+    env.vehicle (not the generic unknown-key error), so the user knows what to rename."""
+    toml = tmp_path / "old.toml"
+    toml.write_text('[env]\npreset = "paper"\n')
+    yml = tmp_path / "old.yaml"
+    yml.write_text("env:\n  preset: prius-nhw20\n")
+    for path, overrides, where in (
+        (toml, [], str(toml)),
+        (yml, [], str(yml)),
+        (None, ["env.preset=paper"], "override 'env.preset=paper'"),
+    ):
+        with pytest.raises(ConfigError) as err:
+            load_config(path, overrides)
+        text = str(err.value)
+        assert text.startswith(f"{where}: env.preset is env.vehicle"), text
+        assert "--set env.vehicle=paper" in text and "unknown key" not in text
+    assert load_config(None, ["env.vehicle=prius-nhw20"]).env.vehicle == "prius-nhw20"

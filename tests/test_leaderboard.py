@@ -463,7 +463,8 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
     first = cli.invoke(app, [*opts, "--json"])
     assert first.exit_code == 0, first.output
     payload = json.loads(first.stdout)
-    assert list(payload) == ["rows", "verdicts"]
+    assert list(payload) == ["rows", "verdicts", "vehicle"]
+    assert payload["vehicle"]["name"] == "paper"
     strategies = ["PPO (tuned)", "DP", "ECMS", "A-ECMS", "rule"]
     cycles = {"TDC2": "target", "4107032_1_008": "held_out", "hwfet": "certification"}
     assert len(payload["rows"]) == len(strategies) * len(cycles)

@@ -715,8 +715,21 @@ def _dotted_keys(data: Mapping[str, Any]) -> list[str]:
     return list(flat)
 
 
+# Keys that name a vehicle's file rather than a built-in preset (old key -> new key): refused with the new
+# name (resolve), as MOVED_KEYS are.
+VEHICLE_KEYS_RENAMED: Mapping[str, str] = {"env.preset": "env.vehicle"}
+
+
 def _refuse_moved(key: str, where: str) -> None:
-    """A :class:`ConfigError` when dotted ``key`` is one of :data:`MOVED_KEYS`, naming its new name."""
+    """A :class:`ConfigError` when dotted ``key`` is one of :data:`MOVED_KEYS` or
+    :data:`VEHICLE_KEYS_RENAMED`, naming its new name."""
+    if key in VEHICLE_KEYS_RENAMED:
+        raise ConfigError(
+            f"{where}: {key} is {VEHICLE_KEYS_RENAMED[key]}: a vehicle is a file, named as in data/vehicles/ "
+            "(paper, prius-nhw20, ...) or given as a path to one; rename the key, e.g. "
+            "vehicle = 'paper' under env in the file, or --set env.vehicle=paper (`workbench vehicle list` "
+            "lists the vehicles)"
+        )
     if key in MOVED_KEYS:
         raise ConfigError(
             f"{where}: {key} is now {MOVED_KEYS[key]} (the clone's options moved from [ppo] to their own "

@@ -26,6 +26,7 @@ from workbench.cli._common import (
 )
 from workbench.config import ConfigError
 from workbench.data.errors import DataError
+from workbench.data.vehicles import VehicleError
 from workbench.paths import dashboards_dir
 
 if TYPE_CHECKING:
@@ -124,6 +125,15 @@ def leaderboard_cmd(
             "not run yet show as empty rows).",
         ),
     ] = False,
+    vehicle: Annotated[
+        str | None,
+        typer.Option(
+            "--vehicle",
+            help="The vehicle to rank the strategies on: a name in data/vehicles/ or a path to a vehicle "
+            "file (default: the strategies' own, the paper vehicle). Experts, students, baselines, the DP "
+            "yardstick and the held-out rollouts all use it; its studies are its own.",
+        ),
+    ] = None,
     progress: ProgressOption = True,
     as_json: JsonOption = False,
 ) -> None:
@@ -160,9 +170,10 @@ def leaderboard_cmd(
                 overrides=tuple(set_ or ()),
                 results_root=results_dir,
                 trainer=trainer,
+                vehicle=vehicle,
             )
             hint = missing_board_message(
-                checked_specs(board, profile, storage, tuple(set_ or ()), results_dir, trainer)
+                checked_specs(board, profile, storage, tuple(set_ or ()), results_dir, trainer, vehicle)
             )
             if hint:
                 err_console.print(hint)
@@ -177,8 +188,9 @@ def leaderboard_cmd(
                 progress=progress and (not as_json or not on_terminal()),
                 results_root=results_dir,
                 trainer=trainer,
+                vehicle=vehicle,
             )
-    except (ConfigError, DataError) as exc:
+    except (ConfigError, DataError, VehicleError) as exc:
         fail(str(exc), code=2)
         return
     except KeyboardInterrupt:

@@ -284,7 +284,13 @@ def write_leaderboard_page(
         else:
             link = html.escape(standings.run_id[:12])
         link = f"; leaderboard run in MLflow: {link} (the strategies' studies nest under it)"
-    meta = f"<p class='meta'>Profile {html.escape(standings.profile)}{link}.</p>"
+    on = ""
+    if standings.vehicle:
+        v = standings.vehicle
+        on = (
+            f"; vehicle {html.escape(v['name'])} (content hash <code>{html.escape(v['content_hash'])}</code>)"
+        )
+    meta = f"<p class='meta'>Profile {html.escape(standings.profile)}{on}{link}.</p>"
     chart = "" if overview is None else overview_html(overview)
     notes = "".join(f"<p class='note'>Note: {html.escape(n)}</p>" for n in standings.notes)
     terms = (

@@ -26,6 +26,7 @@ from workbench.baselines.dp import cache_key
 from workbench.config import ConfigError, from_mapping, read_file
 from workbench.data import CERT_IDS, load_cycle, make_split
 from workbench.data.held_out import load_held_out
+from workbench.data.vehicles import VehicleError, read_vehicle, vehicle_hash
 from workbench.paths import project_root, studies_dir
 from workbench.studies.baselines import GRID, OBJECTIVE
 from workbench.studies.context import RunSpec
@@ -249,25 +250,53 @@ def strategy_spec(
     overrides: Sequence[str] = (),
     results_root: Path | None = None,
     trainer: str | None = None,
+    vehicle: str | None = None,
 ) -> RunSpec:
     """The runner's spec of one strategy's study (its overrides under the command line's ``--set``).
 
     ``trainer`` (``--trainer``) sets ``ppo.trainer`` of a strategy that trains PPO, under its overrides
     and ``--set``; a SAC or TD3 strategy keeps SB3, their only trainer, so one board-wide choice serves
-    every row (``--set ppo.trainer=vectorised`` on a SAC row is refused by the config, naming both)."""
+    every row (``--set ppo.trainer=vectorised`` on a SAC row is refused by the config, naming both).
+
+    ``vehicle`` (``--vehicle``, a name in ``data/vehicles/`` or a path) sets ``env.vehicle`` under
+    ``--set``: the experts, students, baselines, DP yardstick and held-out rollouts all run on it. On
+    another vehicle than the strategy's own the study is named ``<study>-<vehicle>-<hash>-<profile>``
+    (:func:`vehicle_suffix`), so it never resumes a study of another vehicle."""
     defn = strategy_definition(board, strategy, profile)
-    name = f"{defn.name}-{profile}"
+    layered = (*strategy.overrides, *overrides)
+    suffix = ""
+    if vehicle is not None:
+        own = RunSpec(defn, profile, overrides=layered).config().env.vehicle
+        suffix = vehicle_suffix(vehicle, own)
+        layered = (*strategy.overrides, f"env.vehicle={vehicle}", *overrides)
+    name = f"{defn.name}{suffix}-{profile}"
     spec = RunSpec(
         definition=defn,
         profile=profile,
         storage_url=storage_url,
-        overrides=(*strategy.overrides, *overrides),
+        overrides=layered,
+        study_name=name if suffix else None,
         results_dir=None if results_root is None else str(results_root / name),
     )
     if trainer is None or spec.config().agent.algo != "ppo":
         return spec
-    layered = (*strategy.overrides, f"ppo.trainer={trainer}", *overrides)
-    return dataclasses.replace(spec, overrides=layered)
+    pre = (*strategy.overrides, f"ppo.trainer={trainer}")
+    rest = layered[len(strategy.overrides) :]
+    return dataclasses.replace(spec, overrides=(*pre, *rest))
+
+
+def vehicle_suffix(vehicle: str, own: str) -> str:
+    """``""`` when ``vehicle`` is the strategy's own vehicle ``own`` (same name and content), else
+    ``-<name>-<first 8 of its content hash>`` for the study's name; a bad vehicle is a
+    :class:`ConfigError` naming ``--vehicle``."""
+    try:
+        vf = read_vehicle(vehicle)
+        digest = vehicle_hash(vehicle)
+        if vf.params.name == read_vehicle(own).params.name and digest == vehicle_hash(own):
+            return ""
+    except VehicleError as exc:
+        raise ConfigError(f"--vehicle {vehicle!r}: {exc}") from None
+    return f"-{vf.params.name}-{digest[:8]}"
 
 
 def check_sources(board: Leaderboard, specs: Sequence[RunSpec], profile: str) -> None:
@@ -308,10 +337,11 @@ def checked_specs(
     overrides: Sequence[str],
     results_root: Path | None,
     trainer: str | None = None,
+    vehicle: str | None = None,
 ) -> list[RunSpec]:
     """Every strategy's study spec, checked by :func:`check_sources` (training and ranking alike)."""
     specs = [
-        strategy_spec(board, s, profile, storage_url, overrides, results_root, trainer)
+        strategy_spec(board, s, profile, storage_url, overrides, results_root, trainer, vehicle)
         for s in board.strategies
     ]
     check_sources(board, specs, profile)

@@ -352,10 +352,16 @@ class Standings:
     complete: bool = True
     wall_s: float = 0.0
     notes: tuple[str, ...] = ()
+    # the vehicle every row ran on: name, file and content hash (workbench.data.vehicles.vehicle_hash)
+    vehicle: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        """Exactly ``{"rows": [...], "verdicts": [...]}`` (the ``--json`` contract)."""
-        return {"rows": [r.to_json() for r in self.rows], "verdicts": [v.to_json() for v in self.verdicts]}
+        """Exactly ``{"rows": [...], "verdicts": [...], "vehicle": {...}}`` (the ``--json`` contract)."""
+        return {
+            "rows": [r.to_json() for r in self.rows],
+            "verdicts": [v.to_json() for v in self.verdicts],
+            "vehicle": dict(self.vehicle),
+        }
 
 
 def ranked_by_set(rows: Sequence[Row]) -> list[tuple[CycleSet, list[tuple[int, Row]]]]:

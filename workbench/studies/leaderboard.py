@@ -29,6 +29,7 @@ from typing import Any
 import polars as pl
 from mlflow.entities import Metric, RunTag
 
+from workbench.data.vehicles import NAME_KEYED_HASHES, read_vehicle, vehicle_hash, vehicle_path
 from workbench.studies import mlruns
 from workbench.studies import runner as study_runner
 from workbench.studies import storage as st
@@ -50,7 +51,16 @@ from workbench.studies.board_verdicts import (
 from workbench.studies.context import RunSpec
 from workbench.studies.records import load_study
 from workbench.studies.results import trial_rows
-from workbench.tags import LEADERBOARD_STUDIES, PARENT_RUN_ID, PROFILE, ROLE, STORAGE, TRIAL_STATUS
+from workbench.tags import (
+    LEADERBOARD_STUDIES,
+    PARENT_RUN_ID,
+    PROFILE,
+    ROLE,
+    STORAGE,
+    TRIAL_STATUS,
+    VEHICLE,
+    VEHICLE_HASH,
+)
 
 TIMINGS_FILE = "leaderboard_timings.json"  # on the leaderboard's run: the last invocation's phases
 
@@ -96,8 +106,24 @@ def collect(board: Leaderboard, profile: str, specs: Sequence[RunSpec]) -> tuple
     return ranked(rows), notes
 
 
-def _leaderboard_run(spec: RunSpec, profile: str, storage_key: str) -> tuple[Any, str, str]:
-    """The MLflow run of this leaderboard (profile, storage): found by its tags, created the first time."""
+def board_vehicle(specs: Sequence[RunSpec]) -> dict[str, str]:
+    """The board's vehicle (one for every strategy: :func:`check_sources`): its name, file and content
+    hash, as the board's JSON, page and MLflow run record it."""
+    vehicle = specs[0].config().env.vehicle
+    return {
+        "name": read_vehicle(vehicle).params.name,
+        "file": str(vehicle_path(vehicle)),
+        "content_hash": vehicle_hash(vehicle),
+    }
+
+
+def _leaderboard_run(
+    spec: RunSpec, profile: str, storage_key: str, vehicle: dict[str, str]
+) -> tuple[Any, str, str]:
+    """The MLflow run of this leaderboard (profile, storage, vehicle): found by its tags, created the
+    first time. A run without a vehicle tag is a board of the paper vehicle (boards ran on it alone
+    before ``--vehicle``), if the paper file still holds its name-keyed content
+    (:data:`~workbench.data.vehicles.NAME_KEYED_HASHES`)."""
     cfg = spec.config()
     client, exp_id = mlruns.client_for(cfg.tracking.mlflow_uri, cfg.tracking.experiment)
     flt = (
@@ -105,13 +131,27 @@ def _leaderboard_run(spec: RunSpec, profile: str, storage_key: str) -> tuple[Any
         f"and tags.`{STORAGE}` = '{storage_key}'"
     )
     found = client.search_runs(
-        [exp_id], filter_string=flt, max_results=1, order_by=["attributes.start_time ASC"]
+        [exp_id], filter_string=flt, max_results=1000, order_by=["attributes.start_time ASC"]
     )
-    if found:
-        run_id = str(found[0].info.run_id)
+    digest = vehicle["content_hash"]
+    untagged = digest in NAME_KEYED_HASHES and vehicle["name"] == "paper"
+    mine = [
+        r
+        for r in found
+        if r.data.tags.get(VEHICLE_HASH, digest if untagged else None) == digest
+        and r.data.tags.get(VEHICLE, vehicle["name"]) == vehicle["name"]
+    ]
+    if mine:
+        run_id = str(mine[0].info.run_id)
         mlruns.set_status(client, run_id, "RUNNING")
     else:
-        tags = {ROLE: "leaderboard", PROFILE: profile, STORAGE: storage_key}
+        tags = {
+            ROLE: "leaderboard",
+            PROFILE: profile,
+            STORAGE: storage_key,
+            VEHICLE: vehicle["name"],
+            VEHICLE_HASH: digest,
+        }
         run_id = str(client.create_run(exp_id, run_name=f"leaderboard-{profile}", tags=tags).info.run_id)
     return client, exp_id, run_id
 
@@ -125,13 +165,16 @@ def run_leaderboard(
     progress: bool = True,
     results_root: Path | None = None,
     trainer: str | None = None,
+    vehicle: str | None = None,
 ) -> Standings:
     """Train what is missing through the study runner (one study per strategy), then rank (module doc).
-    ``trainer``: the PPO strategies' trainer (:func:`strategy_spec`)."""
+    ``trainer``: the PPO strategies' trainer; ``vehicle``: the vehicle every strategy, baseline and
+    evaluation runs on (:func:`~workbench.studies.board_spec.strategy_spec`)."""
     t0 = time.perf_counter()
-    specs = checked_specs(board, profile, storage_url, overrides, results_root, trainer)
+    specs = checked_specs(board, profile, storage_url, overrides, results_root, trainer, vehicle)
     storage_key = st.storage_id(storage_url)
-    client, _, run_id = _leaderboard_run(specs[0], profile, storage_key)
+    on = board_vehicle(specs)
+    client, _, run_id = _leaderboard_run(specs[0], profile, storage_key, on)
     studies: dict[str, str] = {}
     notes: list[str] = []
     complete = True
@@ -186,6 +229,7 @@ def run_leaderboard(
         complete,
         time.perf_counter() - t0,
         tuple(notes + more),
+        on,
     )
     _log(client, run_id, board, standings)
     if complete:
@@ -203,13 +247,14 @@ def rank_stored(
     overrides: Sequence[str] = (),
     results_root: Path | None = None,
     trainer: str | None = None,
+    vehicle: str | None = None,
 ) -> Standings:
     """Rank what the stores hold now, read-only: nothing is trained, evaluated or logged (``leaderboard
     --no-train``). A paper board takes hours; this shows the finished strategies while others train, or
     after an interruption. Incomplete studies are named in the notes with their cells done. ``trainer``
-    as in :func:`run_leaderboard` (it is part of the PPO studies' keys)."""
+    and ``vehicle`` as in :func:`run_leaderboard` (they are part of the studies' keys)."""
     t0 = time.perf_counter()
-    specs = checked_specs(board, profile, storage_url, overrides, results_root, trainer)
+    specs = checked_specs(board, profile, storage_url, overrides, results_root, trainer, vehicle)
     complete = True
     notes: list[str] = []
     for spec in specs:
@@ -231,6 +276,7 @@ def rank_stored(
         complete=complete,
         wall_s=time.perf_counter() - t0,
         notes=tuple(notes + more),
+        vehicle=board_vehicle(specs),
     )
 
 
