@@ -20,7 +20,7 @@ STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),) $(TRAINER_SET)
 
 .DEFAULT_GOAL := help
 .PHONY: help setup lock test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-yardstick \
-	bench-train bench-controller bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer tune studies leaderboard \
+	bench-train bench-controller bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer study-cross-vehicle tune studies leaderboard \
 	figures dashboard ui optuna-dashboard baselines
 
 help: ## List the targets
@@ -117,13 +117,16 @@ study-target-inclusion: data ## Study 4.2: 20 SDC including vs excluding the tar
 study-transfer: data ## Study 4.3: transfer vs from scratch over 100 episodes (PROFILE=quick|paper)
 	$(WB) study run transfer_vs_scratch --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
 
+study-cross-vehicle: data ## Transfer across vehicles: paper and heavy-SUV targets from 3 source vehicles, and from scratch (PROFILE=quick|paper)
+	$(WB) study run cross_vehicle --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
+
 tune: data ## Hyperparameter tuning of PPO with Optuna (PROFILE=quick|paper)
 	$(WB) study run tune_ppo --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
 
 studies: study-source-count study-target-inclusion study-transfer ## All three paper studies
 
-leaderboard: data ## Rank DP, ECMS, A-ECMS, the rule and the learned strategies on targets, held-out and certification cycles (PROFILE=quick|paper, TRAINER=vectorised)
-	$(WB) leaderboard --profile $(PROFILE) --workers $(WORKERS) $(if $(TRAINER),--trainer $(TRAINER),)
+leaderboard: data ## Rank DP, ECMS, A-ECMS, the rule and the learned strategies on targets, held-out and certification cycles (PROFILE=quick|paper, TRAINER=vectorised, VEHICLE=name or path)
+	$(WB) leaderboard --profile $(PROFILE) --workers $(WORKERS) $(if $(TRAINER),--trainer $(TRAINER),) $(if $(VEHICLE),--vehicle $(VEHICLE),)
 
 figures: setup ## Regenerate the paper's figures of finished studies into dashboards/ (STUDY=name)
 	$(WB) figures build $(if $(STUDY),--study $(STUDY),)

@@ -13,6 +13,8 @@ import pytest
 from optuna.trial import TrialState
 
 from workbench.data.vehicles import load_powertrain, vehicle_hash
+from workbench.figures.build import build_study
+from workbench.figures.tracked import load_study
 from workbench.studies import RunSpec, load_definition, run, runner
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
@@ -118,3 +120,12 @@ def test_cross_vehicle_quick_end_to_end(tmp_path: Path) -> None:
     dp_run = client.get_run(dp["mlflow_run_id"])
     assert dp_run.data.tags[VEHICLE_HASH] == suv_hash  # the DP yardstick is the target vehicle's
     assert suv_top_nm > 300.0  # the SUV's action range, 3x the paper's 115 Nm
+
+    # the dashboard: one page per target vehicle, a level per source vehicle and scratch, one env (the SUV's)
+    data = load_study(client, "cross_vehicle", "quick", SUV)
+    assert set(data.levels) == {"paper", SUV, "PPO without TL"}
+    assert data.env is not None and data.env.vehicle == SUV
+    assert ("dp", data.targets[0]) in data.baselines  # the study's DP run on the SUV, found by its env
+    pages = build_study(client, "cross_vehicle", "quick", tmp_path / "dash", png=False)
+    assert pages and all(p.html_path.exists() for p in pages)
+    assert (tmp_path / "dash" / f"cross_vehicle-{SUV}-quick" / "index.html").exists()

@@ -90,7 +90,10 @@ def _sigterm(signum: int, frame: types.FrameType | None) -> None:
 @app.command("run")
 def run_cmd(
     name: Annotated[
-        str, typer.Argument(help="Study: source_count, target_inclusion, transfer_vs_scratch, tune_ppo.")
+        str,
+        typer.Argument(
+            help="Study: source_count, target_inclusion, transfer_vs_scratch, cross_vehicle, tune_ppo."
+        ),
     ],
     profile: ProfileOption = "paper",
     workers: Annotated[int, typer.Option("--workers", "-w", help="Worker processes (one per core).")] = 1,

@@ -24,7 +24,14 @@ from workbench.figures import builders as b
 from workbench.figures.overlays import complete_baselines
 from workbench.figures.pages import FigurePage, browser_path, write_figure_page, write_index, write_top_index
 from workbench.figures.study_page import DEFAULT_MLFLOW_UI_URL, claims_html, results_html, runs_html
-from workbench.figures.tracked import LAYOUTS, NoStudyRunsError, load_results, load_study, studies_in_store
+from workbench.figures.tracked import (
+    LAYOUTS,
+    NoStudyRunsError,
+    load_results,
+    load_study,
+    studies_in_store,
+    target_vehicles,
+)
 
 Builder = Callable[[b.StudyData], go.Figure]
 
@@ -117,11 +124,43 @@ FIGURES: dict[str, tuple[FigureSpec, ...]] = {
         ),
         FUEL_MAP,
     ),
+    # one page per target vehicle (build_study); its levels are the source vehicles and scratch
+    "cross_vehicle": (
+        FigureSpec(
+            "learning_curves",
+            "Normalised cumulative reward on the target vehicle, by source vehicle",
+            lambda d: b.normalized_learning_curves(
+                d, "Normalised cumulative reward per episode, by source vehicle"
+            ),
+        ),
+        FigureSpec(
+            "total_reward",
+            "Total reward by source vehicle and TDC, with DP and the baselines of the target vehicle",
+            lambda d: b.total_reward_bars(d, "Total reward (eq. 7), mean and 95 % CI over seeds"),
+        ),
+        FigureSpec(
+            "soc",
+            "SOC on the target vehicle, by source vehicle",
+            _traj("soc", "SOC (-)", "SOC trajectories"),
+        ),
+        FUEL_MAP,
+    ),
 }
 
 
-def section_folder(study: str, profile: str) -> str:
-    return study if profile == "paper" else f"{study}-{profile}"
+def section_folder(study: str, profile: str, target_vehicle: str | None = None) -> str:
+    """The dashboard folder of a study and profile (and target vehicle: a page each)."""
+    name = study if target_vehicle is None else f"{study}-{target_vehicle}"
+    return name if profile == "paper" else f"{name}-{profile}"
+
+
+def study_sections(client: mlflow.MlflowClient, study: str, profile: str) -> list[tuple[str, str | None]]:
+    """The pages of a study: ``(folder, target vehicle)``, one per target vehicle of its runs
+    (:func:`~workbench.figures.tracked.target_vehicles`), else one with None."""
+    vehicles = target_vehicles(client, study, profile)
+    if not vehicles:
+        return [(section_folder(study, profile), None)]
+    return [(section_folder(study, profile, v), v) for v in vehicles]
 
 
 def _caption(spec: FigureSpec, data: b.StudyData) -> str:
@@ -146,25 +185,30 @@ def build_study(
     so every trajectory and reward figure shows them; the page opens with the study's results, verdicts
     and runs (links into the MLflow UI at ``mlflow_ui_url``).
     """
-    data = complete_baselines(load_study(client, study, profile))
-    folder = out_root / section_folder(study, profile)
-    figures = [spec.builder(data) for spec in FIGURES[study]]
-    pages = [
-        write_figure_page(fig, folder, spec.name, spec.title, _caption(spec, data), png=png)
-        for spec, fig in zip(FIGURES[study], figures, strict=True)
-    ]
-    title = f"{study} ({profile} profile)"
-    results = load_results(client, data.parent_run_id, study, profile)
-    blocks = (results_html(results), claims_html(results), runs_html(data, mlflow_ui_url))
-    intro = f"{len(data.runs)} tracked runs; seeds {data.seeds()}."
-    write_index(folder, title, pages, intro=intro, blocks=blocks)
-    parent = data.parent_run_id
-    if parent is not None:
-        for page, fig in zip(pages, figures, strict=True):
-            client.log_text(parent, fig.to_json(), f"figures/{page.name}.json")
-            if page.png_path is not None:
-                client.log_artifact(parent, str(page.png_path), "figures")
-    return pages
+    out: list[FigurePage] = []
+    for name, vehicle in study_sections(client, study, profile):
+        data = complete_baselines(load_study(client, study, profile, vehicle))
+        folder = out_root / name
+        figures = [spec.builder(data) for spec in FIGURES[study]]
+        pages = [
+            write_figure_page(fig, folder, spec.name, spec.title, _caption(spec, data), png=png)
+            for spec, fig in zip(FIGURES[study], figures, strict=True)
+        ]
+        on = "" if vehicle is None else f", target vehicle {vehicle}"
+        title = f"{study} ({profile} profile{on})"
+        results = load_results(client, data.parent_run_id, study, profile)
+        blocks = (results_html(results), claims_html(results), runs_html(data, mlflow_ui_url))
+        intro = f"{len(data.runs)} tracked runs; seeds {data.seeds()}."
+        write_index(folder, title, pages, intro=intro, blocks=blocks)
+        parent = data.parent_run_id
+        if parent is not None:
+            prefix = "figures" if vehicle is None else f"figures/{vehicle}"
+            for page, fig in zip(pages, figures, strict=True):
+                client.log_text(parent, fig.to_json(), f"{prefix}/{page.name}.json")
+                if page.png_path is not None:
+                    client.log_artifact(parent, str(page.png_path), prefix)
+        out += pages
+    return out
 
 
 def build_dataset(out_root: Path, png: bool = True) -> list[FigurePage]:
@@ -216,7 +260,9 @@ def build_all(
             skipped.append(str(exc))
             continue
         figs = ", ".join(p.title.split(":")[0] for p in pages)
-        sections.append((section_folder(study, profile), f"{study} ({profile} profile)", figs))
+        for folder, vehicle in study_sections(client, study, profile):
+            on = "" if vehicle is None else f", target vehicle {vehicle}"
+            sections.append((folder, f"{study} ({profile} profile{on})", figs))
     for folder, profile in (("leaderboard", "paper"), ("leaderboard-quick", "quick")):
         if (out_root / folder / "index.html").exists():  # written by `workbench leaderboard`
             caption = (

@@ -65,6 +65,7 @@ class StudyLayout:
 
     factor: str
     labels: Mapping[str, str]  # factor level (as tagged) -> label
+    missing: str = ""  # the label of a run whose cell lacks the factor (cross_vehicle: scratch, no source)
 
 
 LAYOUTS: dict[str, StudyLayout] = {
@@ -73,6 +74,8 @@ LAYOUTS: dict[str, StudyLayout] = {
         "include_targets", {"true": "SDC include TDC", "false": "SDC exclude TDC"}
     ),
     "transfer_vs_scratch": StudyLayout("init", {"expert": "PPO with TL", "scratch": "PPO without TL"}),
+    # one page per target vehicle (:func:`target_vehicles`); a level per source vehicle, and scratch
+    "cross_vehicle": StudyLayout("source_vehicle", {}, missing="PPO without TL"),
 }
 
 
@@ -208,8 +211,19 @@ def baseline_trajectories(
     return out
 
 
-def load_study(client: mlflow.MlflowClient, study: str, profile: str) -> StudyData:
-    """Every finished student/scratch run of ``study`` and ``profile`` with its curves and trajectory."""
+def target_vehicles(client: mlflow.MlflowClient, study: str, profile: str) -> tuple[str, ...]:
+    """The target vehicles (``target_vehicle`` cell levels) of a study's finished trial runs, sorted;
+    empty for a study without them. Each gets its own page: its runs share one env and one DP."""
+    flt = f"tags.`{STUDY}` = '{study}' and tags.`{PROFILE}` = '{profile}' and attributes.status = 'FINISHED'"
+    found = {cell_levels(r.data.tags.get(RUN_CELL, "")).get("target_vehicle") for r in _search(client, flt)}
+    return tuple(sorted(v for v in found if v))
+
+
+def load_study(
+    client: mlflow.MlflowClient, study: str, profile: str, target_vehicle: str | None = None
+) -> StudyData:
+    """Every finished student/scratch run of ``study`` and ``profile`` with its curves and trajectory;
+    with ``target_vehicle``, only the runs whose cell has that target vehicle."""
     layout = LAYOUTS.get(study)
     if layout is None:
         raise KeyError(
@@ -230,14 +244,17 @@ def load_study(client: mlflow.MlflowClient, study: str, profile: str) -> StudyDa
     for run in found:  # stores from before the link: the study's own student runs, newest first
         if run.data.tags.get(ROLE) in ("student", "scratch"):
             newest.setdefault(run.data.tags.get(RUN_CELL, run.info.run_id), run)
+    if target_vehicle is not None:
+        newest = {c: r for c, r in newest.items() if cell_levels(c).get("target_vehicle") == target_vehicle}
     if not newest:
-        raise NoStudyRunsError(f"no finished runs of study {study!r} (profile {profile!r}) in the store")
+        on = "" if target_vehicle is None else f" on target vehicle {target_vehicle!r}"
+        raise NoStudyRunsError(f"no finished runs of study {study!r} (profile {profile!r}){on} in the store")
     runs: list[StudentRun] = []
     target_order: dict[str, str] = {}
     for run in newest.values():
         tags = run.data.tags
         levels_of_cell = cell_levels(tags.get(RUN_CELL, ""))
-        level = tags.get(factor_tag(layout.factor), levels_of_cell.get(layout.factor, ""))
+        level = tags.get(factor_tag(layout.factor), levels_of_cell.get(layout.factor, "")) or layout.missing
         cycle_id = tags.get(CYCLE, "")
         target_order[tags.get(factor_tag("target"), levels_of_cell.get("target", cycle_id))] = cycle_id
         metrics = {
