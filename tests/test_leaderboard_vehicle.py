@@ -21,6 +21,8 @@ from workbench.studies.board_spec import checked_specs, load_leaderboard
 from workbench.studies.definition import cells, resolve_target, study_pool
 from workbench.studies.trials import cell_work
 
+pytestmark = pytest.mark.realdata  # the pool, its cycles and the held-out list
+
 SUV = "fastsim-2016-toyota-highlander-hybrid"
 
 

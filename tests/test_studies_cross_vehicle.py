@@ -6,23 +6,28 @@ tests/test_studies_e2e.py (tiny networks, 256 expert steps, one student episode,
 from __future__ import annotations
 
 import dataclasses
+import os
+import time
 from pathlib import Path
 
 import mlflow
 import pytest
 from optuna.trial import TrialState
 
-from workbench.data.vehicles import load_powertrain, vehicle_hash
+from workbench.agents.training import _check_same_setup
+from workbench.config import ConfigError, EnvConfig, load_config, to_dict
+from workbench.data.vehicles import load_powertrain, vehicle_hash, vehicle_identity, vehicles_dir
+from workbench.envs._kernel import action_max_torque_nm, engine_torque_from_action
+from workbench.envs.hev import HybridEnergyEnv
 from workbench.figures.build import build_study
 from workbench.figures.tracked import load_study
 from workbench.studies import RunSpec, load_definition, run, runner
 from workbench.studies import experts as ex
 from workbench.studies import storage as st
-from workbench.studies.definition import Profile, Profiles, cells
+from workbench.studies.definition import Profile, Profiles, cells, parse_definition, vehicle_source
 from workbench.studies.trials import cell_work
+from workbench.studies.trials import with_vehicle as replace_vehicle
 from workbench.tags import REGISTRY_RUN_ID, VEHICLE_HASH
-
-pytestmark = [pytest.mark.slow, pytest.mark.realdata]
 
 SUV = "fastsim-2016-toyota-highlander-hybrid"
 TINY = ("ppo.net_arch=8,8", "ppo.n_steps=64", "ppo.batch_size=64", "ppo.n_epochs=2", "ppo.n_envs=2")
@@ -48,6 +53,7 @@ def _tiny(tmp_path: Path) -> RunSpec:
     )
 
 
+@pytest.mark.realdata  # the vehicles' maps
 def test_committed_grid_pairs_every_source_with_every_target_and_one_scratch_cell() -> None:
     defn = load_definition("cross_vehicle")
     grid = cells(defn, defn.profile("quick"))
@@ -59,9 +65,11 @@ def test_committed_grid_pairs_every_source_with_every_target_and_one_scratch_cel
     assert all("source_vehicle" not in c.params for c in scratch)
 
 
-def test_expert_keys_follow_the_source_vehicle_content() -> None:
-    """Two source vehicles: two expert keys; the target vehicle leaves the expert's key alone; the same
-    vehicle given by path hashes its content into the key as by name."""
+@pytest.mark.realdata  # the pool's splits
+def test_expert_keys_follow_the_source_vehicle_content(tmp_path: Path) -> None:
+    """One expert key per source vehicle, shared by the target vehicles; a vehicle file's content enters
+    the key: two files at one path, one with another mass, give two keys. The paper vehicle's committed
+    content stays out of its keys (they predate the hash)."""
     defn = load_definition("cross_vehicle")
     spec = RunSpec(defn, "quick")
     cfg = spec.config()
@@ -72,14 +80,23 @@ def test_expert_keys_follow_the_source_vehicle_content() -> None:
         assert w.expert_cfg.env.vehicle == w.cell.params["source_vehicle"]
         assert w.student_cfg.env.vehicle == w.cell.params["target_vehicle"]
     assert all(len(keys) == 1 for keys in by_source.values())  # shared by both target vehicles
-    keys = [next(iter(k)) for k in by_source.values()]
-    assert len(set(keys)) == len(defn.design.source_vehicle)
-    suv = next(w for w in works if w.cell.params["source_vehicle"] == SUV)
-    payload_hash = ex.config_key(suv.expert_cfg, "d", "u", {})
-    assert payload_hash != ex.config_key(dataclasses.replace(cfg, env=cfg.env), "d", "u", {})
-    assert vehicle_hash(SUV) != vehicle_hash("paper")
+    assert len({next(iter(k)) for k in by_source.values()}) == len(defn.design.source_vehicle)
+
+    text = (
+        (vehicles_dir() / f"{SUV}.toml").read_text().replace('folder = "', f'folder = "{vehicles_dir()}/', 1)
+    )
+    car = tmp_path / "car.toml"
+    keys = []
+    for mass in ("2403.9620349013", "2500.0"):
+        car.write_text(text.replace("mass_kg = 2403.9620349013", f"mass_kg = {mass}", 1))
+        os.utime(car, ns=(time.time_ns(), time.time_ns() + len(keys)))  # a new modification time
+        keys.append(ex.config_key(replace_vehicle(cfg, str(car)), "d", "u", {}))
+    assert keys[0] != keys[1]
+    assert vehicle_identity("paper") == {} and vehicle_identity(SUV) == {"vehicle_hash": vehicle_hash(SUV)}
 
 
+@pytest.mark.slow
+@pytest.mark.realdata  # trains on real pool cycles
 def test_cross_vehicle_quick_end_to_end(tmp_path: Path) -> None:
     spec = _tiny(tmp_path)
     report = run(spec, workers=1, progress=False)
@@ -129,3 +146,66 @@ def test_cross_vehicle_quick_end_to_end(tmp_path: Path) -> None:
     pages = build_study(client, "cross_vehicle", "quick", tmp_path / "dash", png=False)
     assert pages and all(p.html_path.exists() for p in pages)
     assert (tmp_path / "dash" / f"cross_vehicle-{SUV}-quick" / "index.html").exists()
+
+
+def _grid(**design: object) -> dict[str, object]:
+    profile = {"seeds": 1, "expert_steps": 64, "student_episodes": 1}
+    return {
+        "name": "t",
+        "design": {"init": ["expert", "scratch"], **design},
+        "profiles": {"quick": profile, "paper": profile},
+    }
+
+
+def test_vehicle_design_keys_are_checked() -> None:
+    with pytest.raises(ConfigError, match=r"source_vehicle and design.target_vehicle go together"):
+        parse_definition(_grid(source_vehicle=["paper"]), "t")
+    with pytest.raises(ConfigError, match=r"t: design.target_vehicle 'no-such-car': .*unknown vehicle"):
+        parse_definition(_grid(source_vehicle=["paper"], target_vehicle=["no-such-car"]), "t")
+    claim = {
+        "statement": "x",
+        "metric": "total_reward",
+        "factor": "vehicle_source",
+        "levels": ["same", "other"],
+    }
+    with pytest.raises(ConfigError, match=r"claims\[0\]\.factor 'vehicle_source' is not a design key"):
+        parse_definition({**_grid(), "claims": [claim]}, "t")
+    ok = parse_definition({**_grid(source_vehicle=["paper"], target_vehicle=["paper"]), "claims": [claim]})
+    assert ok.claim_factors()[-1] == "vehicle_source"
+    bad = {**claim, "levels": ["same", "elsewhere"]}
+    with pytest.raises(ConfigError, match=r"claims\[0\]\.levels"):
+        parse_definition({**_grid(source_vehicle=["paper"], target_vehicle=["paper"]), "claims": [bad]}, "t")
+
+
+def test_vehicle_source_of_a_cell() -> None:
+    assert vehicle_source({"init": "expert", "source_vehicle": "a", "target_vehicle": "a"}) == "same"
+    assert vehicle_source({"init": "expert", "source_vehicle": "a", "target_vehicle": "b"}) == "other"
+    assert vehicle_source({"init": "scratch", "target_vehicle": "b"}) == "scratch"
+    assert vehicle_source({"init": "expert", "n_source": 20}) is None  # a study without vehicles
+
+
+def test_zero_shot_and_transfer_refuse_other_env_fields_across_vehicles() -> None:
+    """Only env.vehicle may differ between expert and student (other_vehicle); any other env field is
+    still an error naming it."""
+    cfg = load_config(None, ["env.vehicle=paper"])
+    spec = {"ppo": to_dict(cfg.ppo), "env": {**to_dict(cfg.env), "vehicle": SUV}, "agent": to_dict(cfg.agent)}
+    with pytest.raises(ValueError, match=r"env.vehicle: expert '" + SUV):
+        _check_same_setup(cfg, spec, "r")
+    _check_same_setup(cfg, spec, "r", other_vehicle=True)
+    spec["env"]["soc_ref"] = 0.5
+    with pytest.raises(ValueError, match=r"env.soc_ref: expert 0.5"):
+        _check_same_setup(cfg, spec, "r", other_vehicle=True)
+
+
+@pytest.mark.realdata  # the vehicles' maps
+def test_one_action_asks_each_vehicle_for_the_same_share_of_its_own_torque() -> None:
+    """What a transferred policy's action means on the student's env: eq. (8) over that vehicle's own
+    [0, action_max_torque_nm] (115 Nm on the paper vehicle, 347 Nm on the SUV)."""
+    for vehicle in ("paper", SUV):
+        env = HybridEnergyEnv(config=EnvConfig(vehicle=vehicle))
+        top_nm = load_powertrain(vehicle).params.engine.action_max_torque_nm
+        env.reset(seed=0)
+        assert env.action_space.low[0] == -1.0 and env.action_space.high[0] == 1.0
+        for action, share in ((1.0, 1.0), (0.0, 0.5), (-1.0, 0.0)):
+            requested = engine_torque_from_action(action, env.config, action_max_torque_nm(env.config))
+            assert requested == pytest.approx(share * top_nm, rel=1e-12)

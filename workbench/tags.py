@@ -27,7 +27,6 @@ BASELINE = "workbench.baseline"  # the baseline's name: dp | ecms | aecms | rule
 OBJECTIVE = "workbench.objective"  # the objective a baseline optimised: reward (eq. 7) | fuel
 BASELINE_KEY = "workbench.baseline_key"  # content key of a cached baseline run (baselines.suite)
 VEHICLE_HASH = "workbench.vehicle_hash"  # content hash of the run's vehicle (workbench.data.vehicles)
-VEHICLE = "workbench.vehicle"  # on a leaderboard run: the name of the vehicle file its board ran on
 TRAINER = "workbench.trainer"  # "vectorised" on agent runs of workbench.agents.vectorised (absent: SB3)
 GROUP_SIZE = "workbench.group_size"  # on a vectorised agent run: how many agents trained in its group
 
@@ -51,6 +50,7 @@ CAUSAL = "workbench.causal"  # on a study's baseline run: "true" if it decides f
 BASELINE_RUNS = "workbench.baseline_runs"  # on a parent run: JSON {target: {baseline: run id}}
 # on a leaderboard run (workbench.studies.leaderboard): JSON {strategy key: its study's parent run id}
 LEADERBOARD_STUDIES = "workbench.leaderboard_studies"
+VEHICLE = "workbench.vehicle"  # on a leaderboard run: the name of the vehicle its board ran on
 
 # --- Optuna attributes -------------------------------------------------------------------------------
 
