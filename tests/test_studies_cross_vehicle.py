@@ -209,3 +209,32 @@ def test_one_action_asks_each_vehicle_for_the_same_share_of_its_own_torque() -> 
         for action, share in ((1.0, 1.0), (0.0, 0.5), (-1.0, 0.0)):
             requested = engine_torque_from_action(action, env.config, action_max_torque_nm(env.config))
             assert requested == pytest.approx(share * top_nm, rel=1e-12)
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_vectorised_groups_train_each_vehicle_apart(tmp_path: Path) -> None:
+    """With the vectorised trainer (the paper profile's) a group trains on one vehicle: the two source
+    vehicles' experts are two groups, each expert on its own vehicle, the students on the target's."""
+    base = _tiny(tmp_path)
+    spec = dataclasses.replace(
+        base,
+        definition=dataclasses.replace(
+            base.definition, design=dataclasses.replace(base.definition.design, init=("expert",))
+        ),
+        overrides=(*base.overrides, "ppo.trainer=vectorised"),
+    )
+    report = run(spec, workers=1, progress=False, summarize=False)
+    assert report.complete and report.progress.failed == 0, runner.trials_table(runner.load_study(spec))
+    client = mlflow.MlflowClient(spec.config().tracking.mlflow_uri)
+    experts = set()
+    for t in runner.load_study(spec).get_trials(states=(TrialState.COMPLETE,)):
+        info, levels = t.user_attrs[runner.INFO], t.user_attrs[runner.CELL]["levels"]
+        expert = client.get_run(info["expert_run_id"])
+        assert expert.data.params["cfg.env.vehicle"] == levels["source_vehicle"]
+        assert expert.data.tags[VEHICLE_HASH] == vehicle_hash(levels["source_vehicle"])
+        assert expert.data.tags["workbench.trainer"] == "vectorised"
+        student = client.get_run(info["student_run_id"])
+        assert student.data.tags[VEHICLE_HASH] == vehicle_hash(SUV)
+        experts.add(expert.info.run_id)
+    assert len(experts) == 2

@@ -255,7 +255,8 @@ def best_condition(
             continue
         mean = sum(values) / len(values)
         if best is None or mean < best[0]:
-            name = ", ".join(f"{k}={v}" for k, v in zip(keys, level, strict=True))
+            # a scratch cell has no source vehicle: no "source_vehicle=None" in its name
+            name = ", ".join(f"{k}={v}" for k, v in zip(keys, level, strict=True) if v is not None)
             best = (mean, name, values)
     return None if best is None else (best[1], best[2])
 
