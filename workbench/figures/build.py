@@ -259,8 +259,8 @@ def build_all(
         except NoStudyRunsError as exc:
             skipped.append(str(exc))
             continue
-        figs = ", ".join(p.title.split(":")[0] for p in pages)
         for folder, vehicle in study_sections(client, study, profile):
+            figs = ", ".join(p.title.split(":")[0] for p in pages if p.html_path.parent.name == folder)
             on = "" if vehicle is None else f", target vehicle {vehicle}"
             sections.append((folder, f"{study} ({profile} profile{on})", figs))
     for folder, profile in (("leaderboard", "paper"), ("leaderboard-quick", "quick")):
