@@ -27,6 +27,7 @@ from workbench.figures.build import FIGURES, build_study
 from workbench.figures.study_page import mlflow_run_url
 from workbench.figures.tracked import LAYOUTS, NoStudyRunsError, load_results, load_study, studies_in_store
 from workbench.studies import load_definition
+from workbench.studies.definition import VEHICLE_SOURCE, VEHICLE_SOURCE_LEVELS
 from workbench.studies.mlruns import log_results
 from workbench.studies.results import Summary, condition_table, verdict, write_results
 from workbench.tracking import setup_mlflow
@@ -121,16 +122,17 @@ def write_summary(
         for target in TDC:
             for seed in seeds:
                 metrics = {m: f(k, seed) for m, f in METRICS.items()}
-                rows.append(
-                    {
-                        "trial": len(rows),
-                        "status": "done",
-                        layout.factor: level,
-                        "target": target,
-                        "seed": seed,
-                        **metrics,
-                    }
-                )
+                row = {
+                    "trial": len(rows),
+                    "status": "done",
+                    layout.factor: level,
+                    "target": target,
+                    "seed": seed,
+                    **metrics,
+                }
+                if VEHICLE_SOURCE in defn.claim_factors():  # cross_vehicle's claims: a level each
+                    row[VEHICLE_SOURCE] = VEHICLE_SOURCE_LEVELS[k % len(VEHICLE_SOURCE_LEVELS)]
+                rows.append(row)
     trials = pl.DataFrame(rows)
     done = trials.filter(pl.col("status") == "done")
     verdicts = tuple(verdict(c, done, t) for c in defn.claims for t in TDC)

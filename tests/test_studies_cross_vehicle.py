@@ -140,7 +140,7 @@ def test_cross_vehicle_quick_end_to_end(tmp_path: Path) -> None:
 
     # the dashboard: one page per target vehicle, a level per source vehicle and scratch, one env (the SUV's)
     data = load_study(client, "cross_vehicle", "quick", SUV)
-    assert set(data.levels) == {"paper", SUV, "PPO without TL"}
+    assert data.levels == ("from paper", "from Highlander", "PPO without TL")
     assert data.env is not None and data.env.vehicle == SUV
     assert ("dp", data.targets[0]) in data.baselines  # the study's DP run on the SUV, found by its env
     pages = build_study(client, "cross_vehicle", "quick", tmp_path / "dash", png=False)

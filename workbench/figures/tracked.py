@@ -75,7 +75,16 @@ LAYOUTS: dict[str, StudyLayout] = {
     ),
     "transfer_vs_scratch": StudyLayout("init", {"expert": "PPO with TL", "scratch": "PPO without TL"}),
     # one page per target vehicle (:func:`target_vehicles`); a level per source vehicle, and scratch
-    "cross_vehicle": StudyLayout("source_vehicle", {}, missing="PPO without TL"),
+    # (a source vehicle without a label here shows by its name)
+    "cross_vehicle": StudyLayout(
+        "source_vehicle",
+        {
+            "paper": "from paper",
+            "fastsim-2016-toyota-prius-two-fwd": "from Prius Two",
+            "fastsim-2016-toyota-highlander-hybrid": "from Highlander",
+        },
+        missing="PPO without TL",
+    ),
 }
 
 
