@@ -50,6 +50,7 @@ CAUSAL = "workbench.causal"  # on a study's baseline run: "true" if it decides f
 BASELINE_RUNS = "workbench.baseline_runs"  # on a parent run: JSON {target: {baseline: run id}}
 # on a leaderboard run (workbench.studies.leaderboard): JSON {strategy key: its study's parent run id}
 LEADERBOARD_STUDIES = "workbench.leaderboard_studies"
+VEHICLE = "workbench.vehicle"  # on a leaderboard run: the name of the vehicle its board ran on
 
 # --- Optuna attributes -------------------------------------------------------------------------------
 
