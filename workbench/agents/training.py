@@ -43,6 +43,7 @@ from workbench.agents.callbacks import (
     TrainingDivergedError,
     divergence_in_update,
 )
+from workbench.agents.group_results import AgentResult
 from workbench.agents.guided import fine_tuner, is_default
 from workbench.agents.lifecycle import (
     UPDATE_METRICS,
@@ -60,7 +61,7 @@ from workbench.agents.ppo import build_model
 from workbench.agents.pretrain import check_training_pretrain, pretrain
 from workbench.agents.reward import TrainingReward as TrainingReward
 from workbench.agents.reward import with_training_reward as with_training_reward
-from workbench.agents.vectorised import AgentResult, train_group
+from workbench.agents.vectorised import train_group
 from workbench.config import (
     AgentConfig,
     ConfigError,

@@ -60,15 +60,15 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 import torch
-from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
 
 from workbench.agents.callbacks import raise_if_terminated
+from workbench.agents.group_results import AgentResult, group_results, resolve_cycles
 from workbench.agents.ppo import build_model, init_from_expert
 from workbench.agents.reward import with_training_reward
 from workbench.config import WorkbenchConfig
 from workbench.cycles import Cycle
-from workbench.data import load_cycle
 from workbench.envs import BatchedHybridEnv
 
 FloatArray = npt.NDArray[np.float32]
@@ -182,35 +182,6 @@ def _normal_log_prob(actions: torch.Tensor, mean: torch.Tensor, scale: torch.Ten
 
 
 # --- the trainer ----------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class AgentResult:
-    """What one agent of a group produced.
-
-    ``model`` is the trained agent as a standard SB3 ``PPO`` (``TD3`` from
-    :mod:`workbench.agents.vectorised_offpolicy`) and ``model_path`` its saved zip (with
-    ``save_dir``); both None for a FAILED agent, whose ``failure_reason`` says what diverged.
-    Episodes are listed in the order they ended, each with the agent's env steps (over its
-    ``n_envs`` envs) at its end, for learning curves. ``last_losses`` holds the last update's values
-    under SB3's ``train/*`` names without the prefix. ``timesteps`` are the env steps the agent
-    learned from (when an episode budget stops SB3, its ``num_timesteps`` also counts the one step
-    of the rollout it then abandons).
-    """
-
-    seed: int
-    status: Literal["FINISHED", "FAILED"]
-    failure_reason: str | None
-    model: PPO | SAC | TD3 | None
-    model_path: Path | None
-    timesteps: int
-    episode_rewards: list[float]
-    episode_end_timesteps: list[int]
-    episode_end_wall_s: list[float]
-    episode_fuel_g: list[float]
-    episode_final_soc: list[float]
-    episode_cycle_ids: list[str]
-    last_losses: dict[str, float]
 
 
 @dataclasses.dataclass
@@ -665,35 +636,7 @@ class VectorisedPPO:
 
     def results(self, save_dir: str | Path | None = None) -> list[AgentResult]:
         """Every agent's result, after :meth:`learn`; FINISHED models saved to ``save_dir`` if given."""
-        out = []
-        for k, agent in enumerate(self._agents):
-            if agent.running:
-                raise RuntimeError(f"agent {k} is still training: call learn() first")
-            failed = agent.failure is not None
-            path: Path | None = None
-            if not failed and save_dir is not None:
-                path = Path(save_dir) / f"agent{k}-seed{agent.seed}.zip"
-                path.parent.mkdir(parents=True, exist_ok=True)
-                agent.model.save(path)
-            n = self._max_episodes if self._max_episodes is not None else len(agent.rewards)
-            out.append(
-                AgentResult(
-                    seed=agent.seed,
-                    status="FAILED" if failed else "FINISHED",
-                    failure_reason=agent.failure,
-                    model=None if failed else agent.model,
-                    model_path=path,
-                    timesteps=agent.timesteps,
-                    episode_rewards=agent.rewards[:n],
-                    episode_end_timesteps=agent.end_timesteps[:n],
-                    episode_end_wall_s=agent.end_wall_s[:n],
-                    episode_fuel_g=agent.fuel_g[:n],
-                    episode_final_soc=agent.final_soc[:n],
-                    episode_cycle_ids=agent.cycle_ids[:n],
-                    last_losses=dict(agent.last_losses),
-                )
-            )
-        return out
+        return group_results(self._agents, self._max_episodes, save_dir)
 
 
 def train_group(
@@ -715,16 +658,7 @@ def train_group(
     data layer (``cfg.data.dataset``) or :class:`Cycle` objects. Returns one :class:`AgentResult` per
     agent, in ``seeds`` order; a diverged agent is FAILED with its reason and the others go on.
     """
-    loaded: dict[str, Cycle] = {}
-
-    def resolve(ref: Cycle | str) -> Cycle:
-        if isinstance(ref, Cycle):
-            return ref
-        if ref not in loaded:
-            loaded[ref] = load_cycle(ref, cfg.data.dataset)
-        return loaded[ref]
-
-    cycles = [[resolve(r) for r in refs] for refs in cycles_per_agent]
+    cycles = resolve_cycles(cfg, cycles_per_agent)
     trainer = VectorisedPPO(cfg, cycles, seeds, experts=experts, init=init)
     trainer.learn(total_timesteps, max_episodes)
     return trainer.results(save_dir)

@@ -64,14 +64,13 @@ from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.vec_env import VecEnv
 
 from workbench.agents.callbacks import raise_if_terminated
+from workbench.agents.group_results import AgentResult, group_results, resolve_cycles
 from workbench.agents.offpolicy import build_offpolicy_model, init_offpolicy_from_expert
 from workbench.agents.reward import with_training_reward
 from workbench.agents.stacked_offpolicy import StackedOffPolicy, polyak
 from workbench.agents.stacked_replay import StackedReplayBuffer
-from workbench.agents.vectorised import AgentResult
 from workbench.config import WorkbenchConfig
 from workbench.cycles import Cycle
-from workbench.data import load_cycle
 from workbench.envs import BatchedHybridEnv
 
 FloatArray = npt.NDArray[np.float32]
@@ -544,35 +543,7 @@ class VectorisedOffPolicy:
 
     def results(self, save_dir: str | Path | None = None) -> list[AgentResult]:
         """Every agent's result, after :meth:`learn`; FINISHED models saved to ``save_dir`` if given."""
-        out = []
-        for k, agent in enumerate(self._agents):
-            if agent.running:
-                raise RuntimeError(f"agent {k} is still training: call learn() first")
-            failed = agent.failure is not None
-            path: Path | None = None
-            if not failed and save_dir is not None:
-                path = Path(save_dir) / f"agent{k}-seed{agent.seed}.zip"
-                path.parent.mkdir(parents=True, exist_ok=True)
-                agent.model.save(path)
-            n = self._max_episodes if self._max_episodes is not None else len(agent.rewards)
-            out.append(
-                AgentResult(
-                    seed=agent.seed,
-                    status="FAILED" if failed else "FINISHED",
-                    failure_reason=agent.failure,
-                    model=None if failed else agent.model,
-                    model_path=path,
-                    timesteps=agent.timesteps,
-                    episode_rewards=agent.rewards[:n],
-                    episode_end_timesteps=agent.end_timesteps[:n],
-                    episode_end_wall_s=agent.end_wall_s[:n],
-                    episode_fuel_g=agent.fuel_g[:n],
-                    episode_final_soc=agent.final_soc[:n],
-                    episode_cycle_ids=agent.cycle_ids[:n],
-                    last_losses=dict(agent.last_losses),
-                )
-            )
-        return out
+        return group_results(self._agents, self._max_episodes, save_dir)
 
 
 def train_group(
@@ -593,16 +564,7 @@ def train_group(
     steps, ``max_episodes`` an episode cap, ``experts`` and ``init`` the start; cycles as ids of
     ``cfg.data.dataset`` or :class:`Cycle` objects. One :class:`AgentResult` per agent, in ``seeds`` order.
     """
-    loaded: dict[str, Cycle] = {}
-
-    def resolve(ref: Cycle | str) -> Cycle:
-        if isinstance(ref, Cycle):
-            return ref
-        if ref not in loaded:
-            loaded[ref] = load_cycle(ref, cfg.data.dataset)
-        return loaded[ref]
-
-    cycles = [[resolve(r) for r in refs] for refs in cycles_per_agent]
+    cycles = resolve_cycles(cfg, cycles_per_agent)
     trainer = VectorisedOffPolicy(cfg, cycles, seeds, experts=experts, init=init)
     trainer.learn(total_timesteps, max_episodes)
     return trainer.results(save_dir)
