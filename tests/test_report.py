@@ -35,6 +35,7 @@ from workbench.studies.report import (
     fmt_ci,
     fmt_p,
     readme_table,
+    render_leaderboard,
     rendered,
     write_report,
 )
@@ -226,6 +227,7 @@ def test_a_readme_without_the_markers_is_an_error_naming_it_and_them(
             r"field 'kind' must be 'leaderboard', 'study' or 'vehicles', got 'board'",
         ),
         (lambda s: s.update(format=2), r"field 'format' must be 1, got 2"),
+        (lambda s: s.update(vehicle={"name": 3}), r"field 'vehicle\.name' must be a string, got 3"),
         (lambda s: s.update(profile="paper"), r"is named leaderboard-paper\.json"),
     ],
 )
@@ -358,6 +360,10 @@ def test_a_snapshot_of_a_tiny_stored_board_holds_its_numbers_and_provenance(tmp_
         assert [r["rank"] for r in snap["rows"] if r["cycle"] == cycle] == [1, 2, 3, 4, 5]
     for r in snap["rows"]:  # learned rows: their study's parent run; baseline rows: the baseline's run
         assert runs[r["run_id"]].data.tags["workbench.role"] == ("study" if r["learned"] else "baseline")
+    # the vehicle the board ran on, its file relative to the checkout (no machine's path in a snapshot)
+    assert snap["vehicle"] == {**board_json["vehicle"], "file": "data/vehicles/paper.toml"}
+    assert Path(board_json["vehicle"]["file"]).is_absolute()
+    assert "Vehicle: `paper` (`data/vehicles/paper.toml`" in render_leaderboard(snap, "x.json")
     prov = snap["provenance"]
     (board_run,) = [r for r in runs.values() if r.data.tags.get("workbench.role") == "leaderboard"]
     assert prov["leaderboard_run_ids"] == [board_run.info.run_id]

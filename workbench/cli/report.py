@@ -112,6 +112,10 @@ def snapshot_leaderboard_cmd(
         str | None,
         typer.Option("--trainer", help="The board's --trainer if it ran with one (part of the keys)."),
     ] = None,
+    vehicle: Annotated[
+        str | None,
+        typer.Option("--vehicle", help="The board's --vehicle if it ran on one (part of the keys)."),
+    ] = None,
     out: OutOption = None,
 ) -> None:
     """Snapshot the stored leaderboard of PROFILE: rows, ranks, verdicts and provenance (nothing trains)."""
@@ -128,12 +132,13 @@ def snapshot_leaderboard_cmd(
         *_opt("--storage", storage),
         *sets,
         *_opt("--trainer", trainer),
+        *_opt("--vehicle", vehicle),
         *_opt("--out", out),
     )
     try:
         board = load_leaderboard(definition).for_profile(profile).only(strategy_keys(only))
         board.profile(profile)
-        snap = leaderboard_snapshot(board, profile, command, storage, tuple(set_ or ()), trainer)
+        snap = leaderboard_snapshot(board, profile, command, storage, tuple(set_ or ()), trainer, vehicle)
     except (ConfigError, DataError) as exc:
         fail(str(exc), code=2)
         return

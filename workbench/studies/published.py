@@ -155,6 +155,11 @@ def _check_leaderboard(r: _Reader, snap: dict[str, Any]) -> None:
     for i, v in enumerate(r.items(snap, "verdicts", "dict")):
         for key, kind in _VERDICT_FIELDS:
             r.get(v, key, kind, f"verdicts[{i}].")
+    vehicle = (
+        r.get(snap, "vehicle", "dict?") if "vehicle" in snap else None
+    )  # older snapshots: the paper vehicle
+    for key in vehicle or {}:
+        r.get(vehicle, key, "str", "vehicle.")
     prov = snap["provenance"]
     r.items(prov, "leaderboard_run_ids", "str", "provenance.")
     runs = r.get(prov, "study_run_ids", "dict", "provenance.")

@@ -155,6 +155,13 @@ def render_leaderboard(snap: Mapping[str, Any], file: str) -> str:
     """The page of a leaderboard snapshot."""
     prov = snap["provenance"]
     out = [f"# {snap['title']}: {snap['profile']} profile", "", _source(file), ""]
+    vehicle = snap.get("vehicle")
+    if vehicle:
+        out += [
+            f"Vehicle: `{vehicle['name']}` (`{vehicle['file']}`, content hash "
+            f"`{vehicle['content_hash'][:12]}`).",
+            "",
+        ]
     if not snap["complete"]:
         out += [
             "**Incomplete board**: some cells had not run when the snapshot was written (notes below).",

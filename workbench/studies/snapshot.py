@@ -26,6 +26,7 @@ from typing import Any
 import mlflow
 from mlflow.entities import Run
 
+from workbench.paths import project_root
 from workbench.redact import mask_text, mask_uri
 from workbench.studies import storage as st
 from workbench.studies.baselines import stored
@@ -196,6 +197,18 @@ def _baseline_runs(record: Mapping[str, Any] | None) -> dict[tuple[str, str], st
 # --- the leaderboard ----------------------------------------------------------------------------------
 
 
+def _portable(vehicle: Mapping[str, str]) -> dict[str, str]:
+    """The board's vehicle with its file relative to the checkout when it lies inside it (a committed
+    snapshot names no machine's paths)."""
+    out = dict(vehicle)
+    if "file" in out:
+        path = Path(out["file"])
+        root = project_root()
+        if path.is_absolute() and path.is_relative_to(root):
+            out["file"] = str(path.relative_to(root))
+    return out
+
+
 def leaderboard_snapshot(
     board: Leaderboard,
     profile: str,
@@ -203,12 +216,17 @@ def leaderboard_snapshot(
     storage_url: str | None = None,
     overrides: Sequence[str] = (),
     trainer: str | None = None,
+    vehicle: str | None = None,
 ) -> dict[str, Any]:
     """The stored board of ``profile`` as a snapshot (module docstring): rows with their rank in their
-    cycle and their run, verdicts, and provenance. Read-only."""
-    standings: Standings = rank_stored(board, profile, storage_url, overrides, trainer=trainer)
+    cycle and their run, verdicts, the vehicle they ran on (name, file, content hash) and provenance.
+    ``trainer`` and ``vehicle`` as the board ran (``leaderboard --trainer/--vehicle``). Read-only."""
+    standings: Standings = rank_stored(
+        board, profile, storage_url, overrides, trainer=trainer, vehicle=vehicle
+    )
     specs = [
-        strategy_spec(board, s, profile, storage_url, overrides, trainer=trainer) for s in board.strategies
+        strategy_spec(board, s, profile, storage_url, overrides, trainer=trainer, vehicle=vehicle)
+        for s in board.strategies
     ]
     client, uri = _client(specs[0])
     study_parents: dict[str, str] = {}
@@ -273,6 +291,7 @@ def leaderboard_snapshot(
         "notes": list(standings.notes),
         "rows": rows,
         "verdicts": verdicts,
+        "vehicle": _portable(standings.vehicle),
         "provenance": prov,
     }
 
