@@ -24,7 +24,7 @@ from workbench.agents.guided import (
 from workbench.agents.ppo import build_model, probe_observations
 from workbench.agents.residual import ResidualPolicy
 from workbench.agents.training import training_env
-from workbench.config import ConfigError, WorkbenchConfig
+from workbench.config import ConfigError, WorkbenchConfig, to_dict
 
 BC = ("ppo.pretrain=dp-bc", "clone.epochs=5", "clone.batch_size=64")
 
@@ -178,7 +178,9 @@ def test_guided_fine_tuning_trains_end_to_end_and_loads_back(tmp_path: Path) -> 
     cfg = tiny_config(tmp_path, *BC, *over)
     res = agents.train(cfg, [creep_cycle(), urban_cycle()], seed=0, steps=256)
     assert res.status == "FINISHED" and res.metrics["timesteps"] == 256
-    assert agents.load_spec(res.run_id, cfg)["algorithm"] == "GuidedPPO"
+    spec = agents.load_spec(res.run_id, cfg)
+    assert spec["algorithm"] == "GuidedPPO"
+    assert spec["guided"] == to_dict(cfg.guided) and spec["guided"]["anchor"] == "kl"
     loaded = agents.load_model(res.run_id, cfg)
     assert isinstance(loaded, GuidedPPO) and isinstance(loaded.policy, ResidualPolicy)
     obs = probe_observations()

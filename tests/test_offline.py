@@ -20,7 +20,7 @@ from workbench.agents.algorithms import build_agent
 from workbench.agents.export import export_run
 from workbench.agents.offline import TD3BC, Transitions, dp_transitions, offline_start, td3bc_actor_loss
 from workbench.agents.training import training_env
-from workbench.config import ConfigError, WorkbenchConfig
+from workbench.config import ConfigError, WorkbenchConfig, to_dict
 
 TD3BC_CFG = (
     "agent.algo=td3",
@@ -136,7 +136,9 @@ def test_td3bc_trains_and_evaluates_end_to_end_on_a_temporary_store(tmp_path: Pa
     assert run.data.metrics["offline/steps"] == 200.0 and run.data.metrics["offline/samples"] == 480.0
     assert np.isfinite(run.data.metrics["offline/critic_loss"])
     assert "train/bc_loss" in run.data.metrics  # the annealed BC term online
-    assert agents.load_spec(result.run_id, cfg)["algorithm"] == "TD3BC"
+    spec = agents.load_spec(result.run_id, cfg)
+    assert spec["algorithm"] == "TD3BC"
+    assert spec["offline"] == to_dict(cfg.offline) and spec["offline"]["method"] == "td3bc"
     loaded = agents.load_model(result.run_id, cfg)
     assert isinstance(loaded, TD3BC) and loaded.demonstrations is None
     plain = TD3.load(result.model_path, device="cpu")  # an SB3 TD3 zip

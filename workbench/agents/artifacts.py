@@ -30,6 +30,8 @@ from workbench.config import (
     AgentConfig,
     CloneConfig,
     EnvConfig,
+    GuidedConfig,
+    OfflineConfig,
     OffPolicyConfig,
     PPOConfig,
     WorkbenchConfig,
@@ -115,8 +117,10 @@ def model_spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: 
     and ``offpolicy`` sections are recorded for every algorithm (PPO reads neither).
 
     ``clone`` is the ``[clone]`` section (the DP clone's options, ``agent.algo = "dp-clone"`` or
-    ``ppo.pretrain = "dp-bc"``). ``probe`` holds the deterministic actions of the in-memory model on
-    :func:`probe_observations`, so a reloaded model can be checked to act identically.
+    ``ppo.pretrain = "dp-bc"``); ``guided`` and ``offline`` the fine-tuning and TD3+BC options the run
+    trained with (a record: :func:`run_config` does not hand them to a student). ``probe`` holds the
+    deterministic actions of the in-memory model on :func:`probe_observations`, so a reloaded model can
+    be checked to act identically.
     """
     probe_actions, _ = model.predict(probe_observations(), deterministic=True)
     return {
@@ -132,6 +136,8 @@ def model_spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: 
         "agent": to_dict(cfg.agent),
         "offpolicy": to_dict(cfg.offpolicy),
         "clone": to_dict(cfg.clone),
+        "guided": to_dict(cfg.guided),
+        "offline": to_dict(cfg.offline),
         "observation_space": repr(model.observation_space),
         "action_space": repr(model.action_space),
         "num_timesteps": int(model.num_timesteps),
@@ -167,6 +173,8 @@ def load_spec(run_id: str, cfg: WorkbenchConfig) -> dict[str, Any]:
     ppo = spec.get("ppo", {})
     moved = {new.partition(".")[2]: ppo.pop(old[4:]) for old, new in MOVED_KEYS.items() if old[4:] in ppo}
     spec.setdefault("clone", {**to_dict(CloneConfig()), **moved})
+    spec.setdefault("guided", to_dict(GuidedConfig()))
+    spec.setdefault("offline", to_dict(OfflineConfig()))
     # a spec saved before vehicle files existed names its vehicle env.preset
     env = spec.get("env", {})
     if "preset" in env:
