@@ -20,7 +20,7 @@ STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),) $(TRAINER_SET)
 
 .DEFAULT_GOAL := help
 .PHONY: help setup lock test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-yardstick \
-	bench-train bench-offpolicy bench-controller bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer study-cross-vehicle tune studies leaderboard \
+	bench-train bench-offpolicy bench-controller bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer study-cross-vehicle study-clone-transfer tune studies leaderboard \
 	figures dashboard ui optuna-dashboard baselines
 
 help: ## List the targets
@@ -122,6 +122,9 @@ study-transfer: data ## Study 4.3: transfer vs from scratch over 100 episodes (P
 
 study-cross-vehicle: data ## Transfer across vehicles: paper and heavy-SUV targets from 3 source vehicles, and from scratch (PROFILE=quick|paper)
 	$(WB) study run cross_vehicle --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
+
+study-clone-transfer: data ## Transfer with the DP clone expert: RL fine-tuning vs zero-shot vs scratch PPO (PROFILE=quick|paper)
+	$(WB) study run clone_transfer --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
 
 tune: data ## Hyperparameter tuning of PPO with Optuna (PROFILE=quick|paper)
 	$(WB) study run tune_ppo --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)

@@ -23,9 +23,23 @@ from workbench.data import Pool, load_pool
 from workbench.data.vehicles import VehicleError, vehicle_hash, vehicle_path
 from workbench.paths import project_root, studies_dir
 
-STUDY_NAMES = ("source_count", "target_inclusion", "transfer_vs_scratch", "cross_vehicle", "tune_ppo")
+STUDY_NAMES = (
+    "source_count",
+    "target_inclusion",
+    "transfer_vs_scratch",
+    "cross_vehicle",
+    "clone_transfer",
+    "tune_ppo",
+)
 PROFILES = ("quick", "paper")
-Init = Literal["expert", "scratch", "hidden"]
+# "expert"/"hidden"/"scratch": the paper's inits, the config's learner. A DP-clone study's own levels (its
+# config has agent.algo = "dp-clone"; workbench.studies.trials.cell_work): "clone-zero-shot", the
+# expert's clone evaluated on the target with no RL; "clone-fine-tune", PPO from the clone's weights for
+# the student episodes (clone.fine_tune = "ppo"); "ppo-scratch", PPO from random (agent.algo = "ppo"),
+# the reference. Both clone levels of a seed share one expert.
+Init = Literal["expert", "scratch", "hidden", "clone-zero-shot", "clone-fine-tune", "ppo-scratch"]
+SCRATCH_INITS = ("scratch", "ppo-scratch")  # the inits that train no expert
+CLONE_INITS = ("clone-zero-shot", "clone-fine-tune")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +75,7 @@ def vehicle_source(params: dict[str, Any]) -> str | None:
     expert; None for a study without vehicle levels."""
     if "target_vehicle" not in params:
         return None
-    if params.get("init") == "scratch":
+    if params.get("init") in SCRATCH_INITS:
         return "scratch"
     return "same" if params.get("source_vehicle") == params["target_vehicle"] else "other"
 
@@ -200,7 +214,7 @@ def level_str(value: Any) -> str:
 def expert_group(cell: Cell) -> tuple[Any, ...]:
     """Cells of one group need the same expert (same source split and seed); scratch cells need none."""
     p = cell.params
-    if p["init"] == "scratch":
+    if p["init"] in SCRATCH_INITS:
         return ("scratch", cell.key)
     return (p["n_source"], p["include_targets"], cell.seed, p.get("source_vehicle"))
 
@@ -223,7 +237,7 @@ def cells(defn: StudyDefinition, profile: Profile) -> list[Cell]:
     for seed in range(profile.seeds):
         for combo in itertools.product(*values):
             levels = tuple(zip(names, combo, strict=True))
-            if dict(levels)["init"] == "scratch":
+            if dict(levels)["init"] in SCRATCH_INITS:
                 levels = tuple((k, v) for k, v in levels if k != "source_vehicle")
             cell = Cell(levels, seed)
             if cell.key in seen:

@@ -334,8 +334,8 @@ def _student_round(phase: _Phase, works: Sequence[CellWork]) -> bool:
     ready = _ready_students(phase, works)
     if not ready:
         return False
-    hidden = [w for w in ready if w.init == "hidden"]
-    kind = [w for w in ready if w.init != "hidden"] or hidden  # one init per group (train_many)
+    hidden = [w for w in ready if w.agent_init == "hidden"]
+    kind = [w for w in ready if w.agent_init != "hidden"] or hidden  # one init per group (train_many)
     by_key = {w.student_key: w for w in kind}
     held = ex.holders(phase.students)
     training = {
@@ -377,7 +377,7 @@ def _prepare_student(phase: _Phase, experts: dict[str, FrozenTrial], w: CellWork
         from_run,
         w.target,
         seed=w.cell.seed,
-        init=w.cell.params["init"],  # a design level: expert | hidden | scratch
+        init=w.agent_init,  # type: ignore[arg-type]  # expert | hidden | scratch
         tags=tags,
         parent_run_id=phase.parent_run_id,
         other_vehicle=cfg.env.vehicle != w.expert_cfg.env.vehicle,

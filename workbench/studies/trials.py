@@ -26,14 +26,21 @@ from typing import Any
 from mlflow.entities import Param
 
 from workbench.agents import TrainResult, evaluate, evaluate_cycles, train, transfer
-from workbench.config import WorkbenchConfig, replace
+from workbench.config import ConfigError, GuidedConfig, WorkbenchConfig, replace
 from workbench.data import Pool, Split, dataset_hash, make_split
 from workbench.metrics import LearningEfficiency, learning_efficiency
 from workbench.studies import experts as ex
 from workbench.studies import mlruns
 from workbench.studies import students as sr
 from workbench.studies.context import RunSpec, TrialContext, TrialOutcome
-from workbench.studies.definition import Cell, Profile, resolve_target, study_pool
+from workbench.studies.definition import (
+    CLONE_INITS,
+    SCRATCH_INITS,
+    Cell,
+    Profile,
+    resolve_target,
+    study_pool,
+)
 from workbench.studies.tuning import apply, suggest, to_env, to_ppo
 from workbench.tags import (
     CLAIM,
@@ -114,6 +121,49 @@ class CellWork:
     def init(self) -> str:
         return str(self.cell.params["init"])
 
+    @property
+    def agent_init(self) -> str:
+        """The init :func:`~workbench.agents.transfer` gets: ``expert`` for a clone level,
+        ``scratch`` for ``ppo-scratch``, else the cell's own."""
+        return agent_init(self.init)
+
+
+def agent_init(init: str) -> str:
+    """The :func:`~workbench.agents.transfer` init of a design level (:data:`~.definition.Init`)."""
+    if init in CLONE_INITS:
+        return "expert"
+    return "scratch" if init in SCRATCH_INITS else init
+
+
+def clone_level_configs(cfg: WorkbenchConfig, init: str) -> tuple[WorkbenchConfig, WorkbenchConfig]:
+    """The expert's and the student's config of a DP-clone study's level ``init``
+    (:data:`~.definition.CLONE_INITS` or ``ppo-scratch``) from the study's ``agent.algo = "dp-clone"``
+    config.
+
+    The expert is the clone with ``clone.fine_tune = "none"`` and ``[guided]`` at its defaults (an expert
+    reads neither), so both clone levels of a seed share one expert, the same as a board row of that
+    clone. ``clone-zero-shot``'s student is that config (no RL), ``clone-fine-tune``'s the study's config
+    with ``clone.fine_tune = "ppo"`` (its ``[guided]`` kept: GuidedPPO when set); ``ppo-scratch`` is
+    ``agent.algo = "ppo"`` with ``[clone]`` and ``[guided]`` at their defaults (PPO from random on the
+    same env and ``[ppo]`` settings)."""
+    if cfg.agent.algo != "dp-clone":
+        raise ConfigError(
+            f"design.init level {init!r} needs a config with agent.algo = 'dp-clone' (the clone-based "
+            f"expert), got agent.algo = {cfg.agent.algo!r}; set it in the profile's config or overrides"
+        )
+    expert = dataclasses.replace(cfg, clone=replace(cfg.clone, fine_tune="none"), guided=GuidedConfig())
+    if init == "clone-zero-shot":
+        return expert, expert
+    if init == "clone-fine-tune":
+        return expert, dataclasses.replace(cfg, clone=replace(cfg.clone, fine_tune="ppo"))
+    scratch = dataclasses.replace(
+        cfg,
+        agent=replace(cfg.agent, algo="ppo"),
+        clone=type(cfg.clone)(),
+        guided=GuidedConfig(),
+    )
+    return expert, scratch
+
 
 def cell_work(spec: RunSpec, cfg: WorkbenchConfig, cell: Cell, pool: Pool | None = None) -> CellWork:
     """What transfer cell ``cell`` of ``spec`` needs (see the module docstring); ``pool`` if loaded.
@@ -125,11 +175,14 @@ def cell_work(spec: RunSpec, cfg: WorkbenchConfig, cell: Cell, pool: Pool | None
     lv, seed = cell.params, cell.seed
     pool = pool or study_pool(cfg)
     target = resolve_target(pool, str(lv["target"]))
-    expert_cfg = with_vehicle(cfg, lv.get("source_vehicle"))
-    student_cfg = with_vehicle(cfg, lv.get("target_vehicle"))
+    expert_base = student_base = cfg
+    if lv["init"] in (*CLONE_INITS, "ppo-scratch"):
+        expert_base, student_base = clone_level_configs(cfg, str(lv["init"]))
+    expert_cfg = with_vehicle(expert_base, lv.get("source_vehicle"))
+    student_cfg = with_vehicle(student_base, lv.get("target_vehicle"))
     split: Split | None = None
     ekey: str | None = None
-    if lv["init"] != "scratch":
+    if lv["init"] not in SCRATCH_INITS:
         split_seed = seed if defn.split_seed is None else defn.split_seed
         split = make_split(pool, int(lv["n_source"]), bool(lv["include_targets"]), pool.targets, split_seed)
         ekey = expert_key_of(expert_cfg, prof, split, seed)
@@ -267,7 +320,7 @@ def _student_cell(ctx: TrialContext, work: CellWork, claim_tid: int | None) -> t
             target,
             episodes=prof.student_episodes,
             seed=seed,
-            init=lv["init"],
+            init=work.agent_init,  # type: ignore[arg-type]
             tags=tags,
             parent_run_id=ctx.run_id,
             other_vehicle=cfg.env.vehicle != work.expert_cfg.env.vehicle,
