@@ -92,7 +92,10 @@ def run_cmd(
     name: Annotated[
         str,
         typer.Argument(
-            help="Study: source_count, target_inclusion, transfer_vs_scratch, cross_vehicle, clone_transfer, tune_ppo."
+            help=(
+                "Study: source_count, target_inclusion, transfer_vs_scratch, cross_vehicle, "
+                "clone_transfer, tune_ppo."
+            )
         ),
     ],
     profile: ProfileOption = "paper",

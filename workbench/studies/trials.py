@@ -301,7 +301,7 @@ def _student_cell(ctx: TrialContext, work: CellWork, claim_tid: int | None) -> t
 
     assert ctx.cell is not None
     prof, cfg = ctx.spec.budget, work.student_cfg
-    lv, seed = ctx.cell.params, ctx.cell.seed
+    seed = ctx.cell.seed
     target = work.target
     zero: dict[str, float] = {}
     from_run: str | None = None
