@@ -83,6 +83,14 @@ def test_committed_study_is_listed_and_its_levels_share_one_expert_per_seed() ->
         assert scratch.student_cfg.agent.algo == "ppo" and scratch.student_cfg.clone.dagger_rounds == 0
         assert (tuned.agent_init, zero.agent_init, scratch.agent_init) == ("expert", "expert", "scratch")
         assert scratch.student_cfg.env == tuned.student_cfg.env  # the same MDP (the power action map)
+    # a base config that fine-tunes (or guides) keys the same expert: an expert reads neither option
+    tuned_spec = RunSpec(defn, "quick", overrides=("clone.fine_tune=ppo", "guided.critic_warmup_updates=2"))
+    tuned_cfg = tuned_spec.config()
+    warmup = {"clone-fine-tune": 2, "clone-zero-shot": 0, "ppo-scratch": 0}  # GuidedPPO: fine-tune only
+    for c in grid:
+        w = cell_work(tuned_spec, tuned_cfg, c)
+        assert w.expert_key == works[c.params["init"], c.params["target"]].expert_key
+        assert w.student_cfg.guided.critic_warmup_updates == warmup[c.params["init"]]
 
 
 def test_clone_levels_need_a_dp_clone_config_and_the_other_studies_keep_their_hashes() -> None:
