@@ -17,6 +17,7 @@ from pathlib import Path
 import mlflow
 import pytest
 from optuna.trial import TrialState
+from test_studies_e2e import temp_spec
 
 from workbench.config import ConfigError
 from workbench.studies import RunSpec, load_definition, run, runner
@@ -46,18 +47,7 @@ def _spec(tmp_path: Path, episodes: int = 2) -> RunSpec:
         profiles=dataclasses.replace(defn.profiles, quick=quick),
         design=dataclasses.replace(defn.design, target=("TDC2",)),
     )
-    return RunSpec(
-        definition=defn,
-        profile="quick",
-        storage_url=str(tmp_path / "journal.log"),
-        overrides=(
-            *TINY,
-            *SMALL_CLONE,
-            f"tracking.mlflow_uri=sqlite:///{tmp_path / 'mlflow.db'}",
-            "tracking.experiment=clone-transfer",
-        ),
-        results_dir=str(tmp_path / "results"),
-    )
+    return temp_spec(defn, tmp_path, "clone-transfer", *TINY, *SMALL_CLONE)
 
 
 def test_committed_study_is_listed_and_its_levels_share_one_expert_per_seed() -> None:

@@ -13,6 +13,7 @@ from pathlib import Path
 import mlflow
 import pytest
 from optuna.trial import TrialState
+from test_studies_e2e import temp_spec
 
 from workbench.agents.training import _check_same_setup
 from workbench.config import ConfigError, EnvConfig, load_config, to_dict
@@ -40,17 +41,7 @@ def _tiny(tmp_path: Path) -> RunSpec:
         defn.design, target=("TDC2",), source_vehicle=("paper", SUV), target_vehicle=(SUV,)
     )
     defn = dataclasses.replace(defn, profiles=Profiles(quick=quick, paper=defn.profiles.paper), design=design)
-    return RunSpec(
-        definition=defn,
-        profile="quick",
-        storage_url=str(tmp_path / "journal.log"),
-        overrides=(
-            *TINY,
-            f"tracking.mlflow_uri=sqlite:///{tmp_path / 'mlflow.db'}",
-            "tracking.experiment=xv",
-        ),
-        results_dir=str(tmp_path / "results"),
-    )
+    return temp_spec(defn, tmp_path, "xv", *TINY)
 
 
 @pytest.mark.realdata  # the vehicles' maps

@@ -24,7 +24,7 @@ from workbench.studies import experts as ex
 from workbench.studies import storage as st
 from workbench.studies import students as sr
 from workbench.studies.baselines import BASELINE_METRICS
-from workbench.studies.definition import Design, Profile, Profiles
+from workbench.studies.definition import Design, Profile, Profiles, StudyDefinition
 from workbench.tags import REGISTRY_RUN_ID
 
 pytestmark = [
@@ -50,16 +50,24 @@ def _tiny(name: str, tmp_path: Path, **design: object) -> RunSpec:
         design=dataclasses.replace(defn.design, target=("TDC2",), **design),  # type: ignore[arg-type]
     )
     assert isinstance(defn.design, Design)
+    return temp_spec(defn, tmp_path, "e2e", *TINY, results_dir=tmp_path / "results" / name)
+
+
+def temp_spec(
+    defn: StudyDefinition, tmp_path: Path, experiment: str, *overrides: str, results_dir: Path | None = None
+) -> RunSpec:
+    """The quick profile of ``defn`` on temporary stores under ``tmp_path``: an Optuna journal, an MLflow
+    SQLite store (experiment ``experiment``) and the results, under ``overrides``."""
     return RunSpec(
         definition=defn,
         profile="quick",
         storage_url=str(tmp_path / "journal.log"),
         overrides=(
-            *TINY,
+            *overrides,
             f"tracking.mlflow_uri=sqlite:///{tmp_path / 'mlflow.db'}",
-            "tracking.experiment=e2e",
+            f"tracking.experiment={experiment}",
         ),
-        results_dir=str(tmp_path / "results" / name),
+        results_dir=str(results_dir or tmp_path / "results"),
     )
 
 
