@@ -1,20 +1,72 @@
-"""What a group of agents trained at once hands back: one :class:`AgentResult` per agent, built from
-the trainers' per-agent bookkeeping, shared by the vectorised PPO trainer
-(:mod:`workbench.agents.vectorised`) and the vectorised TD3/SAC trainer
-(:mod:`workbench.agents.vectorised_offpolicy`)."""
+"""What the two group trainers share: the vectorised PPO trainer (:mod:`workbench.agents.vectorised`)
+and the vectorised TD3/SAC trainer (:mod:`workbench.agents.vectorised_offpolicy`). Their arguments'
+checks, the one batched env of a group with SB3's per-env seeds, the global RNG states kept across SB3's
+seeding, the per-agent episode records, and one :class:`AgentResult` per agent at the end."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from collections.abc import Sequence
+import math
+import random
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
+import numpy as np
+import torch
 from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.vec_env import VecEnv
 
+from workbench.agents.reward import with_training_reward
 from workbench.config import WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.data import load_cycle
+from workbench.envs import BatchedHybridEnv
+
+
+def check_group(
+    cycles_per_agent: Sequence[Sequence[Cycle]], seeds: Sequence[int], experts: Sequence[object] | None
+) -> None:
+    """One non-empty cycle list per seed, at least one seed, and one expert entry (or None) per seed."""
+    if len(seeds) == 0 or len(cycles_per_agent) != len(seeds):
+        raise ValueError(
+            f"need one cycle list per seed and at least one seed, got {len(cycles_per_agent)} cycle "
+            f"lists for {len(seeds)} seeds"
+        )
+    for k, cycles in enumerate(cycles_per_agent):
+        if len(cycles) == 0:
+            raise ValueError(f"agent {k} (seed {seeds[k]}) has no cycles")
+    if experts is not None and len(experts) != len(seeds):
+        raise ValueError(
+            f"experts: need one entry (or None) per seed, got {len(experts)} for {len(seeds)} seeds"
+        )
+
+
+def group_env(
+    cfg: WorkbenchConfig, cycles_per_agent: Sequence[Sequence[Cycle]], seeds: Sequence[int]
+) -> tuple[BatchedHybridEnv, VecEnv]:
+    """The group's one batched env (``cfg.ppo.n_envs`` envs per agent, agent-major) and it with the
+    training reward. SB3's ``VecEnv.seed(seed)`` gives env i ``seed + i``; here per agent, through the
+    same attribute."""
+    n_envs = cfg.ppo.n_envs
+    env = BatchedHybridEnv([list(c) for c in cycles_per_agent for _ in range(n_envs)], cfg.env)
+    env_seeds: list[int | None] = [int(s) + i for s in seeds for i in range(n_envs)]
+    env._seeds = env_seeds
+    return env, with_training_reward(env, cfg.ppo)
+
+
+@contextlib.contextmanager
+def global_rng_kept() -> Iterator[None]:
+    """Restore the caller's global RNG states (python, numpy, torch) after the block: SB3's seeding of
+    each agent's model resets them."""
+    saved = (random.getstate(), np.random.get_state(), torch.get_rng_state())
+    try:
+        yield
+    finally:
+        random.setstate(saved[0])
+        np.random.set_state(saved[1])
+        torch.set_rng_state(saved[2])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +125,16 @@ class AgentRecord(Protocol):
     def cycle_ids(self) -> list[str]: ...
     @property
     def last_losses(self) -> dict[str, float]: ...
+
+
+def record_episode(agent: AgentRecord, info: Mapping[str, Any], now_s: float) -> None:
+    """Append the episode that ``info`` (a Monitor's ``info["episode"]``) ended to ``agent``'s records."""
+    agent.rewards.append(float(info["episode"]["r"]))
+    agent.end_timesteps.append(agent.timesteps)
+    agent.end_wall_s.append(now_s)
+    agent.fuel_g.append(float(info.get("episode_fuel_g", math.nan)))
+    agent.final_soc.append(float(info.get("episode_final_soc", math.nan)))
+    agent.cycle_ids.append(str(info.get("episode_cycle_id", "")))
 
 
 def group_results(

@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import random
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -61,12 +60,18 @@ import numpy as np
 import numpy.typing as npt
 import torch
 from stable_baselines3 import PPO
-from stable_baselines3.common.vec_env import VecEnv
 
 from workbench.agents.callbacks import raise_if_terminated
-from workbench.agents.group_results import AgentResult, group_results, resolve_cycles
+from workbench.agents.group_results import (
+    AgentResult,
+    check_group,
+    global_rng_kept,
+    group_env,
+    group_results,
+    record_episode,
+    resolve_cycles,
+)
 from workbench.agents.ppo import build_model, init_from_expert
-from workbench.agents.reward import with_training_reward
 from workbench.config import WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.envs import BatchedHybridEnv
@@ -222,18 +227,7 @@ class VectorisedPPO:
         experts: Sequence[PPO | None] | None = None,
         init: Literal["expert", "hidden"] = "expert",
     ) -> None:
-        if len(seeds) == 0 or len(cycles_per_agent) != len(seeds):
-            raise ValueError(
-                f"need one cycle list per seed and at least one seed, got {len(cycles_per_agent)} cycle "
-                f"lists for {len(seeds)} seeds"
-            )
-        for k, cycles in enumerate(cycles_per_agent):
-            if len(cycles) == 0:
-                raise ValueError(f"agent {k} (seed {seeds[k]}) has no cycles")
-        if experts is not None and len(experts) != len(seeds):
-            raise ValueError(
-                f"experts: need one entry (or None) per seed, got {len(experts)} for {len(seeds)} seeds"
-            )
+        check_group(cycles_per_agent, seeds, experts)
         self.cfg = cfg
         p = cfg.ppo
         self.n_agents, self.n_envs, self.n_steps = len(seeds), p.n_envs, p.n_steps
@@ -245,11 +239,7 @@ class VectorisedPPO:
         # Adam moments too, so Adam leaves its parameters exactly as they were (m = v = 0: no step).
         self._grad_mask = torch.ones(self.n_agents)
 
-        env = BatchedHybridEnv([list(c) for c in cycles_per_agent for _ in range(self.n_envs)], cfg.env)
-        # SB3's VecEnv.seed(seed) gives env i seed + i; here per agent, through the same attribute.
-        env_seeds: list[int | None] = [int(s) + i for s in seeds for i in range(self.n_envs)]
-        env._seeds = env_seeds
-        self.env: VecEnv = with_training_reward(env, p)
+        env, self.env = group_env(cfg, cycles_per_agent, seeds)
         space = env.action_space
         assert isinstance(space, gym.spaces.Box)  # BatchedHybridEnv's actions are a Box
         self._action_low: FloatArray = np.asarray(space.low, dtype=np.float32)
@@ -286,8 +276,7 @@ class VectorisedPPO:
 
         The caller's global RNG states (python, numpy, torch), which SB3's seeding resets, are restored.
         """
-        saved = (random.getstate(), np.random.get_state(), torch.get_rng_state())
-        try:
+        with global_rng_kept():
             agents = []
             for k, seed in enumerate(seeds):
                 spaces_env = BatchedHybridEnv.from_pool(list(cycles_per_agent[k]), cfg.ppo.n_envs, cfg.env)
@@ -299,10 +288,6 @@ class VectorisedPPO:
                 generator.set_state(torch.get_rng_state())
                 agents.append(_Agent(int(seed), model, generator, np.random.RandomState(int(seed))))
             return agents
-        finally:
-            random.setstate(saved[0])
-            np.random.set_state(saved[1])
-            torch.set_rng_state(saved[2])
 
     def predict(self, obs: npt.ArrayLike) -> FloatArray:
         """SB3's ``predict(obs, deterministic=True)`` of every agent: the clipped mean ``[K, B, action_dim]``.
@@ -453,12 +438,7 @@ class VectorisedPPO:
                     terminal_value = self.policy.values(torch.from_numpy(terminal))[k, 0]
                 rewards[i] += gamma * terminal_value.item()
             if agent.running and "episode" in info:
-                agent.rewards.append(float(info["episode"]["r"]))
-                agent.end_timesteps.append(agent.timesteps)
-                agent.end_wall_s.append(now)
-                agent.fuel_g.append(float(info.get("episode_fuel_g", math.nan)))
-                agent.final_soc.append(float(info.get("episode_final_soc", math.nan)))
-                agent.cycle_ids.append(str(info.get("episode_cycle_id", "")))
+                record_episode(agent, info, now)
 
     def _gae(self, last_values: FloatArray, dones: npt.NDArray[np.bool_]) -> None:
         """SB3's ``RolloutBuffer.compute_returns_and_advantage``, column-wise on ``[n_steps, K * n_envs]``."""

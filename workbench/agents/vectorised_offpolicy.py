@@ -50,7 +50,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import random
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -61,12 +60,18 @@ import numpy as np
 import numpy.typing as npt
 import torch
 from stable_baselines3 import SAC, TD3
-from stable_baselines3.common.vec_env import VecEnv
 
 from workbench.agents.callbacks import raise_if_terminated
-from workbench.agents.group_results import AgentResult, group_results, resolve_cycles
+from workbench.agents.group_results import (
+    AgentResult,
+    check_group,
+    global_rng_kept,
+    group_env,
+    group_results,
+    record_episode,
+    resolve_cycles,
+)
 from workbench.agents.offpolicy import build_offpolicy_model, init_offpolicy_from_expert
-from workbench.agents.reward import with_training_reward
 from workbench.agents.stacked_offpolicy import StackedOffPolicy, polyak
 from workbench.agents.stacked_replay import StackedReplayBuffer
 from workbench.config import WorkbenchConfig
@@ -119,18 +124,7 @@ class VectorisedOffPolicy:
     ) -> None:
         if cfg.agent.algo not in ("td3", "sac"):
             raise ValueError(f"VectorisedOffPolicy trains agent.algo 'td3' or 'sac', got {cfg.agent.algo!r}")
-        if len(seeds) == 0 or len(cycles_per_agent) != len(seeds):
-            raise ValueError(
-                f"need one cycle list per seed and at least one seed, got {len(cycles_per_agent)} cycle "
-                f"lists for {len(seeds)} seeds"
-            )
-        for k, cycles in enumerate(cycles_per_agent):
-            if len(cycles) == 0:
-                raise ValueError(f"agent {k} (seed {seeds[k]}) has no cycles")
-        if experts is not None and len(experts) != len(seeds):
-            raise ValueError(
-                f"experts: need one entry (or None) per seed, got {len(experts)} for {len(seeds)} seeds"
-            )
+        check_group(cycles_per_agent, seeds, experts)
         self.cfg = cfg
         off = cfg.offpolicy
         self.n_agents, self.n_envs = len(seeds), cfg.ppo.n_envs
@@ -159,11 +153,7 @@ class VectorisedOffPolicy:
                 self._ent_coef = torch.full((len(seeds), 1), float(cfg.offpolicy.ent_coef_value))
         self.n_updates = 0  # SB3's _n_updates: gradient steps done
 
-        env = BatchedHybridEnv([list(c) for c in cycles_per_agent for _ in range(self.n_envs)], cfg.env)
-        # SB3's VecEnv.seed(seed) gives env i seed + i; here per agent, through the same attribute.
-        env_seeds: list[int | None] = [int(s) + i for s in seeds for i in range(self.n_envs)]
-        env._seeds = env_seeds
-        self.env: VecEnv = with_training_reward(env, cfg.ppo)
+        env, self.env = group_env(cfg, cycles_per_agent, seeds)
         space = env.action_space
         assert isinstance(space, gym.spaces.Box)  # BatchedHybridEnv's actions are a Box
         self._low: FloatArray = np.asarray(space.low, dtype=np.float32)
@@ -199,8 +189,7 @@ class VectorisedOffPolicy:
 
         The caller's global RNG states (python, numpy, torch), which SB3's seeding resets, are restored.
         """
-        saved = (random.getstate(), np.random.get_state(), torch.get_rng_state())
-        try:
+        with global_rng_kept():
             agents = []
             for k, seed in enumerate(seeds):
                 spaces_env = BatchedHybridEnv.from_pool(list(cycles_per_agent[k]), cfg.ppo.n_envs, cfg.env)
@@ -216,10 +205,6 @@ class VectorisedOffPolicy:
                 rng = np.random.RandomState(int(seed))
                 agents.append(_Agent(int(seed), model, generator, rng, action_space))
             return agents
-        finally:
-            random.setstate(saved[0])
-            np.random.set_state(saved[1])
-            torch.set_rng_state(saved[2])
 
     # ------------------------------------------------------------------ status
 
@@ -387,12 +372,7 @@ class VectorisedOffPolicy:
             info = infos[i]
             agent = self._agents[i // self.n_envs]
             if agent.running and "episode" in info:
-                agent.rewards.append(float(info["episode"]["r"]))
-                agent.end_timesteps.append(agent.timesteps)
-                agent.end_wall_s.append(now)
-                agent.fuel_g.append(float(info.get("episode_fuel_g", math.nan)))
-                agent.final_soc.append(float(info.get("episode_final_soc", math.nan)))
-                agent.cycle_ids.append(str(info.get("episode_cycle_id", "")))
+                record_episode(agent, info, now)
 
     # ------------------------------------------------------------------ update
 
