@@ -169,6 +169,22 @@ def test_reloaded_model_acts_as_the_trained_one(cfg: WorkbenchConfig, trained: a
         assert torch.equal(a, b)
 
 
+def test_power_history_model_trains_saves_and_reloads_on_its_four_columns(store: Path) -> None:
+    cfg = tiny_config(store, "env.power_history_s=30")
+    result = agents.train(cfg, [creep_cycle()], seed=0, steps=128)
+    spec = agents.load_spec(result.run_id, cfg)
+    model = agents.load_model(result.run_id, cfg)
+    assert model.observation_space.shape == (4,)
+    probe = probe_observations(4)
+    assert probe.shape == (72, 4) and np.array_equal(probe[:36, :3], probe_observations())
+    assert set(probe[:, 3].tolist()) == {-0.5, 0.5}
+    actions, _ = model.predict(probe, deterministic=True)
+    assert np.asarray(actions, dtype=np.float64).ravel().tolist() == spec["probe"]["actions"]
+    # The history column moves the action: the fingerprint tells two policies apart by it too.
+    flat = np.asarray(actions).ravel()
+    assert not np.array_equal(flat[:36], flat[36:])
+
+
 def test_same_seed_same_result_other_seed_differs(cfg: WorkbenchConfig, trained: agents.TrainResult) -> None:
     same = agents.train(cfg, [creep_cycle()], seed=0, steps=512)
     other = agents.train(cfg, [creep_cycle()], seed=1, steps=512)

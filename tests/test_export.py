@@ -40,6 +40,7 @@ LEARNERS: dict[str, tuple[tuple[str, ...], int]] = {
     "td3-vectorised": (("agent.algo=td3", "ppo.trainer=vectorised", *OFFPOLICY), 200),
     "sac-vectorised": (("agent.algo=sac", "ppo.trainer=vectorised", *OFFPOLICY), 200),
     "ppo-band-power-map": (("env.soc_observation=band", "env.action_map=power"), 128),
+    "ppo-power-history": (("env.power_history_s=30",), 128),
 }
 
 
@@ -98,8 +99,9 @@ def test_controller_json_records_the_vehicle_features_and_provenance(
     params = MlflowClient(cfg.tracking.mlflow_uri).get_run(run_id).data.params
     assert spec.source_run_id == run_id and spec.learner == cfg.agent.algo
     assert spec.vehicle == {"name": pt.name, "content_hash": vehicle_hash(pt)}
-    assert [f.name for f in spec.features] == ["speed_m_per_s", "accel_m_per_s2", "soc"]
-    assert [f.unit for f in spec.features] == ["m/s", "m/s^2", "1"]
+    history = [("wheel_power_mean_kw", "kW")] if env.power_history_s > 0 else []
+    expected = [("speed_m_per_s", "m/s"), ("accel_m_per_s2", "m/s^2"), ("soc", "1"), *history]
+    assert [(f.name, f.unit) for f in spec.features] == expected
     assert (spec.soc_min, spec.soc_max) == (pt.params.battery.soc_min, pt.params.battery.soc_max)
     assert spec.provenance["data_hash"] == params["data_hash"]
     assert spec.provenance["source_git_sha"] == params["git_sha"]

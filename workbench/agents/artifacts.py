@@ -122,7 +122,8 @@ def model_spec(cfg: WorkbenchConfig, cycles: Sequence[Cycle], seed: int, model: 
     deterministic actions of the in-memory model on :func:`probe_observations`, so a reloaded model can
     be checked to act identically.
     """
-    probe_actions, _ = model.predict(probe_observations(), deterministic=True)
+    width = int(np.prod(model.observation_space.shape or (3,)))
+    probe_actions, _ = model.predict(probe_observations(width), deterministic=True)
     return {
         "format": SPEC_FORMAT,
         "algorithm": type(model).__name__,

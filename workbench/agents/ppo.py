@@ -100,7 +100,14 @@ def init_from_expert(student: PPO, expert: PPO, init: Literal["expert", "hidden"
     return sorted(hidden)
 
 
-def probe_observations() -> np.ndarray[Any, np.dtype[np.float32]]:
-    """A fixed grid of normalised observations (speed x acceleration x SOC) to fingerprint a policy."""
+def probe_observations(n_features: int = 3) -> np.ndarray[Any, np.dtype[np.float32]]:
+    """A fixed grid of normalised observations to fingerprint a policy: speed x acceleration x SOC, and
+    for a wider observation (``env.power_history_s > 0``: the power history) each further column at -0.5
+    and 0.5, so the fingerprint sees that column too. The 3-column grid is the same for every width."""
+    if n_features < 3:
+        raise ValueError(f"a policy observation has at least 3 features, got {n_features}")
     grid = np.array(np.meshgrid([-1.0, -0.5, 0.0, 0.5], [-0.4, 0.0, 0.4], [-0.2, 0.3, 0.8]))
-    return grid.reshape(3, -1).T.astype(np.float32)
+    rows = grid.reshape(3, -1).T
+    for _ in range(n_features - 3):  # every row so far with the new column at -0.5, then at 0.5
+        rows = np.vstack([np.column_stack([rows, np.full(len(rows), v)]) for v in (-0.5, 0.5)])
+    return rows.astype(np.float32)
