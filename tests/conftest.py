@@ -37,6 +37,16 @@ def _pg_bin() -> Path | None:
 
 
 @pytest.fixture(scope="module")
+def dp_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """A DP cache of the module's own (``WORKBENCH_DP_CACHE``), so that its DP solves neither read nor
+    fill the checkout's; a module takes it with ``pytestmark = pytest.mark.usefixtures("dp_cache")``."""
+    folder = tmp_path_factory.mktemp("dp-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("WORKBENCH_DP_CACHE", str(folder))
+        yield folder
+
+
+@pytest.fixture(scope="module")
 def postgres_url() -> Iterator[str]:
     """A throw-away PostgreSQL server on 127.0.0.1 (one per test module, so that their registries do not
     mix); yields the URL of its ``postgres`` database and stops it afterwards."""

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import mlflow
@@ -34,12 +33,7 @@ from workbench.tags import CFG_HASH, DEF_HASH, METRICS
 FAST = ("agent.algo=dp-clone", "clone.epochs=2", "clone.initial_socs=0.65")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def dp_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    folder = tmp_path_factory.mktemp("dp-cache")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("WORKBENCH_DP_CACHE", str(folder))
-        yield folder
+pytestmark = pytest.mark.usefixtures("dp_cache")
 
 
 def _client(cfg: WorkbenchConfig) -> MlflowClient:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import mlflow.onnx
@@ -44,12 +43,7 @@ LEARNERS: dict[str, tuple[tuple[str, ...], int]] = {
 }
 
 
-@pytest.fixture(scope="module", autouse=True)
-def dp_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    folder = tmp_path_factory.mktemp("dp-cache")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("WORKBENCH_DP_CACHE", str(folder))
-        yield folder
+pytestmark = pytest.mark.usefixtures("dp_cache")
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ PPO as stated, on tiny networks and 120 s synthetic cycles; the defaults leave t
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -29,12 +28,7 @@ from workbench.config import ConfigError, WorkbenchConfig, to_dict
 BC = ("ppo.pretrain=dp-bc", "clone.epochs=5", "clone.batch_size=64")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def dp_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    folder = tmp_path_factory.mktemp("dp-cache")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("WORKBENCH_DP_CACHE", str(folder))
-        yield folder
+pytestmark = pytest.mark.usefixtures("dp_cache")
 
 
 def _start(cfg: WorkbenchConfig, seed: int = 0) -> PPO:

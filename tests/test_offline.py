@@ -5,7 +5,6 @@ replay buffer, a run end to end on a real temporary MLflow store, and the config
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -32,12 +31,7 @@ TD3BC_CFG = (
 )
 
 
-@pytest.fixture(scope="module", autouse=True)
-def dp_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    folder = tmp_path_factory.mktemp("dp-cache")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("WORKBENCH_DP_CACHE", str(folder))
-        yield folder
+pytestmark = pytest.mark.usefixtures("dp_cache")
 
 
 def _model(cfg: WorkbenchConfig, seed: int = 0) -> TD3BC:

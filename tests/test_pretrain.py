@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -57,12 +56,7 @@ FUEL_GAP_BOUND_PCT = 3.0
 BC = ("ppo.pretrain=dp-bc", "clone.epochs=20", "clone.batch_size=64")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def dp_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    folder = tmp_path_factory.mktemp("dp-cache")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("WORKBENCH_DP_CACHE", str(folder))
-        yield folder
+pytestmark = pytest.mark.usefixtures("dp_cache")
 
 
 @pytest.fixture(scope="module")
