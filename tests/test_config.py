@@ -257,8 +257,9 @@ def test_an_option_at_its_default_identifies_nothing_and_otherwise_does(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     import workbench.config as config
+    import workbench.config.schema as schema
 
-    monkeypatch.setattr(config, "OMITTED_AT_DEFAULT", frozenset({"env.soc_observation"}))
+    monkeypatch.setattr(schema, "OMITTED_AT_DEFAULT", frozenset({"env.soc_observation"}))
     assert not config.identifies("env.soc_observation", "unit")
     assert config.identifies("env.soc_observation", "band")
     assert "soc_observation" not in config.result_dict(config.EnvConfig(), "env")

@@ -29,6 +29,7 @@ LAYERS: dict[str, int] = {
     "envs": 2,
     "powertrain": 1,
     "data": 1,
+    "config": 0,  # the configuration (its schema and its loading) is a leaf like the top-level modules
 }
 LEAVES = 0
 NAMES = {7: "cli", 6: "figures/bench", 5: "studies", 4: "agents", 3: "baselines", 2: "envs"}

@@ -223,7 +223,7 @@ def config_page() -> str:
         *_HIDE_TOC,
         "# Configuration",
         "",
-        _generated("workbench/config.py and workbench/config_fields.py"),
+        _generated("workbench/config/ and workbench/config_fields.py"),
         "One typed schema, read from TOML or YAML: defaults < environment (`MLFLOW_TRACKING_URI`, "
         "`MLFLOW_EXPERIMENT_NAME`) < `--config FILE` < `--set section.key=value`. "
         "`workbench config show [--json]` prints the resolved values, where each came from and its status.",
