@@ -20,6 +20,7 @@ import pytest
 from optuna.trial import TrialState
 from typer.testing import CliRunner
 
+from workbench.bench import leaderboard as bench_leaderboard
 from workbench.cli import app
 from workbench.config import ConfigError
 from workbench.data import CERT_IDS, DataError, load_pool, make_split
@@ -32,6 +33,7 @@ from workbench.studies.board_spec import (
     Strategy,
     board_cycles,
     check_sources,
+    checked_specs,
     leaderboard_path,
     load_leaderboard,
     parse_leaderboard,
@@ -41,6 +43,7 @@ from workbench.studies.board_verdicts import Row, learned_row, verdicts
 from workbench.studies.groups import grouped
 from workbench.studies.leaderboard import collect
 from workbench.studies.storage import open_storage
+from workbench.tags import PROFILE, ROLE, STORAGE
 
 # --- the held-out rule ---------------------------------------------------------------------------------
 
@@ -570,6 +573,20 @@ def test_quick_leaderboard_end_to_end_and_resume(tmp_path: Path) -> None:
     assert looked.exit_code == 0, looked.output
     assert json.loads(looked.stdout) == payload
     assert len(client.search_runs([exp.experiment_id], max_results=5000)) == len(runs)
+
+    # `python -m workbench.bench leaderboard --report` on these stores: each row and the totals of the
+    # finished invocation; with a later invocation that did not finish, each row's work and no totals
+    sets = [*TINY, f"tracking.mlflow_uri={uri}", "tracking.experiment=lb"]
+    specs = checked_specs(board, "quick", journal, sets, None)
+    done = bench_leaderboard.report(board, "quick", specs)
+    assert done.splitlines()[2].split()[0] == "ppo_tuned" and "board wall-clock" in done
+    tags = {k: board_run.data.tags[k] for k in (ROLE, PROFILE, STORAGE)}
+    stopped = client.create_run(exp.experiment_id, tags=tags)
+    client.set_terminated(stopped.info.run_id, "KILLED")
+    partial = bench_leaderboard.report(board, "quick", specs)
+    # the row's work is the stores' (its wall_s leaves out the finishing phase the timings record)
+    assert partial.splitlines()[2].split()[2:] == done.splitlines()[2].split()[2:]
+    assert "board wall-clock" not in partial and "no invocation of this board finished" in partial
 
 
 def test_strategies_not_run_yet_rank_as_empty_rows_with_a_note(tmp_path: Path) -> None:

@@ -14,8 +14,9 @@ afterwards unless ``--keep``), then prints, per row (learned strategy) and in to
 * total: the board's wall-clock, the pool's, ``idle`` (the pool's worker seconds not spent in any
   piece of work: process start-up, imports, polling while every open cell waits) and the serial phases.
 
-``--report`` reads a finished board's stores in DIR (the phases of its last invocation, logged on its
-leaderboard run as ``leaderboard_timings.json``) without running anything.
+``--report`` reads a board's stores in DIR (the phases of its last invocation, logged on its
+leaderboard run as ``leaderboard_timings.json``) without running anything. Of a board that is still
+running or was interrupted it prints each row's work so far and says that the totals are missing.
 """
 
 from __future__ import annotations
@@ -100,8 +101,9 @@ def row_times(spec: Any, storage: Any, finish: dict[str, float]) -> dict[str, fl
     return out
 
 
-def _timings(spec: Any, profile: str) -> dict[str, Any]:
-    """The leaderboard run's ``leaderboard_timings.json`` (its last invocation's phases)."""
+def _timings(spec: Any, profile: str) -> dict[str, Any] | None:
+    """The leaderboard run's ``leaderboard_timings.json`` (its last invocation's phases); None when no
+    invocation finished (the run is still going, or was interrupted)."""
     from workbench.studies import mlruns
     from workbench.studies import storage as st
     from workbench.studies.leaderboard import TIMINGS_FILE
@@ -116,8 +118,11 @@ def _timings(spec: Any, profile: str) -> dict[str, Any]:
     found = client.search_runs([exp_id], filter_string=flt, max_results=1)
     if not found:
         raise SystemExit(f"no leaderboard run of profile {profile} in these stores: run the board first")
+    run_id = found[0].info.run_id
+    if TIMINGS_FILE not in {a.path for a in client.list_artifacts(run_id)}:
+        return None
     with tempfile.TemporaryDirectory() as tmp:
-        path = client.download_artifacts(found[0].info.run_id, TIMINGS_FILE, tmp)
+        path = client.download_artifacts(run_id, TIMINGS_FILE, tmp)
         data: dict[str, Any] = json.loads(Path(path).read_text())
     return data
 
@@ -128,7 +133,7 @@ def report(board: Any, profile: str, specs: Sequence[Any]) -> str:
 
     storage = st.open_storage(specs[0].storage_url)
     timings = _timings(specs[0], profile)
-    per = timings.get("studies", {})
+    per = (timings or {}).get("studies", {})
     rows = [
         (s.key, row_times(spec, storage, per.get(s.key, {})))
         for s, spec in zip(board.strategies, specs, strict=True)
@@ -139,6 +144,13 @@ def report(board: Any, profile: str, specs: Sequence[Any]) -> str:
         lines.append(f"{key:<40} {r['wall_s']:>8.1f} " + " ".join(f"{r[p]:>10.1f}" for p in PARTS))
     sums = {p: sum(r[p] for _, r in rows) for p in PARTS}
     lines.append(f"{'sum over rows':<40} {'':>8} " + " ".join(f"{sums[p]:>10.1f}" for p in PARTS))
+    if timings is None:
+        lines += [
+            "",
+            "no invocation of this board finished in these stores (it is running or was interrupted): "
+            "each row's work so far, its wall_s the span of its pieces of work in the pool; no totals",
+        ]
+        return "\n".join(lines)
     workers, pool_s, wall_s = int(timings["workers"]), float(timings["pool_s"]), float(timings["wall_s"])
     busy = sum(sums[p] for p in PARTS if p != "baselines")
     idle = max(0.0, workers * pool_s - busy)
