@@ -44,14 +44,36 @@ _KEY = re.compile(r"^[a-z0-9_]+$")
 
 
 @dataclasses.dataclass(frozen=True)
+class RowBudget:
+    """A strategy's own budget in one profile: each field given replaces the profile's (an expert budget
+    in steps or episodes replaces both of the profile's)."""
+
+    expert_steps: int | None = None
+    expert_episodes: int | None = None
+    student_episodes: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class RowBudgets:
+    quick: RowBudget = dataclasses.field(default_factory=RowBudget)
+    paper: RowBudget = dataclasses.field(default_factory=RowBudget)
+
+
+@dataclasses.dataclass(frozen=True)
 class Strategy:
-    """A learned strategy: a config overlay (relative to ``studies/``) and optional ``--set`` values."""
+    """A learned strategy: a config overlay (relative to ``studies/``), optional ``--set`` values and
+    optional budgets of its own per profile (``budget = { paper = { expert_steps = N } }``)."""
 
     key: str  # stable: it names the strategy's study (a new key trains again)
     name: str
     config: str
     causal: bool = True
     overrides: tuple[str, ...] = ()
+    budget: RowBudgets = dataclasses.field(default_factory=RowBudgets)
+
+    def row_budget(self, profile: str) -> RowBudget:
+        own: RowBudget = getattr(self.budget, profile)
+        return own
 
     def config_path(self) -> Path:
         path = Path(self.config)
@@ -148,6 +170,16 @@ def parse_leaderboard(data: dict[str, Any], where: str = "leaderboard") -> Leade
     for i, s in enumerate(strategies):
         if not _KEY.match(s.key):
             raise ConfigError(f"{where}: strategies[{i}].key {s.key!r} must match [a-z0-9_]+")
+        for name in PROFILES:
+            own = s.row_budget(name)
+            given = {k: v for k, v in dataclasses.asdict(own).items() if v is not None}
+            if any(v < 1 for v in given.values()) or (
+                own.expert_steps is not None and own.expert_episodes is not None
+            ):
+                raise ConfigError(
+                    f"{where}: strategies[{i}].budget.{name} needs numbers >= 1 and at most one of "
+                    f"expert_steps or expert_episodes (got {given})"
+                )
         if not s.config_path().is_file():
             raise ConfigError(
                 f"{where}: strategies[{i}].config {s.config!r} is not a file ({s.config_path()}); name a "
@@ -210,24 +242,39 @@ def held_out_levels(board: Leaderboard, profile: str) -> list[str]:
     return [level for level, cycle_set in board_cycles(board, profile) if cycle_set == "held_out"]
 
 
-def strategy_definition(board: Leaderboard, strategy: Strategy, profile: str) -> StudyDefinition:
+def row_budget(board: Leaderboard, strategy: Strategy, profile: str) -> dict[str, int]:
+    """The budget ``strategy`` trains with in ``profile``: the profile's, under the strategy's own."""
+    prof = board.profile(profile)
+    own = strategy.row_budget(profile)
+    out = {"seeds": prof.seeds, "student_episodes": own.student_episodes or prof.student_episodes}
+    if own.expert_steps is not None or own.expert_episodes is not None:
+        expert = {"expert_steps": own.expert_steps, "expert_episodes": own.expert_episodes}
+    else:
+        expert = {"expert_steps": prof.expert_steps, "expert_episodes": prof.expert_episodes}
+    out.update({k: v for k, v in expert.items() if v is not None})
+    return out
+
+
+def strategy_definition(
+    board: Leaderboard,
+    strategy: Strategy,
+    profile: str,
+    cycles: Sequence[str] | None = None,
+    name: str | None = None,
+) -> StudyDefinition:
     """The transfer study of one strategy: 20 SDC excluding the targets -> each target and certification
     cycle of ``profile`` (the held-out cycles are evaluated zero-shot,
-    :func:`~workbench.studies.board_held_out.evaluate_held_out`)."""
-    cycles = [level for level, cycle_set in board_cycles(board, profile) if cycle_set != "held_out"]
+    :func:`~workbench.studies.board_held_out.evaluate_held_out`), at :func:`row_budget`. ``cycles`` and
+    ``name`` replace the transfer cells and the study's name (the budget screen's validation study,
+    :mod:`workbench.studies.screens.budget`)."""
+    if cycles is None:
+        cycles = [level for level, cycle_set in board_cycles(board, profile) if cycle_set != "held_out"]
 
-    def budget(name: str) -> dict[str, Any]:
-        prof = board.profile(name)
-        out: dict[str, Any] = {
-            "seeds": prof.seeds,
-            "student_episodes": prof.student_episodes,
-            "config": str(strategy.config_path()),
-        }
-        out.update({k: v for k in ("expert_steps", "expert_episodes") if (v := getattr(prof, k)) is not None})
-        return out
+    def budget(prof: str) -> dict[str, Any]:
+        return {**row_budget(board, strategy, prof), "config": str(strategy.config_path())}
 
     data = {
-        "name": f"leaderboard_{strategy.key}",
+        "name": name or f"leaderboard_{strategy.key}",
         "title": f"Leaderboard: {strategy.name}",
         "kind": "transfer",
         "metric": "total_reward",
@@ -235,9 +282,9 @@ def strategy_definition(board: Leaderboard, strategy: Strategy, profile: str) ->
             "n_source": [board.n_source],
             "include_targets": [False],  # no evaluated cycle is a source
             "init": ["expert"],
-            "target": cycles,
+            "target": list(cycles),
         },
-        "profiles": {name: budget(name) for name in PROFILES},
+        "profiles": {prof: budget(prof) for prof in PROFILES},
     }
     return parse_definition(data, f"leaderboard strategy {strategy.key!r}")
 
