@@ -48,3 +48,40 @@ def test_only_restricts_the_board_and_names_an_unknown_key() -> None:
     assert board.only([]) is board
     with pytest.raises(ConfigError, match=r"--only: \['z'\] are not strategies of this board \(a, b\)"):
         board.only(["z"])
+
+
+def test_a_strategy_budget_replaces_the_profiles_in_its_own_study_only() -> None:
+    from workbench.studies.board_spec import row_budget, strategy_definition
+
+    data = _board([])
+    data["strategies"][1]["budget"] = {"paper": {"expert_steps": 32, "student_episodes": 2}}  # type: ignore[index]
+    board = parse_leaderboard(data)
+    a, b = board.strategies
+    assert row_budget(board, a, "paper") == {"seeds": 1, "student_episodes": 1, "expert_steps": 64}
+    assert row_budget(board, b, "paper") == {"seeds": 1, "student_episodes": 2, "expert_steps": 32}
+    assert row_budget(board, b, "quick") == row_budget(board, a, "quick")
+    paper = strategy_definition(board, b, "paper").profile("paper")
+    assert (paper.expert_steps, paper.expert_episodes, paper.student_episodes) == (32, None, 2)
+    data["strategies"][1]["budget"] = {"paper": {"expert_episodes": 3}}  # type: ignore[index]
+    board = parse_leaderboard(data)
+    episodes = row_budget(board, board.strategies[1], "paper")
+    assert episodes == {"seeds": 1, "student_episodes": 1, "expert_episodes": 3}  # the profile's steps go
+
+
+@pytest.mark.parametrize(
+    ("budget", "message"),
+    [
+        ({"paper": {"expert_steps": 0}}, r"strategies\[1\]\.budget\.paper needs numbers >= 1"),
+        (
+            {"paper": {"expert_steps": 5, "expert_episodes": 2}},
+            r"at most one of expert_steps or expert_episodes",
+        ),
+        ({"paper": {"steps": 5}}, r"steps"),
+        ({"nightly": {"expert_steps": 5}}, r"nightly"),
+    ],
+)
+def test_a_bad_strategy_budget_is_an_error_naming_it(budget: dict[str, object], message: str) -> None:
+    data = _board([])
+    data["strategies"][1]["budget"] = budget  # type: ignore[index]
+    with pytest.raises(ConfigError, match=message):
+        parse_leaderboard(data, "board.toml")
