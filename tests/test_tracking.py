@@ -33,3 +33,23 @@ def test_log_provenance_to_a_real_store(tmp_path: Path) -> None:
     assert got.info.artifact_uri.startswith((tmp_path / "mlartifacts").as_uri())
     local = client.download_artifacts(run.info.run_id, "provenance.json", str(tmp_path))
     assert json.loads(Path(local).read_text())["data_hash"] == "h"
+
+
+def test_the_recorded_command_names_no_path_of_this_machine() -> None:
+    from workbench.paths import project_root
+    from workbench.tracking import command_line
+
+    root = project_root()
+    bench = str(root / "workbench" / "bench" / "__main__.py")
+    assert (
+        command_line(
+            [bench, "leaderboard", "--dir", "/x"], ["/v/bin/python", "-m", "workbench.bench", "leaderboard"]
+        )
+        == "python -m workbench.bench leaderboard --dir /x"
+    )
+    assert command_line(["/v/bin/workbench", "report"], ["/v/bin/python", "/v/bin/workbench", "report"]) == (
+        "workbench report"
+    )
+    script = str(root / "studies" / "x.py")
+    assert command_line([script, "a"], ["python", script, "a"]) == "studies/x.py a"
+    assert command_line(["/elsewhere/x.py", "a"], ["python", "/elsewhere/x.py", "a"]) == "x.py a"

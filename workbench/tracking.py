@@ -26,7 +26,7 @@ import json
 import os
 import platform
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -84,6 +84,26 @@ def cpu_info() -> dict[str, Any]:
     }
 
 
+def command_line(argv: Sequence[str] | None = None, orig_argv: Sequence[str] | None = None) -> str:
+    """The command as typed, without this machine's paths: ``python -m MODULE ...`` for a module run,
+    the script's name for a console script (``workbench ...``), a script path relative to the checkout."""
+    args = list(sys.argv if argv is None else argv)
+    orig = list(sys.orig_argv if orig_argv is None else orig_argv)
+    if not args:
+        return ""
+    if "-m" in orig[1:-1]:
+        head = f"python -m {orig[orig.index('-m', 1) + 1]}"
+    else:
+        path = Path(args[0])
+        try:
+            head = str(path.resolve().relative_to(project_root()))
+        except (ValueError, OSError):
+            head = path.name if path.is_absolute() else args[0]
+        if path.parent.name == "bin":  # a console script of the environment
+            head = path.name
+    return " ".join([head, *args[1:]])
+
+
 def provenance(
     config: Mapping[str, Any] | None = None,
     seed: int | None = None,
@@ -99,7 +119,7 @@ def provenance(
     record: dict[str, Any] = {
         "git_sha": git_sha() or "unknown",
         "versions": package_versions(),
-        "command": " ".join(sys.argv),
+        "command": command_line(),
         "platform": platform.platform(),
         "cpu": cpu_info(),
         "seed": seed,
