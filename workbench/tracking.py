@@ -85,8 +85,9 @@ def cpu_info() -> dict[str, Any]:
 
 
 def command_line(argv: Sequence[str] | None = None, orig_argv: Sequence[str] | None = None) -> str:
-    """The command as typed, without this machine's paths: ``python -m MODULE ...`` for a module run,
-    the script's name for a console script (``workbench ...``), a script path relative to the checkout."""
+    """The command as typed, without the paths of the checkout or the environment: ``python -m MODULE``
+    for a module run, the script's name for a console script (``workbench ...``), a script path
+    relative to the checkout."""
     args = list(sys.argv if argv is None else argv)
     orig = list(sys.orig_argv if orig_argv is None else orig_argv)
     if not args:
