@@ -402,3 +402,21 @@ def test_a_snapshot_of_a_tiny_stored_board_holds_its_numbers_and_provenance(tmp_
         ["report", "snapshot", "study", "source_count", "--profile", "quick", "--storage", journal, *sets],
     )
     assert missing.exit_code == 2 and "under profile 'quick'" in missing.output
+
+
+def test_a_not_less_claim_reads_not_contradicted_and_a_bad_relation_is_named(tmp_path: Path) -> None:
+    snap = json.loads(STUDY.read_text())
+    claim = snap["claims"][0]
+
+    def page(folder: str) -> str:
+        pages = rendered(_root(tmp_path / folder, (STUDY.name, snap)))
+        (text,) = [t for path, t in pages.items() if path.name.startswith("study-")]
+        return text
+
+    claim.update(relation="not_less", supported=True)
+    assert f"**{claim['statement']}** on {claim['target']}: not contradicted" in page("a")
+    claim.update(supported=False)
+    assert f"**{claim['statement']}** on {claim['target']}: contradicted" in page("b")
+    claim.update(relation="less")
+    with pytest.raises(SnapshotError, match=r"field 'claims\[0\]\.relation' must be 'greater' or 'not_less'"):
+        page("c")

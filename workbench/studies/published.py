@@ -115,6 +115,7 @@ _CLAIM_FIELDS = (
     ("metric", "str"),
     ("supported", "bool?"),
     ("condition", "str"),
+    ("relation", "str"),
     ("text", "str"),
 )
 
@@ -184,6 +185,11 @@ def _check_study(r: _Reader, snap: dict[str, Any]) -> None:
         for key, kind in _CLAIM_FIELDS:
             r.get(c, key, kind, f"claims[{i}].")
         r.items(c, "p_values", "num?", f"claims[{i}].")
+        if c["relation"] not in ("greater", "not_less"):
+            raise SnapshotError(
+                f"{r.path}: field 'claims[{i}].relation' must be 'greater' or 'not_less', "
+                f"got {c['relation']!r}"
+            )
     for i, b in enumerate(r.items(snap, "baselines", "dict")):
         for key, kind in (("target", "str"), ("label", "str"), ("causal", "bool"), ("mlflow_run_id", "str")):
             r.get(b, key, kind, f"baselines[{i}].")

@@ -204,7 +204,10 @@ def render_leaderboard(snap: Mapping[str, Any], file: str) -> str:
 
 
 def _claim_line(c: Mapping[str, Any]) -> str:
-    word = {True: "supported", False: "not supported", None: "undecidable"}[c["supported"]]
+    if c.get("relation", "greater") == "not_less":  # a >= b holds unless b > a is significant
+        word = {True: "not contradicted", False: "contradicted", None: "undecidable"}[c["supported"]]
+    else:
+        word = {True: "supported", False: "not supported", None: "undecidable"}[c["supported"]]
     ps = [p for p in c["p_values"] if p is not None]
     where = f" on {c['target']}" if c["target"] else ""
     line = f"- **{c['statement']}**{where}: {word}"

@@ -79,6 +79,8 @@ class Verdict:
     text: str
     tests: tuple[dict[str, Any], ...]
     condition: str = ""  # the baseline claims: the learned condition tested (its design levels)
+    # "greater" (supported or not) or "not_less" (a >= b: not contradicted or contradicted)
+    relation: str = "greater"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,7 +211,9 @@ def verdict(claim: Claim, done: pl.DataFrame, target: str | None, vehicle: str |
         word = "not contradicted at 95 %" if supported else "contradicted at 95 %"
     ps = ", ".join(f"p = {t['p_value']:.3g}" for t in tests if not math.isnan(t["p_value"]))
     text = f"{claim.statement}{where}: {word}" + (f" ({ps})" if ps else "")
-    return Verdict(claim.statement, label or "", claim.metric, supported, text, tuple(tests))
+    return Verdict(
+        claim.statement, label or "", claim.metric, supported, text, tuple(tests), relation=claim.relation
+    )
 
 
 @dataclasses.dataclass(frozen=True)

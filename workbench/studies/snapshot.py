@@ -316,6 +316,7 @@ def study_snapshot(spec: RunSpec, command: str) -> dict[str, Any]:
             "supported": v.supported,
             "p_values": [t.get("p_value") for t in v.tests],
             "condition": v.condition,
+            "relation": v.relation,
             "text": v.text,
         }
         for v in summary.verdicts
