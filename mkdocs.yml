@@ -74,6 +74,7 @@ nav:
       - results/index.md
       - results/leaderboard-paper.md
       - results/leaderboard-quick.md
+      - results/study-clone_transfer-paper.md
       - results/vehicles.md
   - Reference:
       - reference/cli.md
