@@ -204,7 +204,7 @@ def render_leaderboard(snap: Mapping[str, Any], file: str) -> str:
 
 
 def _claim_line(c: Mapping[str, Any]) -> str:
-    if c.get("relation", "greater") == "not_less":  # a >= b holds unless b > a is significant
+    if c["relation"] == "not_less":  # a >= b holds unless b > a is significant
         word = {True: "not contradicted", False: "contradicted", None: "undecidable"}[c["supported"]]
     else:
         word = {True: "supported", False: "not supported", None: "undecidable"}[c["supported"]]

@@ -13,7 +13,7 @@ expert's zero-shot ``expert_gap_to_dp_pct``; with ``--against OTHER.json`` the p
 differences of the validation means (this minus the other) with a two-sided paired t-test.
 
     python -m workbench.studies.screens.budget --strategy td3_tuned_power_map --expert-steps 300000 \\
-        --student-episodes 30 --trainer vectorised --storage journal:///tmp/s/studies.journal \\
+        --student-episodes 30 --trainer vectorised --storage /tmp/s/studies.journal \\
         --set tracking.mlflow_uri=sqlite:////tmp/s/mlflow.db --out td3-300k.json
 """
 
@@ -32,6 +32,7 @@ from typing import Any
 
 from scipy import stats as sps
 
+from workbench.stats import mean_ci95
 from workbench.studies.board_spec import Leaderboard, RowBudget, Strategy
 
 METRICS = ("gap_to_dp_pct", "final_soc", "expert_gap_to_dp_pct")
@@ -141,12 +142,10 @@ def paired(mine: dict[str, Any], other: dict[str, Any]) -> list[str]:
         ]
         if not d:
             continue
-        n = len(d)
-        p = float(sps.ttest_1samp(d, 0.0).pvalue) if n > 1 else math.nan
-        half = float(sps.t.ppf(0.975, n - 1) * statistics.stdev(d) / math.sqrt(n)) if n > 1 else math.nan
-        mean = statistics.fmean(d)
+        ci = mean_ci95(d)
+        p = float(sps.ttest_1samp(d, 0.0).pvalue) if ci.n > 1 else math.nan
         lines.append(
-            f"{m}: paired difference {mean:+.3f} [{mean - half:+.3f}, {mean + half:+.3f}] over {n} "
+            f"{m}: paired difference {ci.mean:+.3f} [{ci.low:+.3f}, {ci.high:+.3f}] over {ci.n} "
             f"seeds and {len(cycles)} validation cycles, p = {p:.2g}"
         )
     return lines
