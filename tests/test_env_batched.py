@@ -129,3 +129,24 @@ def test_step_torque_and_bad_options() -> None:
         env.reset()
     with pytest.raises(ValueError, match="at least one env"):
         BatchedHybridEnv([])
+
+
+@pytest.mark.parametrize("action_map", ["linear", "on-off", "power"])
+def test_a_step_reads_no_vehicle_file(action_map: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Envs look their vehicle up once: a step under any action map reads no vehicle file (reading the
+    TOML on every step cost the batched env most of its speed)."""
+    import workbench.envs._kernel as kernel_module
+
+    config = EnvConfig(action_map=action_map)  # type: ignore[arg-type]
+    batched = BatchedHybridEnv([POOL, POOL, POOL], config=config)
+    single = HybridEnergyEnv(POOL, config=config)
+    batched.reset()
+    single.reset(seed=0)
+
+    def no_file(*_args: object, **_kwargs: object) -> None:
+        raise AssertionError("a step read the vehicle file")
+
+    monkeypatch.setattr(kernel_module, "load_powertrain", no_file)
+    for action in (-0.5, 0.2, 0.9):
+        batched.step(np.full((3, 1), action, dtype=np.float32))
+        single.step(np.array([action], dtype=np.float32))

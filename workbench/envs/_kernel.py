@@ -33,9 +33,12 @@ from workbench.powertrain.model import pack_feasible
 # above, re-exported), which the ingest clips cycles to.
 
 
-def action_max_torque_nm(config: EnvConfig | None = None) -> float:
-    """The top of the action's torque range in Nm, eq. (8): ``engine.action_max_torque_nm`` of the
-    config's vehicle (115 Nm for paper and prius-nhw20); ``None`` is the default :class:`EnvConfig`."""
+def action_max_torque_nm(config: EnvConfig | None = None, powertrain: Powertrain | None = None) -> float:
+    """The top of the action's torque range in Nm, eq. (8): ``engine.action_max_torque_nm`` of
+    ``powertrain``, else of the config's vehicle (115 Nm for paper and prius-nhw20); ``None`` is the
+    default :class:`EnvConfig`. Envs pass their powertrain: a step reads no vehicle file."""
+    if powertrain is not None:
+        return powertrain.params.engine.action_max_torque_nm
     return load_powertrain(
         (config if config is not None else EnvConfig()).vehicle
     ).params.engine.action_max_torque_nm
@@ -74,7 +77,7 @@ class PowerActionMap:
 def ool_top_power_kw(config: EnvConfig, pt: Powertrain) -> float:
     """The engine power on ``pt``'s OOL at the top of the action range (:func:`action_max_torque_nm`):
     the ``"power"`` map's full scale (50.6 kW on the 1NZ-FXE map), also the power history's scale."""
-    return float(np.interp(action_max_torque_nm(config), pt.ool.torque_nm, pt.ool.power_kw))
+    return float(np.interp(action_max_torque_nm(config, pt), pt.ool.torque_nm, pt.ool.power_kw))
 
 
 def trailing_mean(values: FloatArray, lengths: npt.NDArray[np.int64], window: int) -> FloatArray:
@@ -161,12 +164,12 @@ def action_to_engine_torque_nm(
     """
     a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
     if config is None or config.action_map == "linear":
-        return np.asarray((a + 1.0) * (0.5 * action_max_torque_nm(config)))
+        return np.asarray((a + 1.0) * (0.5 * action_max_torque_nm(config, powertrain)))
     if config.action_map == "power":
         pmap = power_action_map(config, powertrain)
         torque = ool_torque_at_power_nm(action_to_engine_power_kw(a, pmap), pmap)
         return np.asarray(np.where(a < pmap.threshold_action, 0.0, torque))
-    top = action_max_torque_nm(config)
+    top = action_max_torque_nm(config, powertrain)
     low = config.engine_on_min_torque_nm
     return np.asarray(np.where(a <= 0.0, 0.0, low + a * (top - low)))
 
@@ -182,7 +185,7 @@ def engine_torque_to_action(
     ``engine_on_min_power_kw`` gives ``threshold_action``, a torque above it the action of its OOL power
     (never below the threshold, so the map reads it as running).
     """
-    top = action_max_torque_nm(config)
+    top = action_max_torque_nm(config, powertrain)
     t = np.clip(np.asarray(torque_nm, dtype=np.float64), 0.0, top)
     if config is None or config.action_map == "linear":
         return np.asarray(t / (0.5 * top) - 1.0)

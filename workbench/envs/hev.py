@@ -216,7 +216,7 @@ class HybridEnergyEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]])
         self._index = np.zeros(1, dtype=np.int64)  # one-element buffers of the kernel call
         self._soc_buf = np.zeros(1)
         self._torque_buf = np.zeros(1)
-        self._action_max_torque_nm = action_max_torque_nm(self.config)
+        self._action_max_torque_nm = action_max_torque_nm(self.config, self.powertrain)
 
     @property
     def cycle(self) -> Cycle:
