@@ -20,7 +20,7 @@ STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),) $(TRAINER_SET)
 
 .DEFAULT_GOAL := help
 .PHONY: help setup lock test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-yardstick \
-	bench-train bench-offpolicy bench-controller bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer study-cross-vehicle study-clone-transfer tune studies leaderboard \
+	bench-train bench-offpolicy bench-controller bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer study-cross-vehicle study-clone-transfer study-cross-vehicle-clone tune studies leaderboard \
 	figures dashboard ui optuna-dashboard baselines
 
 help: ## List the targets
@@ -125,6 +125,9 @@ study-cross-vehicle: data ## Transfer across vehicles: paper and heavy-SUV targe
 
 study-clone-transfer: data ## Transfer with the DP clone expert: RL fine-tuning vs zero-shot vs scratch PPO (PROFILE=quick|paper)
 	$(WB) study run clone_transfer --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
+
+study-cross-vehicle-clone: data ## Transfer across vehicles with the DP clone: cloned on one vehicle's DP, zero-shot on another (PROFILE=quick|paper)
+	$(WB) study run cross_vehicle_clone --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)
 
 tune: data ## Hyperparameter tuning of PPO with Optuna (PROFILE=quick|paper)
 	$(WB) study run tune_ppo --profile $(PROFILE) --workers $(WORKERS) $(STUDY_CONFIG)

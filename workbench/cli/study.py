@@ -94,7 +94,7 @@ def run_cmd(
         typer.Argument(
             help=(
                 "Study: source_count, target_inclusion, transfer_vs_scratch, cross_vehicle, "
-                "clone_transfer, tune_ppo."
+                "clone_transfer, cross_vehicle_clone, tune_ppo."
             )
         ),
     ],

@@ -29,6 +29,7 @@ STUDY_NAMES = (
     "transfer_vs_scratch",
     "cross_vehicle",
     "clone_transfer",
+    "cross_vehicle_clone",
     "tune_ppo",
 )
 PROFILES = ("quick", "paper")
