@@ -75,6 +75,7 @@ nav:
       - results/leaderboard-paper.md
       - results/leaderboard-quick.md
       - results/study-clone_transfer-paper.md
+      - results/study-cross_vehicle-paper.md
       - results/vehicles.md
   - Reference:
       - reference/cli.md
