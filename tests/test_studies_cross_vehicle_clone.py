@@ -50,6 +50,9 @@ def test_committed_grid_one_clone_per_source_vehicle_and_the_paper_clone_is_clon
         assert w.student_cfg.env.action_map == "power"
     assert all(len(k) == 1 for k in keys.values())  # one clone per source vehicle, both targets share it
     assert {vehicle_source(c.params) for c in grid} == {"same", "other"}
+    for claim in defn.claims:  # each claim tests the metric its statement names, in its direction
+        assert (claim.metric == "gap_to_dp_pct") == ("gap to DP" in claim.statement), claim
+        assert claim.better == ("lower" if claim.metric == "gap_to_dp_pct" else "higher"), claim
     # the paper vehicle's clone is clone_transfer's expert (and the board row's): one key, trained once
     ct = load_definition("clone_transfer")
     ct_spec = RunSpec(ct, "quick")
