@@ -20,7 +20,7 @@ STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),) $(TRAINER_SET)
 
 .DEFAULT_GOAL := help
 .PHONY: help setup lock test lint format typecheck pytest clean data bench bench-data bench-env bench-dp bench-yardstick \
-	bench-train bench-offpolicy bench-controller bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer study-cross-vehicle study-clone-transfer study-cross-vehicle-clone tune studies leaderboard \
+	bench-train bench-offpolicy bench-activations bench-controller bench-equivalence bench-studies study-source-count study-target-inclusion study-transfer study-cross-vehicle study-clone-transfer study-cross-vehicle-clone tune studies leaderboard \
 	figures dashboard ui optuna-dashboard baselines
 
 help: ## List the targets
@@ -101,6 +101,9 @@ bench-train: data ## Benchmark: PPO training throughput, SB3 (batched env, Dummy
 
 bench-offpolicy: data ## Benchmark: TD3 (ALGO=sac: SAC) training wall-clock, K = 5 agents one by one (SB3) vs one vectorised group
 	$(BIN)/python -m workbench.bench offpolicy --algo $(or $(ALGO),td3)
+
+bench-activations: data ## Benchmark: the stacked trainers' tanh, torch's kernel vs numpy's, alone and in PPO, TD3 and SAC training
+	$(BIN)/python -m workbench.bench activations
 
 bench-controller: data ## Benchmark: per-decision latency of the exported ONNX policy (onnxruntime) beside torch, SB3 predict, A-ECMS and the rule
 	$(BIN)/python -m workbench.bench controller

@@ -12,6 +12,8 @@ from collections.abc import Sequence
 
 import torch
 
+from workbench.agents.activations import activation as activation_fn
+
 Layer = tuple[torch.Tensor, torch.Tensor]  # (weight [*lead, out, in], bias [*lead, out])
 
 
@@ -23,7 +25,7 @@ def stacked_mlp(x: torch.Tensor, layers: Sequence[Layer], activation: str) -> to
     since ``baddbmm`` with one output column rounds differently for ``N > 1`` than for ``N = 1`` (as
     :class:`~workbench.agents.vectorised.StackedPolicy`'s heads).
     """
-    act = torch.tanh if activation == "tanh" else torch.relu
+    act = activation_fn(activation)
     for weight, bias in layers[:-1]:
         x = act(torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2)))
     weight, bias = layers[-1]
@@ -108,7 +110,7 @@ class StackedOffPolicy:
 
     def gaussian(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """SAC's actor: the Gaussian's mean and clamped log std ``[K, B, A]`` before the tanh squashing."""
-        act = torch.tanh if self.activation == "tanh" else torch.relu
+        act = activation_fn(self.activation)
         x = obs
         for w, b in self._get(self._actor):
             x = act(torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2)))

@@ -32,7 +32,8 @@ Per agent, the algorithm is SB3's ``PPO`` with ``build_model``'s ``MlpPolicy`` (
   generator in the state SB3's global generator has after building its model. Its minibatch
   permutations come from ``np.random.RandomState(seed_k)`` (SB3 calls ``np.random.seed(seed)`` and
   then ``np.random.permutation``). So agent ``k`` is the same agent trained alone, in any group, or
-  by SB3 with the same seed, up to float rounding of batched against single matmuls and reductions.
+  by SB3 with the same seed, up to float rounding of batched against single matmuls and reductions
+  and of the hidden layers' tanh (numpy's kernel, :mod:`workbench.agents.activations`).
   tests/test_agents_vectorised.py bounds that rounding.
 
 Divergence, as :class:`~workbench.agents.callbacks.DivergenceGuard` checks it but per agent: a
@@ -61,6 +62,7 @@ import numpy.typing as npt
 import torch
 from stable_baselines3 import PPO
 
+from workbench.agents.activations import activation as activation_fn
 from workbench.agents.callbacks import raise_if_terminated
 from workbench.agents.group_results import (
     AgentResult,
@@ -136,7 +138,7 @@ class StackedPolicy:
         return self.params[self._log_std]
 
     def _mlp(self, x: torch.Tensor, layers: Sequence[tuple[int, int]]) -> torch.Tensor:
-        act = torch.tanh if self.activation == "tanh" else torch.relu
+        act = activation_fn(self.activation)
         for w, b in layers:
             x = act(self._linear(x, w, b))
         return x

@@ -34,7 +34,8 @@ Per agent, the algorithm is SB3's ``TD3`` or ``SAC`` as
   seeded with ``seed_k`` (a copy of the model's); TD3's target policy noise and SAC's action samples
   from torch's generator in the state SB3's global one has after building the model. So agent ``k`` is
   the same agent trained alone, in any group, or by SB3 with the same seed, up to float rounding of
-  batched against single matmuls. tests/test_agents_vectorised_offpolicy.py bounds that rounding.
+  batched against single matmuls and of the hidden layers' tanh (numpy's kernel,
+  :mod:`workbench.agents.activations`). tests/test_agents_vectorised_offpolicy.py bounds that rounding.
 
 Divergence per agent, as :class:`~workbench.agents.callbacks.DivergenceGuard` checks it: a
 non-finite action or reward at a step, or a non-finite loss after a gradient step (or parameter at the

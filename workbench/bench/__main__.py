@@ -14,6 +14,7 @@ def _run() -> None:
         "yardstick",
         "train",
         "offpolicy",
+        "activations",
         "equivalence",
         "studies",
         "controller",
