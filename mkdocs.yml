@@ -76,6 +76,7 @@ nav:
       - results/leaderboard-quick.md
       - results/study-clone_transfer-paper.md
       - results/study-cross_vehicle-paper.md
+      - results/study-cross_vehicle_clone-paper.md
       - results/vehicles.md
   - Reference:
       - reference/cli.md
