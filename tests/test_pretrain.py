@@ -296,10 +296,12 @@ def test_a_cloned_agent_in_a_vectorised_group_is_the_agent_trained_alone(store: 
         client.get_run(alone.run_id).data.metrics["bc/action_rmse"], rel=1e-6
     )
     mine = PPO.load(group[1].model_path, device="cpu").policy.state_dict()
-    for other in (alone, sb3):
+    # Against SB3 the hidden tanh is torch's, not numpy's (workbench.agents.activations: within 1.4 ulp),
+    # and 20 clone epochs carry that rounding to a few 1e-6 in the critic: the off-policy tests' atol.
+    for other, atol in ((alone, 1e-6), (sb3, 1e-5)):
         theirs = PPO.load(other.model_path, device="cpu").policy.state_dict()
         for name, tensor in theirs.items():
-            torch.testing.assert_close(mine[name], tensor, atol=1e-6, rtol=1e-5, msg=name)
+            torch.testing.assert_close(mine[name], tensor, atol=atol, rtol=1e-5, msg=name)
     unrelated = PPO.load(group[0].model_path, device="cpu").policy.state_dict()
     assert not torch.equal(unrelated["action_net.weight"], mine["action_net.weight"])
 

@@ -220,7 +220,7 @@ def test_committed_definitions_load_with_both_profiles() -> None:
         if defn.kind == "transfer":
             assert defn.profile("paper").student_episodes == 100  # the paper's 100 episodes
             assert defn.profile("paper").seeds == 10 and defn.profile("quick").seeds == 1
-            if name == "clone_transfer":  # the DP clone's row: SB3's trainer (the clone refuses the other)
+            if name in ("clone_transfer", "cross_vehicle_clone"):  # the DP clone: SB3's trainer only
                 assert "agent.algo=dp-clone" in defn.profile("paper").overrides
             else:
                 assert defn.profile("paper").overrides == ("ppo.trainer=vectorised",)
