@@ -2,8 +2,8 @@
 
 Why: torch's CPU ``tanh`` (the 2.13 CPU wheel) runs element by element, about 10 times slower than
 numpy's vectorised ``np.tanh`` on the same float32 tensor (``python -m workbench.bench activations``),
-and torch's tanh of the hidden layers took about a third of an off-policy gradient step. :func:`tanh` computes the
-forward pass with ``np.tanh`` on the tensor's memory and the backward pass as torch's own
+and torch's tanh of the hidden layers took about a third of an off-policy gradient step. :func:`tanh`
+computes the forward pass with ``np.tanh`` on the tensor's memory and the backward pass as torch's own
 ``tanh_backward`` (``grad * (1 - y^2)``). numpy's float32 tanh is within 2 units in the last place of
 the exact value (torch's within 1), which is float rounding of the size that batched against single
 matmuls already give; it is element-wise and the same for an element wherever it lies in the array,
