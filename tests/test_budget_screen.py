@@ -64,3 +64,21 @@ def test_two_budgets_of_a_row_share_the_expert_and_pair_by_seed(
     expected = mine["gap_to_dp_pct"] - other["gap_to_dp_pct"]
     assert f"gap_to_dp_pct: paired difference {expected:+.3f}" in printed
     assert "over 1 seeds and 1 validation cycles" in printed
+
+
+def test_a_seed_without_a_cycle_is_refused_naming_both() -> None:
+    """A screen whose seeds do not all have every cycle (an interrupted study) is not averaged."""
+    from workbench.studies.screens.budget import METRICS, means, paired
+
+    row = dict.fromkeys(METRICS, 1.0)
+    whole = {
+        "study": "s",
+        "cycles": ["a", "b"],
+        "seeds": {"0": {"a": row, "b": row}, "1": {"a": row, "b": row}},
+    }
+    assert means(whole)["validation_mean"]["gap_to_dp_pct"] == 1.0
+    short = {"study": "s-short", "cycles": ["a", "b"], "seeds": {"0": {"a": row, "b": row}, "1": {"a": row}}}
+    with pytest.raises(ValueError, match=r"s-short: seed 1 has no result on validation cycle\(s\) b"):
+        means(short)
+    with pytest.raises(ValueError, match="s-short: seed 1"):
+        paired(whole, short)

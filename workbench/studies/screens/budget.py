@@ -101,6 +101,11 @@ def run_screen(
     rows, failed = trial_rows(load_study(spec))
     if failed or report.errors:
         raise SystemExit(f"budget screen: {name}: failed trials {failed or report.errors}")
+    if not report.complete:
+        raise SystemExit(
+            f"budget screen: {name}: {report.progress.done} of {report.progress.total} cells done; "
+            "run the same command again to finish it"
+        )
     seeds: dict[int, dict[str, dict[str, float]]] = {}
     for r in rows.iter_rows(named=True):
         if r["status"] == "done":
@@ -119,20 +124,31 @@ def run_screen(
     }
 
 
+def _check_complete(payload: dict[str, Any], where: str) -> None:
+    """Every seed has every cycle: a mean over what exists would mix seeds and cycles unnoticed."""
+    for seed, per in payload["seeds"].items():
+        missing = [c for c in payload["cycles"] if c not in per]
+        if missing:
+            raise ValueError(
+                f"{where}: seed {seed} has no result on validation cycle(s) {', '.join(missing)}"
+            )
+
+
 def means(payload: dict[str, Any]) -> dict[str, dict[str, float]]:
-    """Per cycle and over the cycles (``validation_mean``): the mean over seeds of each metric."""
+    """Per cycle and over the cycles (``validation_mean``): the mean over seeds of each metric.
+    Raises ``ValueError`` naming the seed and cycle when a seed lacks a cycle."""
+    _check_complete(payload, str(payload.get("study", "budget screen")))
     seeds = list(payload["seeds"].values())
-    out = {
-        c: {m: statistics.fmean(s[c][m] for s in seeds) for m in METRICS}
-        for c in payload["cycles"]
-        if all(c in s for s in seeds)
-    }
+    out = {c: {m: statistics.fmean(s[c][m] for s in seeds) for m in METRICS} for c in payload["cycles"]}
     out["validation_mean"] = {m: statistics.fmean(v[m] for v in out.values()) for m in METRICS}
     return out
 
 
 def paired(mine: dict[str, Any], other: dict[str, Any]) -> list[str]:
-    """Paired per-seed differences (this minus other) of each metric's validation mean."""
+    """Paired per-seed differences (this minus other) of each metric's validation mean; both must be
+    complete (``ValueError`` otherwise, as :func:`means`)."""
+    _check_complete(mine, str(mine.get("study", "this screen")))
+    _check_complete(other, str(other.get("study", "the --against screen")))
     cycles = [c for c in mine["cycles"] if c in other["cycles"]]
     shared = sorted(set(mine["seeds"]) & set(other["seeds"]), key=int)
     lines = []
@@ -190,7 +206,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except ConfigError as exc:
         raise SystemExit(str(exc)) from exc
-    payload["summary"] = means(payload)
+    try:
+        payload["summary"] = means(payload)
+        lines = [] if args.against is None else paired(payload, json.loads(args.against.read_text()))
+    except ValueError as exc:
+        raise SystemExit(f"budget screen: {exc}") from exc
     args.out.write_text(json.dumps(payload, indent=2))
     print(f"{payload['study']}: {payload['evaluated_on']}; budget {payload['budget']}")
     for c, m in payload["summary"].items():
@@ -199,9 +219,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"  expert zero-shot gap {m['expert_gap_to_dp_pct']:.3f} %"
         )
     print(f"wall {payload['wall_s']:.0f} s; written {args.out}")
-    if args.against is not None:
-        for line in paired(payload, json.loads(args.against.read_text())):
-            print(line)
+    for line in lines:
+        print(line)
     return 0
 
 
