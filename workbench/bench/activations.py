@@ -23,7 +23,7 @@ from workbench.agents.activations import tanh, tanh_kernel
 from workbench.agents.group_results import resolve_cycles
 from workbench.agents.vectorised import VectorisedPPO
 from workbench.agents.vectorised_offpolicy import VectorisedOffPolicy
-from workbench.bench.offpolicy import OVERRIDES, _cycles
+from workbench.bench.offpolicy import OVERRIDES, _cycles, _timed
 from workbench.config import WorkbenchConfig, load_config
 from workbench.cycles import Cycle
 from workbench.paths import project_root
@@ -60,9 +60,7 @@ def _max_ulp(kernel: Kernel) -> float:
 
 def _cpu_s(work: Callable[[], None], kernel: Kernel) -> float:
     with tanh_kernel(kernel):
-        t0 = time.process_time()
-        work()
-        return time.process_time() - t0
+        return _timed(work)[1]
 
 
 def _offpolicy(cfg: WorkbenchConfig, cycles: list[Cycle], seeds: list[int], steps: int) -> Callable[[], None]:

@@ -124,20 +124,20 @@ def run_screen(
     }
 
 
-def _check_complete(payload: dict[str, Any], where: str) -> None:
+def _check_complete(payload: dict[str, Any]) -> None:
     """Every seed has every cycle: a mean over what exists would mix seeds and cycles unnoticed."""
     for seed, per in payload["seeds"].items():
         missing = [c for c in payload["cycles"] if c not in per]
         if missing:
             raise ValueError(
-                f"{where}: seed {seed} has no result on validation cycle(s) {', '.join(missing)}"
+                f"{payload['study']}: seed {seed} has no result on validation cycle(s) {', '.join(missing)}"
             )
 
 
 def means(payload: dict[str, Any]) -> dict[str, dict[str, float]]:
     """Per cycle and over the cycles (``validation_mean``): the mean over seeds of each metric.
     Raises ``ValueError`` naming the seed and cycle when a seed lacks a cycle."""
-    _check_complete(payload, str(payload.get("study", "budget screen")))
+    _check_complete(payload)
     seeds = list(payload["seeds"].values())
     out = {c: {m: statistics.fmean(s[c][m] for s in seeds) for m in METRICS} for c in payload["cycles"]}
     out["validation_mean"] = {m: statistics.fmean(v[m] for v in out.values()) for m in METRICS}
@@ -147,8 +147,8 @@ def means(payload: dict[str, Any]) -> dict[str, dict[str, float]]:
 def paired(mine: dict[str, Any], other: dict[str, Any]) -> list[str]:
     """Paired per-seed differences (this minus other) of each metric's validation mean; both must be
     complete (``ValueError`` otherwise, as :func:`means`)."""
-    _check_complete(mine, str(mine.get("study", "this screen")))
-    _check_complete(other, str(other.get("study", "the --against screen")))
+    _check_complete(mine)
+    _check_complete(other)
     cycles = [c for c in mine["cycles"] if c in other["cycles"]]
     shared = sorted(set(mine["seeds"]) & set(other["seeds"]), key=int)
     lines = []
