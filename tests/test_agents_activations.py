@@ -66,3 +66,30 @@ def test_kernel_switch_and_names() -> None:
     assert activation("relu") is torch.relu and activation("tanh") is tanh
     with pytest.raises(ValueError, match="'tanh' or 'relu', got 'gelu'"):
         activation("gelu")
+
+
+def test_numpy_tanh_swaps_an_sb3_policys_tanh_and_restores_it() -> None:
+    import gymnasium as gym
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from workbench.agents.activations import Tanh, numpy_tanh
+
+    torch.manual_seed(0)
+    policy = ActorCriticPolicy(
+        gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (1,)), lambda _: 1e-3, net_arch=[16, 16]
+    )
+    obs = torch.from_numpy(np.random.default_rng(3).normal(0.0, 2.0, (64, 3)).astype(np.float32))
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    with torch.no_grad():
+        expected = policy.mlp_extractor(obs)
+    with numpy_tanh(policy):
+        assert not any(type(m) is torch.nn.Tanh for m in policy.modules())
+        assert sum(type(m) is Tanh for m in policy.modules()) == 4
+        with torch.no_grad():
+            got = policy.mlp_extractor(obs)
+    for g, e in zip(got, expected, strict=True):  # two layers: float rounding, not a different function
+        np.testing.assert_allclose(g.numpy(), e.numpy(), rtol=0, atol=1e-6)
+    assert sum(type(m) is torch.nn.Tanh for m in policy.modules()) == 4
+    assert not any(type(m) is Tanh for m in policy.modules())
+    after = policy.state_dict()
+    assert list(after) == list(before) and all(torch.equal(after[k], before[k]) for k in before)

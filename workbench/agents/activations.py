@@ -73,3 +73,29 @@ def activation(name: str) -> Callable[[torch.Tensor], torch.Tensor]:
     if name == "relu":
         return torch.relu
     raise ValueError(f"activation must be 'tanh' or 'relu', got {name!r}")
+
+
+class Tanh(torch.nn.Module):
+    """:func:`tanh` as a module, to stand in for ``torch.nn.Tanh`` (it has no parameters)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return tanh(x)
+
+
+@contextlib.contextmanager
+def numpy_tanh(module: torch.nn.Module) -> Iterator[None]:
+    """Within the block every ``torch.nn.Tanh`` inside ``module`` computes as :func:`tanh` (an SB3 policy
+    fitted by the workbench's own loops, e.g. the DP clone); restored on exit, so its state dict, its
+    saved zip and SB3's own training are unchanged."""
+    swapped: list[tuple[torch.nn.Module, str, torch.nn.Module]] = []
+    for parent in module.modules():
+        for name, child in parent.named_children():
+            if type(child) is torch.nn.Tanh:
+                swapped.append((parent, name, child))
+    try:
+        for parent, name, _ in swapped:
+            setattr(parent, name, Tanh())
+        yield
+    finally:
+        for parent, name, child in swapped:
+            setattr(parent, name, child)

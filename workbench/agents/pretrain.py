@@ -49,6 +49,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
+from workbench.agents.activations import numpy_tanh
 from workbench.agents.reward import with_training_reward
 from workbench.baselines._actions import Controller
 from workbench.baselines.dp import dp_trajectory, solve
@@ -308,9 +309,10 @@ def dagger_demonstrations(
 
     parts = []
     policy.set_training_mode(False)
-    for soc in cfg.clone.initial_socs:
-        roll = roll_out(cycles, cfg, soc, mean_action)
-        parts.append(roll.demonstrations(dp_labels(roll, policies, cfg), cfg.ppo.gamma))
+    with numpy_tanh(policy):
+        for soc in cfg.clone.initial_socs:
+            roll = roll_out(cycles, cfg, soc, mean_action)
+            parts.append(roll.demonstrations(dp_labels(roll, policies, cfg), cfg.ppo.gamma))
     return concatenate(parts)
 
 
@@ -400,24 +402,25 @@ def clone(
     :func:`fit_errors` after the fit. ``log_std`` is not trained."""
     _check_fit(fit)
     params = [p for name, p in policy.named_parameters() if name != "log_std"]
-    optimizer = torch.optim.Adam(params, lr=fit.learning_rate)
+    optimizer = torch.optim.Adam(params, lr=fit.learning_rate, fused=True)
     obs = torch.as_tensor(demos.observations)
     actions = torch.as_tensor(demos.actions)
     returns = torch.as_tensor(demos.returns)
     rng = np.random.default_rng(seed)
     n, batch = demos.n_samples, fit.batch_size
-    policy.set_training_mode(True)
-    for _ in range(fit.epochs):
-        order = torch.as_tensor(rng.permutation(n))
-        for start in range(0, n, batch):
-            idx = order[start : start + batch]
-            mean, value = _heads(policy, obs[idx])
-            loss = action_loss(mean, actions[idx], fit) + torch.mean((value - returns[idx]) ** 2)
-            optimizer.zero_grad()
-            loss.backward()  # type: ignore[no-untyped-call]
-            optimizer.step()
-    policy.set_training_mode(False)
-    return fit_errors(policy, demos)
+    with numpy_tanh(policy):
+        policy.set_training_mode(True)
+        for _ in range(fit.epochs):
+            order = torch.as_tensor(rng.permutation(n))
+            for start in range(0, n, batch):
+                idx = order[start : start + batch]
+                mean, value = _heads(policy, obs[idx])
+                loss = action_loss(mean, actions[idx], fit) + torch.mean((value - returns[idx]) ** 2)
+                optimizer.zero_grad()
+                loss.backward()  # type: ignore[no-untyped-call]
+                optimizer.step()
+        policy.set_training_mode(False)
+        return fit_errors(policy, demos)
 
 
 def pretrain(model: PPO, cycles: Sequence[Cycle], cfg: WorkbenchConfig, seed: int) -> CloneStats:

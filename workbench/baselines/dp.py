@@ -56,6 +56,7 @@ from workbench.baselines._actions import (
     run_controller,
     soc_independent,
 )
+from workbench.baselines._memo import ByteLru, freeze
 from workbench.config import EnvConfig, WorkbenchConfig
 from workbench.cycles import Cycle
 from workbench.data.vehicles import load_powertrain, vehicle_hash
@@ -74,6 +75,9 @@ INFEASIBLE_COST = 1e20  # costs above this are infeasible
 REPLAY_TOLERANCE_PCT = 0.5  # DP's own cost vs the env replay of its policy
 GRID_TOLERANCE_PCT = 0.5  # how far a policy through the env may beat the DP (the grid's error)
 CHARGE_VALUE_SPAN_NODES = 5  # half-width of the difference in DpSolution.initial_charge_value_g_per_soc
+# The per-cycle tables a solve builds whatever its terminal bound (workbench.baselines._memo).
+_TABLES: ByteLru[ActionTable] = ByteLru()
+_SPECIAL: ByteLru[tuple[tuple[FloatArray, npt.NDArray[np.intp], FloatArray], ActionTable]] = ByteLru()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,7 +218,7 @@ def solve(
     objective = _check_objective(objective)
     pt = pt or load_powertrain(env.vehicle)
     t0 = time.perf_counter()
-    table = build_action_table(pt, cycle, grid.torque_step_nm)
+    table = action_table(pt, cycle, grid.torque_step_nm)
     nodes = soc_nodes(pt, grid.soc_step)
     b = pt.params.battery
     if not b.soc_min <= env.initial_soc <= b.soc_max:
@@ -248,6 +252,15 @@ def solve(
         fast_path=fast,
         solve_s=time.perf_counter() - t0,
     )
+
+
+def action_table(pt: Powertrain, cycle: Cycle, torque_step_nm: float) -> ActionTable:
+    """:func:`~workbench.baselines._actions.build_action_table`, memoised per (vehicle object, cycle
+    content, torque step) and read-only."""
+    key = (id(pt), cycle.cycle_id, cycle.content_hash(), torque_step_nm)
+    table = _TABLES.get(key, lambda: freeze(build_action_table(pt, cycle, torque_step_nm), (pt, cycle)))
+    assert table.pt is pt  # the entry holds its vehicle, so no other object can have its id
+    return table
 
 
 def _candidates(table: ActionTable) -> npt.NDArray[np.bool_]:
@@ -329,6 +342,27 @@ def _special_tables(
     return cost, m, w
 
 
+def _special_memo(
+    table: ActionTable,
+    nodes: FloatArray,
+    special: npt.NDArray[np.intp],
+    h: float,
+    objective: Objective,
+    env: EnvConfig,
+) -> tuple[FloatArray, npt.NDArray[np.intp], FloatArray]:
+    """:func:`_special_tables`, memoised per table object and what else they depend on (the grid and
+    eq. (7)'s penalty; the entry holds its table, so no other table can have its id)."""
+    key = (id(table), nodes.tobytes(), special.tobytes(), h, objective, env.soc_ref, env.soc_penalty_weight)
+
+    def compute() -> tuple[tuple[tuple[FloatArray, npt.NDArray[np.intp], FloatArray], ActionTable], int]:
+        tables, size = freeze(_special_tables(table, nodes, special, h, objective, env))
+        return (tables, table), size
+
+    tables, held = _SPECIAL.get(key, compute)
+    assert held is table
+    return tables
+
+
 def _backward_fast(
     table: ActionTable,
     nodes: FloatArray,
@@ -355,7 +389,7 @@ def _backward_fast(
     corr = (lam * h * h * weight * (1.0 - weight)).astype(np.float32) if reward else None
     special = np.flatnonzero(~table.is_nominal(nodes))
     sp_cost, sp_m, sp_w = (
-        _special_tables(table, nodes, special, h, objective, env)
+        _special_memo(table, nodes, special, h, objective, env)
         if special.size
         else (
             np.empty((n_steps, 0, 0)),
