@@ -77,7 +77,8 @@ GRID_TOLERANCE_PCT = 0.5  # how far a policy through the env may beat the DP (th
 CHARGE_VALUE_SPAN_NODES = 5  # half-width of the difference in DpSolution.initial_charge_value_g_per_soc
 # The per-cycle tables a solve builds whatever its terminal bound (workbench.baselines._memo).
 _TABLES: ByteLru[ActionTable] = ByteLru()
-_SPECIAL: ByteLru[tuple[tuple[FloatArray, npt.NDArray[np.intp], FloatArray], ActionTable]] = ByteLru()
+SpecialTables = tuple[FloatArray, npt.NDArray[np.intp], FloatArray]
+_SPECIAL: ByteLru[tuple[SpecialTables, ActionTable]] = ByteLru()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,7 +292,7 @@ def _special_tables(
     h: float,
     objective: Objective,
     env: EnvConfig,
-) -> tuple[FloatArray, npt.NDArray[np.intp], FloatArray]:
+) -> SpecialTables:
     """Exact (stage cost, lower index, weight) of every candidate at the non-nominal nodes, all steps.
 
     Shapes ``(n_steps, n_special, n_torque + 2)``: the table's outcomes where the node's feasible set
@@ -343,22 +344,17 @@ def _special_tables(
 
 
 def _special_memo(
-    table: ActionTable,
-    nodes: FloatArray,
-    special: npt.NDArray[np.intp],
-    h: float,
-    objective: Objective,
-    env: EnvConfig,
-) -> tuple[FloatArray, npt.NDArray[np.intp], FloatArray]:
-    """:func:`_special_tables`, memoised per table object and what else they depend on (the grid and
-    eq. (7)'s penalty; the entry holds its table, so no other table can have its id)."""
-    key = (id(table), nodes.tobytes(), special.tobytes(), h, objective, env.soc_ref, env.soc_penalty_weight)
+    table: ActionTable, key: tuple[object, ...], compute: Callable[[], SpecialTables]
+) -> SpecialTables:
+    """``compute()`` (:func:`_special_tables` of ``table``), memoised per table object and ``key`` (what
+    else they depend on: the grid and eq. (7)'s penalty); the entry holds its table, so no other table
+    can have its id."""
 
-    def compute() -> tuple[tuple[tuple[FloatArray, npt.NDArray[np.intp], FloatArray], ActionTable], int]:
-        tables, size = freeze(_special_tables(table, nodes, special, h, objective, env))
+    def entry() -> tuple[tuple[SpecialTables, ActionTable], int]:
+        tables, size = freeze(compute())
         return (tables, table), size
 
-    tables, held = _SPECIAL.get(key, compute)
+    tables, held = _SPECIAL.get((id(table), *key), entry)
     assert held is table
     return tables
 
@@ -388,8 +384,9 @@ def _backward_fast(
     # whose interval lies below soc_ref, i.e. i < i_ref - offset.
     corr = (lam * h * h * weight * (1.0 - weight)).astype(np.float32) if reward else None
     special = np.flatnonzero(~table.is_nominal(nodes))
+    key = (nodes.tobytes(), special.tobytes(), h, objective, env.soc_ref, env.soc_penalty_weight)
     sp_cost, sp_m, sp_w = (
-        _special_memo(table, nodes, special, h, objective, env)
+        _special_memo(table, key, lambda: _special_tables(table, nodes, special, h, objective, env))
         if special.size
         else (
             np.empty((n_steps, 0, 0)),
