@@ -3,7 +3,7 @@
 :func:`run_board` starts ``workers`` processes (one per core, ``torch.set_num_threads(1)``; 1: this
 process) over the prepared studies of every strategy; each runs :func:`board_worker`, which repeats:
 
-1. in board order, a study's work that waits for no other worker: its group phase without waiting
+1. in pool order, a study's work that waits for no other worker: its group phase without waiting
    (:func:`workbench.studies.groups.run_groups`, ``wait=False``) or a cell ranked runnable by
    :mod:`workbench.studies.readiness`;
 2. else the held-out evaluation of a finished expert (:func:`evaluate_expert`);
@@ -11,6 +11,13 @@ process) over the prepared studies of every strategy; each runs :func:`board_wor
 
 So a worker moves on to the next strategy's experts instead of waiting at the end of a study, and the
 zero-shot held-out rollouts run in the workers as soon as each expert is trained.
+
+Pool order is board order with the longest pieces first: the off-policy learners' groups, then the
+other grouped studies, then the studies of one trial per cell (the clone rows' short trials fill the
+tail). A group phase splits its study's free experts and students among the workers
+(:func:`workbench.studies.groups.group_size`) only when no other study has work to start: a group's
+wall-clock grows little with its agents (one batched step for all), so while another study has work the
+worker takes up to ``ppo.group_size`` of them and the other workers take the other study's work.
 
 A held-out evaluation is claimed in the registry study ``workbench-evaluations`` (key: the expert's
 run and the cycles; the claim protocol of :mod:`workbench.studies.storage`), so it runs once however
@@ -44,7 +51,7 @@ from workbench.studies import students as sr
 from workbench.studies.board_held_out import expert_evaluated
 from workbench.studies.context import RunSpec
 from workbench.studies.definition import cells
-from workbench.studies.readiness import Readiness, knows_work
+from workbench.studies.readiness import READY, TRAIN_EXPERT, Readiness, knows_work
 from workbench.studies.records import load_study, progress_of
 from workbench.tags import EVAL_SECONDS, PARENT_ATTR, REGISTRY_RUN_ID
 
@@ -104,12 +111,55 @@ def _threads_one() -> None:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
 
 
-def _runnable_trial(s: _Study, workers: int) -> bool:
-    """Run one piece of ``s``'s work that waits for no other worker; False when there is none."""
+def pool_order(studies: Sequence[_Study]) -> list[_Study]:
+    """``studies`` in pool order (module doc): the off-policy learners' grouped studies, the other grouped
+    studies, the rest, each in board order."""
+
+    def weight(s: _Study) -> int:
+        if not s.grouped:
+            return 2
+        return 0 if s.spec.config().agent.algo in ("sac", "td3") else 1
+
+    return sorted(studies, key=weight)
+
+
+def has_work_to_start(s: _Study) -> bool:
+    """Whether a waiting cell of ``s`` has long work no worker holds: its expert free, or its expert
+    finished and its student free (a cell that only reads a finished student does not count)."""
+    waiting = s.study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+    if s.ready is None:
+        return bool(waiting)
+    rank = s.ready.ranker(blocked=False)
+    return any(rank(t) in (TRAIN_EXPERT, READY) for t in waiting)
+
+
+@dataclasses.dataclass
+class _Starts:
+    """Which studies have work to start (:func:`has_work_to_start`), read once per pass of a worker."""
+
+    studies: Sequence[_Study]
+    known: dict[int, bool] = dataclasses.field(default_factory=dict)
+
+    def elsewhere(self, s: _Study) -> bool:
+        """Whether a study other than ``s`` has work to start."""
+        for i, t in enumerate(self.studies):
+            if t is s:
+                continue
+            if i not in self.known:
+                self.known[i] = has_work_to_start(t)
+            if self.known[i]:
+                return True
+        return False
+
+
+def _runnable_trial(s: _Study, workers: int, elsewhere: Callable[[_Study], bool]) -> bool:
+    """Run one piece of ``s``'s work that waits for no other worker; False when there is none.
+    ``elsewhere(s)``: whether another study has work to start (then ``s``'s groups are not split)."""
     if s.grouped:
         from workbench.studies.groups import run_groups  # the agents stack, as the workers load it
 
-        if run_groups(s.spec, s.study, s.experts, s.students, s.parent, workers, wait=False, works=s.works):
+        split = 1 if workers > 1 and elsewhere(s) else workers
+        if run_groups(s.spec, s.study, s.experts, s.students, s.parent, split, wait=False, works=s.works):
             return True
     tid = study_runner._claim(s.spec, s.study, s.ready, blocked=False)
     if tid is None:
@@ -185,11 +235,14 @@ def board_worker(specs: Sequence[RunSpec], held_out: Sequence[str], workers: int
     """One worker of the board (module doc): runs work until none is left; returns how many pieces."""
     _threads_one()
     storage = st.open_storage(specs[0].storage_url)
-    studies = [_Study.open(spec, storage) for spec in specs]
+    studies = pool_order([_Study.open(spec, storage) for spec in specs])
     reg = eval_registry(storage)
     ran = 0
     while True:
-        if any(_runnable_trial(s, workers) for s in studies) or _held_out_work(studies, reg, held_out):
+        starts = _Starts(studies)
+        if any(_runnable_trial(s, workers, starts.elsewhere) for s in studies) or _held_out_work(
+            studies, reg, held_out
+        ):
             ran += 1
             continue
         if not any(s.waiting() for s in studies) and not _held_out_pending(studies, held_out):

@@ -9,8 +9,9 @@ then finds every expert and student cached.
 1. Experts: the expert registry keys the open cells need (:func:`workbench.studies.trials.cell_work`,
    the keys ``transfer_trial`` uses) that no claim holds. The worker claims up to
    ``G = min(ppo.group_size, ceil(free keys / workers))`` of them, so that the workers split them, and
-   trains them as one group (parent run: the study's MLflow parent run). It repeats while keys are
-   free; while other workers still train needed experts, it trains the students that are ready
+   trains them as one group (parent run: the study's MLflow parent run; the board passes ``workers =
+   1`` while another study has work to start, :mod:`workbench.studies.board_schedule`). It repeats
+   while keys are free; while other workers still train needed experts, it trains the students that are ready
    (step 2) instead of waiting, and waits only when none is (``wait=False``: it returns then, for a
    scheduler that has other studies' work, :mod:`workbench.studies.board_schedule`).
 2. Students: the same for the student keys of the open cells whose expert is COMPLETE (or that train
