@@ -65,7 +65,7 @@ def test_the_byte_budget_drops_the_least_recently_used() -> None:
 
     memo.get("a", lambda: value(40))
     memo.get("b", lambda: value(40))
-    memo.get("a", lambda: value(40))  # a is now the most recent
+    memo.get("a", lambda: value(40))  # a hit makes a the most recent
     memo.get("c", lambda: value(40))
     assert list(memo._entries) == ["a", "c"]
     assert memo.n_bytes == 80 and memo.hits == 1 and memo.misses == 3
