@@ -11,10 +11,10 @@ WORKERS ?= 2
 TRAINERS ?= sb3:5,vectorised:10
 STAMP := $(VENV)/.setup-stamp
 TRAINER ?=
-# TRAINER=sb3|vectorised sets the trainer of the studies' and the leaderboard's PPO agents (the
-# paper studies' paper profile says vectorised, everything else SB3; the leaderboard's SAC/TD3 rows keep
-# SB3, their only trainer); the trainer is part of the registry keys, so give the same TRAINER again to
-# resume or reuse those agents
+# TRAINER=sb3|vectorised sets the trainer of the studies' PPO agents and of the leaderboard's PPO, SAC
+# and TD3 agents (the paper studies' and the leaderboard's paper profiles say vectorised, everything else
+# SB3); the trainer is part of the registry keys, so give the same TRAINER again to resume or reuse those
+# agents
 TRAINER_SET = $(if $(TRAINER),--set ppo.trainer=$(TRAINER),)
 STUDY_CONFIG = $(if $(CONFIG),--config $(CONFIG),) $(TRAINER_SET)
 

@@ -85,3 +85,23 @@ def test_a_bad_strategy_budget_is_an_error_naming_it(budget: dict[str, object], 
     data["strategies"][1]["budget"] = budget  # type: ignore[index]
     with pytest.raises(ConfigError, match=message):
         parse_leaderboard(data, "board.toml")
+
+
+def test_a_profile_s_trainer_applies_unless_the_command_gives_one_and_a_bad_one_names_the_field() -> None:
+    from workbench.studies.board_spec import strategy_spec
+
+    data = _board([])
+    data["strategies"].append(
+        {"key": "c", "name": "C", "config": "configs/paper.toml", "overrides": ["agent.algo=dp-clone"]}
+    )  # type: ignore[attr-defined]
+    data["profiles"]["paper"] = {**data["profiles"]["paper"], "trainer": "vectorised"}  # type: ignore[index]
+    board = parse_leaderboard(data)
+    a, _, clone = board.strategies
+    assert strategy_spec(board, a, "paper").config().ppo.trainer == "vectorised"
+    assert strategy_spec(board, a, "paper", trainer="sb3").config().ppo.trainer == "sb3"
+    assert strategy_spec(board, a, "quick").config().ppo.trainer == "sb3"  # no trainer: the config's
+    assert strategy_spec(board, clone, "paper").config().ppo.trainer == "sb3"  # the clone keeps its own
+    assert load_leaderboard().profile("paper").trainer == "vectorised"  # the published board's
+    data["profiles"]["paper"] = {**data["profiles"]["paper"], "trainer": "fast"}  # type: ignore[index]
+    with pytest.raises(ConfigError, match=r"trainer.*'fast'"):
+        parse_leaderboard(data, "board.toml")

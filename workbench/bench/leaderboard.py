@@ -43,7 +43,11 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--dir", type=Path, default=None, help="stores folder (default: fresh temporary)")
     ap.add_argument("--keep", action="store_true", help="keep the temporary stores and print where")
     ap.add_argument("--report", action="store_true", help="only report on the stores in --dir")
-    ap.add_argument("--trainer", default=None, help="ppo.trainer of the PPO strategies")
+    ap.add_argument(
+        "--trainer",
+        default=None,
+        help="ppo.trainer of the PPO, TD3 and SAC strategies (default: the profile's)",
+    )
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     return ap.parse_args(argv)
 

@@ -90,8 +90,9 @@ def leaderboard_cmd(
         str | None,
         typer.Option(
             "--trainer",
-            help="ppo.trainer of the PPO, TD3 and SAC strategies (sb3 or vectorised; default: their "
-            "configs'). The DP clone keeps its own learner. Part of the keys: give it again to resume.",
+            help="ppo.trainer of the PPO, TD3 and SAC strategies (sb3 or vectorised; default: the profile's "
+            "trainer, else their configs'). The DP clone keeps its own learner. Part of the keys: give "
+            "it again to resume.",
         ),
     ] = None,
     definition: BoardFileOption = None,

@@ -110,7 +110,10 @@ def snapshot_leaderboard_cmd(
     set_: SetOption = None,
     trainer: Annotated[
         str | None,
-        typer.Option("--trainer", help="The board's --trainer if it ran with one (part of the keys)."),
+        typer.Option(
+            "--trainer",
+            help="The board's --trainer if it ran with one (part of the keys; default: the profile's).",
+        ),
     ] = None,
     vehicle: Annotated[
         str | None,

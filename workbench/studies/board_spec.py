@@ -93,6 +93,9 @@ class BoardProfile:
     # The keys of the strategies this profile ranks (empty: every strategy of the board). The quick
     # profile previews the machinery with one strategy per learner kind instead of the whole board.
     strategies: tuple[str, ...] = ()
+    # ``ppo.trainer`` of the PPO, TD3 and SAC rows when the command gives no ``--trainer`` (None: each
+    # strategy's config). The paper profile says "vectorised", the trainer of its published snapshot.
+    trainer: Literal["sb3", "vectorised"] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -301,8 +304,9 @@ def strategy_spec(
 ) -> RunSpec:
     """The runner's spec of one strategy's study (its overrides under the command line's ``--set``).
 
-    ``trainer`` (``--trainer``) sets ``ppo.trainer`` of a strategy whose algorithm that trainer trains
-    (:data:`~workbench.config.VECTORISED_ALGOS`: PPO, TD3 and SAC), under its overrides and ``--set``;
+    ``trainer`` (``--trainer``; None: the profile's, :attr:`BoardProfile.trainer`) sets ``ppo.trainer``
+    of a strategy whose algorithm that trainer trains (:data:`~workbench.config.VECTORISED_ALGOS`: PPO,
+    TD3 and SAC), under its overrides and ``--set``;
     a DP-clone strategy keeps its own learner, so one board-wide choice serves every row (``--set
     ppo.trainer=vectorised`` on a DP-clone row is refused by the config, naming both).
 
@@ -311,6 +315,8 @@ def strategy_spec(
     another vehicle than the strategy's own the study is named ``<study>-<vehicle>-<hash>-<profile>``
     (:func:`vehicle_suffix`), so it never resumes a study of another vehicle."""
     defn = strategy_definition(board, strategy, profile)
+    if trainer is None:
+        trainer = board.profile(profile).trainer
     layered = (*strategy.overrides, *overrides)
     suffix = ""
     if vehicle is not None:
