@@ -248,8 +248,8 @@ def test_registry_keys_of_stored_configs_do_not_change(config_file: str | None) 
 def test_study_config_hashes_of_stored_leaderboard_studies_do_not_change() -> None:
     from workbench.studies.board_spec import load_leaderboard, strategy_spec
 
-    board = load_leaderboard()
-    hashes = {s.key: strategy_spec(board, s, "paper").config_hash() for s in board.strategies}
+    board = load_leaderboard()  # those studies trained with SB3's trainer, not the paper profile's own
+    hashes = {s.key: strategy_spec(board, s, "paper", trainer="sb3").config_hash() for s in board.strategies}
     assert {k: hashes[k] for k in _STORED_STUDY_HASHES} == _STORED_STUDY_HASHES
 
 
