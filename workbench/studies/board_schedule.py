@@ -10,7 +10,8 @@ process) over the prepared studies of every strategy; each runs :func:`board_wor
 3. else, while cells wait for work other workers hold, it polls; with nothing left it returns.
 
 So a worker moves on to the next strategy's experts instead of waiting at the end of a study, and the
-zero-shot held-out rollouts run in the workers as soon as each expert is trained.
+zero-shot held-out rollouts of the trained experts run in the workers whenever no study has work a
+worker can start.
 
 Pool order is board order with the longest pieces first: the off-policy learners' groups, then the
 other grouped studies, then the studies of one trial per cell (the clone rows' short trials fill the
@@ -138,18 +139,16 @@ class _Starts:
     """Which studies have work to start (:func:`has_work_to_start`), read once per pass of a worker."""
 
     studies: Sequence[_Study]
-    known: dict[int, bool] = dataclasses.field(default_factory=dict)
+    known: dict[int, bool] = dataclasses.field(default_factory=dict)  # by id() of the study
 
     def elsewhere(self, s: _Study) -> bool:
         """Whether a study other than ``s`` has work to start."""
-        for i, t in enumerate(self.studies):
-            if t is s:
-                continue
-            if i not in self.known:
-                self.known[i] = has_work_to_start(t)
-            if self.known[i]:
-                return True
-        return False
+        return any(self._starts(t) for t in self.studies if t is not s)
+
+    def _starts(self, t: _Study) -> bool:
+        if id(t) not in self.known:
+            self.known[id(t)] = has_work_to_start(t)
+        return self.known[id(t)]
 
 
 def _runnable_trial(s: _Study, workers: int, elsewhere: Callable[[_Study], bool]) -> bool:

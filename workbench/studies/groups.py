@@ -11,9 +11,9 @@ then finds every expert and student cached.
    ``G = min(ppo.group_size, ceil(free keys / workers))`` of them, so that the workers split them, and
    trains them as one group (parent run: the study's MLflow parent run; the board passes ``workers =
    1`` while another study has work to start, :mod:`workbench.studies.board_schedule`). It repeats
-   while keys are free; while other workers still train needed experts, it trains the students that are ready
-   (step 2) instead of waiting, and waits only when none is (``wait=False``: it returns then, for a
-   scheduler that has other studies' work, :mod:`workbench.studies.board_schedule`).
+   while keys are free; while other workers still train needed experts, it trains the students that
+   are ready (step 2) instead of waiting, and waits only when none is (``wait=False``: it returns then,
+   for a scheduler that has other studies' work, :mod:`workbench.studies.board_schedule`).
 2. Students: the same for the student keys of the open cells whose expert is COMPLETE (or that train
    from scratch), one group per kind of init (``hidden`` apart from ``expert`` and ``scratch``). Each
    student is evaluated and its result stored as ``_student_cell`` stores it
